@@ -1,0 +1,261 @@
+//! The scripted expert: approach, pre-shape, close, lift, transport, open and
+//! retreat, planned in Cartesian space for the hand's grasp frame and turned
+//! into joint targets through the UR5's analytic IK at every control step.
+//!
+//! It is the synthetic-demonstration source (the thesis used an RL expert
+//! for this) and the proof that the physics can grasp. Every episode varies
+//! speed, approach path, grasp aperture and pauses from its own seed.
+
+use dexbridge_bridge::kinematics::{ur5, KinematicsError};
+use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::sim::{Env, Observation, SimError, TaskKind, TaskSpec};
+
+/// The grasp centre in the tool0 frame: midway between the open thumb and
+/// finger pads, 3.5 cm beyond the finger knuckles.
+pub const GRASP_IN_TOOL0: [f64; 3] = [0.0, -0.05225, 0.175];
+
+/// Height of the grasp centre above the cube's centre when grasping: it keeps
+/// the lowest finger and the palm clear of the box top (m).
+pub const GRASP_LIFT: f64 = 0.016;
+
+/// Where the grasp centre starts relative to the cube: 12 cm behind it
+/// (towards the robot) and 9 cm up, 15 cm away.
+pub const START_OFFSET: [f64; 3] = [-0.12, 0.0, 0.09];
+
+/// Hand joint targets (the 15 hand entries of an action) of the open hand.
+pub const HAND_OPEN: [f32; 15] = [0.0; 15];
+
+/// Hand joint targets of the closed grasp: thumb flexed towards the fingers,
+/// finger MCPs and PIPs flexed towards the thumb.
+pub const HAND_CLOSED: [f32; 15] = [
+    0.0, 0.0, // wrist pitch, yaw
+    0.45, 0.0, 0.25, 0.1, // thumb CMC1, CMC2, MCP, IP
+    0.0, 0.35, 0.15, // index spread, MCP, PIP
+    0.35, 0.15, // middle
+    0.35, 0.15, // ring
+    0.35, 0.15, // little
+];
+
+/// Orientation of tool0 for the side grasp: fingers pointing away from the
+/// robot (tool0 z = world x), thumb on the cube's -y side, finger row
+/// vertical (tool0 x = world -z, y = world y).
+pub fn grasp_rotation() -> UnitQuaternion<f64> {
+    let m = Matrix3::from_columns(&[
+        Vector3::new(0.0, 0.0, -1.0),
+        Vector3::new(0.0, 1.0, 0.0),
+        Vector3::new(1.0, 0.0, 0.0),
+    ]);
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
+}
+
+/// tool0 pose that puts the grasp centre at `g` (world) with the top-down orientation.
+pub fn tool_pose_for_grasp(g: Vector3<f64>) -> Isometry3<f64> {
+    let r = grasp_rotation();
+    let offset = r * Vector3::from(GRASP_IN_TOOL0);
+    Isometry3::from_parts(Translation3::from(g - offset), r)
+}
+
+/// A nominal elbow-up, wrist-down configuration the IK starts near.
+const NOMINAL: [f64; 6] = [-0.3, -2.0, 2.0, 0.0, 1.3, -1.57];
+
+/// Joint configuration with the grasp centre at [`START_OFFSET`] from a cube
+/// at the centre of the task's first box, and the hand open.
+pub fn home_configuration(spec: &TaskSpec) -> Result<[f32; ACTION_DIM], KinematicsError> {
+    let c = spec.boxes[0];
+    let g = Vector3::new(c[0] as f64, c[1] as f64, spec.rest_height() as f64)
+        + Vector3::from(START_OFFSET);
+    let q = ur5::ik_nearest(&tool_pose_for_grasp(g), &NOMINAL)?;
+    let mut out = [0.0; ACTION_DIM];
+    for (o, v) in out.iter_mut().zip(q) {
+        *o = v as f32;
+    }
+    out[ARM_DOF..].copy_from_slice(&HAND_OPEN);
+    Ok(out)
+}
+
+/// One leg of the plan: move the grasp centre to `to` while blending the hand
+/// from its previous closure to `closure` (0 open, 1 closed).
+#[derive(Debug, Clone, Copy)]
+struct Leg {
+    to: Vector3<f64>,
+    closure: f32,
+    steps: usize,
+}
+
+/// Per-episode variation of the expert.
+#[derive(Debug, Clone, Copy)]
+struct Style {
+    speed: f64,
+    aperture: f32,
+    approach_offset: Vector3<f64>,
+    grasp_offset: Vector3<f64>,
+    pause: usize,
+}
+
+impl Style {
+    fn sample(rng: &mut ChaCha8Rng) -> Self {
+        let mut v = |r: f64| rng.random_range(-r..=r);
+        Style {
+            speed: 1.0 + v(0.2),
+            aperture: 1.0 + v(0.1) as f32,
+            approach_offset: Vector3::new(v(0.02), v(0.004), v(0.02)),
+            grasp_offset: Vector3::new(v(0.002), v(0.002), v(0.002)),
+            pause: rng.random_range(0..15),
+        }
+    }
+}
+
+/// The scripted expert of one episode.
+pub struct ScriptedExpert {
+    legs: Vec<Leg>,
+    leg: usize,
+    t: usize,
+    from: Vector3<f64>,
+    from_closure: f32,
+    style: Style,
+    q_arm: [f64; 6],
+    last_g: Vector3<f64>,
+}
+
+impl ScriptedExpert {
+    /// Plans the episode from the first observation; `seed` varies the style.
+    pub fn new(spec: &TaskSpec, obs: &Observation, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_e4be_77c0_ffee);
+        let style = Style::sample(&mut rng);
+        let cube = Vector3::new(
+            obs.object_pos[0] as f64,
+            obs.object_pos[1] as f64,
+            obs.object_pos[2] as f64,
+        );
+        let grasp = cube + Vector3::new(0.0, 0.0, GRASP_LIFT) + style.grasp_offset;
+        let behind = grasp + Vector3::new(-0.12, 0.0, 0.0);
+        let lifted = grasp + Vector3::new(0.0, 0.0, 0.12);
+        let dur = |s: f64| ((s * 100.0) / style.speed).round().max(1.0) as usize;
+        let mut legs = vec![
+            Leg { to: behind + style.approach_offset, closure: 0.0, steps: dur(0.5) },
+            Leg { to: behind, closure: 0.0, steps: dur(0.1) + style.pause },
+            Leg { to: grasp, closure: 0.0, steps: dur(0.5) },
+            Leg { to: grasp, closure: 1.0, steps: dur(0.35) },
+            Leg { to: grasp, closure: 1.0, steps: 10 },
+            Leg { to: lifted, closure: 1.0, steps: dur(0.6) },
+        ];
+        match spec.kind {
+            TaskKind::Lift => legs.push(Leg { to: lifted, closure: 1.0, steps: 200 }),
+            TaskKind::PickPlace => {
+                let b = spec.boxes[1];
+                let place = Vector3::new(
+                    b[0] as f64 + rng.random_range(-0.02..=0.02),
+                    b[1] as f64 + rng.random_range(-0.02..=0.02),
+                    grasp.z + 0.004,
+                );
+                let over = place + Vector3::new(0.0, 0.0, 0.12);
+                let back = place + Vector3::new(-0.10, 0.0, 0.02);
+                legs.extend([
+                    Leg { to: over, closure: 1.0, steps: dur(1.4) },
+                    Leg { to: place, closure: 1.0, steps: dur(0.7) },
+                    Leg { to: place, closure: 0.0, steps: dur(0.4) },
+                    Leg { to: back, closure: 0.0, steps: dur(0.6) },
+                    Leg { to: back, closure: 0.0, steps: 400 },
+                ]);
+            }
+        }
+        let mut q_arm = [0.0; 6];
+        for (q, v) in q_arm.iter_mut().zip(obs.arm_joint_pos) {
+            *q = v as f64;
+        }
+        let tool = ur5::fk(&q_arm);
+        let from = tool.translation.vector + tool.rotation * Vector3::from(GRASP_IN_TOOL0);
+        ScriptedExpert { legs, leg: 0, t: 0, from, from_closure: 0.0, style, q_arm, last_g: from }
+    }
+
+    /// The grasp-centre target of the last action (world frame).
+    pub fn planned_grasp(&self) -> Vector3<f64> {
+        self.last_g
+    }
+
+    /// Total steps of the plan.
+    pub fn planned_steps(&self) -> usize {
+        self.legs.iter().map(|l| l.steps).sum()
+    }
+
+    /// The next action (21 joint targets).
+    pub fn act(&mut self) -> [f32; ACTION_DIM] {
+        let leg = self.legs[self.leg.min(self.legs.len() - 1)];
+        self.t += 1;
+        let s = (self.t as f64 / leg.steps as f64).min(1.0);
+        let e = s * s * (3.0 - 2.0 * s); // smoothstep: no jerk at the ends
+        let g = self.from + (leg.to - self.from) * e;
+        self.last_g = g;
+        let closure = self.from_closure + (leg.closure - self.from_closure) * e as f32;
+        if self.t >= leg.steps && self.leg + 1 < self.legs.len() {
+            self.from = leg.to;
+            self.from_closure = leg.closure;
+            self.leg += 1;
+            self.t = 0;
+        }
+        if let Ok(q) = ur5::ik_nearest(&tool_pose_for_grasp(g), &self.q_arm) {
+            self.q_arm = q;
+        }
+        let mut a = [0.0; ACTION_DIM];
+        for (o, v) in a.iter_mut().zip(self.q_arm) {
+            *o = v as f32;
+        }
+        for i in 0..15 {
+            let closed = HAND_CLOSED[i] * self.style.aperture;
+            a[ARM_DOF + i] = HAND_OPEN[i] + (closed - HAND_OPEN[i]) * closure;
+        }
+        a
+    }
+}
+
+/// How one expert episode ended.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeOutcome {
+    /// Seed of the episode.
+    pub seed: u64,
+    /// The simulator's verdict.
+    pub success: bool,
+    /// Steps taken.
+    pub steps: usize,
+    /// Highest cube height above rest (m).
+    pub max_cube_height: f32,
+}
+
+/// Seed of episode `i` of a run started with `seed` (distinct, reproducible).
+pub fn episode_seed(seed: u64, i: usize) -> u64 {
+    let mut z = seed.wrapping_add(0x9e37_79b9_7f4a_7c15u64.wrapping_mul(i as u64 + 1));
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Runs one expert episode in `env`, calling `on_step` after every step.
+pub fn run_episode(
+    env: &mut Env,
+    seed: u64,
+    mut on_step: impl FnMut(&Observation, &crate::sim::Step),
+) -> Result<EpisodeOutcome, SimError> {
+    let mut obs = env.reset(seed)?;
+    let mut expert = ScriptedExpert::new(env.spec(), &obs, seed);
+    let mut max_h = f32::MIN;
+    loop {
+        let a = expert.act();
+        let step = env.step(&a)?;
+        max_h = max_h.max(step.info.cube_height);
+        on_step(&obs, &step);
+        if step.done {
+            return Ok(EpisodeOutcome {
+                seed,
+                success: step.info.progress.success,
+                steps: step.info.step,
+                max_cube_height: max_h,
+            });
+        }
+        obs = step.obs;
+    }
+}

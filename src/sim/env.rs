@@ -1,0 +1,444 @@
+//! The environment API over the rapier3d scene: `reset(seed)`,
+//! `step(action)`, observations per key and exact state snapshots.
+//!
+//! One environment is one world: the UR5 + Adapt Hand multibody, the support
+//! boxes and the cube. Control runs at 100 Hz; actions are the 21 joint
+//! targets (radians), clamped to the joint limits and rate-limited to the
+//! joint velocity limit before they reach the motors.
+
+use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF, HAND_DOF};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
+use serde::Serialize;
+
+use super::robot::{insert_robot, RobotHandles};
+use super::task::{
+    reward, Progress, RewardInputs, SuccessTracker, TaskSpec, BOX_SIDE, CONTROL_DT, CUBE_MASS,
+    CUBE_SIDE,
+};
+use super::SimError;
+
+/// Joint velocity limit applied to every commanded target (rad/s).
+pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
+/// Physics substeps (solver iterations) per 10 ms control step.
+pub const SOLVER_ITERATIONS: usize = 4;
+/// Friction of the cube, boxes and robot links.
+pub const FRICTION: f32 = 1.0;
+
+const BOX_GROUP: Group = Group::GROUP_2;
+const CUBE_GROUP: Group = Group::GROUP_3;
+
+/// Observation keys and their sizes, in the order of [`Observation::flat`].
+pub const OBS_KEYS: [(&str, usize); 6] = [
+    ("arm_joint_pos", ARM_DOF),
+    ("arm_joint_vel", ARM_DOF),
+    ("hand_joint_pos", HAND_DOF),
+    ("eef_pose", 7),
+    ("object_pos", 3),
+    ("prev_action", ACTION_DIM),
+];
+
+/// What a policy sees after a step, one field per observation key.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Observation {
+    /// UR5 joint positions (rad).
+    pub arm_joint_pos: [f32; ARM_DOF],
+    /// UR5 joint velocities (rad/s).
+    pub arm_joint_vel: [f32; ARM_DOF],
+    /// The 15 actuated hand and wrist joint positions (rad).
+    pub hand_joint_pos: [f32; HAND_DOF],
+    /// tool0 position (m) and orientation quaternion (w, x, y, z) in base_link.
+    pub eef_pose: [f32; 7],
+    /// Cube centre (m).
+    pub object_pos: [f32; 3],
+    /// The previous (clamped) action.
+    pub prev_action: [f32; ACTION_DIM],
+}
+
+impl Observation {
+    /// The values of one observation key.
+    pub fn key(&self, name: &str) -> Option<&[f32]> {
+        Some(match name {
+            "arm_joint_pos" => &self.arm_joint_pos,
+            "arm_joint_vel" => &self.arm_joint_vel,
+            "hand_joint_pos" => &self.hand_joint_pos,
+            "eef_pose" => &self.eef_pose,
+            "object_pos" => &self.object_pos,
+            "prev_action" => &self.prev_action,
+            _ => return None,
+        })
+    }
+
+    /// Concatenates the given keys (an unknown key is an error).
+    pub fn flat(&self, keys: &[String]) -> Result<Vec<f32>, SimError> {
+        let mut out = Vec::new();
+        for k in keys {
+            out.extend_from_slice(self.key(k).ok_or_else(|| SimError::UnknownKey(k.clone()))?);
+        }
+        Ok(out)
+    }
+}
+
+/// Extra facts about a step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StepInfo {
+    /// Success tracking (success, lifted, dropped, ...).
+    pub progress: Progress,
+    /// The episode ran out of time (truncation, not failure: bootstrap from it).
+    pub timed_out: bool,
+    /// The episode ended on a failure (the cube fell off).
+    pub failed: bool,
+    /// Cube height above its rest height (m).
+    pub cube_height: f32,
+    /// Step index within the episode (1 after the first step).
+    pub step: usize,
+}
+
+/// Result of [`Env::step`].
+#[derive(Debug, Clone)]
+pub struct Step {
+    /// Observation after the step.
+    pub obs: Observation,
+    /// Reward of the step.
+    pub reward: f32,
+    /// The episode is over (success, failure or time-out).
+    pub done: bool,
+    /// Details.
+    pub info: StepInfo,
+    /// The action actually commanded after clamping and rate limiting.
+    pub applied: [f32; ACTION_DIM],
+}
+
+/// One simulated UR5 + Adapt Hand environment.
+pub struct Env {
+    spec: TaskSpec,
+    urdf: &'static str,
+    world: PhysicsWorld,
+    robot: RobotHandles,
+    cube: RigidBodyHandle,
+    boxes: Vec<RigidBodyHandle>,
+    limits: [[f32; 2]; ACTION_DIM],
+    target: [f32; ACTION_DIM],
+    cube_start: Vector,
+    tracker: SuccessTracker,
+    steps: usize,
+    curriculum_step: u64,
+    done: bool,
+}
+
+impl Env {
+    /// Builds an environment for `spec` from a URDF, placed at the task's home
+    /// configuration with the cube at the centre of its box. Call
+    /// [`Env::reset`] to start a seeded episode.
+    pub fn new(spec: TaskSpec, urdf: &'static str) -> Result<Self, SimError> {
+        let cube = Vector::new(spec.boxes[0][0], spec.boxes[0][1], spec.rest_height());
+        let (world, robot, cube_handle, boxes) = build_world(&spec, urdf, cube)?;
+        let mut limits = [[0.0; 2]; ACTION_DIM];
+        for (l, j) in limits.iter_mut().zip(&robot.action) {
+            *l = j.limits;
+        }
+        Ok(Env {
+            tracker: SuccessTracker::new(&spec),
+            target: spec.home,
+            spec,
+            urdf,
+            world,
+            robot,
+            cube: cube_handle,
+            boxes,
+            limits,
+            cube_start: cube,
+            steps: 0,
+            curriculum_step: 0,
+            done: false,
+        })
+    }
+
+    /// The task.
+    pub fn spec(&self) -> &TaskSpec {
+        &self.spec
+    }
+
+    /// Joint limits of the 21 action joints (rad).
+    pub fn action_limits(&self) -> &[[f32; 2]; ACTION_DIM] {
+        &self.limits
+    }
+
+    /// Starts a new episode: robot at home, cube placed from `seed`.
+    pub fn reset(&mut self, seed: u64) -> Result<Observation, SimError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let cube = self.spec.sample_cube(&mut rng);
+        let (world, robot, cube_handle, boxes) = build_world(&self.spec, self.urdf, cube)?;
+        self.boxes = boxes;
+        self.world = world;
+        self.robot = robot;
+        self.cube = cube_handle;
+        self.cube_start = cube;
+        self.target = self.spec.home;
+        self.tracker = SuccessTracker::new(&self.spec);
+        self.steps = 0;
+        self.done = false;
+        Ok(self.observe())
+    }
+
+    /// Sets the clock of the penalty curriculum (environment steps so far).
+    pub fn set_curriculum_step(&mut self, step: u64) {
+        self.curriculum_step = step;
+    }
+
+    /// Where the cube started this episode.
+    pub fn cube_start(&self) -> Vector {
+        self.cube_start
+    }
+
+    /// Advances one 10 ms control step towards the joint targets `action`.
+    ///
+    /// Non-finite actions are refused; others are clamped to the joint limits
+    /// and to what the velocity limit allows in one step.
+    pub fn step(&mut self, action: &[f32]) -> Result<Step, SimError> {
+        if action.len() != ACTION_DIM {
+            return Err(SimError::ActionLength(action.len()));
+        }
+        if let Some(i) = action.iter().position(|a| !a.is_finite()) {
+            return Err(SimError::NonFiniteAction { index: i, value: action[i] });
+        }
+        if self.done {
+            return Err(SimError::EpisodeOver);
+        }
+        let prev = self.target;
+        let max_delta = VELOCITY_LIMIT * CONTROL_DT;
+        let mut applied = [0.0; ACTION_DIM];
+        for i in 0..ACTION_DIM {
+            let [lo, hi] = self.limits[i];
+            let a = action[i].clamp(lo, hi);
+            applied[i] = a.clamp(prev[i] - max_delta, prev[i] + max_delta);
+        }
+        self.target = applied;
+        self.robot.set_targets(&mut self.world, &applied);
+        self.world.step();
+        self.steps += 1;
+        self.curriculum_step += 1;
+
+        let cube_body = &self.world.bodies[self.cube];
+        let cube = cube_body.translation();
+        let speed = cube_body.linvel().length();
+        let progress = self.tracker.update(&self.spec, cube, speed);
+        let (_, qd) = self.robot.joint_state(&self.world);
+        let r = reward(
+            self.spec.reward,
+            &RewardInputs {
+                grasp_point: self.grasp_point(),
+                cube,
+                goal: self.spec.goal(self.cube_start),
+                action: &applied,
+                prev_action: &prev,
+                joint_vel: &qd,
+                progress,
+                curriculum_step: self.curriculum_step,
+            },
+        );
+        let timed_out = self.steps >= self.spec.max_steps && !progress.success;
+        let failed = progress.fell;
+        self.done = progress.success || timed_out || failed;
+        let obs = self.observe();
+        if let Some(i) = obs.flat_all().iter().position(|v| !v.is_finite()) {
+            return Err(SimError::Diverged { step: self.steps, index: i });
+        }
+        Ok(Step {
+            obs,
+            reward: r,
+            done: self.done,
+            info: StepInfo {
+                progress,
+                timed_out,
+                failed,
+                cube_height: cube.z - self.spec.rest_height(),
+                step: self.steps,
+            },
+            applied,
+        })
+    }
+
+    /// The observation of the current state.
+    pub fn observe(&self) -> Observation {
+        let (q, qd) = self.robot.joint_state(&self.world);
+        let tool = self.robot.tool0_pose(&self.world);
+        let cube = self.world.bodies[self.cube].translation();
+        let mut arm_joint_pos = [0.0; ARM_DOF];
+        let mut arm_joint_vel = [0.0; ARM_DOF];
+        let mut hand_joint_pos = [0.0; HAND_DOF];
+        arm_joint_pos.copy_from_slice(&q[..ARM_DOF]);
+        arm_joint_vel.copy_from_slice(&qd[..ARM_DOF]);
+        hand_joint_pos.copy_from_slice(&q[ARM_DOF..]);
+        let (t, r) = (tool.translation, tool.rotation);
+        Observation {
+            arm_joint_pos,
+            arm_joint_vel,
+            hand_joint_pos,
+            eef_pose: [t.x, t.y, t.z, r.w, r.x, r.y, r.z],
+            object_pos: [cube.x, cube.y, cube.z],
+            prev_action: self.target,
+        }
+    }
+
+    /// The grasp centre: midway between the thumb tip and the mean of the finger tips.
+    pub fn grasp_point(&self) -> Vector {
+        let tips = self.robot.fingertips(&self.world);
+        let fingers = (tips[1] + tips[2] + tips[3] + tips[4]) / 4.0;
+        (tips[0] + fingers) / 2.0
+    }
+
+    /// World positions of the five fingertips (thumb first).
+    pub fn fingertips(&self) -> [Vector; 5] {
+        self.robot.fingertips(&self.world)
+    }
+
+    /// Cube centre and orientation.
+    pub fn cube_pose(&self) -> Pose {
+        *self.world.bodies[self.cube].position()
+    }
+
+    /// Names of what touches the cube now: robot link names, `box` or `floor`.
+    pub fn cube_contacts(&self) -> Vec<String> {
+        self.contacts_of(self.cube)
+    }
+
+    /// Names of what touches the first support box now.
+    pub fn box_contacts(&self) -> Vec<String> {
+        match self.boxes.first() {
+            Some(b) => self.contacts_of(*b),
+            None => Vec::new(),
+        }
+    }
+
+    fn contacts_of(&self, body: RigidBodyHandle) -> Vec<String> {
+        let mut out = Vec::new();
+        for c in self.world.bodies[body].colliders() {
+            for pair in self.world.narrow_phase.contact_pairs_with(*c) {
+                if !pair.has_any_active_contact() {
+                    continue;
+                }
+                let other = if pair.collider1 == *c { pair.collider2 } else { pair.collider1 };
+                let Some(other_body) = self.world.colliders.get(other).and_then(|c| c.parent()) else {
+                    continue;
+                };
+                let name = self
+                    .robot
+                    .link_bodies
+                    .iter()
+                    .find(|(_, h)| **h == other_body)
+                    .map(|(n, _)| n.clone())
+                    .unwrap_or_else(|| if other_body == self.cube { "cube" } else { "scene" }.to_string());
+                out.push(name);
+            }
+        }
+        out.sort();
+        out.dedup();
+        out
+    }
+
+    /// The commanded joint targets.
+    pub fn target(&self) -> &[f32; ACTION_DIM] {
+        &self.target
+    }
+
+    /// Steps taken this episode.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// World poses of every robot link that has a body (for logs and viewers).
+    pub fn link_poses(&self) -> Vec<(String, Pose)> {
+        let mut out: Vec<(String, Pose)> = self
+            .robot
+            .link_bodies
+            .iter()
+            .filter_map(|(n, h)| self.world.bodies.get(*h).map(|b| (n.clone(), *b.position())))
+            .collect();
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
+    }
+
+    /// A snapshot of the simulator state, see [`STATE_LAYOUT`]:
+    /// every generalised joint position and velocity of the robot, the cube's
+    /// pose and velocity, and the commanded targets.
+    pub fn state(&self) -> Vec<f32> {
+        let (q, qd) = self.robot.full_state(&self.world);
+        let b = &self.world.bodies[self.cube];
+        let p = b.position();
+        let (v, w) = (b.linvel(), b.angvel());
+        let mut s = q;
+        s.extend(qd);
+        s.extend([p.translation.x, p.translation.y, p.translation.z]);
+        s.extend([p.rotation.w, p.rotation.x, p.rotation.y, p.rotation.z]);
+        s.extend([v.x, v.y, v.z, w.x, w.y, w.z]);
+        s.extend(self.target);
+        s
+    }
+
+    /// Number of values in [`Env::state`].
+    pub fn state_dim(&self) -> usize {
+        self.state().len()
+    }
+}
+
+/// Layout of [`Env::state`], for dataset attributes.
+pub const STATE_LAYOUT: &str = "robot generalised positions (ndofs), robot generalised velocities (ndofs), \
+cube position (3), cube quaternion w x y z (4), cube linear velocity (3), cube angular velocity (3), \
+commanded targets (21)";
+
+impl Observation {
+    fn flat_all(&self) -> Vec<f32> {
+        let mut v = Vec::with_capacity(64);
+        for (k, _) in OBS_KEYS {
+            v.extend_from_slice(self.key(k).unwrap_or(&[]));
+        }
+        v
+    }
+}
+
+fn build_world(
+    spec: &TaskSpec,
+    urdf: &str,
+    cube: Vector,
+) -> Result<(PhysicsWorld, RobotHandles, RigidBodyHandle, Vec<RigidBodyHandle>), SimError> {
+    let mut world = PhysicsWorld::new();
+    world.gravity = Vector::new(0.0, 0.0, -9.81);
+    world.integration_parameters.dt = CONTROL_DT;
+    world.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
+    let robot = insert_robot(&mut world, urdf, &spec.home)?;
+    let half = BOX_SIDE / 2.0;
+    let mut boxes = Vec::new();
+    for c in &spec.boxes {
+        let body = world
+            .bodies
+            .insert(RigidBodyBuilder::fixed().translation(Vector::new(c[0], c[1], c[2])));
+        let collider = ColliderBuilder::cuboid(half, half, half)
+            .friction(FRICTION)
+            .collision_groups(InteractionGroups::new(BOX_GROUP, Group::ALL, InteractionTestMode::And));
+        world.colliders.insert_with_parent(collider, body, &mut world.bodies);
+        boxes.push(body);
+    }
+    // A floor, so a dropped cube lands somewhere.
+    let floor = world.bodies.insert(RigidBodyBuilder::fixed());
+    world.colliders.insert_with_parent(
+        ColliderBuilder::halfspace(rapier3d::na::Unit::new_unchecked(Vector::Z)).friction(FRICTION),
+        floor,
+        &mut world.bodies,
+    );
+    let c = CUBE_SIDE / 2.0;
+    let cube_body = world
+        .bodies
+        .insert(RigidBodyBuilder::dynamic().translation(cube).can_sleep(false));
+    let collider = ColliderBuilder::cuboid(c, c, c)
+        .mass(CUBE_MASS)
+        .friction(FRICTION)
+        .collision_groups(InteractionGroups::new(
+            CUBE_GROUP,
+            Group::ALL,
+            InteractionTestMode::And,
+        ));
+    world.colliders.insert_with_parent(collider, cube_body, &mut world.bodies);
+    Ok((world, robot, cube_body, boxes))
+}

@@ -1,0 +1,50 @@
+//! The simulator: a rapier3d scene of the UR5 + Adapt Hand built from the
+//! URDF, the lift and pick-and-place tasks, and the environment API that
+//! teleop, the expert and the trainers drive.
+
+mod env;
+mod robot;
+pub mod task;
+mod vec_env;
+
+pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
+pub use task::{RewardKind, TaskKind, TaskSpec};
+pub use vec_env::VecEnv;
+
+/// The robot description shipped in the binary.
+pub const URDF: &str = include_str!("../../assets/ur5_adapt_hand.urdf");
+
+/// What can go wrong in the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The URDF could not be turned into a scene.
+    #[error("robot model: {0}")]
+    Urdf(String),
+    /// An action of the wrong length.
+    #[error("action has {0} values, expected 21 (6 arm + 15 hand joint targets)")]
+    ActionLength(usize),
+    /// An action with NaN or infinity in it.
+    #[error("action value {index} is {value}: actions must be finite joint targets in radians")]
+    NonFiniteAction {
+        /// Index in the action vector.
+        index: usize,
+        /// The offending value.
+        value: f32,
+    },
+    /// `step` after the episode ended.
+    #[error("the episode is over: call reset before stepping again")]
+    EpisodeOver,
+    /// The physics produced non-finite values.
+    #[error("physics diverged at step {step} (observation value {index} is not finite)")]
+    Diverged {
+        /// Step of the episode.
+        step: usize,
+        /// Index in the flattened observation.
+        index: usize,
+    },
+    /// An observation key that does not exist.
+    #[error("unknown observation key {0:?} (known: arm_joint_pos, arm_joint_vel, hand_joint_pos, eef_pose, object_pos, prev_action)")]
+    UnknownKey(String),
+}
+#[cfg(test)] mod probe_test;
+#[cfg(test)] mod probe2_test;

@@ -1,0 +1,328 @@
+//! The two tasks, lift and pick-and-place: scene geometry, cube
+//! randomisation, success definitions and the thesis' reward functions.
+//!
+//! World frame = UR5 `base_link`, z up. Geometry follows DESIGN.md and the
+//! thesis (sections 3.2.2, 3.3.4, 4.4.2).
+
+use dexbridge_bridge::robot::ACTION_DIM;
+use rand::Rng;
+use rapier3d::math::Vector;
+use serde::{Deserialize, Serialize};
+
+/// Side of the cube (m).
+pub const CUBE_SIDE: f32 = 0.06;
+/// Mass of the cube (kg).
+pub const CUBE_MASS: f32 = 0.1;
+/// Side of each support box (m).
+pub const BOX_SIDE: f32 = 0.25;
+/// Control period (s): the environment runs at 100 Hz.
+pub const CONTROL_DT: f32 = 0.01;
+
+/// Which task an environment runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskKind {
+    /// Lift the cube more than 4 cm above its rest height and hold it 0.5 s.
+    Lift,
+    /// Carry the cube from the first box and leave it on the second.
+    PickPlace,
+}
+
+impl TaskKind {
+    /// The task's name on the command line and in datasets.
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskKind::Lift => "lift",
+            TaskKind::PickPlace => "pick-place",
+        }
+    }
+
+    /// The reward the thesis used for this task.
+    pub fn default_reward(self) -> RewardKind {
+        match self {
+            TaskKind::Lift => RewardKind::Dense,
+            TaskKind::PickPlace => RewardKind::DistanceThenSuccess,
+        }
+    }
+}
+
+impl std::fmt::Display for TaskKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Reward functions (thesis section 3.2.2 and 4.4.2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardKind {
+    /// Reach + lift + goal tracking + curriculum-weighted action-rate and joint-velocity penalties.
+    Dense,
+    /// 1 on success, else 0.
+    Sparse,
+    /// Hand-to-cube closeness until the cube reaches the target area, then success feedback.
+    DistanceThenSuccess,
+}
+
+/// Geometry and limits of a task.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TaskSpec {
+    /// The task.
+    pub kind: TaskKind,
+    /// Centres of the support boxes (the cube starts on the first).
+    pub boxes: Vec<[f32; 3]>,
+    /// Half-range of the uniform cube placement around the first box's centre (m).
+    pub spawn_half_range: f32,
+    /// Steps before an episode times out.
+    pub max_steps: usize,
+    /// Reward function.
+    pub reward: RewardKind,
+    /// Height above rest that counts as lifted (m).
+    pub lift_height: f32,
+    /// Consecutive lifted steps that make a lift a success.
+    pub hold_steps: usize,
+    /// Target area of pick-and-place: x range then y range (m).
+    pub target_xy: [[f32; 2]; 2],
+    /// Joint configuration at the start of every episode (rad).
+    pub home: [f32; ACTION_DIM],
+}
+
+impl TaskSpec {
+    /// The task with the thesis' geometry and defaults.
+    pub fn new(kind: TaskKind) -> Self {
+        let mut spec = match kind {
+            TaskKind::Lift => TaskSpec {
+                kind,
+                boxes: vec![[0.6, 0.0, 0.125]],
+                spawn_half_range: 0.06,
+                max_steps: 400,
+                reward: kind.default_reward(),
+                lift_height: 0.04,
+                hold_steps: 50,
+                target_xy: [[0.0; 2]; 2],
+                home: [0.0; ACTION_DIM],
+            },
+            TaskKind::PickPlace => TaskSpec {
+                kind,
+                boxes: vec![[0.65, 0.2, 0.125], [0.65, -0.2, 0.125]],
+                spawn_half_range: 0.03,
+                max_steps: 700,
+                reward: kind.default_reward(),
+                lift_height: 0.04,
+                hold_steps: 10,
+                target_xy: [[0.525, 0.775], [-0.325, -0.075]],
+                home: [0.0; ACTION_DIM],
+            },
+        };
+        // The home pose is reachable by construction (checked in tests); a
+        // failed IK would leave the all-zero configuration.
+        if let Ok(home) = crate::expert::home_configuration(&spec) {
+            spec.home = home;
+        }
+        spec
+    }
+
+    /// Height of the cube's centre when it rests on a box.
+    pub fn rest_height(&self) -> f32 {
+        self.boxes[0][2] + BOX_SIDE / 2.0 + CUBE_SIDE / 2.0
+    }
+
+    /// Samples the cube's initial centre.
+    pub fn sample_cube(&self, rng: &mut impl Rng) -> Vector {
+        let c = self.boxes[0];
+        let r = self.spawn_half_range;
+        Vector::new(
+            c[0] + rng.random_range(-r..=r),
+            c[1] + rng.random_range(-r..=r),
+            self.rest_height(),
+        )
+    }
+
+    /// Where the cube should end up: pick-and-place's second box, or 10 cm
+    /// above the rest position for lift (the goal of the tracking reward).
+    pub fn goal(&self, cube_start: Vector) -> Vector {
+        match self.kind {
+            TaskKind::Lift => cube_start + Vector::new(0.0, 0.0, 0.1),
+            TaskKind::PickPlace => {
+                let b = self.boxes[1];
+                Vector::new(b[0], b[1], self.rest_height())
+            }
+        }
+    }
+
+    /// Whether the cube centre is inside pick-and-place's target area.
+    pub fn in_target_area(&self, cube: Vector) -> bool {
+        let [xr, yr] = self.target_xy;
+        cube.x >= xr[0] && cube.x <= xr[1] && cube.y >= yr[0] && cube.y <= yr[1]
+    }
+}
+
+/// What the success tracker saw in one step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Progress {
+    /// The task is achieved (the episode ends).
+    pub success: bool,
+    /// The cube is above the lift threshold now.
+    pub lifted: bool,
+    /// The cube was above the lift threshold at some step.
+    pub ever_lifted: bool,
+    /// The cube was lifted, then fell back or off.
+    pub dropped: bool,
+    /// The cube left the boxes (fell to the floor).
+    pub fell: bool,
+    /// Pick-and-place: the cube was inside the target area while lifted.
+    pub reached_target: bool,
+}
+
+/// Tracks success over an episode.
+#[derive(Debug, Clone)]
+pub struct SuccessTracker {
+    rest_height: f32,
+    lift_height: f32,
+    hold_steps: usize,
+    streak: usize,
+    progress: Progress,
+}
+
+impl SuccessTracker {
+    /// A tracker for a new episode.
+    pub fn new(spec: &TaskSpec) -> Self {
+        SuccessTracker {
+            rest_height: spec.rest_height(),
+            lift_height: spec.lift_height,
+            hold_steps: spec.hold_steps,
+            streak: 0,
+            progress: Progress::default(),
+        }
+    }
+
+    /// Updates with the cube's state after a step.
+    pub fn update(&mut self, spec: &TaskSpec, cube: Vector, cube_speed: f32) -> Progress {
+        let p = &mut self.progress;
+        p.lifted = cube.z > self.rest_height + self.lift_height;
+        p.ever_lifted |= p.lifted;
+        p.fell = cube.z < self.rest_height - CUBE_SIDE;
+        match spec.kind {
+            TaskKind::Lift => {
+                self.streak = if p.lifted { self.streak + 1 } else { 0 };
+                p.dropped = p.ever_lifted && !p.lifted;
+                p.success = self.streak >= self.hold_steps;
+            }
+            TaskKind::PickPlace => {
+                let inside = spec.in_target_area(cube);
+                p.reached_target |= inside && p.lifted;
+                let resting = (cube.z - self.rest_height).abs() < 0.01 && cube_speed < 0.05;
+                // Dropped in transport: back at rest height outside the target.
+                p.dropped = p.ever_lifted && !p.lifted && !inside;
+                self.streak = if inside && resting { self.streak + 1 } else { 0 };
+                p.success = self.streak >= self.hold_steps;
+            }
+        }
+        *p
+    }
+}
+
+/// Inputs of a reward evaluation.
+#[derive(Debug, Clone, Copy)]
+pub struct RewardInputs<'a> {
+    /// Grasp centre of the hand (between thumb and fingers), world frame.
+    pub grasp_point: Vector,
+    /// Cube centre.
+    pub cube: Vector,
+    /// Goal of the cube (see [`TaskSpec::goal`]).
+    pub goal: Vector,
+    /// This and the previous action (raw joint targets).
+    pub action: &'a [f32],
+    /// Previous action.
+    pub prev_action: &'a [f32],
+    /// Joint velocities of the 21 action joints.
+    pub joint_vel: &'a [f32],
+    /// Success tracking after the step.
+    pub progress: Progress,
+    /// Environment steps taken since the environment was made (curriculum clock).
+    pub curriculum_step: u64,
+}
+
+/// Curriculum of the penalty weights: 1e-4 rising linearly to 1e-1 over 10,000 steps.
+pub fn penalty_weight(step: u64) -> f32 {
+    const W0: f32 = 1e-4;
+    const W1: f32 = 1e-1;
+    const T: f32 = 10_000.0;
+    W0 + (step as f32 / T).min(1.0) * (W1 - W0)
+}
+
+fn closeness(d: f32, sigma: f32) -> f32 {
+    1.0 - (d / sigma).tanh()
+}
+
+/// The reward of one step.
+pub fn reward(kind: RewardKind, r: &RewardInputs<'_>) -> f32 {
+    let reach = closeness((r.grasp_point - r.cube).length(), 0.1);
+    match kind {
+        RewardKind::Sparse => f32::from(u8::from(r.progress.success)),
+        RewardKind::Dense => {
+            let lifted = f32::from(u8::from(r.progress.lifted));
+            let d_goal = (r.goal - r.cube).length();
+            let track = lifted * (16.0 * closeness(d_goal, 0.3) + 5.0 * closeness(d_goal, 0.05));
+            let w = penalty_weight(r.curriculum_step);
+            let rate: f32 = r.action.iter().zip(r.prev_action).map(|(a, b)| (a - b).powi(2)).sum();
+            let vel: f32 = r.joint_vel.iter().map(|v| v * v).sum();
+            reach + 15.0 * lifted + track - w * (rate + vel)
+        }
+        RewardKind::DistanceThenSuccess => {
+            if r.progress.success {
+                10.0
+            } else if r.progress.reached_target {
+                // In the target area: only releasing there pays from now on.
+                0.0
+            } else {
+                let carry = if r.progress.lifted {
+                    closeness((r.goal - r.cube).length(), 0.3)
+                } else {
+                    0.0
+                };
+                reach + carry
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn penalty_curriculum_runs_from_1e4_to_1e1() {
+        assert!((penalty_weight(0) - 1e-4).abs() < 1e-9);
+        assert!((penalty_weight(10_000) - 1e-1).abs() < 1e-7);
+        assert!((penalty_weight(1_000_000) - 1e-1).abs() < 1e-7);
+        assert!(penalty_weight(5_000) > penalty_weight(4_000));
+    }
+
+    #[test]
+    fn lift_succeeds_only_after_holding() {
+        let spec = TaskSpec::new(TaskKind::Lift);
+        let mut t = SuccessTracker::new(&spec);
+        let up = Vector::new(0.6, 0.0, spec.rest_height() + 0.05);
+        for i in 0..spec.hold_steps {
+            let p = t.update(&spec, up, 0.0);
+            assert_eq!(p.success, i + 1 == spec.hold_steps, "step {i}");
+        }
+    }
+
+    #[test]
+    fn pick_place_needs_the_cube_resting_in_the_target() {
+        let spec = TaskSpec::new(TaskKind::PickPlace);
+        let mut t = SuccessTracker::new(&spec);
+        let held = Vector::new(0.65, -0.2, spec.rest_height() + 0.1);
+        for _ in 0..20 {
+            assert!(!t.update(&spec, held, 0.0).success);
+        }
+        let placed = Vector::new(0.65, -0.2, spec.rest_height());
+        let mut ok = false;
+        for _ in 0..spec.hold_steps {
+            ok = t.update(&spec, placed, 0.0).success;
+        }
+        assert!(ok);
+    }
+}
