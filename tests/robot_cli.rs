@@ -1,0 +1,261 @@
+//! `dexbridge robot` end to end: fk -> ik round trips through JSON, info, and
+//! bad input (unreachable poses, wrong argument counts, bad quaternions).
+use std::process::{Command, Output};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dexbridge"))
+        .args(args)
+        .output()
+        .expect("run dexbridge")
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn json(args: &[&str]) -> serde_json::Value {
+    serde_json::from_str(&ok(args)).expect("valid JSON")
+}
+
+/// Runs a command that must fail; returns its stderr.
+fn fails(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(!o.status.success(), "{args:?} unexpectedly succeeded");
+    String::from_utf8_lossy(&o.stderr).trim().to_string()
+}
+
+/// A failure reported by dexbridge itself: one line, `error: ...`.
+fn fails_one_line(args: &[&str]) -> String {
+    let e = fails(args);
+    assert_eq!(e.lines().count(), 1, "error is not one line: {e}");
+    assert!(e.starts_with("error: "), "{e}");
+    e
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
+}
+
+fn strs(v: &[f64]) -> Vec<String> {
+    v.iter().map(|x| format!("{x:e}")).collect()
+}
+
+#[test]
+fn fk_then_ik_round_trips_through_json() {
+    let configs: [[f64; 6]; 3] = [
+        [0.3, -1.2, 1.4, -0.6, 1.1, -0.5],
+        [-2.0, -0.7, -1.9, 2.5, -0.8, 3.0],
+        [1.0, -2.0, 0.5, -1.0, 2.0, 0.25],
+    ];
+    for q in configs {
+        let qs = strs(&q);
+        let mut args = vec!["robot", "fk", "--json", "--joints"];
+        args.extend(qs.iter().map(String::as_str));
+        let fk = json(&args);
+        let mut pose = floats(&fk["position"]);
+        pose.extend(floats(&fk["quaternion"]));
+        assert_eq!(pose.len(), 7);
+
+        let ps = strs(&pose);
+        let mut args = vec!["robot", "ik", "--json", "--pose"];
+        args.extend(ps.iter().map(String::as_str));
+        args.push("--near");
+        args.extend(qs.iter().map(String::as_str));
+        let ik = json(&args);
+        let got = floats(&ik["joints"]);
+        for i in 0..6 {
+            assert!((got[i] - q[i]).abs() < 1e-6, "{q:?} -> {got:?}");
+        }
+        assert_eq!(ik["method"], "analytic");
+        let sols = ik["solutions"].as_array().unwrap();
+        assert!(!sols.is_empty() && sols.len() <= 8);
+
+        // Every listed solution maps back to the same pose.
+        for s in sols {
+            let ss = strs(&floats(s));
+            let mut args = vec!["robot", "fk", "--json", "--joints"];
+            args.extend(ss.iter().map(String::as_str));
+            let back = json(&args);
+            let mut p2 = floats(&back["position"]);
+            p2.extend(floats(&back["quaternion"]));
+            let dot: f64 = (3..7).map(|i| pose[i] * p2[i]).sum();
+            assert!(
+                (0..3).all(|i| (pose[i] - p2[i]).abs() < 1e-6),
+                "{pose:?} vs {p2:?}"
+            );
+            assert!(dot.abs() > 1.0 - 1e-9, "{pose:?} vs {p2:?}");
+        }
+    }
+}
+
+#[test]
+fn fk_text_output_and_negative_values() {
+    let out = ok(&[
+        "robot", "fk", "--joints", "0", "-1.5708", "1.5708", "-1.5708", "-1.5708", "0",
+    ]);
+    assert!(
+        out.contains("position (m):") && out.contains("quaternion (w x y z):"),
+        "{out}"
+    );
+}
+
+#[test]
+fn ik_normalises_the_quaternion() {
+    let fk = json(&[
+        "robot", "fk", "--json", "--joints", "0.2", "-1.0", "1.2", "-1.7", "-1.5", "0.4",
+    ]);
+    let mut pose = floats(&fk["position"]);
+    pose.extend(floats(&fk["quaternion"]).iter().map(|x| 3.0 * x));
+    let ps = strs(&pose);
+    let mut args = vec!["robot", "ik", "--json", "--pose"];
+    args.extend(ps.iter().map(String::as_str));
+    let ik = json(&args);
+    assert!(ik["position_error"].as_f64().unwrap() < 1e-6);
+    let q = floats(&ik["joints"]);
+    // Default reference is 0 -pi/2 pi/2 -pi/2 -pi/2 0: this pose is on the same branch.
+    let expect = [0.2, -1.0, 1.2, -1.7, -1.5, 0.4];
+    assert!((0..6).all(|i| (q[i] - expect[i]).abs() < 1e-6), "{q:?}");
+}
+
+#[test]
+fn unreachable_pose_exits_non_zero_with_one_line() {
+    let e = fails_one_line(&["robot", "ik", "--pose", "2", "0", "0.5", "1", "0", "0", "0"]);
+    assert!(
+        e.contains("unreachable") && e.contains("reaches at most"),
+        "{e}"
+    );
+}
+
+#[test]
+fn bad_quaternions_are_refused() {
+    let e = fails_one_line(&[
+        "robot", "ik", "--pose", "0.4", "0.1", "0.3", "0", "0", "0", "0",
+    ]);
+    assert!(e.contains("quaternion") && e.contains("non-zero"), "{e}");
+    let e = fails_one_line(&[
+        "robot", "ik", "--pose", "0.4", "0.1", "0.3", "NaN", "0", "0", "1",
+    ]);
+    assert!(e.contains("quaternion"), "{e}");
+    let e = fails_one_line(&["robot", "fk", "--joints", "0", "0", "inf", "0", "0", "0"]);
+    assert!(e.contains("elbow_joint") && e.contains("finite"), "{e}");
+}
+
+#[test]
+fn wrong_argument_counts_are_errors() {
+    for args in [
+        &["robot", "fk", "--joints", "0", "0", "0"][..],
+        &["robot", "fk", "--joints", "0", "0", "0", "0", "0", "0", "0"][..],
+        &["robot", "fk"][..],
+        &["robot", "ik", "--pose", "0.4", "0.1", "0.3", "1", "0", "0"][..],
+        &[
+            "robot", "ik", "--pose", "0.4", "0.1", "0.3", "1", "0", "0", "0", "--near", "0", "0",
+        ][..],
+        &["robot", "fk", "--joints", "0", "0", "x", "0", "0", "0"][..],
+    ] {
+        let e = fails(args);
+        assert!(e.contains("error"), "{args:?}: {e}");
+    }
+}
+
+#[test]
+fn near_outside_limits_is_refused() {
+    let e = fails_one_line(&[
+        "robot", "ik", "--pose", "0.4", "0.1", "0.3", "0", "1", "0", "0", "--near", "0", "0", "4",
+        "0", "0", "0",
+    ]);
+    assert!(e.contains("elbow_joint") && e.contains("limits"), "{e}");
+}
+
+#[test]
+fn info_lists_joints_couplings_and_masses() {
+    let v = json(&["robot", "info", "--json"]);
+    assert_eq!(v["movable"], 28);
+    assert_eq!(v["action"], 21);
+    assert_eq!(v["coupled"], 7);
+    let joints = v["joints"].as_array().unwrap();
+    let find = |n: &str| {
+        joints
+            .iter()
+            .find(|j| j["name"] == n)
+            .unwrap_or_else(|| panic!("{n}"))
+    };
+    assert_eq!(find("elbow_joint")["action_index"], 2);
+    assert_eq!(
+        find("little_spread_joint")["coupled"]["leader"],
+        "index_spread_joint"
+    );
+    assert_eq!(find("little_spread_joint")["coupled"]["ratio"], -1.5);
+    assert_eq!(find("index_tip_fixed_joint")["type"], "fixed");
+    let hand = v["hand_mass"].as_f64().unwrap();
+    assert!((hand - 1.6).abs() < 0.01, "{hand}");
+
+    let text = ok(&["robot", "info"]);
+    assert!(
+        text.contains("= -1.5 x index_spread_joint") && text.contains("hand mass"),
+        "{text}"
+    );
+}
+
+#[test]
+fn urdf_option_reads_a_file_and_reports_bad_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("robot.urdf");
+    std::fs::write(&good, dexbridge_bridge::kinematics::EMBEDDED_URDF).unwrap();
+    let g = good.to_str().unwrap();
+    let a = json(&[
+        "robot", "fk", "--json", "--urdf", g, "--joints", "0.1", "0.2", "0.3", "0.4", "0.5", "0.6",
+    ]);
+    let b = json(&[
+        "robot", "fk", "--json", "--joints", "0.1", "0.2", "0.3", "0.4", "0.5", "0.6",
+    ]);
+    assert_eq!(a, b);
+
+    let bad = dir.path().join("bad.urdf");
+    let text = dexbridge_bridge::kinematics::EMBEDDED_URDF.replace(
+        r#"<mimic joint="ring_pip_joint" multiplier="1" offset="0"/>"#,
+        "",
+    );
+    std::fs::write(&bad, text).unwrap();
+    let e = fails_one_line(&["robot", "info", "--urdf", bad.to_str().unwrap()]);
+    assert!(
+        e.contains("bad.urdf") && e.contains("ring_dip_joint"),
+        "{e}"
+    );
+
+    let e = fails_one_line(&["robot", "info", "--urdf", "/nonexistent/x.urdf"]);
+    assert!(e.contains("/nonexistent/x.urdf"), "{e}");
+}
+
+#[test]
+fn ik_at_the_wrist_singularity_stays_near_the_reference() {
+    let q = [0.4, -1.1, 1.3, -0.9, 0.0, 0.7];
+    let qs = strs(&q);
+    let mut args = vec!["robot", "fk", "--json", "--joints"];
+    args.extend(qs.iter().map(String::as_str));
+    let fk = json(&args);
+    let mut pose = floats(&fk["position"]);
+    pose.extend(floats(&fk["quaternion"]));
+    let ps = strs(&pose);
+    let mut args = vec!["robot", "ik", "--json", "--pose"];
+    args.extend(ps.iter().map(String::as_str));
+    args.push("--near");
+    args.extend(qs.iter().map(String::as_str));
+    let ik = json(&args);
+    assert!(ik["position_error"].as_f64().unwrap() < 1e-6);
+    assert!(ik["rotation_error"].as_f64().unwrap() < 1e-6);
+    let got = floats(&ik["joints"]);
+    assert!(
+        (0..6).all(|i| (got[i] - q[i]).abs() < 1e-3),
+        "{got:?} vs {q:?}"
+    );
+}
