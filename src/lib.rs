@@ -6,4 +6,6 @@
 //! the HDF5 episode format lives in `dexbridge-datasets`.
 
 pub mod expert;
+pub mod metrics;
 pub mod sim;
+pub mod train;

@@ -23,11 +23,18 @@ use super::SimError;
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
 /// Physics substeps (solver iterations) per 10 ms control step.
 pub const SOLVER_ITERATIONS: usize = 4;
+/// Speculative contact margin (m).
+pub const PREDICTION_DISTANCE: f32 = 0.005;
 /// Friction of the cube, boxes and robot links.
 pub const FRICTION: f32 = 1.0;
 
+/// Contact points closer than this count as touching (m); rapier also
+/// reports speculative contacts a few millimetres apart.
+const TOUCH_DISTANCE: f32 = 1e-3;
+
 const BOX_GROUP: Group = Group::GROUP_2;
 const CUBE_GROUP: Group = Group::GROUP_3;
+const FLOOR_GROUP: Group = Group::GROUP_4;
 
 /// Observation keys and their sizes, in the order of [`Observation::flat`].
 pub const OBS_KEYS: [(&str, usize); 6] = [
@@ -117,7 +124,6 @@ pub struct Env {
     world: PhysicsWorld,
     robot: RobotHandles,
     cube: RigidBodyHandle,
-    boxes: Vec<RigidBodyHandle>,
     limits: [[f32; 2]; ACTION_DIM],
     target: [f32; ACTION_DIM],
     cube_start: Vector,
@@ -133,7 +139,7 @@ impl Env {
     /// [`Env::reset`] to start a seeded episode.
     pub fn new(spec: TaskSpec, urdf: &'static str) -> Result<Self, SimError> {
         let cube = Vector::new(spec.boxes[0][0], spec.boxes[0][1], spec.rest_height());
-        let (world, robot, cube_handle, boxes) = build_world(&spec, urdf, cube)?;
+        let (world, robot, cube_handle) = build_world(&spec, urdf, cube)?;
         let mut limits = [[0.0; 2]; ACTION_DIM];
         for (l, j) in limits.iter_mut().zip(&robot.action) {
             *l = j.limits;
@@ -146,7 +152,6 @@ impl Env {
             world,
             robot,
             cube: cube_handle,
-            boxes,
             limits,
             cube_start: cube,
             steps: 0,
@@ -169,8 +174,7 @@ impl Env {
     pub fn reset(&mut self, seed: u64) -> Result<Observation, SimError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let cube = self.spec.sample_cube(&mut rng);
-        let (world, robot, cube_handle, boxes) = build_world(&self.spec, self.urdf, cube)?;
-        self.boxes = boxes;
+        let (world, robot, cube_handle) = build_world(&self.spec, self.urdf, cube)?;
         self.world = world;
         self.robot = robot;
         self.cube = cube_handle;
@@ -215,7 +219,11 @@ impl Env {
             applied[i] = a.clamp(prev[i] - max_delta, prev[i] + max_delta);
         }
         self.target = applied;
-        self.robot.set_targets(&mut self.world, &applied);
+        let mut rate = [0.0; ACTION_DIM];
+        for i in 0..ACTION_DIM {
+            rate[i] = (applied[i] - prev[i]) / CONTROL_DT;
+        }
+        self.robot.set_targets(&mut self.world, &applied, &rate);
         self.world.step();
         self.steps += 1;
         self.curriculum_step += 1;
@@ -301,22 +309,15 @@ impl Env {
 
     /// Names of what touches the cube now: robot link names, `box` or `floor`.
     pub fn cube_contacts(&self) -> Vec<String> {
-        self.contacts_of(self.cube)
-    }
-
-    /// Names of what touches the first support box now.
-    pub fn box_contacts(&self) -> Vec<String> {
-        match self.boxes.first() {
-            Some(b) => self.contacts_of(*b),
-            None => Vec::new(),
-        }
-    }
-
-    fn contacts_of(&self, body: RigidBodyHandle) -> Vec<String> {
         let mut out = Vec::new();
-        for c in self.world.bodies[body].colliders() {
+        for c in self.world.bodies[self.cube].colliders() {
             for pair in self.world.narrow_phase.contact_pairs_with(*c) {
-                if !pair.has_any_active_contact() {
+                let touching = pair
+                    .manifolds()
+                    .iter()
+                    .flat_map(|m| m.points.iter())
+                    .any(|p| p.dist < TOUCH_DISTANCE);
+                if !touching {
                     continue;
                 }
                 let other = if pair.collider1 == *c { pair.collider2 } else { pair.collider1 };
@@ -329,7 +330,7 @@ impl Env {
                     .iter()
                     .find(|(_, h)| **h == other_body)
                     .map(|(n, _)| n.clone())
-                    .unwrap_or_else(|| if other_body == self.cube { "cube" } else { "scene" }.to_string());
+                    .unwrap_or_else(|| "scene".to_string());
                 out.push(name);
             }
         }
@@ -402,14 +403,17 @@ fn build_world(
     spec: &TaskSpec,
     urdf: &str,
     cube: Vector,
-) -> Result<(PhysicsWorld, RobotHandles, RigidBodyHandle, Vec<RigidBodyHandle>), SimError> {
+) -> Result<(PhysicsWorld, RobotHandles, RigidBodyHandle), SimError> {
     let mut world = PhysicsWorld::new();
     world.gravity = Vector::new(0.0, 0.0, -9.81);
     world.integration_parameters.dt = CONTROL_DT;
     world.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
+    // rapier's default 2 cm speculative margin made contacts between the hand
+    // and a box top 1.3 cm below it drag the whole arm; 5 mm is enough at our
+    // speeds (a link moves at most ~3 mm per 10 ms step) and halves the pairs.
+    world.integration_parameters.normalized_prediction_distance = PREDICTION_DISTANCE;
     let robot = insert_robot(&mut world, urdf, &spec.home)?;
     let half = BOX_SIDE / 2.0;
-    let mut boxes = Vec::new();
     for c in &spec.boxes {
         let body = world
             .bodies
@@ -418,12 +422,14 @@ fn build_world(
             .friction(FRICTION)
             .collision_groups(InteractionGroups::new(BOX_GROUP, Group::ALL, InteractionTestMode::And));
         world.colliders.insert_with_parent(collider, body, &mut world.bodies);
-        boxes.push(body);
     }
-    // A floor, so a dropped cube lands somewhere.
+    // A floor, so a dropped cube lands somewhere. Only the cube meets it:
+    // the robot is bolted to it and its shoulder collider reaches below z = 0.
     let floor = world.bodies.insert(RigidBodyBuilder::fixed());
     world.colliders.insert_with_parent(
-        ColliderBuilder::halfspace(rapier3d::na::Unit::new_unchecked(Vector::Z)).friction(FRICTION),
+        ColliderBuilder::halfspace(rapier3d::na::Unit::new_unchecked(Vector::Z))
+            .friction(FRICTION)
+            .collision_groups(InteractionGroups::new(FLOOR_GROUP, CUBE_GROUP, InteractionTestMode::And)),
         floor,
         &mut world.bodies,
     );
@@ -440,5 +446,6 @@ fn build_world(
             InteractionTestMode::And,
         ));
     world.colliders.insert_with_parent(collider, cube_body, &mut world.bodies);
-    Ok((world, robot, cube_body, boxes))
+    Ok((world, robot, cube_body))
 }
+

@@ -46,5 +46,3 @@ pub enum SimError {
     #[error("unknown observation key {0:?} (known: arm_joint_pos, arm_joint_vel, hand_joint_pos, eef_pose, object_pos, prev_action)")]
     UnknownKey(String),
 }
-#[cfg(test)] mod probe_test;
-#[cfg(test)] mod probe2_test;

@@ -29,8 +29,8 @@ struct Gains {
 
 /// Arm joints: acceleration-based (mass-independent) stiff position servos.
 const ARM_GAINS: Gains = Gains {
-    stiffness: 3600.0,
-    damping: 120.0,
+    stiffness: 10_000.0,
+    damping: 200.0,
     max_force: f32::MAX,
     model: MotorModel::AccelerationBased,
 };
@@ -55,8 +55,6 @@ const HAND_ARMATURE: f32 = 2e-4;
 /// One movable joint of the multibody.
 #[derive(Debug, Clone)]
 pub struct SimJoint {
-    /// URDF joint name.
-    pub name: String,
     /// Multibody link id whose joint this is.
     pub link: usize,
     /// Index of its generalised coordinate.
@@ -139,12 +137,11 @@ pub fn insert_robot(
     // The multibody that holds the robot; a first forward-kinematics pass
     // settles its fixed root, which renumbers the generalised coordinates.
     let multibody = handles
-        .joints
+        .links
         .iter()
-        .filter_map(|j| j.joint)
-        .find_map(|h| world.multibody_joints.rigid_body_link(world.multibody_joints.get(h)?.0.link(world.multibody_joints.get(h)?.1)?.rigid_body_handle()))
-        .map(|l| l.multibody);
-    let multibody = multibody.ok_or_else(|| SimError::Urdf("the URDF has no movable joint".into()))?;
+        .find_map(|l| world.multibody_joints.rigid_body_link(l.body))
+        .map(|l| l.multibody)
+        .ok_or_else(|| SimError::Urdf("the URDF has no movable joint".into()))?;
     if let Some(mb) = world.multibody_joints.get_multibody_mut(multibody) {
         mb.forward_kinematics(&world.bodies, true);
     }
@@ -162,7 +159,6 @@ pub fn insert_robot(
         by_name.insert(
             name.as_str(),
             SimJoint {
-                name: name.clone(),
                 link: link_id,
                 dof: link.assembly_id(),
                 limits: lim.unwrap_or([-f32::MAX, f32::MAX]),
@@ -286,8 +282,10 @@ impl RobotHandles {
         Ok(())
     }
 
-    /// Sets the motor targets of the 21 action joints (already clamped).
-    pub fn set_targets(&self, world: &mut PhysicsWorld, q: &[f32; ACTION_DIM]) {
+    /// Sets the motor targets of the 21 action joints (already clamped) and
+    /// their velocities `qd` (the target's rate of change: velocity feed-forward,
+    /// so a moving target is followed without lag).
+    pub fn set_targets(&self, world: &mut PhysicsWorld, q: &[f32; ACTION_DIM], qd: &[f32; ACTION_DIM]) {
         let Some(mb) = world.multibody_joints.get_multibody_mut(self.multibody) else {
             return;
         };
@@ -298,7 +296,7 @@ impl RobotHandles {
                     .motor(JointAxis::AngX)
                     .map(|m| (m.stiffness, m.damping))
                     .unwrap_or((0.0, 0.0));
-                data.set_motor_position(JointAxis::AngX, q[i], k, d);
+                data.set_motor(JointAxis::AngX, q[i], qd[i], k, d);
             }
         }
     }

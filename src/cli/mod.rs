@@ -1,0 +1,84 @@
+//! Command-line surface: the clap definitions of every subcommand and the
+//! dispatch to their modules.
+
+mod bench;
+mod dataset;
+mod eval;
+mod expert;
+mod robot;
+mod train;
+
+use clap::{Parser, Subcommand};
+
+/// Teleoperation bridge, simulator and dataset tool for a UR5 + Adapt Hand.
+#[derive(Debug, Parser)]
+#[command(name = "dexbridge", version, about, long_about = None)]
+pub struct Cli {
+    /// More log output (-v info, -vv debug); `RUST_LOG` overrides it.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Kinematics of the UR5 + Adapt Hand at the command line.
+    #[command(subcommand)]
+    Robot(robot::RobotCommand),
+    /// Inspect, filter, split, merge and tag HDF5 datasets.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
+    /// Run the scripted expert and report its success rate.
+    Expert(expert::ExpertArgs),
+    /// Train a BC, PPO or BC-PPO policy.
+    #[command(subcommand)]
+    Train(train::TrainCommand),
+    /// Evaluate a checkpoint by success rate in the simulator.
+    Eval(eval::EvalArgs),
+    /// Measure the figures of BENCHMARKS.md.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Sets up `tracing` on stderr at the level asked for.
+pub fn init_tracing(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+/// A progress bar on stderr, hidden when `quiet` (JSON output) or when stderr is no terminal.
+pub fn progress_bar(len: u64, unit: &str, quiet: bool) -> indicatif::ProgressBar {
+    if quiet {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    let style = indicatif::ProgressStyle::with_template(&format!(
+        "{{bar:30}} {{pos}}/{{len}} {unit} [{{elapsed_precise}} < {{eta_precise}}] {{msg}}"
+    ))
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    bar.set_style(style);
+    bar
+}
+
+/// Runs the chosen subcommand.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Robot(cmd) => robot::run(cmd),
+        Command::Dataset(cmd) => dataset::run(cmd),
+        Command::Expert(args) => expert::run(args),
+        Command::Train(cmd) => train::run(cmd),
+        Command::Eval(args) => eval::run(args),
+        Command::Bench(cmd) => bench::run(cmd),
+    }
+}
