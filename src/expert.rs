@@ -234,20 +234,22 @@ pub fn episode_seed(seed: u64, i: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Runs one expert episode in `env`, calling `on_step` after every step.
+/// Runs one expert episode in `env`, calling `on_step(obs, state, step)`
+/// after every step with the observation and simulator state it started from.
 pub fn run_episode(
     env: &mut Env,
     seed: u64,
-    mut on_step: impl FnMut(&Observation, &crate::sim::Step),
+    mut on_step: impl FnMut(&Observation, &[f32], &crate::sim::Step),
 ) -> Result<EpisodeOutcome, SimError> {
     let mut obs = env.reset(seed)?;
     let mut expert = ScriptedExpert::new(env.spec(), &obs, seed);
     let mut max_h = f32::MIN;
     loop {
         let a = expert.act();
+        let state = env.state();
         let step = env.step(&a)?;
         max_h = max_h.max(step.info.cube_height);
-        on_step(&obs, &step);
+        on_step(&obs, &state, &step);
         if step.done {
             return Ok(EpisodeOutcome {
                 seed,

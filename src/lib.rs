@@ -7,5 +7,6 @@
 
 pub mod expert;
 pub mod metrics;
+pub mod record;
 pub mod sim;
 pub mod train;

@@ -1,12 +1,15 @@
 //! `dexbridge expert`: runs the scripted expert for N seeded episodes, in
 //! parallel, and prints the success rate the simulator measured.
 
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context;
 use dexbridge::expert::{episode_seed, run_episode, EpisodeOutcome};
 use dexbridge::metrics::SuccessRate;
+use dexbridge::record::{env_args, EpisodeCollector};
 use dexbridge::sim::{Env, TaskKind, TaskSpec, URDF};
+use dexbridge_datasets::{Recorder, Source};
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -25,6 +28,10 @@ pub struct ExpertArgs {
     /// Worker threads (0 = one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Record every episode (with its success label) into this HDF5 dataset;
+    /// an existing dataset of the same task is appended to.
+    #[arg(long, value_name = "DATA.h5")]
+    pub out: Option<PathBuf>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -32,19 +39,45 @@ pub struct ExpertArgs {
 
 /// What `dexbridge expert --json` prints.
 #[derive(Debug, Serialize)]
-struct Summary {
-    task: TaskKind,
-    episodes: usize,
-    successes: usize,
-    success_rate: f64,
-    ci95: [f64; 2],
-    mean_steps: f64,
-    seconds: f64,
-    outcomes: Vec<EpisodeOutcome>,
+pub struct Summary {
+    /// Task run.
+    pub task: TaskKind,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Successful episodes (the simulator's verdict).
+    pub successes: usize,
+    /// `successes / episodes`.
+    pub success_rate: f64,
+    /// 95% Wilson interval of the success rate.
+    pub ci95: [f64; 2],
+    /// Mean episode length in steps.
+    pub mean_steps: f64,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// Per-episode outcomes.
+    pub outcomes: Vec<EpisodeOutcome>,
 }
 
 /// Runs `dexbridge expert`.
 pub fn run(args: ExpertArgs) -> anyhow::Result<()> {
+    let summary = run_expert(&args)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        let rate = SuccessRate::new(summary.successes, summary.episodes);
+        println!(
+            "expert on {}: success {} in {:.1} s (mean {:.0} steps)",
+            args.task, rate, summary.seconds, summary.mean_steps
+        );
+        if let Some(path) = &args.out {
+            println!("recorded into {}", path.display());
+        }
+    }
+    Ok(())
+}
+
+/// Runs the expert episodes of `args` (recording them with `--out`).
+pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     let spec = TaskSpec::new(args.task);
     let pool = rayon::ThreadPoolBuilder::new()
@@ -54,24 +87,55 @@ pub fn run(args: ExpertArgs) -> anyhow::Result<()> {
     let bar = super::progress_bar(args.episodes as u64, "episodes", args.json);
     let done = AtomicUsize::new(0);
     let start = std::time::Instant::now();
-    let outcomes: Vec<EpisodeOutcome> = pool.install(|| {
-        (0..args.episodes)
-            .into_par_iter()
-            .map_init(
-                || Env::new(spec.clone(), URDF),
-                |env, i| {
-                    let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
-                    let out = run_episode(env, episode_seed(args.seed, i), |_, _| {})
-                        .with_context(|| format!("episode {i}"))?;
-                    let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
-                        + usize::from(out.success);
-                    bar.inc(1);
-                    bar.set_message(format!("{ok} successes"));
-                    Ok(out)
-                },
+    let mut recorder = match &args.out {
+        Some(path) => {
+            let probe = Env::new(spec.clone(), URDF)?;
+            Some(
+                Recorder::open_or_create(path, env_args(&probe))
+                    .with_context(|| format!("opening {} for recording", path.display()))?,
             )
-            .collect::<anyhow::Result<Vec<_>>>()
-    })?;
+        }
+        None => None,
+    };
+    let record = recorder.is_some();
+    // Episodes run in parallel in chunks and are written in episode order, so
+    // a dataset is the same whatever the thread count.
+    let chunk = 4 * pool.current_num_threads().max(1);
+    let mut outcomes: Vec<EpisodeOutcome> = Vec::with_capacity(args.episodes);
+    for first in (0..args.episodes).step_by(chunk) {
+        let last = (first + chunk).min(args.episodes);
+        let results: Vec<(EpisodeOutcome, Option<dexbridge_datasets::Episode>)> = pool.install(|| {
+            (first..last)
+                .into_par_iter()
+                .map_init(
+                    || Env::new(spec.clone(), URDF),
+                    |env, i| {
+                        let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
+                        let seed = episode_seed(args.seed, i);
+                        let mut collector = EpisodeCollector::new();
+                        let out = run_episode(env, seed, |obs, state, step| {
+                            if record {
+                                collector.push(obs, state, step);
+                            }
+                        })
+                        .with_context(|| format!("episode {i}"))?;
+                        let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
+                            + usize::from(out.success);
+                        bar.inc(1);
+                        bar.set_message(format!("{ok} successes"));
+                        let ep = record.then(|| collector.finish(out.success, Source::Synthetic, seed, ""));
+                        Ok((out, ep))
+                    },
+                )
+                .collect::<anyhow::Result<Vec<_>>>()
+        })?;
+        for (out, ep) in results {
+            if let (Some(rec), Some(ep)) = (recorder.as_mut(), ep) {
+                rec.append(&ep).context("recording an episode")?;
+            }
+            outcomes.push(out);
+        }
+    }
     bar.finish_and_clear();
     let rate = SuccessRate::new(outcomes.iter().filter(|o| o.success).count(), outcomes.len());
     let summary = Summary {
@@ -84,13 +148,8 @@ pub fn run(args: ExpertArgs) -> anyhow::Result<()> {
         seconds: start.elapsed().as_secs_f64(),
         outcomes,
     };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-    } else {
-        println!(
-            "expert on {}: success {} in {:.1} s (mean {:.0} steps)",
-            args.task, rate, summary.seconds, summary.mean_steps
-        );
+    if let Some(path) = &args.out {
+        tracing::info!("recorded {} episodes into {}", summary.episodes, path.display());
     }
-    Ok(())
+    Ok(summary)
 }

@@ -3,6 +3,7 @@
 
 mod bench;
 mod dataset;
+mod demo;
 mod eval;
 mod expert;
 mod robot;
@@ -24,6 +25,8 @@ pub struct Cli {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// The main job on embedded defaults: expert episodes recorded, filtered and split.
+    Demo(demo::DemoArgs),
     /// Kinematics of the UR5 + Adapt Hand at the command line.
     #[command(subcommand)]
     Robot(robot::RobotCommand),
@@ -74,6 +77,7 @@ pub fn progress_bar(len: u64, unit: &str, quiet: bool) -> indicatif::ProgressBar
 /// Runs the chosen subcommand.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Demo(args) => demo::run(args),
         Command::Robot(cmd) => robot::run(cmd),
         Command::Dataset(cmd) => dataset::run(cmd),
         Command::Expert(args) => expert::run(args),

@@ -8,7 +8,7 @@ pub mod task;
 mod vec_env;
 
 pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
-pub use task::{RewardKind, TaskKind, TaskSpec};
+pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ};
 pub use vec_env::VecEnv;
 
 /// The robot description shipped in the binary.

@@ -17,6 +17,8 @@ pub const CUBE_MASS: f32 = 0.1;
 pub const BOX_SIDE: f32 = 0.25;
 /// Control period (s): the environment runs at 100 Hz.
 pub const CONTROL_DT: f32 = 0.01;
+/// Control rate (Hz).
+pub const CONTROL_RATE_HZ: f64 = 100.0;
 
 /// Which task an environment runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]

@@ -1,0 +1,152 @@
+//! Recording simulator episodes into datasets: the `env_args` that describe
+//! a task's recording, and a collector that turns simulator steps into a
+//! [`dexbridge_datasets::Episode`].
+
+use std::time::Instant;
+
+use dexbridge_bridge::robot;
+use dexbridge_datasets::{ActionLayout, EnvArgs, Episode, EpisodeBuffer, EpisodeMeta, Source};
+
+use crate::sim::{Env, Observation, Step, TaskKind, CONTROL_RATE_HZ, OBS_KEYS, STATE_LAYOUT};
+
+/// Robot name written into datasets.
+pub const ROBOT: &str = "ur5_adapt_hand";
+
+/// The dataset description of `env`'s task: observation keys, the 21-joint
+/// action layout with the joint limits that normalise it, and the state layout.
+pub fn env_args(env: &Env) -> EnvArgs {
+    let limits = env.action_limits();
+    let layout = ActionLayout {
+        names: robot::action_joints().map(str::to_string).collect(),
+        lower: limits.iter().map(|l| l[0]).collect(),
+        upper: limits.iter().map(|l| l[1]).collect(),
+    };
+    let task = env.spec().kind;
+    let mut args = EnvArgs::new(
+        &env_name(task),
+        task.name(),
+        ROBOT,
+        CONTROL_RATE_HZ,
+        OBS_KEYS.iter().map(|(k, _)| k.to_string()).collect(),
+        layout,
+    );
+    let extra = &mut args.env_kwargs.extra;
+    extra.insert("state_layout".into(), STATE_LAYOUT.into());
+    extra.insert("max_steps".into(), env.spec().max_steps.into());
+    extra.insert("reward".into(), serde_json::to_value(env.spec().reward).unwrap_or_default());
+    args
+}
+
+/// The robomimic `env_name` of a task.
+pub fn env_name(task: TaskKind) -> String {
+    format!("dexbridge-{}", task.name())
+}
+
+/// Collects the steps of one episode.
+pub struct EpisodeCollector {
+    buf: EpisodeBuffer,
+    started: Instant,
+}
+
+impl Default for EpisodeCollector {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl EpisodeCollector {
+    /// Starts an episode now.
+    pub fn new() -> Self {
+        EpisodeCollector { buf: EpisodeBuffer::new(), started: Instant::now() }
+    }
+
+    /// Adds a step that started from `obs` and `state`.
+    pub fn push(&mut self, obs: &Observation, state: &[f32], step: &Step) {
+        self.push_with(obs, state, step, None, &[]);
+    }
+
+    /// Adds a step with the raw tracking frame that drove it and per-step flags.
+    pub fn push_with(
+        &mut self,
+        obs: &Observation,
+        state: &[f32],
+        step: &Step,
+        tracking: Option<&[f32]>,
+        flags: &[(&str, u8)],
+    ) {
+        let (now, next) = (keyed(obs), keyed(&step.obs));
+        self.buf.push(&step.applied, step.reward, step.done, state, &now, &next, tracking, flags);
+    }
+
+    /// Steps so far.
+    pub fn len(&self) -> usize {
+        self.buf.len()
+    }
+
+    /// Whether no step was collected.
+    pub fn is_empty(&self) -> bool {
+        self.buf.is_empty()
+    }
+
+    /// The finished episode.
+    pub fn finish(mut self, success: bool, source: Source, seed: u64, operator: &str) -> Episode {
+        let meta = EpisodeMeta {
+            success,
+            source,
+            seed,
+            operator: operator.to_string(),
+            created: now_rfc3339(),
+            duration_s: self.started.elapsed().as_secs_f64(),
+            tags: Vec::new(),
+        };
+        self.buf.finish(meta)
+    }
+}
+
+/// Every observation key with its values.
+fn keyed(o: &Observation) -> Vec<(&'static str, &[f32])> {
+    OBS_KEYS.iter().map(|(k, _)| (*k, o.key(k).unwrap_or(&[]))).collect()
+}
+
+/// The current UTC time as RFC 3339 (seconds precision).
+pub fn now_rfc3339() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let days = secs / 86_400;
+    let rem = secs % 86_400;
+    let (y, m, d) = civil_from_days(days as i64);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        (rem % 3600) / 60,
+        rem % 60
+    )
+}
+
+/// Gregorian date of a day count since 1970-01-01 (Howard Hinnant's algorithm).
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let y = yoe + era * 400;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    (if m <= 2 { y + 1 } else { y }, m, d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn civil_dates() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(20_800), (2026, 12, 13));
+        assert_eq!(civil_from_days(11_016), (2000, 2, 29));
+    }
+}

@@ -1,0 +1,171 @@
+//! The simulator's contract: a cube at rest stays put, episodes are
+//! deterministic, bad actions are clamped or refused, many environments step
+//! in parallel, and the scripted expert really grasps.
+
+use dexbridge::expert::{episode_seed, run_episode};
+use dexbridge::sim::{Env, SimError, TaskKind, TaskSpec, VecEnv, URDF};
+use rayon::prelude::*;
+
+fn env(kind: TaskKind) -> Env {
+    Env::new(TaskSpec::new(kind), URDF).expect("the embedded URDF builds a scene")
+}
+
+#[test]
+fn cube_left_alone_drifts_less_than_a_millimetre_in_five_seconds() {
+    for kind in [TaskKind::Lift, TaskKind::PickPlace] {
+        let mut e = env(kind);
+        let start = e.reset(11).expect("reset");
+        let home = e.spec().home;
+        let mut last = start.clone();
+        for _ in 0..500 {
+            match e.step(&home) {
+                Ok(s) => last = s.obs,
+                // Lift's 4 s time-out comes first: reset keeps the same placement.
+                Err(SimError::EpisodeOver) => break,
+                Err(err) => panic!("{err}"),
+            }
+        }
+        let drift: f32 = (0..3)
+            .map(|i| (last.object_pos[i] - start.object_pos[i]).powi(2))
+            .sum::<f32>()
+            .sqrt();
+        assert!(drift < 1e-3, "{kind}: cube drifted {drift} m");
+    }
+    // The pick-and-place episode is 7 s long, so it ran the full 5 s.
+    let mut e = env(TaskKind::PickPlace);
+    let start = e.reset(3).unwrap();
+    let home = e.spec().home;
+    let mut obs = start.clone();
+    for _ in 0..500 {
+        obs = e.step(&home).unwrap().obs;
+    }
+    let dz = (obs.object_pos[2] - start.object_pos[2]).abs();
+    assert!(dz < 1e-3, "cube sank {dz} m in 5 s");
+}
+
+#[test]
+fn same_seed_and_actions_give_the_same_trajectory_bit_for_bit() {
+    let run = || {
+        let mut e = env(TaskKind::Lift);
+        let mut states = Vec::new();
+        run_episode(&mut e, 5, |_, _, s| states.push((s.obs.clone(), s.reward.to_bits()))).unwrap();
+        states
+    };
+    let a = run();
+    let b = run();
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(x, y, "trajectories differ at step {i}");
+    }
+    // A different seed places the cube elsewhere.
+    let mut e = env(TaskKind::Lift);
+    let o5 = e.reset(5).unwrap();
+    let o6 = e.reset(6).unwrap();
+    assert_ne!(o5.object_pos, o6.object_pos);
+}
+
+#[test]
+fn actions_are_clamped_to_limits_and_velocity_and_non_finite_ones_refused() {
+    let mut e = env(TaskKind::Lift);
+    e.reset(1).unwrap();
+    let limits = *e.action_limits();
+    let before = *e.target();
+    // Far outside every limit: the target moves by at most pi * 10 ms per step.
+    let wild = [100.0f32; 21];
+    let s = e.step(&wild).unwrap();
+    for i in 0..21 {
+        let [lo, hi] = limits[i];
+        assert!(s.applied[i] >= lo && s.applied[i] <= hi, "joint {i} outside its limits");
+        let moved = (s.applied[i] - before[i]).abs();
+        assert!(moved <= std::f32::consts::PI * 0.01 + 1e-6, "joint {i} moved {moved} in one step");
+    }
+    // Held long enough, the target reaches the upper limits and stays there.
+    let mut last = s;
+    for _ in 0..400 {
+        match e.step(&wild) {
+            Ok(s) => last = s,
+            Err(SimError::EpisodeOver) => break,
+            Err(err) => panic!("{err}"),
+        }
+    }
+    for (i, l) in limits.iter().enumerate() {
+        assert!(last.applied[i] <= l[1] + 1e-6);
+        assert!(last.obs.hand_joint_pos.iter().all(|v| v.is_finite()));
+    }
+
+    let mut e = env(TaskKind::Lift);
+    e.reset(1).unwrap();
+    let mut bad = e.spec().home;
+    bad[7] = f32::NAN;
+    let err = e.step(&bad).unwrap_err();
+    assert!(matches!(err, SimError::NonFiniteAction { index: 7, .. }), "{err}");
+    assert!(err.to_string().contains("finite"), "{err}");
+    bad[7] = f32::INFINITY;
+    assert!(matches!(e.step(&bad), Err(SimError::NonFiniteAction { .. })));
+    assert!(matches!(e.step(&[0.0; 5]), Err(SimError::ActionLength(5))));
+    // The refused actions left the environment usable.
+    let home = e.spec().home;
+    assert!(e.step(&home).is_ok());
+}
+
+#[test]
+fn many_environments_step_in_parallel_like_one() {
+    let envs: Vec<Env> = (0..4).map(|_| env(TaskKind::PickPlace)).collect();
+    let mut batch = VecEnv::new(envs, 2).unwrap();
+    let seeds: Vec<u64> = (0..4).collect();
+    let first = batch.map(|i, e| e.reset(seeds[i]).unwrap());
+    let home = batch.envs()[0].spec().home.to_vec();
+    let actions = vec![home.clone(); 4];
+    let mut parallel = Vec::new();
+    for _ in 0..20 {
+        parallel = batch.step(&actions).into_iter().map(|r| r.unwrap().obs).collect();
+    }
+    for (i, obs0) in first.iter().enumerate() {
+        let mut single = env(TaskKind::PickPlace);
+        assert_eq!(&single.reset(seeds[i]).unwrap(), obs0);
+        let mut obs = obs0.clone();
+        for _ in 0..20 {
+            obs = single.step(&home).unwrap().obs;
+        }
+        assert_eq!(obs, parallel[i], "environment {i} differs from a lone run");
+    }
+}
+
+fn expert_success(kind: TaskKind, episodes: usize) -> usize {
+    (0..episodes)
+        .into_par_iter()
+        .map_init(
+            || env(kind),
+            |e, i| run_episode(e, episode_seed(0, i), |_, _, _| {}).unwrap().success,
+        )
+        .filter(|ok| *ok)
+        .count()
+}
+
+#[test]
+fn scripted_expert_lifts_in_at_least_90_percent_of_30_seeded_episodes() {
+    let ok = expert_success(TaskKind::Lift, 30);
+    assert!(ok >= 27, "lift: {ok}/30");
+}
+
+#[test]
+fn scripted_expert_places_in_at_least_80_percent_of_30_seeded_episodes() {
+    let ok = expert_success(TaskKind::PickPlace, 30);
+    assert!(ok >= 24, "pick-place: {ok}/30");
+}
+
+#[test]
+fn success_is_the_simulators_verdict_not_the_scripts() {
+    // Holding still never lifts the cube: the simulator must not report success.
+    let mut e = env(TaskKind::Lift);
+    e.reset(2).unwrap();
+    let home = e.spec().home;
+    loop {
+        let s = e.step(&home).unwrap();
+        assert!(!s.info.progress.success);
+        if s.done {
+            assert!(s.info.timed_out);
+            break;
+        }
+    }
+}
