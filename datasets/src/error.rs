@@ -1,0 +1,145 @@
+//! The error type of the datasets crate: one-line messages naming the file
+//! and the problem.
+use std::path::PathBuf;
+
+/// Everything that can go wrong opening, reading, recording or curating a dataset.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    /// The file does not exist.
+    #[error("{}: no such file", path.display())]
+    NotFound {
+        /// The missing file.
+        path: PathBuf,
+    },
+    /// The file is not HDF5 at all.
+    #[error("{}: not an HDF5 file (no HDF5 signature)", path.display())]
+    NotHdf5 {
+        /// The offending file.
+        path: PathBuf,
+    },
+    /// HDF5, but damaged (e.g. truncated) so that it cannot be opened.
+    #[error("{}: corrupt or truncated HDF5 file ({detail})", path.display())]
+    Corrupt {
+        /// The offending file.
+        path: PathBuf,
+        /// What HDF5 said.
+        detail: String,
+    },
+    /// HDF5, but not a dexbridge dataset.
+    #[error("{}: not a dexbridge dataset ({reason})", path.display())]
+    Foreign {
+        /// The offending file.
+        path: PathBuf,
+        /// Why it was rejected.
+        reason: String,
+    },
+    /// A dexbridge dataset of another format version.
+    #[error("{}: dataset format version {found}, this build reads version {supported}", path.display())]
+    Version {
+        /// The offending file.
+        path: PathBuf,
+        /// The version found in the file.
+        found: u32,
+        /// The version this build reads.
+        supported: u32,
+    },
+    /// The target of a create already exists.
+    #[error("{}: already exists (refusing to overwrite)", path.display())]
+    Exists {
+        /// The existing path.
+        path: PathBuf,
+    },
+    /// No demo of that name.
+    #[error("{}: no episode {demo}", path.display())]
+    UnknownDemo {
+        /// The dataset.
+        path: PathBuf,
+        /// The demo asked for.
+        demo: String,
+    },
+    /// No such key (dataset) in an episode.
+    #[error("{}: episode {demo} has no key {key}", path.display())]
+    UnknownKey {
+        /// The dataset.
+        path: PathBuf,
+        /// The demo.
+        demo: String,
+        /// The key asked for.
+        key: String,
+    },
+    /// No filter key of that name.
+    #[error("{}: no filter key mask/{name} (have: {available})", path.display())]
+    UnknownMask {
+        /// The dataset.
+        path: PathBuf,
+        /// The filter key asked for.
+        name: String,
+        /// Comma-separated filter keys present.
+        available: String,
+    },
+    /// An argument or an episode given by the caller is invalid.
+    #[error("invalid input: {0}")]
+    Invalid(String),
+    /// Two datasets cannot be merged.
+    #[error("{} and {} are incompatible: {reason}", a.display(), b.display())]
+    Incompatible {
+        /// The first dataset.
+        a: PathBuf,
+        /// The dataset that differs.
+        b: PathBuf,
+        /// The first difference found.
+        reason: String,
+    },
+    /// Another process holds the writer lock.
+    #[error("{}: another process is writing this dataset", path.display())]
+    Locked {
+        /// The dataset.
+        path: PathBuf,
+    },
+    /// An HDF5 call failed.
+    #[error("{}: {context}: {source}", path.display())]
+    Hdf5 {
+        /// The file being accessed.
+        path: PathBuf,
+        /// What was being done.
+        context: String,
+        /// The HDF5 error.
+        source: hdf5::Error,
+    },
+    /// A filesystem call failed.
+    #[error("{}: {context}: {source}", path.display())]
+    Io {
+        /// The path being accessed.
+        path: PathBuf,
+        /// What was being done.
+        context: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// Attaches a path and context to HDF5 and I/O results.
+pub(crate) trait Ctx<T> {
+    /// Wraps the error with the file and a short description.
+    fn ctx(self, path: &std::path::Path, context: &str) -> Result<T, DatasetError>;
+}
+
+impl<T> Ctx<T> for Result<T, hdf5::Error> {
+    fn ctx(self, path: &std::path::Path, context: &str) -> Result<T, DatasetError> {
+        self.map_err(|source| DatasetError::Hdf5 {
+            path: path.to_path_buf(),
+            context: context.to_string(),
+            source,
+        })
+    }
+}
+
+impl<T> Ctx<T> for Result<T, std::io::Error> {
+    fn ctx(self, path: &std::path::Path, context: &str) -> Result<T, DatasetError> {
+        self.map_err(|source| DatasetError::Io {
+            path: path.to_path_buf(),
+            context: context.to_string(),
+            source,
+        })
+    }
+}
