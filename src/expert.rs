@@ -137,15 +137,43 @@ impl ScriptedExpert {
         let lifted = grasp + Vector3::new(0.0, 0.0, 0.12);
         let dur = |s: f64| ((s * 100.0) / style.speed).round().max(1.0) as usize;
         let mut legs = vec![
-            Leg { to: behind + style.approach_offset, closure: 0.0, steps: dur(0.5) },
-            Leg { to: behind, closure: 0.0, steps: dur(0.1) + style.pause },
-            Leg { to: grasp, closure: 0.0, steps: dur(0.5) },
-            Leg { to: grasp, closure: 1.0, steps: dur(0.35) },
-            Leg { to: grasp, closure: 1.0, steps: 10 },
-            Leg { to: lifted, closure: 1.0, steps: dur(0.6) },
+            Leg {
+                to: behind + style.approach_offset,
+                closure: 0.0,
+                steps: dur(0.5),
+            },
+            Leg {
+                to: behind,
+                closure: 0.0,
+                steps: dur(0.1) + style.pause,
+            },
+            Leg {
+                to: grasp,
+                closure: 0.0,
+                steps: dur(0.5),
+            },
+            Leg {
+                to: grasp,
+                closure: 1.0,
+                steps: dur(0.35),
+            },
+            Leg {
+                to: grasp,
+                closure: 1.0,
+                steps: 10,
+            },
+            Leg {
+                to: lifted,
+                closure: 1.0,
+                steps: dur(0.6),
+            },
         ];
         match spec.kind {
-            TaskKind::Lift => legs.push(Leg { to: lifted, closure: 1.0, steps: 200 }),
+            TaskKind::Lift => legs.push(Leg {
+                to: lifted,
+                closure: 1.0,
+                steps: 200,
+            }),
             TaskKind::PickPlace => {
                 let b = spec.boxes[1];
                 let place = Vector3::new(
@@ -156,11 +184,31 @@ impl ScriptedExpert {
                 let over = place + Vector3::new(0.0, 0.0, 0.12);
                 let back = place + Vector3::new(-0.10, 0.0, 0.02);
                 legs.extend([
-                    Leg { to: over, closure: 1.0, steps: dur(1.4) },
-                    Leg { to: place, closure: 1.0, steps: dur(0.7) },
-                    Leg { to: place, closure: 0.0, steps: dur(0.4) },
-                    Leg { to: back, closure: 0.0, steps: dur(0.6) },
-                    Leg { to: back, closure: 0.0, steps: 400 },
+                    Leg {
+                        to: over,
+                        closure: 1.0,
+                        steps: dur(1.4),
+                    },
+                    Leg {
+                        to: place,
+                        closure: 1.0,
+                        steps: dur(0.7),
+                    },
+                    Leg {
+                        to: place,
+                        closure: 0.0,
+                        steps: dur(0.4),
+                    },
+                    Leg {
+                        to: back,
+                        closure: 0.0,
+                        steps: dur(0.6),
+                    },
+                    Leg {
+                        to: back,
+                        closure: 0.0,
+                        steps: 400,
+                    },
                 ]);
             }
         }
@@ -170,7 +218,16 @@ impl ScriptedExpert {
         }
         let tool = ur5::fk(&q_arm);
         let from = tool.translation.vector + tool.rotation * Vector3::from(GRASP_IN_TOOL0);
-        ScriptedExpert { legs, leg: 0, t: 0, from, from_closure: 0.0, style, q_arm, last_g: from }
+        ScriptedExpert {
+            legs,
+            leg: 0,
+            t: 0,
+            from,
+            from_closure: 0.0,
+            style,
+            q_arm,
+            last_g: from,
+        }
     }
 
     /// The grasp-centre target of the last action (world frame).

@@ -24,7 +24,11 @@ impl SuccessRate {
         SuccessRate {
             successes,
             episodes,
-            rate: if episodes == 0 { 0.0 } else { successes as f64 / episodes as f64 },
+            rate: if episodes == 0 {
+                0.0
+            } else {
+                successes as f64 / episodes as f64
+            },
             ci_low,
             ci_high,
         }

@@ -33,7 +33,10 @@ pub fn env_args(env: &Env) -> EnvArgs {
     let extra = &mut args.env_kwargs.extra;
     extra.insert("state_layout".into(), STATE_LAYOUT.into());
     extra.insert("max_steps".into(), env.spec().max_steps.into());
-    extra.insert("reward".into(), serde_json::to_value(env.spec().reward).unwrap_or_default());
+    extra.insert(
+        "reward".into(),
+        serde_json::to_value(env.spec().reward).unwrap_or_default(),
+    );
     args
 }
 
@@ -57,7 +60,10 @@ impl Default for EpisodeCollector {
 impl EpisodeCollector {
     /// Starts an episode now.
     pub fn new() -> Self {
-        EpisodeCollector { buf: EpisodeBuffer::new(), started: Instant::now() }
+        EpisodeCollector {
+            buf: EpisodeBuffer::new(),
+            started: Instant::now(),
+        }
     }
 
     /// Adds a step that started from `obs` and `state`.
@@ -75,7 +81,16 @@ impl EpisodeCollector {
         flags: &[(&str, u8)],
     ) {
         let (now, next) = (keyed(obs), keyed(&step.obs));
-        self.buf.push(&step.applied, step.reward, step.done, state, &now, &next, tracking, flags);
+        self.buf.push(
+            &step.applied,
+            step.reward,
+            step.done,
+            state,
+            &now,
+            &next,
+            tracking,
+            flags,
+        );
     }
 
     /// Steps so far.
@@ -105,7 +120,10 @@ impl EpisodeCollector {
 
 /// Every observation key with its values.
 fn keyed(o: &Observation) -> Vec<(&'static str, &[f32])> {
-    OBS_KEYS.iter().map(|(k, _)| (*k, o.key(k).unwrap_or(&[]))).collect()
+    OBS_KEYS
+        .iter()
+        .map(|(k, _)| (*k, o.key(k).unwrap_or(&[])))
+        .collect()
 }
 
 /// The current UTC time as RFC 3339 (seconds precision).

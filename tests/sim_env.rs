@@ -48,7 +48,10 @@ fn same_seed_and_actions_give_the_same_trajectory_bit_for_bit() {
     let run = || {
         let mut e = env(TaskKind::Lift);
         let mut states = Vec::new();
-        run_episode(&mut e, 5, |_, _, s| states.push((s.obs.clone(), s.reward.to_bits()))).unwrap();
+        run_episode(&mut e, 5, |_, _, s| {
+            states.push((s.obs.clone(), s.reward.to_bits()))
+        })
+        .unwrap();
         states
     };
     let a = run();
@@ -75,9 +78,15 @@ fn actions_are_clamped_to_limits_and_velocity_and_non_finite_ones_refused() {
     let s = e.step(&wild).unwrap();
     for i in 0..21 {
         let [lo, hi] = limits[i];
-        assert!(s.applied[i] >= lo && s.applied[i] <= hi, "joint {i} outside its limits");
+        assert!(
+            s.applied[i] >= lo && s.applied[i] <= hi,
+            "joint {i} outside its limits"
+        );
         let moved = (s.applied[i] - before[i]).abs();
-        assert!(moved <= std::f32::consts::PI * 0.01 + 1e-6, "joint {i} moved {moved} in one step");
+        assert!(
+            moved <= std::f32::consts::PI * 0.01 + 1e-6,
+            "joint {i} moved {moved} in one step"
+        );
     }
     // Held long enough, the target reaches the upper limits and stays there.
     let mut last = s;
@@ -98,10 +107,16 @@ fn actions_are_clamped_to_limits_and_velocity_and_non_finite_ones_refused() {
     let mut bad = e.spec().home;
     bad[7] = f32::NAN;
     let err = e.step(&bad).unwrap_err();
-    assert!(matches!(err, SimError::NonFiniteAction { index: 7, .. }), "{err}");
+    assert!(
+        matches!(err, SimError::NonFiniteAction { index: 7, .. }),
+        "{err}"
+    );
     assert!(err.to_string().contains("finite"), "{err}");
     bad[7] = f32::INFINITY;
-    assert!(matches!(e.step(&bad), Err(SimError::NonFiniteAction { .. })));
+    assert!(matches!(
+        e.step(&bad),
+        Err(SimError::NonFiniteAction { .. })
+    ));
     assert!(matches!(e.step(&[0.0; 5]), Err(SimError::ActionLength(5))));
     // The refused actions left the environment usable.
     let home = e.spec().home;
@@ -118,7 +133,11 @@ fn many_environments_step_in_parallel_like_one() {
     let actions = vec![home.clone(); 4];
     let mut parallel = Vec::new();
     for _ in 0..20 {
-        parallel = batch.step(&actions).into_iter().map(|r| r.unwrap().obs).collect();
+        parallel = batch
+            .step(&actions)
+            .into_iter()
+            .map(|r| r.unwrap().obs)
+            .collect();
     }
     for (i, obs0) in first.iter().enumerate() {
         let mut single = env(TaskKind::PickPlace);
@@ -136,7 +155,11 @@ fn expert_success(kind: TaskKind, episodes: usize) -> usize {
         .into_par_iter()
         .map_init(
             || env(kind),
-            |e, i| run_episode(e, episode_seed(0, i), |_, _, _| {}).unwrap().success,
+            |e, i| {
+                run_episode(e, episode_seed(0, i), |_, _, _| {})
+                    .unwrap()
+                    .success
+            },
         )
         .filter(|ok| *ok)
         .count()

@@ -55,17 +55,51 @@ pub struct Coupling {
 /// The 7 coupled joints: one spread motor drives all four spreads (index 1,
 /// middle 0, ring -1, little -1.5) and each DIP equals its PIP.
 pub const COUPLINGS: [Coupling; 7] = [
-    Coupling { follower: "middle_spread_joint", leader: "index_spread_joint", ratio: 0.0 },
-    Coupling { follower: "ring_spread_joint", leader: "index_spread_joint", ratio: -1.0 },
-    Coupling { follower: "little_spread_joint", leader: "index_spread_joint", ratio: -1.5 },
-    Coupling { follower: "index_dip_joint", leader: "index_pip_joint", ratio: 1.0 },
-    Coupling { follower: "middle_dip_joint", leader: "middle_pip_joint", ratio: 1.0 },
-    Coupling { follower: "ring_dip_joint", leader: "ring_pip_joint", ratio: 1.0 },
-    Coupling { follower: "little_dip_joint", leader: "little_pip_joint", ratio: 1.0 },
+    Coupling {
+        follower: "middle_spread_joint",
+        leader: "index_spread_joint",
+        ratio: 0.0,
+    },
+    Coupling {
+        follower: "ring_spread_joint",
+        leader: "index_spread_joint",
+        ratio: -1.0,
+    },
+    Coupling {
+        follower: "little_spread_joint",
+        leader: "index_spread_joint",
+        ratio: -1.5,
+    },
+    Coupling {
+        follower: "index_dip_joint",
+        leader: "index_pip_joint",
+        ratio: 1.0,
+    },
+    Coupling {
+        follower: "middle_dip_joint",
+        leader: "middle_pip_joint",
+        ratio: 1.0,
+    },
+    Coupling {
+        follower: "ring_dip_joint",
+        leader: "ring_pip_joint",
+        ratio: 1.0,
+    },
+    Coupling {
+        follower: "little_dip_joint",
+        leader: "little_pip_joint",
+        ratio: 1.0,
+    },
 ];
 
 /// Fingertip frames (fixed links at the end of each distal segment).
-pub const FINGERTIPS: [&str; 5] = ["thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip"];
+pub const FINGERTIPS: [&str; 5] = [
+    "thumb_tip",
+    "index_tip",
+    "middle_tip",
+    "ring_tip",
+    "little_tip",
+];
 
 /// The 21 action joint names in order: arm then hand.
 pub fn action_joints() -> impl Iterator<Item = &'static str> {
@@ -84,8 +118,16 @@ mod tests {
     #[test]
     fn every_coupling_follows_an_action_joint() {
         for c in COUPLINGS {
-            assert!(action_index(c.leader).is_some(), "{} leads nothing", c.leader);
-            assert!(action_index(c.follower).is_none(), "{} is commanded", c.follower);
+            assert!(
+                action_index(c.leader).is_some(),
+                "{} leads nothing",
+                c.leader
+            );
+            assert!(
+                action_index(c.follower).is_none(),
+                "{} is commanded",
+                c.follower
+            );
         }
         assert_eq!(action_joints().count(), ACTION_DIM);
     }

@@ -29,7 +29,10 @@ pub struct DemoArgs {
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating {}", args.dir.display()))?;
-    println!("dexbridge demo: scripted expert on the UR5 + Adapt Hand, {} episodes per task", args.episodes);
+    println!(
+        "dexbridge demo: scripted expert on the UR5 + Adapt Hand, {} episodes per task",
+        args.episodes
+    );
     for task in [TaskKind::Lift, TaskKind::PickPlace] {
         let out = args.dir.join(format!("{}.h5", task.name()));
         let summary = run_expert(&ExpertArgs {
@@ -40,7 +43,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             out: Some(out.clone()),
             json: false,
         })?;
-        let filter = curation::FilterSpec { success_only: true, ..Default::default() };
+        let filter = curation::FilterSpec {
+            success_only: true,
+            ..Default::default()
+        };
         let kept = curation::filter(&out, "success", &filter)
             .with_context(|| format!("filtering {}", out.display()))?;
         let split = curation::split(&out, 0.2, args.seed, Some("success"))
@@ -63,6 +69,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             split.valid.len(),
         );
     }
-    println!("inspect with: dexbridge dataset info {}/lift.h5   or   dexbridge dataset tui {}/lift.h5", args.dir.display(), args.dir.display());
+    println!(
+        "inspect with: dexbridge dataset info {}/lift.h5   or   dexbridge dataset tui {}/lift.h5",
+        args.dir.display(),
+        args.dir.display()
+    );
     Ok(())
 }

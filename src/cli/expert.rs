@@ -104,31 +104,34 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     let mut outcomes: Vec<EpisodeOutcome> = Vec::with_capacity(args.episodes);
     for first in (0..args.episodes).step_by(chunk) {
         let last = (first + chunk).min(args.episodes);
-        let results: Vec<(EpisodeOutcome, Option<dexbridge_datasets::Episode>)> = pool.install(|| {
-            (first..last)
-                .into_par_iter()
-                .map_init(
-                    || Env::new(spec.clone(), URDF),
-                    |env, i| {
-                        let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
-                        let seed = episode_seed(args.seed, i);
-                        let mut collector = EpisodeCollector::new();
-                        let out = run_episode(env, seed, |obs, state, step| {
-                            if record {
-                                collector.push(obs, state, step);
-                            }
-                        })
-                        .with_context(|| format!("episode {i}"))?;
-                        let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
-                            + usize::from(out.success);
-                        bar.inc(1);
-                        bar.set_message(format!("{ok} successes"));
-                        let ep = record.then(|| collector.finish(out.success, Source::Synthetic, seed, ""));
-                        Ok((out, ep))
-                    },
-                )
-                .collect::<anyhow::Result<Vec<_>>>()
-        })?;
+        let results: Vec<(EpisodeOutcome, Option<dexbridge_datasets::Episode>)> =
+            pool.install(|| {
+                (first..last)
+                    .into_par_iter()
+                    .map_init(
+                        || Env::new(spec.clone(), URDF),
+                        |env, i| {
+                            let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
+                            let seed = episode_seed(args.seed, i);
+                            let mut collector = EpisodeCollector::new();
+                            let out = run_episode(env, seed, |obs, state, step| {
+                                if record {
+                                    collector.push(obs, state, step);
+                                }
+                            })
+                            .with_context(|| format!("episode {i}"))?;
+                            let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
+                                + usize::from(out.success);
+                            bar.inc(1);
+                            bar.set_message(format!("{ok} successes"));
+                            let ep = record.then(|| {
+                                collector.finish(out.success, Source::Synthetic, seed, "")
+                            });
+                            Ok((out, ep))
+                        },
+                    )
+                    .collect::<anyhow::Result<Vec<_>>>()
+            })?;
         for (out, ep) in results {
             if let (Some(rec), Some(ep)) = (recorder.as_mut(), ep) {
                 rec.append(&ep).context("recording an episode")?;
@@ -137,7 +140,10 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
         }
     }
     bar.finish_and_clear();
-    let rate = SuccessRate::new(outcomes.iter().filter(|o| o.success).count(), outcomes.len());
+    let rate = SuccessRate::new(
+        outcomes.iter().filter(|o| o.success).count(),
+        outcomes.len(),
+    );
     let summary = Summary {
         task: args.task,
         episodes: rate.episodes,
@@ -149,7 +155,11 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
         outcomes,
     };
     if let Some(path) = &args.out {
-        tracing::info!("recorded {} episodes into {}", summary.episodes, path.display());
+        tracing::info!(
+            "recorded {} episodes into {}",
+            summary.episodes,
+            path.display()
+        );
     }
     Ok(summary)
 }

@@ -205,7 +205,10 @@ impl Env {
             return Err(SimError::ActionLength(action.len()));
         }
         if let Some(i) = action.iter().position(|a| !a.is_finite()) {
-            return Err(SimError::NonFiniteAction { index: i, value: action[i] });
+            return Err(SimError::NonFiniteAction {
+                index: i,
+                value: action[i],
+            });
         }
         if self.done {
             return Err(SimError::EpisodeOver);
@@ -251,7 +254,10 @@ impl Env {
         self.done = progress.success || timed_out || failed;
         let obs = self.observe();
         if let Some(i) = obs.flat_all().iter().position(|v| !v.is_finite()) {
-            return Err(SimError::Diverged { step: self.steps, index: i });
+            return Err(SimError::Diverged {
+                step: self.steps,
+                index: i,
+            });
         }
         Ok(Step {
             obs,
@@ -320,8 +326,13 @@ impl Env {
                 if !touching {
                     continue;
                 }
-                let other = if pair.collider1 == *c { pair.collider2 } else { pair.collider1 };
-                let Some(other_body) = self.world.colliders.get(other).and_then(|c| c.parent()) else {
+                let other = if pair.collider1 == *c {
+                    pair.collider2
+                } else {
+                    pair.collider1
+                };
+                let Some(other_body) = self.world.colliders.get(other).and_then(|c| c.parent())
+                else {
                     continue;
                 };
                 let name = self
@@ -355,7 +366,12 @@ impl Env {
             .robot
             .link_bodies
             .iter()
-            .filter_map(|(n, h)| self.world.bodies.get(*h).map(|b| (n.clone(), *b.position())))
+            .filter_map(|(n, h)| {
+                self.world
+                    .bodies
+                    .get(*h)
+                    .map(|b| (n.clone(), *b.position()))
+            })
             .collect();
         out.sort_by(|a, b| a.0.cmp(&b.0));
         out
@@ -376,11 +392,6 @@ impl Env {
         s.extend([v.x, v.y, v.z, w.x, w.y, w.z]);
         s.extend(self.target);
         s
-    }
-
-    /// Number of values in [`Env::state`].
-    pub fn state_dim(&self) -> usize {
-        self.state().len()
     }
 }
 
@@ -420,8 +431,14 @@ fn build_world(
             .insert(RigidBodyBuilder::fixed().translation(Vector::new(c[0], c[1], c[2])));
         let collider = ColliderBuilder::cuboid(half, half, half)
             .friction(FRICTION)
-            .collision_groups(InteractionGroups::new(BOX_GROUP, Group::ALL, InteractionTestMode::And));
-        world.colliders.insert_with_parent(collider, body, &mut world.bodies);
+            .collision_groups(InteractionGroups::new(
+                BOX_GROUP,
+                Group::ALL,
+                InteractionTestMode::And,
+            ));
+        world
+            .colliders
+            .insert_with_parent(collider, body, &mut world.bodies);
     }
     // A floor, so a dropped cube lands somewhere. Only the cube meets it:
     // the robot is bolted to it and its shoulder collider reaches below z = 0.
@@ -429,14 +446,20 @@ fn build_world(
     world.colliders.insert_with_parent(
         ColliderBuilder::halfspace(rapier3d::na::Unit::new_unchecked(Vector::Z))
             .friction(FRICTION)
-            .collision_groups(InteractionGroups::new(FLOOR_GROUP, CUBE_GROUP, InteractionTestMode::And)),
+            .collision_groups(InteractionGroups::new(
+                FLOOR_GROUP,
+                CUBE_GROUP,
+                InteractionTestMode::And,
+            )),
         floor,
         &mut world.bodies,
     );
     let c = CUBE_SIDE / 2.0;
-    let cube_body = world
-        .bodies
-        .insert(RigidBodyBuilder::dynamic().translation(cube).can_sleep(false));
+    let cube_body = world.bodies.insert(
+        RigidBodyBuilder::dynamic()
+            .translation(cube)
+            .can_sleep(false),
+    );
     let collider = ColliderBuilder::cuboid(c, c, c)
         .mass(CUBE_MASS)
         .friction(FRICTION)
@@ -445,7 +468,8 @@ fn build_world(
             Group::ALL,
             InteractionTestMode::And,
         ));
-    world.colliders.insert_with_parent(collider, cube_body, &mut world.bodies);
+    world
+        .colliders
+        .insert_with_parent(collider, cube_body, &mut world.bodies);
     Ok((world, robot, cube_body))
 }
-

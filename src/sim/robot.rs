@@ -148,14 +148,20 @@ pub fn insert_robot(
     let mut by_name: HashMap<&str, SimJoint> = HashMap::new();
     for (name, jh) in joint_names.iter().zip(&handles.joints) {
         let Some(h) = jh.joint else { continue };
-        let Some((mb, link_id)) = world.multibody_joints.get(h) else { continue };
+        let Some((mb, link_id)) = world.multibody_joints.get(h) else {
+            continue;
+        };
         let link = mb
             .link(link_id)
             .ok_or_else(|| SimError::Urdf(format!("joint {name} has no multibody link")))?;
         if link.joint().ndofs() != 1 {
             continue; // fixed joints merged into the multibody
         }
-        let lim = link.joint().data.limits(JointAxis::AngX).map(|l| [l.min, l.max]);
+        let lim = link
+            .joint()
+            .data
+            .limits(JointAxis::AngX)
+            .map(|l| [l.min, l.max]);
         by_name.insert(
             name.as_str(),
             SimJoint {
@@ -171,7 +177,9 @@ pub fn insert_robot(
             .cloned()
             .ok_or_else(|| SimError::Urdf(format!("joint {name} missing from the URDF")))
     };
-    let action = robot::action_joints().map(take).collect::<Result<Vec<_>, _>>()?;
+    let action = robot::action_joints()
+        .map(take)
+        .collect::<Result<Vec<_>, _>>()?;
     let mut followers = Vec::new();
     for c in COUPLINGS {
         let leader = robot::action_index(c.leader)
@@ -285,7 +293,12 @@ impl RobotHandles {
     /// Sets the motor targets of the 21 action joints (already clamped) and
     /// their velocities `qd` (the target's rate of change: velocity feed-forward,
     /// so a moving target is followed without lag).
-    pub fn set_targets(&self, world: &mut PhysicsWorld, q: &[f32; ACTION_DIM], qd: &[f32; ACTION_DIM]) {
+    pub fn set_targets(
+        &self,
+        world: &mut PhysicsWorld,
+        q: &[f32; ACTION_DIM],
+        qd: &[f32; ACTION_DIM],
+    ) {
         let Some(mb) = world.multibody_joints.get_multibody_mut(self.multibody) else {
             return;
         };
@@ -345,7 +358,9 @@ impl RobotHandles {
         let mut out = [Vector::ZERO; 5];
         for (k, h) in self.distal_bodies.iter().enumerate() {
             if let Some(b) = world.bodies.get(*h) {
-                out[k] = b.position().transform_point(Vector::new(0.0, 0.0, self.tip_offsets[k]));
+                out[k] = b
+                    .position()
+                    .transform_point(Vector::new(0.0, 0.0, self.tip_offsets[k]));
             }
         }
         out

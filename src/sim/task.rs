@@ -216,7 +216,11 @@ impl SuccessTracker {
                 let resting = (cube.z - self.rest_height).abs() < 0.01 && cube_speed < 0.05;
                 // Dropped in transport: back at rest height outside the target.
                 p.dropped = p.ever_lifted && !p.lifted && !inside;
-                self.streak = if inside && resting { self.streak + 1 } else { 0 };
+                self.streak = if inside && resting {
+                    self.streak + 1
+                } else {
+                    0
+                };
                 p.success = self.streak >= self.hold_steps;
             }
         }
@@ -267,7 +271,12 @@ pub fn reward(kind: RewardKind, r: &RewardInputs<'_>) -> f32 {
             let d_goal = (r.goal - r.cube).length();
             let track = lifted * (16.0 * closeness(d_goal, 0.3) + 5.0 * closeness(d_goal, 0.05));
             let w = penalty_weight(r.curriculum_step);
-            let rate: f32 = r.action.iter().zip(r.prev_action).map(|(a, b)| (a - b).powi(2)).sum();
+            let rate: f32 = r
+                .action
+                .iter()
+                .zip(r.prev_action)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum();
             let vel: f32 = r.joint_vel.iter().map(|v| v * v).sum();
             reach + 15.0 * lifted + track - w * (rate + vel)
         }

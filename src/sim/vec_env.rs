@@ -54,7 +54,11 @@ impl VecEnv {
     /// Runs `f` on every environment in parallel and collects its results.
     pub fn map<T: Send>(&mut self, f: impl Fn(usize, &mut Env) -> T + Sync + Send) -> Vec<T> {
         let envs = &mut self.envs;
-        self.pool
-            .install(|| envs.par_iter_mut().enumerate().map(|(i, e)| f(i, e)).collect())
+        self.pool.install(|| {
+            envs.par_iter_mut()
+                .enumerate()
+                .map(|(i, e)| f(i, e))
+                .collect()
+        })
     }
 }
