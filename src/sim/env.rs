@@ -22,7 +22,7 @@ use super::SimError;
 /// Joint velocity limit applied to every commanded target (rad/s).
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
 /// Physics substeps (solver iterations) per 10 ms control step.
-pub const SOLVER_ITERATIONS: usize = 4;
+pub const SOLVER_ITERATIONS: usize = 2;
 /// Speculative contact margin (m).
 pub const PREDICTION_DISTANCE: f32 = 0.005;
 /// Friction of the cube, boxes and robot links.

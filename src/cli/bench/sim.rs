@@ -1,0 +1,755 @@
+//! `dexbridge bench sim`: how fast the simulator runs the scripted expert.
+//!
+//! For each task it runs seeded expert episodes on one thread, then on every
+//! thread of a rayon pool (each worker owns its own [`Env`]), and reports
+//! control steps per second (wall clock, everything an episode costs: reset,
+//! expert IK and `Env::step`), steps per second per core, and the time of
+//! each `Env::step` call (mean, p50, p99). One `Env::step` is one
+//! `PhysicsWorld::step()` plus clamping, reward and observation. Steps per
+//! CPU-second (each worker's own CPU time, from Linux `schedstat`) are
+//! reported too: on a shared machine they are the figure to compare.
+//!
+//! The peer is MuJoCo: the joint targets the expert applied in the first
+//! episode of each task are written to a temporary file with the scene, and
+//! `bench/mujoco_sim.py` (embedded in the binary) loads our URDF with
+//! MuJoCo's importer, adds the same boxes and cube, and replays those
+//! targets through position actuators, timing `mj_step` per control step.
+//! The ratios reported are ours / MuJoCo in control steps per second on one
+//! thread: from the mean and the median step times (both sides timing the
+//! step alone) and per CPU-second.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::Context;
+use dexbridge::expert::{episode_seed, ScriptedExpert};
+use dexbridge::sim::{task, Env, TaskKind, TaskSpec, SOLVER_ITERATIONS, URDF};
+use dexbridge_bridge::robot::{self, ACTION_DIM, COUPLINGS};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// The MuJoCo side of the benchmark, shipped inside the binary.
+const MUJOCO_SCRIPT: &str = include_str!("../../../bench/mujoco_sim.py");
+
+/// Friction of the cube, boxes and robot links (`FRICTION` in src/sim/env.rs,
+/// which the simulator does not export).
+const FRICTION: f32 = 1.0;
+
+/// The throughput goal of the issue: control steps/s per core on pick-and-place.
+pub const GOAL_STEPS_PER_S_PER_CORE: f64 = 2000.0;
+
+/// `dexbridge bench sim` arguments.
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// Episodes per task on one thread; the all-threads run does this many per thread.
+    #[arg(long, default_value_t = 4)]
+    pub episodes: usize,
+    /// Seed of the run; episode i uses a seed derived from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Threads of the parallel run (0 = one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Tasks to measure (repeatable; default: lift and pick-place).
+    #[arg(long = "task", value_enum)]
+    pub tasks: Vec<TaskKind>,
+    /// Print the results as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Do not run the MuJoCo peer.
+    #[arg(long)]
+    pub skip_mujoco: bool,
+    /// Python interpreter with the `mujoco` package (default:
+    /// build/venv-bench/bin/python when it exists, else python3).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// How many times MuJoCo replays each episode (its figures are over all replays).
+    #[arg(long, default_value_t = 5)]
+    pub mujoco_repeats: usize,
+}
+
+/// Mean and percentiles of a set of durations, in microseconds.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct Micros {
+    /// Arithmetic mean.
+    pub mean: f64,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Micros {
+    /// Statistics of durations given in nanoseconds (all zero when empty).
+    fn from_nanos(ns: &mut [u64]) -> Self {
+        if ns.is_empty() {
+            return Micros::default();
+        }
+        ns.sort_unstable();
+        let at = |q: f64| ns[((ns.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
+        Micros {
+            mean: ns.iter().sum::<u64>() as f64 / ns.len() as f64 / 1e3,
+            p50: at(0.5),
+            p99: at(0.99),
+            max: at(1.0),
+        }
+    }
+}
+
+/// Figures of one run (one task, one thread count).
+#[derive(Debug, Clone, Serialize)]
+pub struct RunStats {
+    /// Worker threads.
+    pub threads: usize,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Episodes the simulator judged successful.
+    pub successes: usize,
+    /// Control steps taken, all episodes together.
+    pub steps: usize,
+    /// Wall-clock seconds of the run.
+    pub wall_s: f64,
+    /// Control steps per wall-clock second (reset, expert and step included).
+    pub steps_per_s: f64,
+    /// `steps_per_s / threads`.
+    pub steps_per_s_per_core: f64,
+    /// CPU seconds the workers ran the episodes (Linux only).
+    pub cpu_s: Option<f64>,
+    /// Control steps per CPU-second: the per-core rate with the time other
+    /// processes took from the cores left out.
+    pub steps_per_cpu_s: Option<f64>,
+    /// Time of one `Env::step` call.
+    pub step_us: Micros,
+    /// `Env::step` alone, as steps per second of one core: `1e6 / step_us.mean`.
+    pub env_step_only_steps_per_s: f64,
+    /// Share of the workers' time spent inside `Env::step`.
+    pub step_share: f64,
+    /// Mean time of one `Env::reset` (it rebuilds the world from the URDF), ms.
+    pub reset_ms_mean: f64,
+    /// Mean time of one expert action (Cartesian plan + analytic IK), µs.
+    pub expert_us_mean: f64,
+}
+
+/// What the MuJoCo script reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MujocoStats {
+    /// The `mujoco` package version.
+    pub mujoco_version: String,
+    /// Control steps replayed per repeat.
+    pub steps: usize,
+    /// Replays of the episode.
+    pub repeats: usize,
+    /// Time of one control step (set `ctrl`, one `mj_step`).
+    pub step_us: Micros,
+    /// `1e6 / step_us.mean`.
+    pub steps_per_s: f64,
+    /// Control steps per CPU-second of the replay loop (Python loop included).
+    #[serde(default)]
+    pub steps_per_cpu_s: Option<f64>,
+    /// Seconds to load the URDF, add the scene and compile the model.
+    pub build_s: f64,
+    /// Highest cube height above its rest height (m).
+    pub max_cube_height: f64,
+    /// The cube rose more than the task's lift height.
+    pub lifted: bool,
+    /// Pick-and-place only: the cube ended resting inside the target area.
+    pub in_target: Option<bool>,
+    /// Cube centre at the end (m).
+    pub final_cube: [f64; 3],
+    /// The solver settings used.
+    pub solver: serde_json::Value,
+    /// The same replay under other solver settings, for context.
+    #[serde(default)]
+    pub variants: Vec<serde_json::Value>,
+}
+
+/// All figures of one task.
+#[derive(Debug, Clone, Serialize)]
+pub struct TaskReport {
+    /// The task.
+    pub task: TaskKind,
+    /// One thread.
+    pub single_thread: RunStats,
+    /// All threads of the pool.
+    pub all_threads: RunStats,
+    /// The MuJoCo replay of the first single-thread episode, unless skipped.
+    pub mujoco: Option<MujocoStats>,
+    /// Ours / MuJoCo in control steps/s on one thread, each timing the step
+    /// alone (from the mean step times).
+    pub ratio_vs_mujoco: Option<f64>,
+    /// The same ratio from the median step times (less sensitive to a busy machine).
+    pub ratio_vs_mujoco_p50: Option<f64>,
+    /// The same ratio per CPU-second (ours: whole single-thread episodes,
+    /// MuJoCo: the replay loop), which other load on the machine does not skew.
+    pub ratio_vs_mujoco_cpu: Option<f64>,
+    /// Steps of the replayed episode, and whether rapier lifted the cube in it.
+    pub replayed_episode: ReplayedEpisode,
+}
+
+/// The episode handed to MuJoCo, as rapier ran it.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayedEpisode {
+    /// Seed of the episode.
+    pub seed: u64,
+    /// Control steps.
+    pub steps: usize,
+    /// The simulator's verdict.
+    pub success: bool,
+    /// Highest cube height above its rest height (m).
+    pub max_cube_height: f32,
+}
+
+/// The machine the figures come from.
+#[derive(Debug, Clone, Serialize)]
+pub struct Machine {
+    /// CPU model from /proc/cpuinfo.
+    pub cpu: String,
+    /// Cores the process may use.
+    pub nproc: usize,
+    /// 1-minute load average when the run started (other work on the machine).
+    pub loadavg_1m: Option<f64>,
+}
+
+/// How far pick-and-place is from the goal.
+#[derive(Debug, Clone, Serialize)]
+pub struct Goal {
+    /// Control steps/s per core asked for.
+    pub target_steps_per_s_per_core: f64,
+    /// Measured on all threads, per core, wall clock.
+    pub measured_steps_per_s_per_core: f64,
+    /// Per CPU-second on all threads (robust to other load on the machine).
+    pub measured_steps_per_cpu_s: Option<f64>,
+    /// `Env::step` alone on one thread.
+    pub env_step_only_steps_per_s: f64,
+    /// Measured / target, from the per-CPU-second rate where known (else wall clock per core).
+    pub fraction_of_goal: f64,
+    /// How many times faster the step must get to reach the goal (1 = there).
+    pub speedup_needed: f64,
+}
+
+/// What `dexbridge bench sim --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    /// The machine.
+    pub machine: Machine,
+    /// Seed of the run.
+    pub seed: u64,
+    /// Episodes per task per thread.
+    pub episodes: usize,
+    /// Physics solver iterations (substeps) per control step.
+    pub solver_iterations: usize,
+    /// Control period (s).
+    pub control_dt: f32,
+    /// Per-task figures.
+    pub tasks: Vec<TaskReport>,
+    /// Pick-and-place against the 2,000 steps/s/core goal, when measured.
+    pub goal: Option<Goal>,
+}
+
+/// One timed expert episode.
+struct Episode {
+    steps: usize,
+    success: bool,
+    max_cube_height: f32,
+    step_ns: Vec<u64>,
+    reset_ns: u64,
+    expert_ns: u64,
+    /// CPU time of the thread over the episode, when the OS tells it.
+    cpu_ns: Option<u64>,
+    /// The applied joint targets, when asked for.
+    targets: Option<Vec<[f32; ACTION_DIM]>>,
+}
+
+/// Runs one scripted-expert episode (what `expert::run_episode` does), timing
+/// the reset, every expert action and every `Env::step` separately.
+fn timed_episode(env: &mut Env, seed: u64, record: bool) -> anyhow::Result<Episode> {
+    let cpu0 = thread_cpu_ns();
+    let t = Instant::now();
+    let obs = env.reset(seed)?;
+    let reset_ns = t.elapsed().as_nanos() as u64;
+    let mut expert = ScriptedExpert::new(env.spec(), &obs, seed);
+    let mut step_ns = Vec::with_capacity(env.spec().max_steps);
+    let mut targets = record.then(Vec::new);
+    let mut expert_ns = 0;
+    let mut max_h = f32::MIN;
+    loop {
+        let t0 = Instant::now();
+        let a = expert.act();
+        let t1 = Instant::now();
+        let step = env.step(&a)?;
+        let t2 = Instant::now();
+        expert_ns += (t1 - t0).as_nanos() as u64;
+        step_ns.push((t2 - t1).as_nanos() as u64);
+        max_h = max_h.max(step.info.cube_height);
+        if let Some(t) = targets.as_mut() {
+            t.push(step.applied);
+        }
+        if step.done {
+            let cpu_ns = cpu0.zip(thread_cpu_ns()).map(|(a, b)| b.saturating_sub(a));
+            return Ok(Episode {
+                cpu_ns,
+                steps: step.info.step,
+                success: step.info.progress.success,
+                max_cube_height: max_h,
+                step_ns,
+                reset_ns,
+                expert_ns,
+                targets,
+            });
+        }
+    }
+}
+
+/// CPU time this thread has run, in ns (Linux `/proc/thread-self/schedstat`):
+/// unlike wall-clock time it does not count time other processes held the core.
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+fn stats(threads: usize, wall_s: f64, episodes: &[Episode]) -> RunStats {
+    let steps: usize = episodes.iter().map(|e| e.steps).sum();
+    let mut ns: Vec<u64> = episodes
+        .iter()
+        .flat_map(|e| e.step_ns.iter().copied())
+        .collect();
+    let step_total: u64 = ns.iter().sum();
+    let step_us = Micros::from_nanos(&mut ns);
+    let n = episodes.len().max(1) as f64;
+    let steps_per_s = steps as f64 / wall_s.max(1e-9);
+    let cpu_s = episodes
+        .iter()
+        .map(|e| e.cpu_ns.map(|n| n as f64 / 1e9))
+        .sum::<Option<f64>>();
+    RunStats {
+        cpu_s,
+        steps_per_cpu_s: cpu_s.filter(|c| *c > 0.0).map(|c| steps as f64 / c),
+        threads,
+        episodes: episodes.len(),
+        successes: episodes.iter().filter(|e| e.success).count(),
+        steps,
+        wall_s,
+        steps_per_s,
+        steps_per_s_per_core: steps_per_s / threads as f64,
+        step_us,
+        env_step_only_steps_per_s: if step_us.mean > 0.0 {
+            1e6 / step_us.mean
+        } else {
+            0.0
+        },
+        step_share: step_total as f64 / 1e9 / (wall_s * threads as f64).max(1e-9),
+        reset_ms_mean: episodes.iter().map(|e| e.reset_ns as f64).sum::<f64>() / n / 1e6,
+        expert_us_mean: episodes.iter().map(|e| e.expert_ns as f64).sum::<f64>()
+            / steps.max(1) as f64
+            / 1e3,
+    }
+}
+
+/// The episode file the MuJoCo script reads.
+#[derive(Debug, Serialize)]
+struct EpisodeFile<'a> {
+    task: &'a str,
+    seed: u64,
+    dt: f32,
+    action_joints: Vec<&'static str>,
+    couplings: Vec<(&'static str, &'static str, f64)>,
+    home: [f32; ACTION_DIM],
+    cube_start: [f32; 3],
+    cube_side: f32,
+    cube_mass: f32,
+    friction: f32,
+    box_side: f32,
+    boxes: &'a [[f32; 3]],
+    rest_height: f32,
+    lift_height: f32,
+    target_xy: Option<[[f32; 2]; 2]>,
+    targets: &'a [[f32; ACTION_DIM]],
+}
+
+/// The Python interpreter to run the MuJoCo script with.
+fn python(args: &SimArgs) -> PathBuf {
+    if let Some(p) = &args.python {
+        return p.clone();
+    }
+    let local = Path::new("build/venv-bench/bin/python");
+    if local.exists() {
+        return local.to_path_buf();
+    }
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv-bench/bin/python");
+    if repo.exists() {
+        return repo;
+    }
+    PathBuf::from("python3")
+}
+
+/// Checks that `python` imports `mujoco` before any long run starts.
+fn check_mujoco(py: &Path) -> anyhow::Result<String> {
+    let out = Command::new(py)
+        .args(["-c", "import mujoco, numpy; print(mujoco.__version__)"])
+        .output()
+        .with_context(|| {
+            format!(
+                "running {} for the MuJoCo peer (pass --python PATH, or --skip-mujoco)",
+                py.display()
+            )
+        })?;
+    anyhow::ensure!(
+        out.status.success(),
+        "{} cannot import mujoco (install it: python3 -m venv build/venv-bench && \
+         build/venv-bench/bin/pip install -r bench/requirements-bench.txt; or pass --skip-mujoco)",
+        py.display()
+    );
+    Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+/// Replays `targets` in MuJoCo through `bench/mujoco_sim.py`.
+fn run_mujoco(
+    args: &SimArgs,
+    spec: &TaskSpec,
+    env: &Env,
+    seed: u64,
+    targets: &[[f32; ACTION_DIM]],
+) -> anyhow::Result<MujocoStats> {
+    let dir = std::env::temp_dir().join(format!(
+        "dexbridge-bench-sim-{}-{}",
+        std::process::id(),
+        spec.kind.name()
+    ));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let result = (|| {
+        let urdf = dir.join("ur5_adapt_hand.urdf");
+        let script = dir.join("mujoco_sim.py");
+        let episode = dir.join("episode.json");
+        std::fs::write(&urdf, URDF).with_context(|| format!("writing {}", urdf.display()))?;
+        std::fs::write(&script, MUJOCO_SCRIPT)
+            .with_context(|| format!("writing {}", script.display()))?;
+        let c = env.cube_start();
+        let file = EpisodeFile {
+            task: spec.kind.name(),
+            seed,
+            dt: task::CONTROL_DT,
+            action_joints: robot::action_joints().collect(),
+            couplings: COUPLINGS
+                .iter()
+                .map(|c| (c.follower, c.leader, c.ratio))
+                .collect(),
+            home: spec.home,
+            cube_start: [c.x, c.y, c.z],
+            cube_side: task::CUBE_SIDE,
+            cube_mass: task::CUBE_MASS,
+            friction: FRICTION,
+            box_side: task::BOX_SIDE,
+            boxes: &spec.boxes,
+            rest_height: spec.rest_height(),
+            lift_height: spec.lift_height,
+            target_xy: (spec.kind == TaskKind::PickPlace).then_some(spec.target_xy),
+            targets,
+        };
+        std::fs::write(&episode, serde_json::to_vec(&file)?)
+            .with_context(|| format!("writing {}", episode.display()))?;
+        let py = python(args);
+        let out = Command::new(&py)
+            .arg(&script)
+            .arg("--urdf")
+            .arg(&urdf)
+            .arg("--episode")
+            .arg(&episode)
+            .arg("--repeats")
+            .arg(args.mujoco_repeats.to_string())
+            .output()
+            .with_context(|| {
+                format!("running {} (pass --python or --skip-mujoco)", py.display())
+            })?;
+        if !out.status.success() {
+            let err = String::from_utf8_lossy(&out.stderr);
+            let last = err
+                .lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("no output");
+            anyhow::bail!(
+                "the MuJoCo peer failed ({} with {}): {last}",
+                out.status,
+                py.display()
+            );
+        }
+        serde_json::from_slice::<MujocoStats>(&out.stdout)
+            .context("reading the MuJoCo script's JSON output")
+    })();
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// Measures one task.
+fn bench_task(
+    args: &SimArgs,
+    kind: TaskKind,
+    threads: usize,
+    bar: &indicatif::ProgressBar,
+) -> anyhow::Result<TaskReport> {
+    let spec = TaskSpec::new(kind);
+    let mut env =
+        Env::new(spec.clone(), URDF).with_context(|| format!("building the {kind} scene"))?;
+
+    // One thread, on this thread.
+    bar.set_message(format!("{kind}, 1 thread"));
+    let start = Instant::now();
+    let mut single = Vec::with_capacity(args.episodes);
+    for i in 0..args.episodes {
+        let seed = episode_seed(args.seed, i);
+        let ep = timed_episode(&mut env, seed, i == 0)
+            .with_context(|| format!("{kind} episode {i} (seed {seed})"))?;
+        single.push(ep);
+        bar.inc(1);
+    }
+    let single_stats = stats(1, start.elapsed().as_secs_f64(), &single);
+
+    // All threads: each worker owns an environment and runs whole episodes.
+    bar.set_message(format!("{kind}, {threads} threads"));
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("starting worker threads")?;
+    let n = args.episodes * threads;
+    let start = Instant::now();
+    let parallel: Vec<Episode> = pool.install(|| {
+        (0..n)
+            .into_par_iter()
+            .map_init(
+                || Env::new(spec.clone(), URDF),
+                |env, i| {
+                    let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
+                    let seed = episode_seed(args.seed, i);
+                    let ep = timed_episode(env, seed, false)
+                        .with_context(|| format!("{kind} episode {i} (seed {seed})"))?;
+                    bar.inc(1);
+                    Ok(ep)
+                },
+            )
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
+    let parallel_stats = stats(threads, start.elapsed().as_secs_f64(), &parallel);
+
+    // The first single-thread episode, replayed in MuJoCo.
+    let first = &single[0];
+    let seed0 = episode_seed(args.seed, 0);
+    let replayed_episode = ReplayedEpisode {
+        seed: seed0,
+        steps: first.steps,
+        success: first.success,
+        max_cube_height: first.max_cube_height,
+    };
+    let mujoco = if args.skip_mujoco {
+        None
+    } else {
+        bar.set_message(format!("{kind}, MuJoCo"));
+        let targets = first.targets.as_deref().unwrap_or(&[]);
+        // The scene of that episode (cube placement) comes from its reset.
+        env.reset(seed0)
+            .with_context(|| format!("resetting {kind} for MuJoCo"))?;
+        Some(run_mujoco(args, &spec, &env, seed0, targets).with_context(|| format!("{kind}"))?)
+    };
+    let ratio_vs_mujoco = mujoco
+        .as_ref()
+        .filter(|m| m.steps_per_s > 0.0)
+        .map(|m| single_stats.env_step_only_steps_per_s / m.steps_per_s);
+    let ratio_vs_mujoco_p50 = mujoco
+        .as_ref()
+        .filter(|m| m.step_us.p50 > 0.0 && single_stats.step_us.p50 > 0.0)
+        .map(|m| m.step_us.p50 / single_stats.step_us.p50);
+    let ratio_vs_mujoco_cpu = mujoco
+        .as_ref()
+        .and_then(|m| m.steps_per_cpu_s)
+        .zip(single_stats.steps_per_cpu_s)
+        .filter(|(m, _)| *m > 0.0)
+        .map(|(m, ours)| ours / m);
+    Ok(TaskReport {
+        task: kind,
+        single_thread: single_stats,
+        all_threads: parallel_stats,
+        mujoco,
+        ratio_vs_mujoco,
+        ratio_vs_mujoco_p50,
+        ratio_vs_mujoco_cpu,
+        replayed_episode,
+    })
+}
+
+/// Runs `dexbridge bench sim`.
+pub fn run(args: SimArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
+    anyhow::ensure!(
+        args.mujoco_repeats > 0,
+        "--mujoco-repeats must be at least 1"
+    );
+    let nproc = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let threads = if args.threads == 0 {
+        nproc
+    } else {
+        args.threads
+    };
+    let asked = if args.tasks.is_empty() {
+        vec![TaskKind::Lift, TaskKind::PickPlace]
+    } else {
+        args.tasks.clone()
+    };
+    let mut tasks: Vec<TaskKind> = Vec::new();
+    for t in asked {
+        if !tasks.contains(&t) {
+            tasks.push(t);
+        }
+    }
+    if !args.skip_mujoco {
+        let version = check_mujoco(&python(&args))?;
+        tracing::info!("MuJoCo {version} found");
+    }
+    let loadavg_1m = std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()));
+    let bar = super::super::progress_bar(
+        (tasks.len() * args.episodes * (1 + threads)) as u64,
+        "episodes",
+        args.json,
+    );
+    let mut reports = Vec::new();
+    for &kind in &tasks {
+        reports.push(bench_task(&args, kind, threads, &bar)?);
+    }
+    bar.finish_and_clear();
+    let goal = reports
+        .iter()
+        .find(|r| r.task == TaskKind::PickPlace)
+        .map(|r| {
+            let per_core = r.all_threads.steps_per_s_per_core;
+            // Per CPU-second where the OS reports it: a busy machine then does not
+            // count against the simulator.
+            let basis = r.all_threads.steps_per_cpu_s.unwrap_or(per_core);
+            Goal {
+                target_steps_per_s_per_core: GOAL_STEPS_PER_S_PER_CORE,
+                measured_steps_per_s_per_core: per_core,
+                measured_steps_per_cpu_s: r.all_threads.steps_per_cpu_s,
+                env_step_only_steps_per_s: r.single_thread.env_step_only_steps_per_s,
+                fraction_of_goal: basis / GOAL_STEPS_PER_S_PER_CORE,
+                speedup_needed: (GOAL_STEPS_PER_S_PER_CORE / basis.max(1e-9)).max(1.0),
+            }
+        });
+    let report = Report {
+        machine: Machine {
+            cpu: cpu_model(),
+            nproc,
+            loadavg_1m,
+        },
+        seed: args.seed,
+        episodes: args.episodes,
+        solver_iterations: SOLVER_ITERATIONS,
+        control_dt: task::CONTROL_DT,
+        tasks: reports,
+        goal,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_text(&report);
+    }
+    Ok(())
+}
+
+fn print_text(r: &Report) {
+    println!(
+        "dexbridge bench sim on {} ({} cores, load {}), seed {}, {} episodes/thread, \
+         {} solver iterations, dt {} s",
+        r.machine.cpu,
+        r.machine.nproc,
+        r.machine
+            .loadavg_1m
+            .map(|l| format!("{l:.1}"))
+            .unwrap_or_else(|| "?".into()),
+        r.seed,
+        r.episodes,
+        r.solver_iterations,
+        r.control_dt
+    );
+    for t in &r.tasks {
+        println!("{}:", t.task);
+        for s in [&t.single_thread, &t.all_threads] {
+            println!(
+                "  {:>2} thread(s): {:>6.0} steps/s, {:.0}/core, {} per CPU-second; \
+                 Env::step mean {:.0} µs, p50 {:.0}, p99 {:.0} ({:.0}% of the time); \
+                 reset {:.1} ms, expert {:.1} µs/step; {}/{} successes",
+                s.threads,
+                s.steps_per_s,
+                s.steps_per_s_per_core,
+                s.steps_per_cpu_s
+                    .map(|v| format!("{v:.0}"))
+                    .unwrap_or_else(|| "?".into()),
+                s.step_us.mean,
+                s.step_us.p50,
+                s.step_us.p99,
+                100.0 * s.step_share,
+                s.reset_ms_mean,
+                s.expert_us_mean,
+                s.successes,
+                s.episodes
+            );
+        }
+        match (&t.mujoco, t.ratio_vs_mujoco) {
+            (Some(m), Some(ratio)) => println!(
+                "  MuJoCo {}: {:.0} steps/s, {} per CPU-second (step mean {:.1} µs, p50 {:.1}, p99 {:.1}); \
+                 ours/MuJoCo = {:.3} by mean, {} by p50, {} per CPU-second; \
+                 cube lifted in MuJoCo: {} (max {:.3} m){}",
+                m.mujoco_version,
+                m.steps_per_s,
+                m.steps_per_cpu_s.map(|v| format!("{v:.0}")).unwrap_or_else(|| "?".into()),
+                m.step_us.mean,
+                m.step_us.p50,
+                m.step_us.p99,
+                ratio,
+                t.ratio_vs_mujoco_p50
+                    .map(|v| format!("{v:.3}"))
+                    .unwrap_or_else(|| "?".into()),
+                t.ratio_vs_mujoco_cpu
+                    .map(|v| format!("{v:.3}"))
+                    .unwrap_or_else(|| "?".into()),
+                m.lifted,
+                m.max_cube_height,
+                m.in_target
+                    .map(|b| format!(", left in target: {b}"))
+                    .unwrap_or_default()
+            ),
+            _ => println!("  MuJoCo: skipped"),
+        }
+    }
+    if let Some(g) = &r.goal {
+        println!(
+            "goal (pick-place, all threads): {:.0} steps/s/core ({} per CPU-second) vs {:.0} asked \
+             = {:.0}% of the goal, {:.1}x to go; Env::step alone on one thread: {:.0} steps/s",
+            g.measured_steps_per_s_per_core,
+            g.measured_steps_per_cpu_s.map(|v| format!("{v:.0}")).unwrap_or_else(|| "?".into()),
+            g.target_steps_per_s_per_core,
+            100.0 * g.fraction_of_goal,
+            g.speedup_needed,
+            g.env_step_only_steps_per_s
+        );
+    }
+}
