@@ -1,35 +1,10 @@
 //! `dexbridge dataset` commands end to end, including bad input.
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use dexbridge_datasets::{hdf5, Dataset, Recorder};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dexbridge"))
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("run dexbridge")
-}
-
-fn ok(args: &[&str]) -> String {
-    let o = run(args);
-    assert!(
-        o.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-/// Runs a command that must fail; returns its stderr, checked to be one line.
-fn fails(args: &[&str]) -> String {
-    let o = run(args);
-    assert!(!o.status.success(), "{args:?} unexpectedly succeeded");
-    let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
-    assert_eq!(e.lines().count(), 1, "error is not one line: {e}");
-    e
-}
+mod common;
+use common::{fails_one_line as fails, ok};
 
 fn record(dir: &Path, name: &str, n: u64) -> PathBuf {
     let p = dir.join(name);

@@ -1,42 +1,8 @@
 //! `dexbridge robot` end to end: fk -> ik round trips through JSON, info, and
 //! bad input (unreachable poses, wrong argument counts, bad quaternions).
-use std::process::{Command, Output};
 
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dexbridge"))
-        .args(args)
-        .output()
-        .expect("run dexbridge")
-}
-
-fn ok(args: &[&str]) -> String {
-    let o = run(args);
-    assert!(
-        o.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn json(args: &[&str]) -> serde_json::Value {
-    serde_json::from_str(&ok(args)).expect("valid JSON")
-}
-
-/// Runs a command that must fail; returns its stderr.
-fn fails(args: &[&str]) -> String {
-    let o = run(args);
-    assert!(!o.status.success(), "{args:?} unexpectedly succeeded");
-    String::from_utf8_lossy(&o.stderr).trim().to_string()
-}
-
-/// A failure reported by dexbridge itself: one line, `error: ...`.
-fn fails_one_line(args: &[&str]) -> String {
-    let e = fails(args);
-    assert_eq!(e.lines().count(), 1, "error is not one line: {e}");
-    assert!(e.starts_with("error: "), "{e}");
-    e
-}
+mod common;
+use common::{fails, fails_one_line, json, ok};
 
 fn floats(v: &serde_json::Value) -> Vec<f64> {
     v.as_array()

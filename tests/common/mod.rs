@@ -1,0 +1,45 @@
+//! Helpers shared by the integration tests that drive the `dexbridge` binary.
+#![allow(dead_code)] // each test crate uses its own subset
+
+use std::process::{Command, Output};
+
+/// The `dexbridge` binary under test.
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dexbridge"))
+}
+
+/// Runs `dexbridge ARGS`.
+pub fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("run dexbridge")
+}
+
+/// Runs a command that must succeed; returns its stdout.
+pub fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "{args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Runs a command that must succeed and print JSON.
+pub fn json(args: &[&str]) -> serde_json::Value {
+    serde_json::from_str(&ok(args)).expect("valid JSON")
+}
+
+/// Runs a command that must fail; returns its stderr, trimmed.
+pub fn fails(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(!o.status.success(), "{args:?} unexpectedly succeeded");
+    String::from_utf8_lossy(&o.stderr).trim().to_string()
+}
+
+/// A failure reported by dexbridge itself: one line, `error: ...`.
+pub fn fails_one_line(args: &[&str]) -> String {
+    let e = fails(args);
+    assert_eq!(e.lines().count(), 1, "error is not one line: {e}");
+    assert!(e.starts_with("error: "), "{e}");
+    e
+}
