@@ -1,0 +1,64 @@
+//! `dexbridge eval CHECKPOINT --task T --episodes N --seed S [--json]`:
+//! success rate with its 95% Wilson interval, mean episode length and the
+//! failure modes of a trained policy in the simulator.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::train::checkpoint::Policy;
+use dexbridge::train::eval::evaluate_policy;
+
+/// `dexbridge eval` arguments.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Checkpoint: NAME.safetensors, NAME.json, or a run folder (its best, else last).
+    pub checkpoint: PathBuf,
+    /// Task.
+    #[arg(long, value_enum)]
+    pub task: TaskKind,
+    /// Episodes.
+    #[arg(long, default_value_t = 30)]
+    pub episodes: usize,
+    /// Seed; episode i uses a seed derived from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Simulator threads (0 = one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `dexbridge eval`.
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
+    let policy = Policy::load(&args.checkpoint)
+        .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
+    let spec = TaskSpec::new(args.task);
+    let spinner = super::progress_bar(0, "episodes", args.json);
+    spinner.set_message(format!("evaluating {} episodes", args.episodes));
+    let rep = evaluate_policy(&policy, &spec, args.episodes, args.seed, args.threads)
+        .with_context(|| format!("evaluating on {}", args.task))?;
+    spinner.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        let f = &rep.failures;
+        println!(
+            "{} ({}) on {}: success {}, mean length {:.0} steps, {:.1} s",
+            args.checkpoint.display(),
+            policy.meta.algorithm,
+            args.task,
+            rep.success,
+            rep.mean_length,
+            rep.seconds
+        );
+        println!(
+            "failures: never grasped {} (never touched {}), dropped in transport {}, not released {}, timed out {}, diverged {}",
+            f.never_grasped, f.never_touched, f.dropped_in_transport, f.not_released, f.timed_out, f.diverged
+        );
+    }
+    Ok(())
+}

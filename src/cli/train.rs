@@ -1,0 +1,420 @@
+//! `dexbridge train bc|ppo|bc-ppo`: reads the config (TOML or JSON, every
+//! field optional) and the dataset, applies command-line overrides, runs
+//! the trainer with a progress bar, saves a checkpoint on Ctrl-C, and
+//! prints a summary (`--json` for scripts).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::Context;
+use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::train::bc::{train_bc, BcRun};
+use dexbridge::train::checkpoint::ActionSpec;
+use dexbridge::train::config::{load_config, load_config_over};
+use dexbridge::train::demos::{from_expert, load_hdf5, DemoSet, DemoSource, Demos};
+use dexbridge::train::env::SimVecEnv;
+use dexbridge::train::log::LogRow;
+use dexbridge::train::ppo::{train_ppo, PpoRun};
+use dexbridge::train::{device_from_name, BcConfig, BcLoss, PpoConfig, StopFlag};
+
+/// `dexbridge train` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum TrainCommand {
+    /// Behavioural cloning (MSE or MLE) on a curated dataset.
+    Bc(BcArgs),
+    /// PPO in the simulator (RSL-RL semantics).
+    Ppo(PpoArgs),
+    /// PPO plus lambda_BC x the MLE BC loss on expert pairs.
+    BcPpo(BcPpoArgs),
+}
+
+/// Arguments every trainer takes.
+#[derive(Debug, clap::Args)]
+pub struct CommonArgs {
+    /// Task.
+    #[arg(long, value_enum)]
+    pub task: TaskKind,
+    /// Run folder (log.csv, curves.png, checkpoints/).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Hyper-parameters (TOML if it ends in .toml, else JSON); missing fields take the defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Continue from RUN/checkpoints/last.
+    #[arg(long)]
+    pub resume: bool,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Device: cpu, or cuda[:N] with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Simulator threads (0 = one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `dexbridge train bc`.
+#[derive(Debug, clap::Args)]
+pub struct BcArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Curated dataset (HDF5).
+    #[arg(long, required_unless_present = "expert_episodes")]
+    dataset: Option<PathBuf>,
+    /// Instead of a dataset: record this many scripted-expert episodes in
+    /// memory (the last 20% of them for validation).
+    #[arg(long, conflicts_with = "dataset")]
+    expert_episodes: Option<usize>,
+    /// Epochs.
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Loss.
+    #[arg(long, value_enum)]
+    loss: Option<BcLoss>,
+    /// Filter key of the training demos.
+    #[arg(long)]
+    train_key: Option<String>,
+    /// Filter key of the validation demos ("" for none).
+    #[arg(long)]
+    valid_key: Option<String>,
+    /// Evaluate success every K epochs (0 = never).
+    #[arg(long)]
+    eval_every: Option<usize>,
+    /// Episodes per success evaluation.
+    #[arg(long)]
+    eval_episodes: Option<usize>,
+}
+
+/// `dexbridge train ppo`.
+#[derive(Debug, clap::Args)]
+pub struct PpoArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Iterations.
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// Parallel environments.
+    #[arg(long)]
+    num_envs: Option<usize>,
+    /// Evaluate success every K iterations (0 = never).
+    #[arg(long)]
+    eval_every: Option<usize>,
+}
+
+/// `dexbridge train bc-ppo`.
+#[derive(Debug, clap::Args)]
+pub struct BcPpoArgs {
+    #[command(flatten)]
+    ppo: PpoArgs,
+    /// Curated dataset (HDF5) of expert demos.
+    #[arg(long, required_unless_present = "expert_episodes")]
+    dataset: Option<PathBuf>,
+    /// Instead of a dataset: record this many scripted-expert episodes in memory.
+    #[arg(long, conflicts_with = "dataset")]
+    expert_episodes: Option<usize>,
+    /// lambda_BC.
+    #[arg(long)]
+    bc_coef: Option<f64>,
+    /// Warm start the actor from a BC checkpoint.
+    #[arg(long)]
+    warm_start: Option<PathBuf>,
+    /// Filter key of the expert demos.
+    #[arg(long)]
+    train_key: Option<String>,
+}
+
+fn stop_flag() -> StopFlag {
+    let flag: StopFlag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    if let Err(e) = ctrlc::set_handler(move || {
+        if f.swap(true, Ordering::Relaxed) {
+            // A second Ctrl-C: give up at once.
+            std::process::exit(130);
+        }
+        eprintln!("\ninterrupted: saving a checkpoint (Ctrl-C again to quit now)");
+    }) {
+        tracing::warn!("no Ctrl-C handler: {e}");
+    }
+    flag
+}
+
+fn write_config<T: serde::Serialize>(out: &std::path::Path, cfg: &T) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let p = out.join("config.json");
+    std::fs::write(&p, serde_json::to_string_pretty(cfg)?)
+        .with_context(|| format!("writing {}", p.display()))
+}
+
+fn bar_callback(bar: &indicatif::ProgressBar) -> impl FnMut(&LogRow, usize) + '_ {
+    move |row: &LogRow, total: usize| {
+        bar.set_length(total as u64);
+        bar.set_position(row.iteration as u64);
+        let mut msg = Vec::new();
+        if let Some(l) = row.train_loss {
+            msg.push(format!("loss {l:.4}"));
+        }
+        if let Some(l) = row.valid_loss {
+            msg.push(format!("valid {l:.4}"));
+        }
+        if let Some(r) = row.mean_return {
+            msg.push(format!("return {r:.2}"));
+        }
+        if let Some(s) = row.eval_success.or(row.success) {
+            msg.push(format!("success {:.0}%", 100.0 * s));
+        }
+        bar.set_message(msg.join(", "));
+    }
+}
+
+/// Scripted-expert demos in memory: episodes 0..n, the last 20% for validation.
+fn expert_demos(task: TaskKind, keys: &[String], n: usize, seed: u64) -> anyhow::Result<Demos> {
+    anyhow::ensure!(n >= 1, "--expert-episodes must be at least 1");
+    let spec = TaskSpec::new(task);
+    let all = from_expert(&spec, keys, n, seed).context("recording expert demos")?;
+    let n_valid = if n >= 5 { n / 5 } else { 0 };
+    let mut train = DemoSet::new(all.obs_dim, all.act_dim);
+    let mut valid = DemoSet::new(all.obs_dim, all.act_dim);
+    let mut off = 0;
+    for (i, (name, len)) in all.episodes.iter().zip(&all.episode_len).enumerate() {
+        let set = if i < n - n_valid {
+            &mut train
+        } else {
+            &mut valid
+        };
+        set.push_episode(
+            name,
+            &all.obs[off * all.obs_dim..(off + len) * all.obs_dim],
+            &all.actions[off * all.act_dim..(off + len) * all.act_dim],
+        )?;
+        off += len;
+    }
+    let source = DemoSource {
+        dataset: format!("scripted expert, {n} episodes, seed {seed}"),
+        train_key: "train".into(),
+        valid_key: if n_valid > 0 {
+            "valid".into()
+        } else {
+            String::new()
+        },
+        task: task.name().into(),
+        train_episodes: n - n_valid,
+        valid_episodes: n_valid,
+    };
+    Ok(Demos {
+        train,
+        valid,
+        source,
+        action_limits: None,
+    })
+}
+
+fn run_bc(a: BcArgs) -> anyhow::Result<()> {
+    let c = &a.common;
+    let mut cfg: BcConfig = match &c.config {
+        Some(p) => load_config(p).with_context(|| format!("reading config {}", p.display()))?,
+        None => BcConfig::default(),
+    };
+    if let Some(v) = a.epochs {
+        cfg.epochs = v;
+    }
+    if let Some(v) = a.loss {
+        cfg.loss = v;
+    }
+    if let Some(v) = &a.train_key {
+        cfg.train_key = v.clone();
+    }
+    if let Some(v) = &a.valid_key {
+        cfg.valid_key = v.clone();
+    }
+    if let Some(v) = a.eval_every {
+        cfg.eval_every = v;
+    }
+    if let Some(v) = a.eval_episodes {
+        cfg.eval_episodes = v;
+    }
+    if let Some(v) = c.threads {
+        cfg.threads = v;
+    }
+    cfg.validate()?;
+    let demos = match (&a.dataset, a.expert_episodes) {
+        (Some(d), _) => load_hdf5(d, &cfg.obs_keys, &cfg.train_key, &cfg.valid_key)
+            .with_context(|| format!("loading demos from {}", d.display()))?,
+        (None, Some(n)) => expert_demos(c.task, &cfg.obs_keys, n, c.seed)?,
+        (None, None) => anyhow::bail!("give --dataset or --expert-episodes"),
+    };
+    if demos.source.task != c.task.name() && !demos.source.task.is_empty() {
+        tracing::warn!(
+            "dataset task {:?} differs from --task {}",
+            demos.source.task,
+            c.task
+        );
+    }
+    write_config(&c.out, &cfg)?;
+    let bar = super::progress_bar(cfg.epochs as u64, "epochs", c.json);
+    let mut cb = bar_callback(&bar);
+    let summary = train_bc(
+        BcRun {
+            cfg,
+            spec: TaskSpec::new(c.task),
+            demos,
+            out: c.out.clone(),
+            seed: c.seed,
+            resume: c.resume,
+            device: device_from_name(&c.device)?,
+            stop: Some(stop_flag()),
+        },
+        &mut cb,
+    )
+    .context("BC training")?;
+    bar.finish_and_clear();
+    if c.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "BC: {} epochs, train loss {:.4} -> {:.4}{}{}; best {}, last {}{}",
+            summary.epochs,
+            summary.first_train_loss,
+            summary.final_train_loss,
+            summary
+                .final_valid_loss
+                .map(|v| format!(", valid {v:.4}"))
+                .unwrap_or_default(),
+            summary
+                .best_success
+                .map(|(s, e)| format!(", best success {:.0}% at epoch {e}", 100.0 * s))
+                .unwrap_or_default(),
+            summary.best_checkpoint.display(),
+            summary.last_checkpoint.display(),
+            if summary.interrupted {
+                " (interrupted)"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(())
+}
+
+fn ppo_config(a: &PpoArgs, base: PpoConfig) -> anyhow::Result<PpoConfig> {
+    let c = &a.common;
+    let mut cfg = match &c.config {
+        Some(p) => {
+            load_config_over(p, base).with_context(|| format!("reading config {}", p.display()))?
+        }
+        None => base,
+    };
+    if let Some(v) = a.iterations {
+        cfg.iterations = v;
+    }
+    if let Some(v) = a.num_envs {
+        cfg.num_envs = v;
+    }
+    if let Some(v) = a.eval_every {
+        cfg.eval_every = v;
+    }
+    if let Some(v) = c.threads {
+        cfg.threads = v;
+    }
+    Ok(cfg)
+}
+
+fn run_ppo_common(
+    a: &PpoArgs,
+    cfg: PpoConfig,
+    demos: Option<(
+        dexbridge::train::demos::DemoSet,
+        dexbridge::train::demos::DemoSource,
+    )>,
+) -> anyhow::Result<()> {
+    let c = &a.common;
+    cfg.validate()?;
+    write_config(&c.out, &cfg)?;
+    let spec = TaskSpec::new(c.task);
+    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, c.seed, cfg.threads)
+        .context("starting the simulator")?;
+    let action = ActionSpec::from_limits(env.limits());
+    let bar = super::progress_bar(cfg.iterations as u64, "iterations", c.json);
+    let mut cb = bar_callback(&bar);
+    let summary = train_ppo(
+        PpoRun {
+            cfg,
+            env,
+            spec: Some(spec),
+            action,
+            demos,
+            out: c.out.clone(),
+            seed: c.seed,
+            resume: c.resume,
+            device: device_from_name(&c.device)?,
+            stop: Some(stop_flag()),
+        },
+        &mut cb,
+    )
+    .context("PPO training")?;
+    bar.finish_and_clear();
+    if c.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        let last_ret = summary.mean_returns.iter().rev().find_map(|r| *r);
+        println!(
+            "PPO: {} iterations, {:.0} env steps/s{}{}; last checkpoint {}{}",
+            summary.iterations,
+            summary.steps_per_s,
+            last_ret
+                .map(|r| format!(", last mean return {r:.2}"))
+                .unwrap_or_default(),
+            summary
+                .best_success
+                .map(|(s, i)| format!(", best success {:.0}% at iteration {i}", 100.0 * s))
+                .unwrap_or_default(),
+            summary.last_checkpoint.display(),
+            if summary.interrupted {
+                " (interrupted)"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(())
+}
+
+fn run_bc_ppo(a: BcPpoArgs) -> anyhow::Result<()> {
+    let mut cfg = ppo_config(&a.ppo, PpoConfig::bc_ppo())?;
+    if let Some(v) = a.bc_coef {
+        cfg.bc_coef = v;
+    }
+    if let Some(v) = &a.warm_start {
+        cfg.warm_start = Some(v.display().to_string());
+    }
+    if let Some(v) = &a.train_key {
+        cfg.train_key = v.clone();
+    }
+    let task = a.ppo.common.task;
+    let mut demos = match (&a.dataset, a.expert_episodes) {
+        (Some(d), _) => load_hdf5(d, &cfg.obs_keys, &cfg.train_key, "")
+            .with_context(|| format!("loading demos from {}", d.display()))?,
+        (None, Some(n)) => expert_demos(task, &cfg.obs_keys, n, a.ppo.common.seed)?,
+        (None, None) => anyhow::bail!("give --dataset or --expert-episodes"),
+    };
+    let (_, limits) =
+        dexbridge::train::bc::task_dims(&TaskSpec::new(a.ppo.common.task), &cfg.obs_keys)?;
+    demos.renormalise(&limits)?;
+    run_ppo_common(&a.ppo, cfg, Some((demos.train, demos.source)))
+}
+
+/// Runs a `dexbridge train` subcommand.
+pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
+    match cmd {
+        TrainCommand::Bc(a) => run_bc(a),
+        TrainCommand::Ppo(a) => {
+            let cfg = ppo_config(&a, PpoConfig::default())?;
+            run_ppo_common(&a, cfg, None)
+        }
+        TrainCommand::BcPpo(a) => run_bc_ppo(a),
+    }
+}

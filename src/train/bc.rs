@@ -1,0 +1,398 @@
+//! Behavioural cloning (section 3.3.5): a Gaussian MLP policy fitted to
+//! expert pairs with the MSE or MLE loss and AdamW; one epoch is a full
+//! shuffled pass over the training demos; the validation loss is measured
+//! on the trajectory-wise validation split; every `eval_every` epochs the
+//! deterministic policy is evaluated in the simulator and the checkpoint
+//! with the best success rate is kept as `best`.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+
+use candle_core::{Device, Tensor};
+use rand::seq::SliceRandom;
+use serde::Serialize;
+
+use super::checkpoint::{
+    self, fold_action_norm, ActionNorm, ActionSpec, ActorCritic, Arch, CheckpointMeta,
+    TrainProgress,
+};
+use super::config::{BcConfig, BcLoss};
+use super::demos::{DemoSet, Demos};
+use super::log::{CsvLog, LogRow};
+use super::nn::{self, AdamW, ObsNorm};
+use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
+use crate::sim::{Env, TaskSpec, URDF};
+
+/// Everything a BC run needs.
+pub struct BcRun {
+    /// Hyper-parameters.
+    pub cfg: BcConfig,
+    /// Task (evaluation and action limits).
+    pub spec: TaskSpec,
+    /// Training and validation demos.
+    pub demos: Demos,
+    /// Run folder (`log.csv`, `curves.png`, `checkpoints/`).
+    pub out: PathBuf,
+    /// Seed of initialisation, shuffling and evaluation.
+    pub seed: u64,
+    /// Continue from `out/checkpoints/last`.
+    pub resume: bool,
+    /// Compute device.
+    pub device: Device,
+    /// Set to stop early (the last checkpoint is saved).
+    pub stop: Option<StopFlag>,
+}
+
+/// What a BC run achieved.
+#[derive(Debug, Clone, Serialize)]
+pub struct BcSummary {
+    /// Epochs completed (including resumed ones).
+    pub epochs: usize,
+    /// Training loss of the model before this invocation's first step.
+    pub initial_train_loss: f64,
+    /// Training loss of the first epoch of this invocation.
+    pub first_train_loss: f64,
+    /// Training loss of the last epoch.
+    pub final_train_loss: f64,
+    /// Validation loss of the last epoch (if there is a validation split).
+    pub final_valid_loss: Option<f64>,
+    /// Best evaluated success rate and its epoch.
+    pub best_success: Option<(f64, usize)>,
+    /// The checkpoint chosen as best.
+    pub best_checkpoint: PathBuf,
+    /// The last checkpoint.
+    pub last_checkpoint: PathBuf,
+    /// Stopped early by the stop flag.
+    pub interrupted: bool,
+    /// Training samples per second (this invocation).
+    pub samples_per_s: f64,
+}
+
+/// Mean loss of `model` on rows `idx` of `set` (observations already normalised).
+pub fn bc_loss(model: &ActorCritic, loss: BcLoss, obs: Tensor, actions: &Tensor) -> Result<Tensor> {
+    let mu = model.policy.forward_mean(&obs)?;
+    Ok(match loss {
+        BcLoss::Mse => (mu - actions)?.sqr()?.mean_all()?,
+        BcLoss::Mle => model.policy.log_prob(&mu, actions)?.mean_all()?.neg()?,
+    })
+}
+
+/// A batch of demo rows as tensors, observations normalised.
+pub fn batch(
+    set: &DemoSet,
+    idx: &[usize],
+    norm: &ObsNorm,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let (mut o, a) = set.gather(idx);
+    norm.apply(&mut o);
+    Ok((
+        nn::matrix(o, set.obs_dim, device)?,
+        nn::matrix(a, set.act_dim, device)?,
+    ))
+}
+
+/// Normalised mean actions of raw observation rows.
+pub fn mean_actions(model: &ActorCritic, norm: &ObsNorm, mut rows: Vec<f32>) -> Result<Vec<f32>> {
+    norm.apply(&mut rows);
+    let x = nn::matrix(rows, model.arch.obs_dim, &model.device)?;
+    Ok(model.policy.forward_mean(&x)?.flatten_all()?.to_vec1()?)
+}
+
+/// The observation width a task gives for `keys` and its action width.
+pub fn task_dims(spec: &TaskSpec, keys: &[String]) -> Result<(usize, Vec<[f32; 2]>)> {
+    let mut env = Env::new(spec.clone(), URDF)?;
+    let o = env.reset(0)?;
+    Ok((o.flat(keys)?.len(), env.action_limits().to_vec()))
+}
+
+fn valid_loss(
+    model: &ActorCritic,
+    cfg: &BcConfig,
+    set: &DemoSet,
+    norm: &ObsNorm,
+) -> Result<Option<f64>> {
+    if set.is_empty() {
+        return Ok(None);
+    }
+    let idx: Vec<usize> = (0..set.len()).collect();
+    let mut total = 0.0;
+    for chunk in idx.chunks(cfg.valid_batch_size) {
+        let (o, a) = batch(set, chunk, norm, &model.device)?;
+        let l = f64::from(bc_loss(model, cfg.loss, o, &a)?.to_scalar::<f32>()?);
+        total += l * chunk.len() as f64;
+    }
+    Ok(Some(total / set.len() as f64))
+}
+
+/// Runs behavioural cloning; see the module docs.
+pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSummary> {
+    let BcRun {
+        cfg,
+        spec,
+        mut demos,
+        out,
+        seed,
+        resume,
+        device,
+        stop,
+    } = run;
+    cfg.validate()?;
+    if demos.train.is_empty() {
+        return Err(TrainError::Empty(
+            "the training split has no state-action pairs".into(),
+        ));
+    }
+    let (obs_dim, limits) = task_dims(&spec, &cfg.obs_keys)?;
+    demos.renormalise(&limits)?;
+    if demos.train.obs_dim != obs_dim {
+        return Err(TrainError::Dimension(format!(
+            "the demos have {} observation values per step, the task's keys {} give {obs_dim}",
+            demos.train.obs_dim,
+            cfg.obs_keys.join(" + ")
+        )));
+    }
+    if demos.train.act_dim != limits.len() {
+        return Err(TrainError::Dimension(format!(
+            "the demos have {} action values per step, the task takes {}",
+            demos.train.act_dim,
+            limits.len()
+        )));
+    }
+    let ck_dir = out.join("checkpoints");
+    std::fs::create_dir_all(&ck_dir).map_err(super::io_err(&ck_dir))?;
+    // On resume the standardisation of the run being continued is reused.
+    let resume_meta = if resume && ck_dir.join("last.json").is_file() {
+        Some(checkpoint::load_meta(&ck_dir, "last")?)
+    } else {
+        None
+    };
+    let act_norm = match &resume_meta {
+        Some(m) => m.action_norm.clone(),
+        None => cfg
+            .standardize_actions
+            .then(|| ActionNorm::from_actions(&demos.train.actions, demos.train.act_dim, 1e-3)),
+    };
+    if let Some(an) = &act_norm {
+        an.apply(&mut demos.train.actions);
+        if !demos.valid.is_empty() && demos.valid.act_dim == demos.train.act_dim {
+            an.apply(&mut demos.valid.actions);
+        }
+    }
+    let arch = Arch {
+        obs_dim,
+        act_dim: limits.len(),
+        actor_hidden: cfg.hidden.clone(),
+        critic_hidden: vec![],
+        activation: cfg.activation,
+        init_std: 1.0,
+    };
+    let mut model = ActorCritic::new(&arch, seed, &device)?;
+    let mut norm = ObsNorm::new(obs_dim, cfg.normalize_obs);
+    norm.update(&demos.train.obs);
+    let mut opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
+    let algorithm = match cfg.loss {
+        BcLoss::Mse => "bc-mse",
+        BcLoss::Mle => "bc-mle",
+    };
+    let mut meta = CheckpointMeta {
+        algorithm: algorithm.into(),
+        code_version: CODE_VERSION.into(),
+        created_unix: 0,
+        task: spec.kind.name().into(),
+        obs_keys: cfg.obs_keys.clone(),
+        arch: arch.clone(),
+        obs_norm: norm.clone(),
+        action: ActionSpec::from_limits(&limits),
+        dataset: Some(demos.source.clone()),
+        hyper_parameters: serde_json::to_value(&cfg).unwrap_or_default(),
+        seed,
+        progress: TrainProgress {
+            lr: cfg.lr,
+            ..Default::default()
+        },
+        action_norm: act_norm.clone(),
+    };
+    // Checkpoints hold the policy in [-1, 1] action units (standardisation folded in).
+    let save = |name: &str,
+                model: &ActorCritic,
+                meta: &CheckpointMeta,
+                opt: Option<&AdamW>|
+     -> Result<PathBuf> {
+        match &act_norm {
+            Some(an) => checkpoint::save(
+                &ck_dir,
+                name,
+                &fold_action_norm(model, an, false)?,
+                meta,
+                opt,
+            ),
+            None => checkpoint::save(&ck_dir, name, model, meta, opt),
+        }
+    };
+    let policy_actions =
+        |model: &ActorCritic, norm: &ObsNorm, rows: Vec<f32>| -> Result<Vec<f32>> {
+            let mut a = mean_actions(model, norm, rows)?;
+            if let Some(an) = &act_norm {
+                an.invert(&mut a);
+            }
+            Ok(a)
+        };
+    let mut start_epoch = 0;
+    let mut best: Option<(f64, f64, usize)> = None; // (success, -valid loss, epoch)
+    let mut best_valid = f64::INFINITY;
+    if resume && ck_dir.join("last.json").is_file() {
+        let (m, loaded) = checkpoint::load(&ck_dir.join("last.json"), &device)?;
+        if m.arch != arch || m.algorithm != algorithm {
+            return Err(TrainError::Checkpoint {
+                path: ck_dir.join("last.json"),
+                detail: format!(
+                    "cannot resume: it is a {} run with other shapes or loss",
+                    m.algorithm
+                ),
+            });
+        }
+        model = match &act_norm {
+            Some(an) => fold_action_norm(&loaded, an, true)?,
+            None => loaded,
+        };
+        opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
+        checkpoint::load_optimizer(
+            &ck_dir,
+            "last",
+            &mut opt,
+            m.progress.optimizer_steps,
+            &device,
+        )?;
+        norm = m.obs_norm.clone();
+        start_epoch = m.progress.completed;
+        if let Some(s) = m.progress.best_success {
+            best = Some((s, f64::NEG_INFINITY, start_epoch));
+        }
+        meta.progress = m.progress.clone();
+        tracing::info!(epoch = start_epoch, "resuming BC");
+    }
+    meta.obs_norm = norm.clone();
+    let initial_train_loss = valid_loss(&model, &cfg, &demos.train, &norm)?.unwrap_or(f64::NAN);
+    let mut log = CsvLog::open(&out.join("log.csv"), resume && start_epoch > 0)?;
+    let t0 = std::time::Instant::now();
+    let mut first_loss = None;
+    let mut last_loss = f64::NAN;
+    let mut last_valid = None;
+    let mut interrupted = false;
+    let mut samples = 0usize;
+    let mut epoch = start_epoch;
+    while epoch < cfg.epochs {
+        epoch += 1;
+        let te = std::time::Instant::now();
+        let mut idx: Vec<usize> = (0..demos.train.len()).collect();
+        idx.shuffle(&mut nn::rng(
+            seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
+        ));
+        let (mut sum, mut n, mut gsum, mut nb) = (0.0, 0usize, 0.0, 0usize);
+        for chunk in idx.chunks(cfg.batch_size) {
+            if stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed)) {
+                interrupted = true;
+                break;
+            }
+            let (o, a) = batch(&demos.train, chunk, &norm, &device)?;
+            let loss = bc_loss(&model, cfg.loss, o, &a)?;
+            let l = f64::from(loss.to_scalar::<f32>()?);
+            if !l.is_finite() {
+                return Err(TrainError::Diverged(format!(
+                    "BC loss is {l} at epoch {epoch}"
+                )));
+            }
+            let grads = loss.backward()?;
+            gsum += opt.step(&grads, cfg.max_grad_norm)?;
+            nb += 1;
+            sum += l * chunk.len() as f64;
+            n += chunk.len();
+        }
+        samples += n;
+        if interrupted && n == 0 {
+            epoch -= 1;
+            break;
+        }
+        let train_loss = sum / n.max(1) as f64;
+        first_loss.get_or_insert(train_loss);
+        last_loss = train_loss;
+        last_valid = valid_loss(&model, &cfg, &demos.valid, &norm)?;
+        let mut row = LogRow {
+            iteration: epoch,
+            train_loss: Some(train_loss),
+            valid_loss: last_valid,
+            entropy: Some(f64::from(model.policy.entropy()?.to_scalar::<f32>()?)),
+            lr: Some(opt.lr),
+            grad_norm: Some(gsum / nb.max(1) as f64),
+            steps_per_s: Some(n as f64 / te.elapsed().as_secs_f64().max(1e-9)),
+            seconds: t0.elapsed().as_secs_f64(),
+            ..Default::default()
+        };
+        meta.progress.completed = epoch;
+        meta.progress.optimizer_steps = opt.t;
+        meta.progress.success = None;
+        let evaluate_now =
+            cfg.eval_every > 0 && (epoch % cfg.eval_every == 0 || epoch == cfg.epochs);
+        if evaluate_now && !interrupted {
+            let rep = eval::evaluate(
+                &spec,
+                &cfg.obs_keys,
+                cfg.eval_episodes,
+                seed ^ 0x5eed,
+                cfg.threads,
+                |r| policy_actions(&model, &norm, r),
+            )?;
+            row.eval_success = Some(rep.success.rate);
+            row.success = Some(rep.success.rate);
+            meta.progress.success = Some(rep.success.rate);
+            let key = (rep.success.rate, -last_valid.unwrap_or(train_loss), epoch);
+            if best.is_none_or(|b| key.0 > b.0 || (key.0 == b.0 && key.1 > b.1)) {
+                best = Some(key);
+                meta.progress.best_success = Some(key.0);
+                save("best", &model, &meta, None)?;
+                tracing::info!(epoch, success = key.0, "new best BC checkpoint");
+            }
+        } else if cfg.eval_every == 0 {
+            // No simulator evaluation: the best checkpoint is the lowest validation (else training) loss.
+            let l = last_valid.unwrap_or(train_loss);
+            if l < best_valid {
+                best_valid = l;
+                save("best", &model, &meta, None)?;
+            }
+        }
+        if cfg.save_every > 0 && epoch % cfg.save_every == 0 {
+            save(&format!("epoch_{epoch:05}"), &model, &meta, None)?;
+        }
+        save("last", &model, &meta, Some(&opt))?;
+        log.write(&row)?;
+        progress(&row, cfg.epochs);
+        if interrupted {
+            break;
+        }
+    }
+    let last = save("last", &model, &meta, Some(&opt))?;
+    if !ck_dir.join("best.json").is_file() {
+        save("best", &model, &meta, None)?;
+    }
+    if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
+        tracing::warn!("could not draw curves: {e}");
+    }
+    Ok(BcSummary {
+        epochs: epoch,
+        initial_train_loss,
+        first_train_loss: first_loss.unwrap_or(f64::NAN),
+        final_train_loss: last_loss,
+        final_valid_loss: last_valid,
+        best_success: best.map(|b| (b.0, b.2)),
+        best_checkpoint: ck_dir.join("best.safetensors"),
+        last_checkpoint: last,
+        interrupted,
+        samples_per_s: samples as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+    })
+}
+
+/// Run folder helper: `out/checkpoints`.
+pub fn checkpoint_dir(out: &Path) -> PathBuf {
+    out.join("checkpoints")
+}

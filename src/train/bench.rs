@@ -1,0 +1,276 @@
+//! Benchmarks of the trainers: BC training throughput of candle against
+//! PyTorch on the same network (24-512-512-21 ReLU, MLE loss, AdamW, batch
+//! 512), measured in the same run (`bench/torch_bc.py`), and the results
+//! table (success rate with 95% interval of each checkpoint on its task).
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use candle_core::Device;
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint::{ActorCritic, Arch, Policy};
+use super::config::Activation;
+use super::nn::{self, AdamW};
+use super::{eval, Result, TrainError};
+use crate::sim::{TaskKind, TaskSpec};
+
+/// Arguments of [`bench_train`].
+#[derive(Debug, Clone)]
+pub struct BenchTrainArgs {
+    /// Timed optimiser steps (after `warmup` untimed ones).
+    pub steps: usize,
+    /// Untimed warm-up steps.
+    pub warmup: usize,
+    /// Batch size.
+    pub batch: usize,
+    /// Threads for both candle (`RAYON_NUM_THREADS` is read by candle at
+    /// start-up, so this only labels the candle figure) and PyTorch.
+    pub threads: usize,
+    /// Python interpreter with torch installed; `None` skips PyTorch.
+    pub python: Option<PathBuf>,
+    /// The PyTorch script (default `bench/torch_bc.py`).
+    pub script: PathBuf,
+}
+
+impl Default for BenchTrainArgs {
+    fn default() -> Self {
+        BenchTrainArgs {
+            steps: 200,
+            warmup: 20,
+            batch: 512,
+            threads: 2,
+            python: None,
+            script: PathBuf::from("bench/torch_bc.py"),
+        }
+    }
+}
+
+/// One measured trainer.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainThroughput {
+    /// `candle` or `pytorch`.
+    pub framework: String,
+    /// Version string.
+    pub version: String,
+    /// Threads used.
+    pub threads: usize,
+    /// Training samples per second.
+    pub samples_per_s: f64,
+    /// Mean milliseconds per optimiser step.
+    pub ms_per_step: f64,
+}
+
+/// The result of [`bench_train`].
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchTrainReport {
+    /// Network, loss and batch, in words.
+    pub setup: String,
+    /// candle, then PyTorch when it ran.
+    pub results: Vec<TrainThroughput>,
+    /// Why PyTorch did not run, if it did not.
+    pub pytorch_error: Option<String>,
+}
+
+/// Times the candle BC step (MLE, AdamW) on random data.
+pub fn candle_bc_throughput(steps: usize, warmup: usize, batch: usize) -> Result<TrainThroughput> {
+    let dev = Device::Cpu;
+    let arch = Arch {
+        obs_dim: 24,
+        act_dim: 21,
+        actor_hidden: vec![512, 512],
+        critic_hidden: vec![],
+        activation: Activation::Relu,
+        init_std: 1.0,
+    };
+    let model = ActorCritic::new(&arch, 0, &dev)?;
+    let mut opt = AdamW::new(model.store.vars(), 1e-4, 1e-4)?;
+    let mut rng = nn::rng(7);
+    let obs = nn::matrix(nn::randn(&mut rng, batch * 24), 24, &dev)?;
+    let act = nn::matrix(nn::randn(&mut rng, batch * 21), 21, &dev)?.clamp(-1.0, 1.0)?;
+    let one = |opt: &mut AdamW| -> Result<()> {
+        let loss = super::bc::bc_loss(&model, super::BcLoss::Mle, obs.clone(), &act)?;
+        let g = loss.backward()?;
+        opt.step(&g, 0.0)?;
+        Ok(())
+    };
+    for _ in 0..warmup {
+        one(&mut opt)?;
+    }
+    let t = std::time::Instant::now();
+    for _ in 0..steps.max(1) {
+        one(&mut opt)?;
+    }
+    let s = t.elapsed().as_secs_f64();
+    Ok(TrainThroughput {
+        framework: "candle".into(),
+        version: "candle-nn 0.11".into(),
+        threads: candle_core::utils::get_num_threads(),
+        samples_per_s: (steps.max(1) * batch) as f64 / s,
+        ms_per_step: 1e3 * s / steps.max(1) as f64,
+    })
+}
+
+/// Measures candle, then (if a Python is given) PyTorch via the script,
+/// which prints one JSON object like [`TrainThroughput`].
+pub fn bench_train(args: &BenchTrainArgs) -> Result<BenchTrainReport> {
+    let mut results = vec![candle_bc_throughput(args.steps, args.warmup, args.batch)?];
+    let mut pytorch_error = None;
+    if let Some(py) = &args.python {
+        let out = Command::new(py)
+            .arg(&args.script)
+            .args(["--steps", &args.steps.to_string()])
+            .args(["--warmup", &args.warmup.to_string()])
+            .args(["--batch", &args.batch.to_string()])
+            .args(["--threads", &args.threads.to_string()])
+            .output()
+            .map_err(super::io_err(py))?;
+        if out.status.success() {
+            let text = String::from_utf8_lossy(&out.stdout);
+            match text
+                .lines()
+                .rev()
+                .find_map(|l| serde_json::from_str::<TrainThroughput>(l).ok())
+            {
+                Some(t) => results.push(t),
+                None => {
+                    pytorch_error = Some(format!("no JSON result in the script's output: {text}"))
+                }
+            }
+        } else {
+            pytorch_error = Some(
+                String::from_utf8_lossy(&out.stderr)
+                    .lines()
+                    .last()
+                    .unwrap_or("failed")
+                    .to_string(),
+            );
+        }
+    }
+    Ok(BenchTrainReport {
+        setup: format!(
+            "BC step, MLE loss, 24-512-512-21 ReLU, AdamW, batch {}",
+            args.batch
+        ),
+        results,
+        pytorch_error,
+    })
+}
+
+/// Arguments of [`bench_table`].
+#[derive(Debug, Clone)]
+pub struct BenchTableArgs {
+    /// (label, checkpoint) pairs; the checkpoint's task is used unless `task` is set.
+    pub runs: Vec<(String, PathBuf)>,
+    /// Evaluate every checkpoint on this task instead.
+    pub task: Option<TaskKind>,
+    /// Episodes per checkpoint.
+    pub episodes: usize,
+    /// Seed.
+    pub seed: u64,
+    /// Threads (0 = one per core).
+    pub threads: usize,
+}
+
+/// One row of the table.
+#[derive(Debug, Clone, Serialize)]
+pub struct TableRow {
+    /// Label.
+    pub label: String,
+    /// Algorithm from the checkpoint.
+    pub algorithm: String,
+    /// Task.
+    pub task: TaskKind,
+    /// The evaluation.
+    pub report: eval::EvalReport,
+}
+
+/// Evaluates each checkpoint and returns the rows and a Markdown table.
+pub fn bench_table(args: &BenchTableArgs) -> Result<(Vec<TableRow>, String)> {
+    let mut rows = Vec::new();
+    for (label, path) in &args.runs {
+        let policy = Policy::load(path)?;
+        let task = match args.task {
+            Some(t) => t,
+            None => match policy.meta.task.as_str() {
+                "lift" => TaskKind::Lift,
+                "pick-place" => TaskKind::PickPlace,
+                other => {
+                    return Err(TrainError::Config(format!(
+                        "{}: checkpoint task {other:?} is not a simulator task; pass a task",
+                        path.display()
+                    )))
+                }
+            },
+        };
+        let report = eval::evaluate_policy(
+            &policy,
+            &TaskSpec::new(task),
+            args.episodes,
+            args.seed,
+            args.threads,
+        )?;
+        rows.push(TableRow {
+            label: label.clone(),
+            algorithm: policy.meta.algorithm.clone(),
+            task,
+            report,
+        });
+    }
+    let mut md = String::from(
+        "| run | algorithm | task | success | 95% CI | mean length | never grasped | dropped | not released | timed out |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in &rows {
+        let s = &r.report.success;
+        let f = &r.report.failures;
+        md.push_str(&format!(
+            "| {} | {} | {} | {}/{} ({:.0}%) | {:.0}-{:.0}% | {:.0} | {} | {} | {} | {} |\n",
+            r.label,
+            r.algorithm,
+            r.task,
+            s.successes,
+            s.episodes,
+            100.0 * s.rate,
+            100.0 * s.ci_low,
+            100.0 * s.ci_high,
+            r.report.mean_length,
+            f.never_grasped,
+            f.dropped_in_transport,
+            f.not_released,
+            f.timed_out
+        ));
+    }
+    Ok((rows, md))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn candle_throughput_is_measured() {
+        let t = candle_bc_throughput(2, 1, 64).unwrap();
+        assert_eq!(t.framework, "candle");
+        assert!(t.samples_per_s > 0.0 && t.ms_per_step > 0.0);
+    }
+
+    /// `DEXBRIDGE_BENCH_PYTHON=build/venv-bench/bin/python cargo test --lib
+    /// train::bench -- --ignored --nocapture` prints the comparison.
+    #[test]
+    #[ignore = "benchmark: a minute of CPU; run with --ignored"]
+    fn bench_train_against_pytorch() {
+        let steps = std::env::var("DEXBRIDGE_BENCH_STEPS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(100);
+        let args = BenchTrainArgs {
+            steps,
+            python: std::env::var_os("DEXBRIDGE_BENCH_PYTHON").map(Into::into),
+            script: concat!(env!("CARGO_MANIFEST_DIR"), "/bench/torch_bc.py").into(),
+            ..BenchTrainArgs::default()
+        };
+        let r = bench_train(&args).unwrap();
+        println!("{}", serde_json::to_string_pretty(&r).unwrap());
+        assert!(r.pytorch_error.is_none(), "{:?}", r.pytorch_error);
+    }
+}

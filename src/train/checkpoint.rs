@@ -1,0 +1,464 @@
+//! The actor-critic model and its checkpoints: weights as safetensors
+//! (`NAME.safetensors`), optimiser moments beside them
+//! (`NAME.optim.safetensors`) and a JSON sidecar (`NAME.json`) with the
+//! algorithm, hyper-parameters, observation keys, normalisation statistics,
+//! action layout, dataset and filter keys, code version and progress; and
+//! [`Policy`], the inference-only view `eval` uses.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::config::Activation;
+use super::demos::{denormalise_action, DemoSource};
+use super::nn::{self, AdamW, GaussianPolicy, Mlp, ObsNorm, ParamStore};
+use super::{io_err, Result, TrainError};
+use crate::sim::Observation;
+
+/// Network shapes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Arch {
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// Actor hidden sizes.
+    pub actor_hidden: Vec<usize>,
+    /// Critic hidden sizes (empty = no critic).
+    pub critic_hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// Initial action standard deviation.
+    pub init_std: f64,
+}
+
+/// A Gaussian policy and (for PPO) a critic, sharing one parameter store
+/// (`actor.*`, `critic.*`).
+#[derive(Clone)]
+pub struct ActorCritic {
+    /// All parameters.
+    pub store: ParamStore,
+    /// The policy.
+    pub policy: GaussianPolicy,
+    /// The value network.
+    pub critic: Option<Mlp>,
+    /// Shapes.
+    pub arch: Arch,
+    /// Where the tensors live.
+    pub device: Device,
+}
+
+impl ActorCritic {
+    /// A freshly initialised model; `seed` fixes the initial weights.
+    pub fn new(arch: &Arch, seed: u64, device: &Device) -> Result<Self> {
+        if arch.obs_dim == 0 || arch.act_dim == 0 {
+            return Err(TrainError::Dimension(
+                "observation and action widths must be positive".into(),
+            ));
+        }
+        let mut rng = nn::rng(seed);
+        let mut store = ParamStore::new();
+        let policy = GaussianPolicy::new(
+            &mut store,
+            arch.obs_dim,
+            &arch.actor_hidden,
+            arch.act_dim,
+            arch.activation,
+            arch.init_std,
+            &mut rng,
+            device,
+        )?;
+        let critic = if arch.critic_hidden.is_empty() {
+            None
+        } else {
+            Some(Mlp::new(
+                &mut store,
+                "critic",
+                arch.obs_dim,
+                &arch.critic_hidden,
+                1,
+                arch.activation,
+                &mut rng,
+                device,
+            )?)
+        };
+        Ok(ActorCritic {
+            store,
+            policy,
+            critic,
+            arch: arch.clone(),
+            device: device.clone(),
+        })
+    }
+
+    /// Values of a batch of normalised observations, shape `(batch,)`.
+    pub fn value(&self, obs: &Tensor) -> Result<Tensor> {
+        let c = self
+            .critic
+            .as_ref()
+            .ok_or_else(|| TrainError::Config("this model has no critic".into()))?;
+        Ok(c.forward(obs)?.squeeze(1)?)
+    }
+}
+
+/// The action layout a policy's normalised outputs map onto.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionSpec {
+    /// Joint names.
+    pub names: Vec<String>,
+    /// Lower limits (rad), mapped from -1.
+    pub lower: Vec<f32>,
+    /// Upper limits (rad), mapped from +1.
+    pub upper: Vec<f32>,
+}
+
+impl ActionSpec {
+    /// The simulator's 21 action joints and limits.
+    pub fn from_limits(limits: &[[f32; 2]]) -> Self {
+        ActionSpec {
+            names: dexbridge_bridge::robot::action_joints()
+                .map(String::from)
+                .collect(),
+            lower: limits.iter().map(|l| l[0]).collect(),
+            upper: limits.iter().map(|l| l[1]).collect(),
+        }
+    }
+
+    /// Limits as pairs.
+    pub fn limits(&self) -> Vec<[f32; 2]> {
+        self.lower
+            .iter()
+            .zip(&self.upper)
+            .map(|(l, u)| [*l, *u])
+            .collect()
+    }
+}
+
+/// Per-dimension standardisation of the normalised actions BC trains on:
+/// the network predicts `(a - mean) / std`. Checkpoints store the weights
+/// with it folded back into the last layer and the log std, so every
+/// checkpoint maps observations to actions in [-1, 1]; this record only
+/// lets `--resume` unfold them again.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionNorm {
+    /// Mean of each action component.
+    pub mean: Vec<f32>,
+    /// Standard deviation of each action component (floored).
+    pub std: Vec<f32>,
+}
+
+impl ActionNorm {
+    /// Statistics of row-major actions `act_dim` wide; std floored at `min_std`.
+    pub fn from_actions(actions: &[f32], act_dim: usize, min_std: f64) -> Self {
+        let n = (actions.len() / act_dim.max(1)).max(1) as f64;
+        let mut mean = vec![0f64; act_dim];
+        for r in actions.chunks_exact(act_dim) {
+            for (m, a) in mean.iter_mut().zip(r) {
+                *m += f64::from(*a) / n;
+            }
+        }
+        let mut var = vec![0f64; act_dim];
+        for r in actions.chunks_exact(act_dim) {
+            for ((v, a), m) in var.iter_mut().zip(r).zip(&mean) {
+                *v += (f64::from(*a) - m).powi(2) / n;
+            }
+        }
+        ActionNorm {
+            mean: mean.iter().map(|m| *m as f32).collect(),
+            std: var.iter().map(|v| v.sqrt().max(min_std) as f32).collect(),
+        }
+    }
+
+    /// Standardises rows in place.
+    pub fn apply(&self, rows: &mut [f32]) {
+        let d = self.mean.len();
+        for r in rows.chunks_exact_mut(d) {
+            for ((x, m), s) in r.iter_mut().zip(&self.mean).zip(&self.std) {
+                *x = (*x - m) / s;
+            }
+        }
+    }
+
+    /// Undoes [`ActionNorm::apply`] in place.
+    pub fn invert(&self, rows: &mut [f32]) {
+        let d = self.mean.len();
+        for r in rows.chunks_exact_mut(d) {
+            for ((x, m), s) in r.iter_mut().zip(&self.mean).zip(&self.std) {
+                *x = *x * s + m;
+            }
+        }
+    }
+}
+
+/// A copy of `model` whose policy outputs `std * y + mean` where `model`
+/// outputs `y` (`unfold`: the inverse), with the log std shifted by `ln std`.
+pub fn fold_action_norm(model: &ActorCritic, an: &ActionNorm, unfold: bool) -> Result<ActorCritic> {
+    let dev = &model.device;
+    let last = model.arch.actor_hidden.len();
+    let (wn, bn) = (format!("actor.{last}.weight"), format!("actor.{last}.bias"));
+    let mut map = model.store.to_map();
+    let s = Tensor::from_vec(an.std.clone(), (1, an.std.len()), dev)?;
+    let m = Tensor::from_vec(an.mean.clone(), an.mean.len(), dev)?;
+    let ln_s = Tensor::from_vec(
+        an.std.iter().map(|v| v.ln()).collect::<Vec<f32>>(),
+        an.std.len(),
+        dev,
+    )?;
+    let get = |map: &std::collections::HashMap<String, Tensor>, k: &str| {
+        map.get(k)
+            .cloned()
+            .ok_or_else(|| TrainError::Dimension(format!("model has no {k}")))
+    };
+    let (w, b, ls) = (
+        get(&map, &wn)?,
+        get(&map, &bn)?,
+        get(&map, "actor.log_std")?,
+    );
+    let s1 = s.squeeze(0)?;
+    let (w2, b2, ls2) = if unfold {
+        (w.broadcast_div(&s)?, (b - &m)?.div(&s1)?, (ls - &ln_s)?)
+    } else {
+        (w.broadcast_mul(&s)?, (b.mul(&s1)? + &m)?, (ls + &ln_s)?)
+    };
+    map.insert(wn, w2);
+    map.insert(bn, b2);
+    map.insert("actor.log_std".into(), ls2);
+    let out = ActorCritic::new(&model.arch, 0, dev)?;
+    out.store.load_from(&map, "", Path::new("<fold>"))?;
+    Ok(out)
+}
+
+/// Training progress stored in a checkpoint.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainProgress {
+    /// Epochs (BC) or iterations (PPO) completed.
+    pub completed: usize,
+    /// Environment steps so far (PPO).
+    pub env_steps: u64,
+    /// Optimiser steps so far.
+    pub optimizer_steps: u64,
+    /// Current learning rate.
+    pub lr: f64,
+    /// Best evaluated success rate so far.
+    pub best_success: Option<f64>,
+    /// Success rate of this checkpoint, if evaluated.
+    pub success: Option<f64>,
+    /// Current lambda_BC (BC-PPO).
+    pub bc_coef: Option<f64>,
+}
+
+/// The JSON sidecar of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// `bc-mse`, `bc-mle`, `ppo` or `bc-ppo`.
+    pub algorithm: String,
+    /// `dexbridge` version that wrote it.
+    pub code_version: String,
+    /// Seconds since the Unix epoch when it was written.
+    pub created_unix: u64,
+    /// Task name.
+    pub task: String,
+    /// Observation keys, concatenated in this order.
+    pub obs_keys: Vec<String>,
+    /// Network shapes.
+    pub arch: Arch,
+    /// Observation normalisation.
+    pub obs_norm: ObsNorm,
+    /// Action layout.
+    pub action: ActionSpec,
+    /// Demonstrations used (BC, BC-PPO).
+    pub dataset: Option<DemoSource>,
+    /// The full configuration of the run.
+    pub hyper_parameters: serde_json::Value,
+    /// Run seed.
+    pub seed: u64,
+    /// Progress.
+    pub progress: TrainProgress,
+    /// BC's action standardisation (already folded into the weights).
+    #[serde(default)]
+    pub action_norm: Option<ActionNorm>,
+}
+
+/// Paths of a checkpoint called `name` in `dir`.
+pub fn checkpoint_paths(dir: &Path, name: &str) -> (PathBuf, PathBuf, PathBuf) {
+    (
+        dir.join(format!("{name}.safetensors")),
+        dir.join(format!("{name}.json")),
+        dir.join(format!("{name}.optim.safetensors")),
+    )
+}
+
+/// Writes weights, sidecar and (if given) optimiser moments; each file is
+/// written to a temporary name and renamed, so a crash never leaves half a
+/// checkpoint under the final name.
+pub fn save(
+    dir: &Path,
+    name: &str,
+    model: &ActorCritic,
+    meta: &CheckpointMeta,
+    opt: Option<&AdamW>,
+) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let (w, j, o) = checkpoint_paths(dir, name);
+    let tmp = |p: &Path| PathBuf::from(format!("{}.tmp", p.display()));
+    model.store.save(&tmp(&w))?;
+    std::fs::rename(tmp(&w), &w).map_err(io_err(&w))?;
+    if let Some(opt) = opt {
+        candle_core::safetensors::save(&opt.state_map(), tmp(&o))?;
+        std::fs::rename(tmp(&o), &o).map_err(io_err(&o))?;
+    }
+    let mut meta = meta.clone();
+    meta.created_unix = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let text = serde_json::to_string_pretty(&meta).map_err(|e| TrainError::Parse {
+        path: j.clone(),
+        detail: e.to_string(),
+    })?;
+    std::fs::write(tmp(&j), text).map_err(io_err(&j))?;
+    std::fs::rename(tmp(&j), &j).map_err(io_err(&j))?;
+    Ok(w)
+}
+
+/// Resolves a checkpoint argument: `X.safetensors`, `X.json`, or a run
+/// folder (its `checkpoints/best`, else `checkpoints/last`). Returns the
+/// folder and the name.
+pub fn resolve(path: &Path) -> Result<(PathBuf, String)> {
+    if path.is_dir() {
+        let ck = if path.join("checkpoints").is_dir() {
+            path.join("checkpoints")
+        } else {
+            path.to_path_buf()
+        };
+        for name in ["best", "last"] {
+            if ck.join(format!("{name}.json")).is_file() {
+                return Ok((ck, name.to_string()));
+            }
+        }
+        return Err(TrainError::Checkpoint {
+            path: path.to_path_buf(),
+            detail: "folder holds no best.json or last.json checkpoint".into(),
+        });
+    }
+    let file = path.file_name().and_then(|f| f.to_str()).unwrap_or("");
+    let name = file
+        .strip_suffix(".optim.safetensors")
+        .or_else(|| file.strip_suffix(".safetensors"))
+        .or_else(|| file.strip_suffix(".json"))
+        .ok_or_else(|| TrainError::Checkpoint {
+            path: path.to_path_buf(),
+            detail: "expected a .safetensors or .json checkpoint file, or a run folder".into(),
+        })?;
+    let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+    Ok((dir, name.to_string()))
+}
+
+/// Reads a checkpoint's sidecar.
+pub fn load_meta(dir: &Path, name: &str) -> Result<CheckpointMeta> {
+    let (_, j, _) = checkpoint_paths(dir, name);
+    let text = std::fs::read_to_string(&j).map_err(io_err(&j))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+        path: j,
+        detail: e.to_string(),
+    })
+}
+
+/// Loads a checkpoint: its sidecar and the model with its weights.
+pub fn load(path: &Path, device: &Device) -> Result<(CheckpointMeta, ActorCritic)> {
+    let (dir, name) = resolve(path)?;
+    let meta = load_meta(&dir, &name)?;
+    let (w, _, _) = checkpoint_paths(&dir, &name);
+    if !w.is_file() {
+        return Err(TrainError::Checkpoint {
+            path: w,
+            detail: "weights file is missing".into(),
+        });
+    }
+    let model = ActorCritic::new(&meta.arch, 0, device)?;
+    let map = candle_core::safetensors::load(&w, device).map_err(|e| TrainError::Checkpoint {
+        path: w.clone(),
+        detail: e.to_string(),
+    })?;
+    model.store.load_from(&map, "", &w)?;
+    Ok((meta, model))
+}
+
+/// Restores optimiser moments saved with a checkpoint (if any).
+pub fn load_optimizer(
+    dir: &Path,
+    name: &str,
+    opt: &mut AdamW,
+    steps: u64,
+    device: &Device,
+) -> Result<bool> {
+    let (_, _, o) = checkpoint_paths(dir, name);
+    if !o.is_file() {
+        return Ok(false);
+    }
+    let map = candle_core::safetensors::load(&o, device).map_err(|e| TrainError::Checkpoint {
+        path: o.clone(),
+        detail: e.to_string(),
+    })?;
+    opt.load_state(&map, steps, &o)?;
+    Ok(true)
+}
+
+/// A trained policy for inference: deterministic mean actions mapped to
+/// joint targets.
+pub struct Policy {
+    /// The sidecar.
+    pub meta: CheckpointMeta,
+    /// The model.
+    pub model: ActorCritic,
+}
+
+impl Policy {
+    /// Loads a checkpoint for inference on the CPU.
+    pub fn load(path: &Path) -> Result<Self> {
+        let (meta, model) = load(path, &Device::Cpu)?;
+        Ok(Policy { meta, model })
+    }
+
+    /// Checks that the policy fits a task's observation and action widths.
+    pub fn check_dims(&self, obs: &Observation, act_dim: usize) -> Result<()> {
+        let od = obs.flat(&self.meta.obs_keys)?.len();
+        if od != self.meta.arch.obs_dim {
+            return Err(TrainError::Dimension(format!(
+                "the checkpoint expects {} observation values ({}), the task gives {od}",
+                self.meta.arch.obs_dim,
+                self.meta.obs_keys.join(" + ")
+            )));
+        }
+        if act_dim != self.meta.arch.act_dim {
+            return Err(TrainError::Dimension(format!(
+                "the checkpoint outputs {} action values, the task takes {act_dim}",
+                self.meta.arch.act_dim
+            )));
+        }
+        Ok(())
+    }
+
+    /// Normalised mean actions of raw flattened observations (row-major).
+    pub fn mean_actions(&self, mut obs_rows: Vec<f32>) -> Result<Vec<f32>> {
+        self.meta.obs_norm.apply(&mut obs_rows);
+        let x = nn::matrix(obs_rows, self.meta.arch.obs_dim, &self.model.device)?;
+        let mu = self.model.policy.forward_mean(&x)?;
+        Ok(mu.flatten_all()?.to_vec1()?)
+    }
+
+    /// Joint targets (rad) for a batch of observations.
+    pub fn act(&self, obs: &[&Observation]) -> Result<Vec<Vec<f32>>> {
+        let mut rows = Vec::new();
+        for o in obs {
+            rows.extend(o.flat(&self.meta.obs_keys)?);
+        }
+        let mu = self.mean_actions(rows)?;
+        let limits = self.meta.action.limits();
+        Ok(mu
+            .chunks(self.meta.arch.act_dim)
+            .map(|a| denormalise_action(a, &limits))
+            .collect())
+    }
+}

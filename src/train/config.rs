@@ -1,0 +1,335 @@
+//! Hyper-parameters of the trainers, with the thesis' defaults (sections
+//! 3.2.4, 3.3.5, 3.4.4), read from TOML or JSON files where every field is
+//! optional.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::{io_err, Result, TrainError};
+
+/// Hidden-layer activation of an MLP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// max(0, x).
+    Relu,
+    /// Exponential linear unit with alpha 1.
+    Elu,
+    /// Hyperbolic tangent.
+    Tanh,
+}
+
+/// Behavioural-cloning loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum BcLoss {
+    /// Mean squared error of the mean action (eq. 3.31).
+    Mse,
+    /// Negative log-likelihood under the Gaussian policy (eq. 3.32).
+    Mle,
+}
+
+/// Behavioural cloning settings (section 3.3.5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BcConfig {
+    /// Loss.
+    pub loss: BcLoss,
+    /// Hidden layer sizes of the policy.
+    pub hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// AdamW learning rate.
+    pub lr: f64,
+    /// AdamW weight decay (decoupled).
+    pub weight_decay: f64,
+    /// Training mini-batch size.
+    pub batch_size: usize,
+    /// Validation batch size.
+    pub valid_batch_size: usize,
+    /// Epochs (full passes over the training demos).
+    pub epochs: usize,
+    /// Gradient-norm clip (0 disables).
+    pub max_grad_norm: f64,
+    /// Evaluate success in the simulator every this many epochs (0 = never).
+    pub eval_every: usize,
+    /// Episodes per success evaluation.
+    pub eval_episodes: usize,
+    /// Save a numbered checkpoint every this many epochs (0 = only best/last).
+    pub save_every: usize,
+    /// Observation keys (concatenated in this order).
+    pub obs_keys: Vec<String>,
+    /// Normalise observations by the training demos' mean and std.
+    pub normalize_obs: bool,
+    /// Train on actions standardised by the training demos' per-joint mean
+    /// and std (folded back into the saved weights). Joint targets
+    /// normalised by ±2 pi limits move by ~0.005 per step, below what an
+    /// unstandardised regression resolves.
+    pub standardize_actions: bool,
+    /// Filter key of the training demos.
+    pub train_key: String,
+    /// Filter key of the validation demos (empty = no validation).
+    pub valid_key: String,
+    /// Threads of the parallel success evaluation (0 = one per core).
+    pub threads: usize,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        BcConfig {
+            loss: BcLoss::Mle,
+            hidden: vec![512, 512],
+            activation: Activation::Relu,
+            lr: 1e-4,
+            weight_decay: 1e-4,
+            batch_size: 512,
+            valid_batch_size: 512,
+            epochs: 200,
+            max_grad_norm: 0.0,
+            eval_every: 20,
+            eval_episodes: 10,
+            save_every: 0,
+            obs_keys: super::default_obs_keys(),
+            normalize_obs: true,
+            standardize_actions: true,
+            train_key: "train".into(),
+            valid_key: "valid".into(),
+            threads: 0,
+        }
+    }
+}
+
+/// PPO settings (RSL-RL defaults as in section 3.2.4) and the BC-PPO terms
+/// (section 3.4.4): BC-PPO is PPO with `bc_coef > 0` and a dataset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Parallel environments.
+    pub num_envs: usize,
+    /// Environment steps per environment per iteration.
+    pub steps_per_env: usize,
+    /// Iterations.
+    pub iterations: usize,
+    /// Actor hidden sizes.
+    pub actor_hidden: Vec<usize>,
+    /// Critic hidden sizes.
+    pub critic_hidden: Vec<usize>,
+    /// Hidden activation of both networks.
+    pub activation: Activation,
+    /// Initial action standard deviation.
+    pub init_std: f64,
+    /// Discount.
+    pub gamma: f64,
+    /// GAE lambda.
+    pub lam: f64,
+    /// Surrogate and value clip.
+    pub clip: f64,
+    /// Clip the value loss as RSL-RL does.
+    pub clipped_value_loss: bool,
+    /// Value-loss coefficient c1.
+    pub value_coef: f64,
+    /// Entropy coefficient c2.
+    pub entropy_coef: f64,
+    /// Initial learning rate.
+    pub lr: f64,
+    /// `adaptive` (KL-driven) or `fixed`.
+    pub schedule: String,
+    /// Target KL of the adaptive schedule.
+    pub desired_kl: f64,
+    /// Learning epochs per iteration.
+    pub epochs: usize,
+    /// Mini-batches per epoch.
+    pub mini_batches: usize,
+    /// Gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Adam weight decay (decoupled; the thesis uses 1e-4 for BC-PPO).
+    pub weight_decay: f64,
+    /// Normalise observations with running statistics of the rollouts.
+    pub normalize_obs: bool,
+    /// Observation keys.
+    pub obs_keys: Vec<String>,
+    /// Simulator threads (0 = one per core).
+    pub threads: usize,
+    /// Save a numbered checkpoint every this many iterations (0 = only last/best).
+    pub save_every: usize,
+    /// Evaluate success (deterministic policy) every this many iterations (0 = never).
+    pub eval_every: usize,
+    /// Episodes per success evaluation.
+    pub eval_episodes: usize,
+    /// BC weight lambda_BC (0 = plain PPO).
+    pub bc_coef: f64,
+    /// Expert pairs per mini-batch update.
+    pub bc_batch_size: usize,
+    /// Expert sampling schedule: if set, passes over the demos per iteration
+    /// (overrides `bc_batch_size`, spread over the iteration's updates).
+    pub bc_passes_per_iteration: Option<f64>,
+    /// DAPG-style geometric decay of lambda_BC per iteration (1 = constant).
+    pub bc_coef_decay: f64,
+    /// Warm start: a BC checkpoint whose actor initialises the policy.
+    pub warm_start: Option<String>,
+    /// Filter key of the expert demos.
+    pub train_key: String,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            num_envs: 16,
+            steps_per_env: 24,
+            iterations: 100,
+            actor_hidden: vec![256, 128, 64],
+            critic_hidden: vec![256, 128, 64],
+            activation: Activation::Elu,
+            init_std: 1.0,
+            gamma: 0.98,
+            lam: 0.95,
+            clip: 0.2,
+            clipped_value_loss: true,
+            value_coef: 1.0,
+            entropy_coef: 0.006,
+            lr: 1e-4,
+            schedule: "adaptive".into(),
+            desired_kl: 0.01,
+            epochs: 5,
+            mini_batches: 4,
+            max_grad_norm: 1.0,
+            weight_decay: 0.0,
+            normalize_obs: true,
+            obs_keys: super::default_obs_keys(),
+            threads: 0,
+            save_every: 50,
+            eval_every: 0,
+            eval_episodes: 10,
+            bc_coef: 0.0,
+            bc_batch_size: 512,
+            bc_passes_per_iteration: None,
+            bc_coef_decay: 1.0,
+            warm_start: None,
+            train_key: "train".into(),
+        }
+    }
+}
+
+impl PpoConfig {
+    /// The BC-PPO defaults of the thesis: PPO plus lambda_BC 0.1, 512 expert
+    /// pairs per update, a 512-512 actor and weight decay 1e-4.
+    pub fn bc_ppo() -> Self {
+        PpoConfig {
+            actor_hidden: vec![512, 512],
+            bc_coef: 0.1,
+            weight_decay: 1e-4,
+            ..PpoConfig::default()
+        }
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(TrainError::Config(m.to_string()));
+        if self.num_envs == 0 || self.steps_per_env == 0 {
+            return bad("num_envs and steps_per_env must be at least 1");
+        }
+        if self.mini_batches == 0 || self.epochs == 0 {
+            return bad("epochs and mini_batches must be at least 1");
+        }
+        if self.mini_batches > self.num_envs * self.steps_per_env {
+            return bad("more mini-batches than transitions per iteration");
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.lam) {
+            return bad("gamma and lam must lie in [0, 1]");
+        }
+        if !(self.lr > 0.0 && self.init_std > 0.0 && self.clip > 0.0) {
+            return bad("lr, init_std and clip must be positive");
+        }
+        if self.schedule != "adaptive" && self.schedule != "fixed" {
+            return bad("schedule must be \"adaptive\" or \"fixed\"");
+        }
+        if self.bc_coef < 0.0 || !(self.bc_coef_decay > 0.0 && self.bc_coef_decay <= 1.0) {
+            return bad("bc_coef must be >= 0 and bc_coef_decay in (0, 1]");
+        }
+        if self.obs_keys.is_empty() {
+            return bad("obs_keys is empty");
+        }
+        Ok(())
+    }
+}
+
+impl BcConfig {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(TrainError::Config(m.to_string()));
+        if self.batch_size == 0 || self.valid_batch_size == 0 {
+            return bad("batch sizes must be at least 1");
+        }
+        if self.lr.is_nan() || self.lr <= 0.0 || self.weight_decay < 0.0 {
+            return bad("lr must be positive and weight_decay non-negative");
+        }
+        if self.obs_keys.is_empty() {
+            return bad("obs_keys is empty");
+        }
+        if self.train_key.is_empty() {
+            return bad("train_key is empty");
+        }
+        Ok(())
+    }
+}
+
+/// Reads a config file over `base`: TOML for `.toml`, JSON otherwise; the
+/// fields it sets replace those of `base`, unknown fields are an error.
+pub fn load_config_over<T: Serialize + serde::de::DeserializeOwned>(
+    path: &Path,
+    base: T,
+) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    let perr = |detail: String| TrainError::Parse {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let is_toml = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("toml"));
+    let file: serde_json::Value = if is_toml {
+        toml::from_str(&text).map_err(|e| perr(e.to_string()))?
+    } else {
+        serde_json::from_str(&text).map_err(|e| perr(e.to_string()))?
+    };
+    let serde_json::Value::Object(over) = file else {
+        return Err(perr("expected a table of settings".into()));
+    };
+    let mut merged = serde_json::to_value(base).map_err(|e| perr(e.to_string()))?;
+    if let serde_json::Value::Object(m) = &mut merged {
+        m.extend(over);
+    }
+    serde_json::from_value(merged).map_err(|e| perr(e.to_string()))
+}
+
+/// Reads a config file: TOML for `.toml`, JSON otherwise; missing fields
+/// take their defaults, unknown fields are an error.
+pub fn load_config<T: Serialize + serde::de::DeserializeOwned + Default>(path: &Path) -> Result<T> {
+    load_config_over(path, T::default())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_partial_file_overrides_only_what_it_sets() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, "iterations = 7\nnum_envs = 3\n").unwrap();
+        let c: PpoConfig = load_config_over(&p, PpoConfig::bc_ppo()).unwrap();
+        assert_eq!((c.iterations, c.num_envs), (7, 3));
+        assert_eq!(c.bc_coef, 0.1);
+        assert_eq!(c.actor_hidden, vec![512, 512]);
+        let e = load_config::<BcConfig>(&p).unwrap_err();
+        assert!(e.to_string().contains("iterations"), "{e}");
+        let j = dir.path().join("c.json");
+        std::fs::write(&j, "{\"loss\": \"mse\", \"hidden\": [64]}").unwrap();
+        let b: BcConfig = load_config(&j).unwrap();
+        assert_eq!(
+            (b.loss, b.hidden.clone(), b.batch_size),
+            (BcLoss::Mse, vec![64], 512)
+        );
+    }
+}

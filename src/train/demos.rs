@@ -1,0 +1,382 @@
+//! Expert state-action pairs for BC and BC-PPO: a [`DemoSet`] of flattened
+//! observations (the configured keys, concatenated) and normalised actions,
+//! loaded from an HDF5 dataset through `dexbridge_datasets` honouring its
+//! filter keys (`mask/train`, `mask/valid`), or recorded in memory from the
+//! scripted expert.
+
+use std::path::Path;
+
+use dexbridge_datasets::Dataset;
+use serde::{Deserialize, Serialize};
+
+use super::{Result, TrainError};
+use crate::sim::{Env, Observation, TaskSpec, URDF};
+
+/// Flattened demonstrations: `len()` rows of `obs_dim` observations and
+/// `act_dim` normalised actions, grouped into episodes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DemoSet {
+    /// Row-major observations.
+    pub obs: Vec<f32>,
+    /// Row-major normalised actions in [-1, 1].
+    pub actions: Vec<f32>,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// Demo names, one per episode.
+    pub episodes: Vec<String>,
+    /// Steps of each episode.
+    pub episode_len: Vec<usize>,
+}
+
+impl DemoSet {
+    /// An empty set of the given widths.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        DemoSet {
+            obs_dim,
+            act_dim,
+            ..Default::default()
+        }
+    }
+
+    /// Number of state-action pairs.
+    pub fn len(&self) -> usize {
+        self.actions.len().checked_div(self.act_dim).unwrap_or(0)
+    }
+
+    /// Whether there are no pairs.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Appends one episode.
+    pub fn push_episode(&mut self, name: &str, obs: &[f32], actions: &[f32]) -> Result<()> {
+        let t = actions.len() / self.act_dim.max(1);
+        if obs.len() != t * self.obs_dim || actions.len() != t * self.act_dim {
+            return Err(TrainError::Dimension(format!(
+                "episode {name}: {} observation values and {} action values do not make {t} steps of {} + {}",
+                obs.len(),
+                actions.len(),
+                self.obs_dim,
+                self.act_dim
+            )));
+        }
+        self.obs.extend_from_slice(obs);
+        self.actions.extend_from_slice(actions);
+        self.episodes.push(name.to_string());
+        self.episode_len.push(t);
+        Ok(())
+    }
+
+    /// Observation row `i`.
+    pub fn obs_row(&self, i: usize) -> &[f32] {
+        &self.obs[i * self.obs_dim..(i + 1) * self.obs_dim]
+    }
+
+    /// Action row `i`.
+    pub fn action_row(&self, i: usize) -> &[f32] {
+        &self.actions[i * self.act_dim..(i + 1) * self.act_dim]
+    }
+
+    /// Gathers rows `idx` into (observations, actions).
+    pub fn gather(&self, idx: &[usize]) -> (Vec<f32>, Vec<f32>) {
+        let mut o = Vec::with_capacity(idx.len() * self.obs_dim);
+        let mut a = Vec::with_capacity(idx.len() * self.act_dim);
+        for &i in idx {
+            o.extend_from_slice(self.obs_row(i));
+            a.extend_from_slice(self.action_row(i));
+        }
+        (o, a)
+    }
+}
+
+/// Where the demos of a run came from (written into checkpoints).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DemoSource {
+    /// Dataset path, or a description of an in-memory source.
+    pub dataset: String,
+    /// Filter key of the training demos.
+    pub train_key: String,
+    /// Filter key of the validation demos (empty = none).
+    pub valid_key: String,
+    /// Task recorded in the dataset's env args.
+    pub task: String,
+    /// Training episodes.
+    pub train_episodes: usize,
+    /// Validation episodes.
+    pub valid_episodes: usize,
+}
+
+/// Training and validation demos.
+#[derive(Debug, Clone)]
+pub struct Demos {
+    /// From the training filter key.
+    pub train: DemoSet,
+    /// From the validation filter key (possibly empty).
+    pub valid: DemoSet,
+    /// Provenance.
+    pub source: DemoSource,
+    /// Joint limits the stored actions were normalised with (`None` = the simulator's).
+    pub action_limits: Option<Vec<[f32; 2]>>,
+}
+
+impl Demos {
+    /// Re-expresses the actions in the normalisation of `limits` (the
+    /// simulator's), if they were stored with other limits; a different
+    /// action width is an error.
+    pub fn renormalise(&mut self, limits: &[[f32; 2]]) -> Result<()> {
+        let Some(src) = self.action_limits.take() else {
+            return Ok(());
+        };
+        if src.len() != limits.len() {
+            return Err(TrainError::Dimension(format!(
+                "the dataset's action layout has {} joints, the task {}",
+                src.len(),
+                limits.len()
+            )));
+        }
+        if src.as_slice() == limits {
+            return Ok(());
+        }
+        for set in [&mut self.train, &mut self.valid] {
+            let ad = set.act_dim;
+            if ad != limits.len() {
+                continue;
+            }
+            for row in set.actions.chunks_mut(ad) {
+                let raw = denormalise_action(row, &src);
+                row.copy_from_slice(&normalise_action(&raw, limits));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Loads the demos of filter keys `train_key` and `valid_key` (empty =
+/// none) from an HDF5 dataset, concatenating `obs/<key>` for `obs_keys` and
+/// reading the normalised `actions`.
+pub fn load_hdf5(
+    path: &Path,
+    obs_keys: &[String],
+    train_key: &str,
+    valid_key: &str,
+) -> Result<Demos> {
+    let ds = Dataset::open(path)?;
+    let act_dim = ds.env_args().env_kwargs.action_layout.len();
+    let read = |key: &str| -> Result<DemoSet> {
+        let names = ds.mask(key)?.to_vec();
+        let mut set: Option<DemoSet> = None;
+        for name in &names {
+            let actions = ds.read_key(name, "actions")?;
+            let t = actions.rows();
+            let mut cols = Vec::new();
+            for k in obs_keys {
+                let m = ds.read_key(name, &format!("obs/{k}"))?;
+                if m.rows() != t {
+                    return Err(TrainError::Dimension(format!(
+                        "{name}: obs/{k} has {} steps but actions have {t}",
+                        m.rows()
+                    )));
+                }
+                cols.push(m);
+            }
+            let obs_dim: usize = cols.iter().map(|m| m.cols).sum();
+            let mut obs = Vec::with_capacity(t * obs_dim);
+            for i in 0..t {
+                for m in &cols {
+                    obs.extend_from_slice(m.row(i));
+                }
+            }
+            let s = set.get_or_insert_with(|| DemoSet::new(obs_dim, actions.cols));
+            if s.obs_dim != obs_dim || s.act_dim != actions.cols {
+                return Err(TrainError::Dimension(format!(
+                    "{name}: {obs_dim} observation / {} action values per step, earlier demos had {} / {}",
+                    actions.cols, s.obs_dim, s.act_dim
+                )));
+            }
+            s.push_episode(name, &obs, &actions.data)?;
+        }
+        Ok(set.unwrap_or_else(|| DemoSet::new(0, act_dim)))
+    };
+    let train = read(train_key)?;
+    if train.is_empty() {
+        return Err(TrainError::Empty(format!(
+            "{}: filter key {train_key:?} selects no steps",
+            path.display()
+        )));
+    }
+    if train.act_dim != act_dim {
+        return Err(TrainError::Dimension(format!(
+            "{}: actions have {} values per step, the action layout {act_dim}",
+            path.display(),
+            train.act_dim
+        )));
+    }
+    let valid = if valid_key.is_empty() {
+        DemoSet::new(train.obs_dim, act_dim)
+    } else {
+        read(valid_key)?
+    };
+    if !valid.is_empty() && valid.obs_dim != train.obs_dim {
+        return Err(TrainError::Dimension(
+            "validation and training observation widths differ".into(),
+        ));
+    }
+    let source = DemoSource {
+        dataset: path.display().to_string(),
+        train_key: train_key.to_string(),
+        valid_key: valid_key.to_string(),
+        task: ds.env_args().env_kwargs.task.clone(),
+        train_episodes: train.episodes.len(),
+        valid_episodes: valid.episodes.len(),
+    };
+    let layout = &ds.env_args().env_kwargs.action_layout;
+    let action_limits = Some(
+        layout
+            .lower
+            .iter()
+            .zip(&layout.upper)
+            .map(|(l, u)| [*l, *u])
+            .collect(),
+    );
+    Ok(Demos {
+        train,
+        valid,
+        source,
+        action_limits,
+    })
+}
+
+/// Maps raw joint targets to [-1, 1] by the joint limits (clamped).
+pub fn normalise_action(raw: &[f32], limits: &[[f32; 2]]) -> Vec<f32> {
+    raw.iter()
+        .zip(limits)
+        .map(|(r, [lo, hi])| (2.0 * (r - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0))
+        .collect()
+}
+
+/// Maps normalised actions (clamped to [-1, 1]) to joint targets.
+pub fn denormalise_action(norm: &[f32], limits: &[[f32; 2]]) -> Vec<f32> {
+    norm.iter()
+        .zip(limits)
+        .map(|(a, [lo, hi])| lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo))
+        .collect()
+}
+
+/// Records `episodes` scripted-expert episodes in memory (successful or
+/// not), observation keys `obs_keys`, actions normalised by the joint limits.
+pub fn from_expert(
+    spec: &TaskSpec,
+    obs_keys: &[String],
+    episodes: usize,
+    seed: u64,
+) -> Result<DemoSet> {
+    let mut env = Env::new(spec.clone(), URDF)?;
+    let limits = env.action_limits().to_vec();
+    let probe = env.reset(0)?;
+    let obs_dim = probe.flat(obs_keys)?.len();
+    let mut set = DemoSet::new(obs_dim, limits.len());
+    for i in 0..episodes {
+        let s = crate::expert::episode_seed(seed, i);
+        let mut obs = Vec::new();
+        let mut acts = Vec::new();
+        let mut err = None;
+        crate::expert::run_episode(&mut env, s, |o: &Observation, _state: &[f32], step| match o
+            .flat(obs_keys)
+        {
+            Ok(v) => {
+                obs.extend(v);
+                acts.extend(normalise_action(&step.applied, &limits));
+            }
+            Err(e) => err = Some(e),
+        })?;
+        if let Some(e) = err {
+            return Err(e.into());
+        }
+        set.push_episode(&format!("demo_{i}"), &obs, &acts)?;
+    }
+    Ok(set)
+}
+
+/// Records `episodes` scripted-expert episodes into a new HDF5 dataset at
+/// `path` (every observation key, raw actions normalised by the simulator's
+/// joint limits), then writes a trajectory-wise `mask/train` / `mask/valid`
+/// split with `val_ratio` of the episodes for validation. Meant for tests
+/// and quick experiments; real data comes from teleop.
+pub fn write_expert_dataset(
+    path: &Path,
+    spec: &TaskSpec,
+    episodes: usize,
+    seed: u64,
+    val_ratio: f64,
+) -> Result<()> {
+    use dexbridge_datasets::{ActionLayout, EnvArgs, EpisodeBuffer, EpisodeMeta, Recorder, Source};
+    let mut env = Env::new(spec.clone(), URDF)?;
+    let limits = env.action_limits().to_vec();
+    let layout = ActionLayout {
+        names: dexbridge_bridge::robot::action_joints()
+            .map(String::from)
+            .collect(),
+        lower: limits.iter().map(|l| l[0]).collect(),
+        upper: limits.iter().map(|l| l[1]).collect(),
+    };
+    let keys: Vec<String> = crate::sim::OBS_KEYS
+        .iter()
+        .map(|(k, _)| k.to_string())
+        .collect();
+    let args = EnvArgs::new(
+        "DexbridgeSim",
+        spec.kind.name(),
+        "ur5_adapt_hand",
+        100.0,
+        keys.clone(),
+        layout,
+    );
+    let mut rec = Recorder::create(path, args)?;
+    for i in 0..episodes {
+        let s = crate::expert::episode_seed(seed, i);
+        let mut buf = EpisodeBuffer::new();
+        let mut obs = env.reset(s)?;
+        let mut expert = crate::expert::ScriptedExpert::new(env.spec(), &obs, s);
+        let (success, steps) = loop {
+            let state = env.state();
+            let step = env.step(&expert.act())?;
+            let o: Vec<(&str, &[f32])> = keys
+                .iter()
+                .filter_map(|k| obs.key(k).map(|v| (k.as_str(), v)))
+                .collect();
+            let n: Vec<(&str, &[f32])> = keys
+                .iter()
+                .filter_map(|k| step.obs.key(k).map(|v| (k.as_str(), v)))
+                .collect();
+            buf.push(
+                &step.applied,
+                step.reward,
+                step.done,
+                &state,
+                &o,
+                &n,
+                None,
+                &[],
+            );
+            if step.done {
+                break (step.info.progress.success, step.info.step);
+            }
+            obs = step.obs;
+        };
+        let ep = buf.finish(EpisodeMeta {
+            success,
+            source: Source::Synthetic,
+            seed: s,
+            operator: String::new(),
+            created: "1970-01-01T00:00:00Z".into(),
+            duration_s: steps as f64 * 0.01,
+            tags: vec![],
+        });
+        rec.append(&ep)?;
+    }
+    drop(rec);
+    dexbridge_datasets::curation::split(path, val_ratio, seed, None)?;
+    Ok(())
+}

@@ -1,0 +1,237 @@
+//! The vectorised environment PPO collects rollouts from: a trait over N
+//! auto-resetting environments taking normalised actions, implemented by
+//! the simulator ([`SimVecEnv`], stepped in parallel on threads through
+//! [`crate::sim::VecEnv`]) and by a tiny toy problem ([`ToyEnv`]) that
+//! lets tests check learning in milliseconds.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::demos::denormalise_action;
+use super::Result;
+use crate::expert::episode_seed;
+use crate::sim::{Env, SimError, TaskSpec, VecEnv, URDF};
+
+/// What one step of all environments returned.
+#[derive(Debug, Clone, Default)]
+pub struct StepBatch {
+    /// Next observations, row-major (after an automatic reset where an episode ended).
+    pub obs: Vec<f32>,
+    /// Rewards.
+    pub rewards: Vec<f32>,
+    /// Episode ended (success, failure or time-out).
+    pub dones: Vec<bool>,
+    /// Episode ended by running out of time (bootstrapped, not terminal).
+    pub timeouts: Vec<bool>,
+    /// Episode ended in success.
+    pub successes: Vec<bool>,
+}
+
+/// N auto-resetting environments.
+pub trait RlEnv {
+    /// Number of environments.
+    fn num_envs(&self) -> usize;
+    /// Observation width.
+    fn obs_dim(&self) -> usize;
+    /// Action width.
+    fn act_dim(&self) -> usize;
+    /// Starts every environment; returns the observations.
+    fn reset(&mut self) -> Result<Vec<f32>>;
+    /// Steps every environment with normalised actions (row-major; values
+    /// outside [-1, 1] are clamped by the environment).
+    fn step(&mut self, actions: &[f32]) -> Result<StepBatch>;
+}
+
+/// The simulator as an [`RlEnv`]: observations are the flattened
+/// `obs_keys`, actions are mapped from [-1, 1] by the joint limits.
+pub struct SimVecEnv {
+    venv: VecEnv,
+    obs_keys: Vec<String>,
+    limits: Vec<[f32; 2]>,
+    obs_dim: usize,
+    seed: u64,
+    episode_count: Vec<usize>,
+}
+
+impl SimVecEnv {
+    /// `n` environments of `spec` on `threads` threads (0 = one per core).
+    pub fn new(
+        spec: &TaskSpec,
+        n: usize,
+        obs_keys: &[String],
+        seed: u64,
+        threads: usize,
+    ) -> Result<Self> {
+        let envs = (0..n)
+            .map(|_| Env::new(spec.clone(), URDF))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut venv = VecEnv::new(envs, threads)?;
+        let limits = venv.envs()[0].action_limits().to_vec();
+        let probe = venv.envs_mut()[0].reset(0)?;
+        let obs_dim = probe.flat(obs_keys)?.len();
+        Ok(SimVecEnv {
+            venv,
+            obs_keys: obs_keys.to_vec(),
+            limits,
+            obs_dim,
+            seed,
+            episode_count: vec![0; n],
+        })
+    }
+
+    /// Joint limits of the actions.
+    pub fn limits(&self) -> &[[f32; 2]] {
+        &self.limits
+    }
+
+    fn seed_of(&self, env: usize, episode: usize) -> u64 {
+        episode_seed(self.seed, env + self.episode_count.len() * episode)
+    }
+}
+
+impl RlEnv for SimVecEnv {
+    fn num_envs(&self) -> usize {
+        self.venv.len()
+    }
+
+    fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    fn act_dim(&self) -> usize {
+        self.limits.len()
+    }
+
+    fn reset(&mut self) -> Result<Vec<f32>> {
+        let seeds: Vec<u64> = (0..self.venv.len())
+            .map(|i| self.seed_of(i, self.episode_count[i]))
+            .collect();
+        let keys = &self.obs_keys;
+        let out = self
+            .venv
+            .map(|i, e| e.reset(seeds[i]).and_then(|o| o.flat(keys)));
+        let mut obs = Vec::new();
+        for o in out {
+            obs.extend(o?);
+        }
+        Ok(obs)
+    }
+
+    fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
+        let ad = self.limits.len();
+        let n = self.venv.len();
+        let raw: Vec<Vec<f32>> = actions
+            .chunks(ad)
+            .map(|a| denormalise_action(a, &self.limits))
+            .collect();
+        let next_seeds: Vec<u64> = (0..n)
+            .map(|i| self.seed_of(i, self.episode_count[i] + 1))
+            .collect();
+        let keys = &self.obs_keys;
+        let out = self.venv.map(
+            |i, env| -> Result<(Vec<f32>, f32, bool, bool, bool), SimError> {
+                let (reward, done, timeout, success, obs) = match env.step(&raw[i]) {
+                    Ok(s) => (
+                        s.reward,
+                        s.done,
+                        s.info.timed_out,
+                        s.info.progress.success,
+                        Some(s.obs),
+                    ),
+                    // A diverged episode ends as a failure.
+                    Err(SimError::Diverged { .. }) => (0.0, true, false, false, None),
+                    Err(e) => return Err(e),
+                };
+                let obs = if done {
+                    env.reset(next_seeds[i])?
+                } else {
+                    obs.unwrap_or_else(|| env.observe())
+                };
+                Ok((obs.flat(keys)?, reward, done, timeout, success))
+            },
+        );
+        let mut b = StepBatch::default();
+        for (i, o) in out.into_iter().enumerate() {
+            let (obs, r, d, t, s) = o?;
+            b.obs.extend(obs);
+            b.rewards.push(r);
+            b.dones.push(d);
+            b.timeouts.push(t);
+            b.successes.push(s);
+            if d {
+                self.episode_count[i] += 1;
+            }
+        }
+        Ok(b)
+    }
+}
+
+/// A toy problem: observe a target `t` in [-0.8, 0.8] and the time, act
+/// `a`; reward `1 - (a - t)^2` per step; episodes of `len` steps end by
+/// time-out; success when the last action was within 0.1 of the target.
+pub struct ToyEnv {
+    targets: Vec<f32>,
+    t: Vec<usize>,
+    len: usize,
+    rng: ChaCha8Rng,
+}
+
+impl ToyEnv {
+    /// `n` environments, episodes of `len` steps, seeded.
+    pub fn new(n: usize, len: usize, seed: u64) -> Self {
+        ToyEnv {
+            targets: vec![0.0; n],
+            t: vec![0; n],
+            len: len.max(1),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    fn obs_of(&self, i: usize) -> [f32; 2] {
+        [self.targets[i], self.t[i] as f32 / self.len as f32]
+    }
+}
+
+impl RlEnv for ToyEnv {
+    fn num_envs(&self) -> usize {
+        self.targets.len()
+    }
+
+    fn obs_dim(&self) -> usize {
+        2
+    }
+
+    fn act_dim(&self) -> usize {
+        1
+    }
+
+    fn reset(&mut self) -> Result<Vec<f32>> {
+        let mut obs = Vec::new();
+        for i in 0..self.targets.len() {
+            self.targets[i] = self.rng.random_range(-0.8..0.8);
+            self.t[i] = 0;
+            obs.extend(self.obs_of(i));
+        }
+        Ok(obs)
+    }
+
+    fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
+        let mut b = StepBatch::default();
+        for (i, a) in actions.iter().enumerate().take(self.targets.len()) {
+            let a = a.clamp(-1.0, 1.0);
+            let err = a - self.targets[i];
+            self.t[i] += 1;
+            let done = self.t[i] >= self.len;
+            b.rewards.push(1.0 - err * err);
+            b.dones.push(done);
+            b.timeouts.push(done);
+            b.successes.push(done && err.abs() < 0.1);
+            if done {
+                self.targets[i] = self.rng.random_range(-0.8..0.8);
+                self.t[i] = 0;
+            }
+            b.obs.extend(self.obs_of(i));
+        }
+        Ok(b)
+    }
+}

@@ -1,0 +1,237 @@
+//! Evaluation in the simulator: N seeded episodes of a deterministic policy
+//! stepped together (one batched forward pass per step), the success rate
+//! with its 95% Wilson interval, the mean episode length and the failure
+//! modes (never grasped, dropped in transport, not released, timed out).
+
+use serde::Serialize;
+
+use super::demos::denormalise_action;
+use super::{Result, TrainError};
+use crate::expert::episode_seed;
+use crate::metrics::SuccessRate;
+use crate::sim::{Env, Observation, TaskKind, TaskSpec, VecEnv, URDF};
+
+/// Why an episode failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailureMode {
+    /// The cube was never lifted above the threshold.
+    NeverGrasped,
+    /// Lifted, then dropped (or knocked off) before the goal.
+    DroppedInTransport,
+    /// Pick-and-place: carried into the target area but not set down there.
+    NotReleased,
+    /// Lifted and not dropped, but the time ran out (e.g. not held long enough).
+    TimedOut,
+    /// The physics diverged under the policy's commands.
+    Diverged,
+}
+
+/// One evaluated episode.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    /// Episode seed.
+    pub seed: u64,
+    /// Task achieved.
+    pub success: bool,
+    /// Steps run.
+    pub steps: usize,
+    /// Why it failed.
+    pub failure: Option<FailureMode>,
+    /// Highest cube height above rest (m).
+    pub max_cube_height: f32,
+    /// Whether a hand or arm link ever touched the cube.
+    pub touched: bool,
+}
+
+/// Failure counts.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct FailureCounts {
+    /// [`FailureMode::NeverGrasped`].
+    pub never_grasped: usize,
+    /// Of those, episodes where the robot never even touched the cube.
+    pub never_touched: usize,
+    /// [`FailureMode::DroppedInTransport`].
+    pub dropped_in_transport: usize,
+    /// [`FailureMode::NotReleased`].
+    pub not_released: usize,
+    /// [`FailureMode::TimedOut`].
+    pub timed_out: usize,
+    /// [`FailureMode::Diverged`].
+    pub diverged: usize,
+}
+
+/// The result of an evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    /// Task.
+    pub task: TaskKind,
+    /// Run seed.
+    pub seed: u64,
+    /// Success rate and interval.
+    pub success: SuccessRate,
+    /// Mean episode length (steps).
+    pub mean_length: f64,
+    /// Failure modes.
+    pub failures: FailureCounts,
+    /// Every episode.
+    pub episodes: Vec<EpisodeResult>,
+    /// Wall time (s).
+    pub seconds: f64,
+}
+
+fn classify(kind: TaskKind, p: &crate::sim::task::Progress) -> FailureMode {
+    if !p.ever_lifted {
+        FailureMode::NeverGrasped
+    } else if kind == TaskKind::PickPlace && p.reached_target {
+        FailureMode::NotReleased
+    } else if p.dropped || p.fell {
+        FailureMode::DroppedInTransport
+    } else {
+        FailureMode::TimedOut
+    }
+}
+
+/// Evaluates a policy given as `act`: raw flattened observations (row-major,
+/// keys `obs_keys`) to normalised actions, which are mapped by the joint
+/// limits. Episode `i` uses seed `episode_seed(seed, i)`; the result only
+/// depends on `seed` (not on `threads`).
+pub fn evaluate(
+    spec: &TaskSpec,
+    obs_keys: &[String],
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+    mut act: impl FnMut(Vec<f32>) -> Result<Vec<f32>>,
+) -> Result<EvalReport> {
+    if episodes == 0 {
+        return Err(TrainError::Config(
+            "evaluation needs at least one episode".into(),
+        ));
+    }
+    let start = std::time::Instant::now();
+    let envs = (0..episodes)
+        .map(|_| Env::new(spec.clone(), URDF))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut venv = VecEnv::new(envs, threads)?;
+    let limits = venv.envs()[0].action_limits().to_vec();
+    let seeds: Vec<u64> = (0..episodes).map(|i| episode_seed(seed, i)).collect();
+    let resets = venv.map(|i, e| e.reset(seeds[i]));
+    let mut obs: Vec<Observation> = resets.into_iter().collect::<Result<_, _>>()?;
+    let mut results: Vec<Option<EpisodeResult>> = vec![None; episodes];
+    let mut max_h = vec![f32::MIN; episodes];
+    let mut touched = vec![false; episodes];
+    let mut steps = vec![0usize; episodes];
+    loop {
+        let active: Vec<usize> = (0..episodes).filter(|&i| results[i].is_none()).collect();
+        if active.is_empty() {
+            break;
+        }
+        let mut rows = Vec::new();
+        for &i in &active {
+            rows.extend(obs[i].flat(obs_keys)?);
+        }
+        let a = act(rows)?;
+        let ad = limits.len();
+        if a.len() != active.len() * ad {
+            return Err(TrainError::Dimension(format!(
+                "the policy gave {} action values for {} environments of {ad}",
+                a.len(),
+                active.len()
+            )));
+        }
+        let mut actions: Vec<Option<Vec<f32>>> = vec![None; episodes];
+        for (k, &i) in active.iter().enumerate() {
+            actions[i] = Some(denormalise_action(&a[k * ad..(k + 1) * ad], &limits));
+        }
+        let out = venv.map(|i, env| {
+            actions[i].as_ref().map(|a| {
+                let r = env.step(a);
+                let touch = env
+                    .cube_contacts()
+                    .iter()
+                    .any(|n| !matches!(n.as_str(), "scene" | "cube" | "box" | "floor"));
+                (r, touch)
+            })
+        });
+        for (i, o) in out.into_iter().enumerate() {
+            let Some((r, touch)) = o else { continue };
+            touched[i] |= touch;
+            steps[i] += 1;
+            match r {
+                Ok(step) => {
+                    max_h[i] = max_h[i].max(step.info.cube_height);
+                    if step.done {
+                        let p = step.info.progress;
+                        results[i] = Some(EpisodeResult {
+                            seed: seeds[i],
+                            success: p.success,
+                            steps: step.info.step,
+                            failure: (!p.success).then(|| classify(spec.kind, &p)),
+                            max_cube_height: max_h[i],
+                            touched: touched[i],
+                        });
+                    }
+                    obs[i] = step.obs;
+                }
+                Err(crate::sim::SimError::Diverged { .. }) => {
+                    results[i] = Some(EpisodeResult {
+                        seed: seeds[i],
+                        success: false,
+                        steps: steps[i],
+                        failure: Some(FailureMode::Diverged),
+                        max_cube_height: max_h[i],
+                        touched: touched[i],
+                    });
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+    let episodes: Vec<EpisodeResult> = results.into_iter().flatten().collect();
+    let mut f = FailureCounts::default();
+    for e in &episodes {
+        match e.failure {
+            Some(FailureMode::NeverGrasped) => {
+                f.never_grasped += 1;
+                f.never_touched += usize::from(!e.touched);
+            }
+            Some(FailureMode::DroppedInTransport) => f.dropped_in_transport += 1,
+            Some(FailureMode::NotReleased) => f.not_released += 1,
+            Some(FailureMode::TimedOut) => f.timed_out += 1,
+            Some(FailureMode::Diverged) => f.diverged += 1,
+            None => {}
+        }
+    }
+    let n = episodes.len();
+    Ok(EvalReport {
+        task: spec.kind,
+        seed,
+        success: SuccessRate::new(episodes.iter().filter(|e| e.success).count(), n),
+        mean_length: episodes.iter().map(|e| e.steps as f64).sum::<f64>() / n as f64,
+        failures: f,
+        episodes,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Evaluates a checkpoint's policy on a task (dimensions checked first).
+pub fn evaluate_policy(
+    policy: &super::checkpoint::Policy,
+    spec: &TaskSpec,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+) -> Result<EvalReport> {
+    let mut probe = Env::new(spec.clone(), URDF)?;
+    let o = probe.reset(0)?;
+    policy.check_dims(&o, probe.action_limits().len())?;
+    evaluate(
+        spec,
+        &policy.meta.obs_keys,
+        episodes,
+        seed,
+        threads,
+        |rows| policy.mean_actions(rows),
+    )
+}

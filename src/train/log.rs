@@ -1,0 +1,262 @@
+//! Training logs: one CSV row per epoch or iteration (`log.csv` in the run
+//! folder, appended on `--resume`) and PNG plots of its columns
+//! (`curves.png`), drawn with plotters' bitmap backend.
+
+use std::io::Write;
+use std::path::Path;
+
+use serde::Serialize;
+
+use super::{io_err, Result, TrainError};
+
+/// One row of the log; absent values are written empty.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct LogRow {
+    /// Epoch (BC) or iteration (PPO), from 1.
+    pub iteration: usize,
+    /// Environment steps so far (PPO).
+    pub env_steps: Option<u64>,
+    /// Training loss (BC: its loss; PPO: total loss).
+    pub train_loss: Option<f64>,
+    /// Validation loss (BC).
+    pub valid_loss: Option<f64>,
+    /// Surrogate loss (PPO).
+    pub surrogate_loss: Option<f64>,
+    /// Value loss (PPO).
+    pub value_loss: Option<f64>,
+    /// Mean policy entropy.
+    pub entropy: Option<f64>,
+    /// BC loss (BC-PPO).
+    pub bc_loss: Option<f64>,
+    /// lambda_BC (BC-PPO).
+    pub bc_coef: Option<f64>,
+    /// Mean KL between old and new policy (PPO).
+    pub kl: Option<f64>,
+    /// Learning rate.
+    pub lr: Option<f64>,
+    /// Mean reward per step of the rollout.
+    pub mean_reward: Option<f64>,
+    /// Mean return of the episodes finished this iteration.
+    pub mean_return: Option<f64>,
+    /// Success rate of the episodes finished this iteration (training policy).
+    pub success: Option<f64>,
+    /// Success rate of the deterministic evaluation, when one ran.
+    pub eval_success: Option<f64>,
+    /// Mean gradient norm before clipping.
+    pub grad_norm: Option<f64>,
+    /// Environment steps per second (PPO) or samples per second (BC).
+    pub steps_per_s: Option<f64>,
+    /// Seconds since the start of the run.
+    pub seconds: f64,
+}
+
+const COLUMNS: [&str; 18] = [
+    "iteration",
+    "env_steps",
+    "train_loss",
+    "valid_loss",
+    "surrogate_loss",
+    "value_loss",
+    "entropy",
+    "bc_loss",
+    "bc_coef",
+    "kl",
+    "lr",
+    "mean_reward",
+    "mean_return",
+    "success",
+    "eval_success",
+    "grad_norm",
+    "steps_per_s",
+    "seconds",
+];
+
+impl LogRow {
+    fn values(&self) -> Vec<Option<f64>> {
+        vec![
+            Some(self.iteration as f64),
+            self.env_steps.map(|v| v as f64),
+            self.train_loss,
+            self.valid_loss,
+            self.surrogate_loss,
+            self.value_loss,
+            self.entropy,
+            self.bc_loss,
+            self.bc_coef,
+            self.kl,
+            self.lr,
+            self.mean_reward,
+            self.mean_return,
+            self.success,
+            self.eval_success,
+            self.grad_norm,
+            self.steps_per_s,
+            Some(self.seconds),
+        ]
+    }
+}
+
+/// An append-only CSV log.
+pub struct CsvLog {
+    file: std::fs::File,
+    path: std::path::PathBuf,
+}
+
+impl CsvLog {
+    /// Opens `path`; `append` keeps existing rows (resume), otherwise the
+    /// file is truncated. A header is written to a new or empty file.
+    pub fn open(path: &Path, append: bool) -> Result<Self> {
+        let exists = path.is_file()
+            && std::fs::metadata(path)
+                .map(|m| m.len() > 0)
+                .unwrap_or(false);
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .write(true)
+            .append(append)
+            .truncate(!append)
+            .open(path)
+            .map_err(io_err(path))?;
+        if !(append && exists) {
+            writeln!(file, "{}", COLUMNS.join(",")).map_err(io_err(path))?;
+        }
+        Ok(CsvLog {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Appends a row and flushes.
+    pub fn write(&mut self, row: &LogRow) -> Result<()> {
+        let cells: Vec<String> = row
+            .values()
+            .iter()
+            .map(|v| v.map(|x| format!("{x}")).unwrap_or_default())
+            .collect();
+        writeln!(self.file, "{}", cells.join(",")).map_err(io_err(&self.path))?;
+        self.file.flush().map_err(io_err(&self.path))
+    }
+}
+
+/// A named column of (iteration, value) points.
+pub type Column = (String, Vec<(f64, f64)>);
+
+/// Reads a log written by [`CsvLog`]: the column names and, per column,
+/// the (iteration, value) points present.
+pub fn read_csv(path: &Path) -> Result<Vec<Column>> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    let mut lines = text.lines();
+    let header: Vec<String> = lines
+        .next()
+        .ok_or_else(|| TrainError::Parse {
+            path: path.to_path_buf(),
+            detail: "empty log".into(),
+        })?
+        .split(',')
+        .map(String::from)
+        .collect();
+    let mut cols: Vec<Column> = header.iter().map(|h| (h.clone(), Vec::new())).collect();
+    for line in lines {
+        let cells: Vec<&str> = line.split(',').collect();
+        let Some(x) = cells.first().and_then(|c| c.parse::<f64>().ok()) else {
+            continue;
+        };
+        for (j, c) in cells.iter().enumerate().skip(1) {
+            if let (Some(col), Ok(v)) = (cols.get_mut(j), c.parse::<f64>()) {
+                if v.is_finite() {
+                    col.1.push((x, v));
+                }
+            }
+        }
+    }
+    Ok(cols)
+}
+
+fn register_font() -> bool {
+    static FONT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FONT.get_or_init(|| {
+        for p in [
+            "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+            "/usr/share/fonts/TTF/DejaVuSans.ttf",
+            "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+            "/Library/Fonts/Arial.ttf",
+            "C:\\Windows\\Fonts\\arial.ttf",
+        ] {
+            if let Ok(bytes) = std::fs::read(p) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font(
+                    "sans-serif",
+                    plotters::style::FontStyle::Normal,
+                    bytes,
+                )
+                .is_ok()
+                {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+}
+
+/// Draws every non-empty column of a CSV log (except the bookkeeping ones)
+/// against the iteration into a grid of panels in one PNG. Titles and axis
+/// labels need a system TrueType font (DejaVu Sans); without one the panels
+/// are drawn unlabelled. Returns the number of panels.
+pub fn plot_csv(csv: &Path, png: &Path) -> Result<usize> {
+    use plotters::prelude::*;
+    let cols = read_csv(csv)?;
+    let skip = ["iteration", "env_steps", "seconds"];
+    let series: Vec<_> = cols
+        .into_iter()
+        .filter(|(n, p)| !skip.contains(&n.as_str()) && !p.is_empty())
+        .collect();
+    if series.is_empty() {
+        return Ok(0);
+    }
+    let text = register_font();
+    let ncol = 3usize;
+    let nrow = series.len().div_ceil(ncol);
+    let err = |e: String| TrainError::Parse {
+        path: png.to_path_buf(),
+        detail: format!("plotting: {e}"),
+    };
+    let root = BitMapBackend::new(png, (420 * ncol as u32, 300 * nrow as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let panels = root.split_evenly((nrow, ncol));
+    for ((name, pts), area) in series.iter().zip(panels.iter()) {
+        let (x0, x1) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let (y0, y1) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let pad = ((y1 - y0).abs() * 0.05).max(1e-9);
+        let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+        let mut builder = ChartBuilder::on(area);
+        builder.margin(8);
+        if text {
+            builder
+                .caption(name, ("sans-serif", 18))
+                .x_label_area_size(28)
+                .y_label_area_size(56);
+        }
+        let mut chart = builder
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .map_err(|e| err(e.to_string()))?;
+        let mut mesh = chart.configure_mesh();
+        if !text {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(|e| err(e.to_string()))?;
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), &BLUE))
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(series.len())
+}
+
+/// A progress report handed to the caller after each epoch or iteration
+/// (the CLI draws a progress bar from it).
+pub type Progress<'a> = &'a mut dyn FnMut(&LogRow, usize);

@@ -1,0 +1,128 @@
+//! Trainers: behavioural cloning (MSE and MLE), PPO with RSL-RL semantics
+//! and the BC-PPO hybrid of the thesis (section 3.4.4, appendix B), with
+//! their candle-nn models, checkpoints, evaluation in the simulator, logs
+//! and plots.
+//!
+//! Layout of this module:
+//! - [`nn`]: parameter store, MLPs, the Gaussian policy, Adam(W) with
+//!   gradient-norm clipping, observation normalisation;
+//! - [`demos`]: expert state-action pairs from HDF5 datasets (`mask/train`,
+//!   `mask/valid`) or from the scripted expert in memory;
+//! - [`checkpoint`]: safetensors weights with a JSON sidecar, and the
+//!   inference-only [`checkpoint::Policy`];
+//! - [`bc`], [`ppo`] (which also runs BC-PPO): the training loops;
+//! - [`env`]: the vectorised environment trait PPO steps (the simulator or a
+//!   toy problem);
+//! - [`eval`]: success rate, episode length and failure modes in the simulator;
+//! - [`log`]: the CSV log of iterations and its PNG plots;
+//! - [`bench`]: the training-throughput benchmark against PyTorch and the
+//!   results table.
+
+pub mod bc;
+pub mod bench;
+pub mod checkpoint;
+pub mod config;
+pub mod demos;
+pub mod env;
+pub mod eval;
+pub mod log;
+pub mod nn;
+pub mod ppo;
+
+pub use config::{Activation, BcConfig, BcLoss, PpoConfig};
+
+use std::path::PathBuf;
+
+/// The thesis' 24-dimensional observation: arm joints, hand joints, cube position.
+pub const DEFAULT_OBS_KEYS: [&str; 3] = ["arm_joint_pos", "hand_joint_pos", "object_pos"];
+
+/// The default observation keys as owned strings.
+pub fn default_obs_keys() -> Vec<String> {
+    DEFAULT_OBS_KEYS.iter().map(|s| s.to_string()).collect()
+}
+
+/// Version of the code that wrote a checkpoint.
+pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// What can go wrong while training or evaluating.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A tensor operation failed.
+    #[error("tensor operation: {0}")]
+    Tensor(#[from] candle_core::Error),
+    /// The simulator refused something.
+    #[error("simulator: {0}")]
+    Sim(#[from] crate::sim::SimError),
+    /// The dataset could not be read.
+    #[error("dataset: {0}")]
+    Dataset(#[from] dexbridge_datasets::DatasetError),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A JSON or TOML document was malformed.
+    #[error("{path}: {detail}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What was wrong.
+        detail: String,
+    },
+    /// The data has no usable samples.
+    #[error("empty dataset: {0}")]
+    Empty(String),
+    /// Sizes that must agree do not.
+    #[error("dimension mismatch: {0}")]
+    Dimension(String),
+    /// A setting outside its valid range.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// A checkpoint is missing, incomplete or does not fit.
+    #[error("checkpoint {path}: {detail}")]
+    Checkpoint {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// What was wrong.
+        detail: String,
+    },
+    /// Training produced non-finite values.
+    #[error("training diverged: {0}")]
+    Diverged(String),
+}
+
+/// Result alias of the trainers.
+pub type Result<T, E = TrainError> = std::result::Result<T, E>;
+
+/// Wraps an I/O error with its path.
+pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> TrainError {
+    let path = path.into();
+    move |source| TrainError::Io { path, source }
+}
+
+/// The compute device from its name: `cpu`, or `cuda` / `cuda:N` (needs the
+/// `cuda` cargo feature).
+pub fn device_from_name(name: &str) -> Result<candle_core::Device> {
+    match name {
+        "cpu" => Ok(candle_core::Device::Cpu),
+        n if n == "cuda" || n.starts_with("cuda:") => {
+            let ord = n
+                .strip_prefix("cuda:")
+                .map(|s| s.parse::<usize>())
+                .transpose()
+                .map_err(|_| TrainError::Config(format!("bad device {n:?}")))?
+                .unwrap_or(0);
+            Ok(candle_core::Device::new_cuda(ord)?)
+        }
+        other => Err(TrainError::Config(format!(
+            "unknown device {other:?} (use cpu, cuda or cuda:N)"
+        ))),
+    }
+}
+
+/// A flag set from outside (Ctrl-C) that asks a training loop to save a
+/// checkpoint and stop.
+pub type StopFlag = std::sync::Arc<std::sync::atomic::AtomicBool>;

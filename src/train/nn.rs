@@ -1,0 +1,541 @@
+//! Neural-network pieces on candle: a named parameter store with seeded
+//! initialisation, MLPs, the Gaussian policy (mean network and a
+//! state-independent learned log std), Adam(W) with gradient-norm clipping,
+//! and empirical observation normalisation.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::config::Activation;
+use super::{Result, TrainError};
+
+/// ln(2 pi) / 2.
+pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
+
+/// Named trainable tensors in creation order.
+#[derive(Clone, Default)]
+pub struct ParamStore {
+    entries: Vec<(String, Var)>,
+}
+
+impl ParamStore {
+    /// An empty store.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds a parameter.
+    pub fn add(&mut self, name: &str, t: Tensor) -> Result<Var> {
+        let v = Var::from_tensor(&t)?;
+        self.entries.push((name.to_string(), v.clone()));
+        Ok(v)
+    }
+
+    /// The parameters in creation order.
+    pub fn vars(&self) -> Vec<Var> {
+        self.entries.iter().map(|(_, v)| v.clone()).collect()
+    }
+
+    /// Names and parameters.
+    pub fn entries(&self) -> &[(String, Var)] {
+        &self.entries
+    }
+
+    /// Parameters whose name starts with `prefix`.
+    pub fn vars_with_prefix(&self, prefix: &str) -> Vec<Var> {
+        self.entries
+            .iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(_, v)| v.clone())
+            .collect()
+    }
+
+    /// Total number of scalars.
+    pub fn num_scalars(&self) -> usize {
+        self.entries.iter().map(|(_, v)| v.elem_count()).sum()
+    }
+
+    /// The tensors by name (detached copies).
+    pub fn to_map(&self) -> HashMap<String, Tensor> {
+        self.entries
+            .iter()
+            .map(|(n, v)| (n.clone(), v.as_detached_tensor()))
+            .collect()
+    }
+
+    /// Writes all parameters to a safetensors file.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        candle_core::safetensors::save(&self.to_map(), path)?;
+        Ok(())
+    }
+
+    /// Sets every parameter whose name starts with `prefix` from `map`; a
+    /// missing name or a different shape is an error naming it.
+    pub fn load_from(
+        &self,
+        map: &HashMap<String, Tensor>,
+        prefix: &str,
+        path: &Path,
+    ) -> Result<()> {
+        for (name, var) in self.entries.iter().filter(|(n, _)| n.starts_with(prefix)) {
+            let t = map.get(name).ok_or_else(|| TrainError::Checkpoint {
+                path: path.to_path_buf(),
+                detail: format!("missing tensor {name}"),
+            })?;
+            if t.dims() != var.dims() {
+                return Err(TrainError::Checkpoint {
+                    path: path.to_path_buf(),
+                    detail: format!(
+                        "tensor {name} has shape {:?}, the model needs {:?}",
+                        t.dims(),
+                        var.dims()
+                    ),
+                });
+            }
+            var.set(&t.to_device(var.device())?.to_dtype(DType::F32)?)?;
+        }
+        Ok(())
+    }
+}
+
+/// A fully connected network; weights are stored `(in, out)`.
+#[derive(Clone)]
+pub struct Mlp {
+    layers: Vec<(Var, Var)>,
+    activation: Activation,
+}
+
+impl Mlp {
+    /// Builds `in_dim -> hidden... -> out_dim` with PyTorch's default
+    /// initialisation (uniform in ±1/sqrt(fan_in)), registered as
+    /// `{prefix}.{i}.weight` / `.bias`. `out_scale` multiplies the last
+    /// layer's initial weights.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        store: &mut ParamStore,
+        prefix: &str,
+        in_dim: usize,
+        hidden: &[usize],
+        out_dim: usize,
+        activation: Activation,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Result<Self> {
+        let mut dims = vec![in_dim];
+        dims.extend_from_slice(hidden);
+        dims.push(out_dim);
+        let mut layers = Vec::new();
+        for (i, w) in dims.windows(2).enumerate() {
+            let (fi, fo) = (w[0], w[1]);
+            let bound = 1.0 / (fi as f32).sqrt();
+            let wv: Vec<f32> = (0..fi * fo)
+                .map(|_| rng.random_range(-bound..bound))
+                .collect();
+            let bv: Vec<f32> = (0..fo).map(|_| rng.random_range(-bound..bound)).collect();
+            let wt = Tensor::from_vec(wv, (fi, fo), device)?;
+            let bt = Tensor::from_vec(bv, fo, device)?;
+            let wvar = store.add(&format!("{prefix}.{i}.weight"), wt)?;
+            let bvar = store.add(&format!("{prefix}.{i}.bias"), bt)?;
+            layers.push((wvar, bvar));
+        }
+        Ok(Mlp { layers, activation })
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.layers.first().map(|(w, _)| w.dims()[0]).unwrap_or(0)
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.layers.last().map(|(w, _)| w.dims()[1]).unwrap_or(0)
+    }
+
+    /// Forward pass of a `(batch, in)` tensor.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        let n = self.layers.len();
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            h = h.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
+            if i + 1 < n {
+                h = match self.activation {
+                    Activation::Relu => h.relu()?,
+                    Activation::Elu => h.elu(1.0)?,
+                    Activation::Tanh => h.tanh()?,
+                };
+            }
+        }
+        Ok(h)
+    }
+}
+
+/// A diagonal Gaussian policy: `N(mean(s), exp(log_std)^2)`.
+#[derive(Clone)]
+pub struct GaussianPolicy {
+    /// The mean network.
+    pub mean: Mlp,
+    /// State-independent log standard deviation, shape `(act_dim,)`.
+    pub log_std: Var,
+}
+
+impl GaussianPolicy {
+    /// A policy registered under `actor.*` with initial std `init_std`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        store: &mut ParamStore,
+        obs_dim: usize,
+        hidden: &[usize],
+        act_dim: usize,
+        activation: Activation,
+        init_std: f64,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Result<Self> {
+        let mean = Mlp::new(
+            store, "actor", obs_dim, hidden, act_dim, activation, rng, device,
+        )?;
+        let ls = Tensor::full(init_std.ln() as f32, act_dim, device)?;
+        let log_std = store.add("actor.log_std", ls)?;
+        Ok(GaussianPolicy { mean, log_std })
+    }
+
+    /// Action dimension.
+    pub fn act_dim(&self) -> usize {
+        self.mean.out_dim()
+    }
+
+    /// Mean actions of a batch of (normalised) observations.
+    pub fn forward_mean(&self, obs: &Tensor) -> Result<Tensor> {
+        self.mean.forward(obs)
+    }
+
+    /// Log-probability of `actions` `(batch, act)` under the means `mu`:
+    /// `sum_i -(a_i - mu_i)^2 / (2 sigma_i^2) - log sigma_i - ln(2 pi)/2`, shape `(batch,)`.
+    pub fn log_prob(&self, mu: &Tensor, actions: &Tensor) -> Result<Tensor> {
+        let ls = self.log_std.as_tensor();
+        let inv_var = ls.affine(-2.0, 0.0)?.exp()?; // 1 / sigma^2
+        let sq = (actions - mu)?
+            .sqr()?
+            .broadcast_mul(&inv_var)?
+            .affine(-0.5, 0.0)?;
+        let per_dim = sq.broadcast_sub(&ls.affine(1.0, HALF_LN_2PI)?)?;
+        Ok(per_dim.sum(1)?)
+    }
+
+    /// Entropy of the policy per sample (the same for every state), a scalar.
+    pub fn entropy(&self) -> Result<Tensor> {
+        Ok(self
+            .log_std
+            .as_tensor()
+            .affine(1.0, 0.5 + HALF_LN_2PI)?
+            .sum_all()?)
+    }
+
+    /// The current standard deviations.
+    pub fn std(&self) -> Result<Vec<f32>> {
+        Ok(self.log_std.as_tensor().exp()?.to_vec1()?)
+    }
+}
+
+/// Adam with decoupled weight decay (AdamW; plain Adam at decay 0) whose
+/// state can be saved, with global gradient-norm clipping.
+pub struct AdamW {
+    vars: Vec<Var>,
+    m: Vec<Var>,
+    v: Vec<Var>,
+    /// Learning rate.
+    pub lr: f64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator epsilon.
+    pub eps: f64,
+    /// Steps taken.
+    pub t: u64,
+}
+
+impl AdamW {
+    /// An optimiser of `vars` with PyTorch's betas and epsilon.
+    pub fn new(vars: Vec<Var>, lr: f64, weight_decay: f64) -> Result<Self> {
+        let mut m = Vec::new();
+        let mut v = Vec::new();
+        for var in &vars {
+            m.push(Var::zeros(var.shape(), DType::F32, var.device())?);
+            v.push(Var::zeros(var.shape(), DType::F32, var.device())?);
+        }
+        Ok(AdamW {
+            vars,
+            m,
+            v,
+            lr,
+            weight_decay,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            t: 0,
+        })
+    }
+
+    /// The global L2 norm of the gradients of the optimised parameters.
+    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        let mut total = 0f64;
+        for var in &self.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+            }
+        }
+        Ok(total.sqrt())
+    }
+
+    /// One step. With `max_grad_norm > 0` the gradients are first scaled by
+    /// `min(1, max_grad_norm / (norm + 1e-6))` (PyTorch's `clip_grad_norm_`).
+    /// Returns the gradient norm before clipping.
+    pub fn step(&mut self, grads: &GradStore, max_grad_norm: f64) -> Result<f64> {
+        let norm = self.grad_norm(grads)?;
+        if !norm.is_finite() {
+            return Err(TrainError::Diverged(format!("gradient norm is {norm}")));
+        }
+        let coef = if max_grad_norm > 0.0 {
+            (max_grad_norm / (norm + 1e-6)).min(1.0)
+        } else {
+            1.0
+        };
+        self.t += 1;
+        let t = self.t as i32;
+        let bc1 = 1.0 - self.beta1.powi(t);
+        let bc2 = 1.0 - self.beta2.powi(t);
+        for ((var, m), v) in self.vars.iter().zip(&self.m).zip(&self.v) {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = if coef < 1.0 {
+                g.affine(coef, 0.0)?
+            } else {
+                g.clone()
+            };
+            let nm = ((m.as_tensor() * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
+            let nv = ((v.as_tensor() * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            let denom = (nv.affine(1.0 / bc2, 0.0)?.sqrt()? + self.eps)?;
+            let upd = (nm.affine(1.0 / bc1, 0.0)? / denom)?;
+            let decayed = var
+                .as_tensor()
+                .affine(1.0 - self.lr * self.weight_decay, 0.0)?;
+            var.set(&(decayed - upd.affine(self.lr, 0.0)?)?)?;
+            m.set(&nm)?;
+            v.set(&nv)?;
+        }
+        Ok(norm)
+    }
+
+    /// Moments by parameter index, for checkpoints.
+    pub fn state_map(&self) -> HashMap<String, Tensor> {
+        let mut out = HashMap::new();
+        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
+            out.insert(format!("m.{i}"), m.as_detached_tensor());
+            out.insert(format!("v.{i}"), v.as_detached_tensor());
+        }
+        out
+    }
+
+    /// Restores moments written by [`AdamW::state_map`].
+    pub fn load_state(&mut self, map: &HashMap<String, Tensor>, t: u64, path: &Path) -> Result<()> {
+        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
+            for (key, var) in [(format!("m.{i}"), m), (format!("v.{i}"), v)] {
+                let src = map.get(&key).ok_or_else(|| TrainError::Checkpoint {
+                    path: path.to_path_buf(),
+                    detail: format!("optimiser state lacks {key}"),
+                })?;
+                if src.dims() != var.dims() {
+                    return Err(TrainError::Checkpoint {
+                        path: path.to_path_buf(),
+                        detail: format!("optimiser state {key} has the wrong shape"),
+                    });
+                }
+                var.set(&src.to_device(var.device())?)?;
+            }
+        }
+        self.t = t;
+        Ok(())
+    }
+}
+
+/// Added to the standard deviation before dividing (RSL-RL's empirical
+/// normalisation uses the same): a dimension that never varies in the data
+/// does not blow up tiny deviations at run time.
+pub const STD_EPS: f64 = 1e-2;
+
+/// Empirical observation normalisation: running mean and variance
+/// (parallel-combined batches), applied as `(x - mean) / (std + 0.01)`
+/// and clipped to ±`clip`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObsNorm {
+    /// Per-dimension mean.
+    pub mean: Vec<f64>,
+    /// Per-dimension variance.
+    pub var: Vec<f64>,
+    /// Samples seen.
+    pub count: f64,
+    /// Whether normalisation is applied at all.
+    pub enabled: bool,
+    /// Clip of the normalised values.
+    pub clip: f64,
+}
+
+impl ObsNorm {
+    /// Identity statistics for `dim` values.
+    pub fn new(dim: usize, enabled: bool) -> Self {
+        ObsNorm {
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+            count: 0.0,
+            enabled,
+            clip: 10.0,
+        }
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.mean.len()
+    }
+
+    /// Folds a batch of rows (row-major, `dim` wide) into the statistics.
+    pub fn update(&mut self, rows: &[f32]) {
+        let d = self.dim();
+        if d == 0 || rows.is_empty() || !self.enabled {
+            return;
+        }
+        let n = (rows.len() / d) as f64;
+        let mut bm = vec![0f64; d];
+        for r in rows.chunks_exact(d) {
+            for (m, x) in bm.iter_mut().zip(r) {
+                *m += f64::from(*x);
+            }
+        }
+        bm.iter_mut().for_each(|m| *m /= n);
+        let mut bv = vec![0f64; d];
+        for r in rows.chunks_exact(d) {
+            for ((v, x), m) in bv.iter_mut().zip(r).zip(&bm) {
+                let e = f64::from(*x) - m;
+                *v += e * e;
+            }
+        }
+        bv.iter_mut().for_each(|v| *v /= n);
+        let tot = self.count + n;
+        for i in 0..d {
+            let delta = bm[i] - self.mean[i];
+            let m2 = self.var[i] * self.count + bv[i] * n + delta * delta * self.count * n / tot;
+            self.mean[i] += delta * n / tot;
+            self.var[i] = m2 / tot;
+        }
+        self.count = tot;
+    }
+
+    /// Normalises rows in place.
+    pub fn apply(&self, rows: &mut [f32]) {
+        let d = self.dim();
+        if !self.enabled || d == 0 {
+            return;
+        }
+        for r in rows.chunks_exact_mut(d) {
+            for ((x, m), v) in r.iter_mut().zip(&self.mean).zip(&self.var) {
+                let z = (f64::from(*x) - m) / (v.sqrt() + STD_EPS);
+                *x = z.clamp(-self.clip, self.clip) as f32;
+            }
+        }
+    }
+}
+
+/// A seeded random generator for initialisation and sampling.
+pub fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+/// Samples standard normal values (Box-Muller).
+pub fn randn(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n + 1);
+    while out.len() < n {
+        let u1: f64 = rng.random::<f64>().max(1e-12);
+        let u2: f64 = rng.random::<f64>();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let th = 2.0 * std::f64::consts::PI * u2;
+        out.push((r * th.cos()) as f32);
+        out.push((r * th.sin()) as f32);
+    }
+    out.truncate(n);
+    out
+}
+
+/// A `(rows, cols)` tensor from row-major values.
+pub fn matrix(data: Vec<f32>, cols: usize, device: &Device) -> Result<Tensor> {
+    if cols == 0 || !data.len().is_multiple_of(cols) {
+        return Err(TrainError::Dimension(format!(
+            "{} values do not form rows of {cols}",
+            data.len()
+        )));
+    }
+    let rows = data.len() / cols;
+    Ok(Tensor::from_vec(data, (rows, cols), device)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn log_prob_matches_the_closed_form() {
+        let dev = Device::Cpu;
+        let mut store = ParamStore::new();
+        let mut r = rng(1);
+        let pol = GaussianPolicy::new(&mut store, 3, &[4], 2, Activation::Relu, 0.5, &mut r, &dev)
+            .unwrap();
+        let mu = Tensor::from_vec(vec![0.1f32, -0.2, 0.3, 0.0], (2, 2), &dev).unwrap();
+        let a = Tensor::from_vec(vec![0.4f32, -0.2, -0.7, 1.0], (2, 2), &dev).unwrap();
+        let lp: Vec<f32> = pol.log_prob(&mu, &a).unwrap().to_vec1().unwrap();
+        let s: f64 = 0.5;
+        let closed = |x: f64, m: f64| {
+            -(x - m).powi(2) / (2.0 * s * s) - s.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+        };
+        let e0 = closed(0.4, 0.1) + closed(-0.2, -0.2);
+        let e1 = closed(-0.7, 0.3) + closed(1.0, 0.0);
+        assert!((f64::from(lp[0]) - e0).abs() < 1e-5, "{} vs {e0}", lp[0]);
+        assert!((f64::from(lp[1]) - e1).abs() < 1e-5, "{} vs {e1}", lp[1]);
+        let h = f64::from(pol.entropy().unwrap().to_scalar::<f32>().unwrap());
+        let eh = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln() + s.ln());
+        assert!((h - eh).abs() < 1e-5);
+    }
+
+    #[test]
+    fn grad_clipping_bounds_the_step() {
+        let dev = Device::Cpu;
+        let mut store = ParamStore::new();
+        let w = store
+            .add("w", Tensor::new(&[3.0f32, 4.0], &dev).unwrap())
+            .unwrap();
+        let loss = w.as_tensor().sum_all().unwrap().affine(100.0, 0.0).unwrap();
+        let grads = loss.backward().unwrap();
+        let opt = AdamW::new(store.vars(), 0.1, 0.0).unwrap();
+        let n = opt.grad_norm(&grads).unwrap();
+        assert!((n - 100.0 * 2f64.sqrt()).abs() < 1e-3, "{n}");
+    }
+
+    #[test]
+    fn obs_norm_matches_batch_statistics() {
+        let mut n = ObsNorm::new(2, true);
+        n.update(&[1.0, 10.0, 3.0, 10.0]);
+        n.update(&[5.0, 40.0]);
+        assert!((n.mean[0] - 3.0).abs() < 1e-9);
+        assert!((n.mean[1] - 20.0).abs() < 1e-9);
+        assert!((n.var[0] - 8.0 / 3.0).abs() < 1e-9);
+        let mut x = vec![3.0, 20.0];
+        n.apply(&mut x);
+        assert!(x[0].abs() < 1e-6 && x[1].abs() < 1e-6);
+    }
+}

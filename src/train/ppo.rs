@@ -1,0 +1,669 @@
+//! PPO with RSL-RL semantics (section 3.2.4, appendix B) and BC-PPO
+//! (section 3.4.4): rollouts of `steps_per_env` steps from N environments,
+//! time-out bootstrapping (`r += gamma * V(s) * timed_out`), GAE, advantages
+//! normalised over the batch, `epochs x mini_batches` updates of the clipped
+//! surrogate, the clipped value loss and the entropy bonus, gradient-norm
+//! clipping and the adaptive KL learning-rate schedule. With `bc_coef > 0`
+//! and demos, every update adds `lambda_BC x` the MLE BC loss on
+//! `bc_batch_size` expert pairs (BC-PPO), optionally with a sampling
+//! schedule, a geometric decay of lambda_BC and a warm start from a BC
+//! checkpoint.
+
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+
+use candle_core::{Device, Tensor};
+use rand::seq::SliceRandom;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use super::checkpoint::{self, ActionSpec, ActorCritic, Arch, CheckpointMeta, TrainProgress};
+use super::config::PpoConfig;
+use super::demos::{DemoSet, DemoSource};
+use super::env::RlEnv;
+use super::log::{CsvLog, LogRow};
+use super::nn::{self, AdamW, ObsNorm};
+use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
+use crate::sim::TaskSpec;
+
+/// Generalised advantage estimation over a rollout stored step-major
+/// (`[t * n_envs + e]`): `delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t`,
+/// `A_t = delta_t + gamma lambda (1 - d_t) A_{t+1}`, `V_T = last_values`.
+/// Returns (returns, advantages), `returns = A + V`.
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    dones: &[bool],
+    last_values: &[f32],
+    gamma: f64,
+    lam: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    let n = last_values.len();
+    let steps = rewards.len() / n.max(1);
+    let mut adv = vec![0f32; rewards.len()];
+    let mut next_adv = vec![0f64; n];
+    for t in (0..steps).rev() {
+        for e in 0..n {
+            let k = t * n + e;
+            let next_v = if t + 1 == steps {
+                last_values[e]
+            } else {
+                values[k + n]
+            };
+            let not_done = if dones[k] { 0.0 } else { 1.0 };
+            let delta =
+                f64::from(rewards[k]) + not_done * gamma * f64::from(next_v) - f64::from(values[k]);
+            next_adv[e] = delta + not_done * gamma * lam * next_adv[e];
+            adv[k] = next_adv[e] as f32;
+        }
+    }
+    let ret = adv.iter().zip(values).map(|(a, v)| a + v).collect();
+    (ret, adv)
+}
+
+/// One iteration's transitions, step-major.
+#[derive(Debug, Default, Clone)]
+pub struct Rollout {
+    /// Normalised observations.
+    pub obs: Vec<f32>,
+    /// Sampled (unclamped) normalised actions.
+    pub actions: Vec<f32>,
+    /// Log-probabilities under the acting policy.
+    pub logp: Vec<f32>,
+    /// Means of the acting policy.
+    pub mu: Vec<f32>,
+    /// Values of the acting critic.
+    pub values: Vec<f32>,
+    /// Rewards (with time-out bootstrapping).
+    pub rewards: Vec<f32>,
+    /// Episode ended after the step.
+    pub dones: Vec<bool>,
+    /// Returns from GAE.
+    pub returns: Vec<f32>,
+    /// Normalised advantages.
+    pub advantages: Vec<f32>,
+    /// Standard deviations of the acting policy.
+    pub sigma: Vec<f32>,
+}
+
+/// Statistics of one update.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct UpdateStats {
+    /// Mean surrogate loss.
+    pub surrogate: f64,
+    /// Mean value loss.
+    pub value: f64,
+    /// Mean entropy.
+    pub entropy: f64,
+    /// Mean BC loss (if demos are used).
+    pub bc: Option<f64>,
+    /// Mean KL.
+    pub kl: f64,
+    /// Mean total loss.
+    pub total: f64,
+    /// Mean gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Learning rate after the update.
+    pub lr: f64,
+}
+
+/// The learner: model, optimiser, normaliser and random streams.
+pub struct PpoLearner {
+    /// Actor and critic.
+    pub model: ActorCritic,
+    /// Adam over both.
+    pub opt: AdamW,
+    /// Settings.
+    pub cfg: PpoConfig,
+    /// Observation normalisation.
+    pub norm: ObsNorm,
+    rng: ChaCha8Rng,
+    bc_rng: ChaCha8Rng,
+    /// Expert pairs (BC-PPO).
+    pub demos: Option<DemoSet>,
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(f64::from(t.to_scalar::<f32>()?))
+}
+
+impl PpoLearner {
+    /// A fresh learner for `obs_dim -> act_dim`.
+    pub fn new(
+        cfg: &PpoConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        let arch = Arch {
+            obs_dim,
+            act_dim,
+            actor_hidden: cfg.actor_hidden.clone(),
+            critic_hidden: cfg.critic_hidden.clone(),
+            activation: cfg.activation,
+            init_std: cfg.init_std,
+        };
+        let model = ActorCritic::new(&arch, seed, device)?;
+        let opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
+        Ok(PpoLearner {
+            model,
+            opt,
+            cfg: cfg.clone(),
+            norm: ObsNorm::new(obs_dim, cfg.normalize_obs),
+            rng: nn::rng(seed.wrapping_add(1)),
+            bc_rng: nn::rng(seed.wrapping_add(2)),
+            demos: None,
+        })
+    }
+
+    /// Samples actions for raw observations (updating the normaliser);
+    /// returns the normalised observations, actions, log-probabilities,
+    /// means and values.
+    #[allow(clippy::type_complexity)]
+    pub fn act(
+        &mut self,
+        raw: &[f32],
+    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)> {
+        self.norm.update(raw);
+        let mut o = raw.to_vec();
+        self.norm.apply(&mut o);
+        let dev = self.model.device.clone();
+        let x = nn::matrix(o.clone(), self.model.arch.obs_dim, &dev)?;
+        let mu_t = self.model.policy.forward_mean(&x)?.detach();
+        let mu: Vec<f32> = mu_t.flatten_all()?.to_vec1()?;
+        let sigma = self.model.policy.std()?;
+        let ad = self.model.arch.act_dim;
+        let eps = nn::randn(&mut self.rng, mu.len());
+        let a: Vec<f32> = mu
+            .iter()
+            .zip(&eps)
+            .enumerate()
+            .map(|(i, (m, e))| m + sigma[i % ad] * e)
+            .collect();
+        let at = nn::matrix(a.clone(), ad, &dev)?;
+        let logp: Vec<f32> = self.model.policy.log_prob(&mu_t, &at)?.to_vec1()?;
+        let v: Vec<f32> = self.model.value(&x)?.to_vec1()?;
+        Ok((o, a, logp, mu, v))
+    }
+
+    /// Values of raw observations (normaliser not updated).
+    pub fn values(&self, raw: &[f32]) -> Result<Vec<f32>> {
+        let mut o = raw.to_vec();
+        self.norm.apply(&mut o);
+        let x = nn::matrix(o, self.model.arch.obs_dim, &self.model.device)?;
+        Ok(self.model.value(&x)?.to_vec1()?)
+    }
+
+    /// Expert pairs per update under the sampling schedule.
+    pub fn bc_batch(&self) -> usize {
+        let Some(d) = &self.demos else { return 0 };
+        match self.cfg.bc_passes_per_iteration {
+            Some(p) => {
+                let updates = (self.cfg.epochs * self.cfg.mini_batches) as f64;
+                ((p * d.len() as f64 / updates).ceil() as usize).max(1)
+            }
+            None => self.cfg.bc_batch_size,
+        }
+    }
+
+    /// The PPO (+ BC) update on a rollout whose returns and advantages are set.
+    pub fn update(&mut self, r: &Rollout, bc_coef: f64) -> Result<UpdateStats> {
+        let od = self.model.arch.obs_dim;
+        let ad = self.model.arch.act_dim;
+        let n = r.values.len();
+        let mb = n / self.cfg.mini_batches;
+        if mb == 0 {
+            return Err(TrainError::Config("mini-batches are empty".into()));
+        }
+        let dev = self.model.device.clone();
+        let mut st = UpdateStats::default();
+        let mut count = 0usize;
+        let clip = self.cfg.clip;
+        for _ in 0..self.cfg.epochs {
+            let mut perm: Vec<usize> = (0..n).collect();
+            perm.shuffle(&mut self.rng);
+            for k in 0..self.cfg.mini_batches {
+                let idx = &perm[k * mb..(k + 1) * mb];
+                let pick = |src: &[f32], w: usize| -> Vec<f32> {
+                    let mut out = Vec::with_capacity(idx.len() * w);
+                    for &i in idx {
+                        out.extend_from_slice(&src[i * w..(i + 1) * w]);
+                    }
+                    out
+                };
+                let obs = nn::matrix(pick(&r.obs, od), od, &dev)?;
+                let act = nn::matrix(pick(&r.actions, ad), ad, &dev)?;
+                let old_logp = Tensor::from_vec(pick(&r.logp, 1), idx.len(), &dev)?;
+                let adv = Tensor::from_vec(pick(&r.advantages, 1), idx.len(), &dev)?;
+                let ret = Tensor::from_vec(pick(&r.returns, 1), idx.len(), &dev)?;
+                let old_v = Tensor::from_vec(pick(&r.values, 1), idx.len(), &dev)?;
+                let old_mu = pick(&r.mu, ad);
+                let old_sigma = pick(&r.sigma, ad);
+
+                let mu = self.model.policy.forward_mean(&obs)?;
+                let logp = self.model.policy.log_prob(&mu, &act)?;
+                let value = self.model.value(&obs)?;
+                let entropy = self.model.policy.entropy()?;
+
+                // KL(old || new) of diagonal Gaussians, averaged over the mini-batch.
+                let mu_v: Vec<f32> = mu.flatten_all()?.to_vec1()?;
+                let sig = self.model.policy.std()?;
+                let mut kl = 0f64;
+                for (j, (m_new, m_old)) in mu_v.iter().zip(&old_mu).enumerate() {
+                    let (s_new, s_old) = (f64::from(sig[j % ad]), f64::from(old_sigma[j]));
+                    let dm = f64::from(m_old - m_new);
+                    kl += (s_new / s_old).ln() + (s_old * s_old + dm * dm) / (2.0 * s_new * s_new)
+                        - 0.5;
+                }
+                let kl = kl / idx.len() as f64;
+                if self.cfg.schedule == "adaptive" {
+                    if kl > 2.0 * self.cfg.desired_kl {
+                        self.opt.lr = (self.opt.lr / 1.5).max(1e-5);
+                    } else if kl < self.cfg.desired_kl / 2.0 && kl > 0.0 {
+                        self.opt.lr = (self.opt.lr * 1.5).min(1e-2);
+                    }
+                }
+
+                let ratio = (logp - old_logp)?.exp()?;
+                let s1 = (&ratio * &adv)?.neg()?;
+                let s2 = (ratio.clamp(1.0 - clip, 1.0 + clip)? * &adv)?.neg()?;
+                let surrogate = s1.maximum(&s2)?.mean_all()?;
+                let vl = (&value - &ret)?.sqr()?;
+                let value_loss = if self.cfg.clipped_value_loss {
+                    let vc = (&old_v + (&value - &old_v)?.clamp(-clip, clip)?)?;
+                    let vcl = (vc - &ret)?.sqr()?;
+                    vl.maximum(&vcl)?.mean_all()?
+                } else {
+                    vl.mean_all()?
+                };
+                let mut loss = ((&surrogate + value_loss.affine(self.cfg.value_coef, 0.0)?)?
+                    - entropy.affine(self.cfg.entropy_coef, 0.0)?)?;
+                if let Some(d) = &self.demos {
+                    let b = self.bc_batch();
+                    let eidx: Vec<usize> = (0..b)
+                        .map(|_| self.bc_rng.random_range(0..d.len()))
+                        .collect();
+                    let (eo, ea) = super::bc::batch(d, &eidx, &self.norm, &dev)?;
+                    let emu = self.model.policy.forward_mean(&eo)?;
+                    let bc = self.model.policy.log_prob(&emu, &ea)?.mean_all()?.neg()?;
+                    *st.bc.get_or_insert(0.0) += scalar(&bc)?;
+                    loss = (loss + bc.affine(bc_coef, 0.0)?)?;
+                }
+                let total = scalar(&loss)?;
+                if !total.is_finite() {
+                    return Err(TrainError::Diverged(format!("PPO loss is {total}")));
+                }
+                let grads = loss.backward()?;
+                st.grad_norm += self.opt.step(&grads, self.cfg.max_grad_norm)?;
+                st.surrogate += scalar(&surrogate)?;
+                st.value += scalar(&value_loss)?;
+                st.entropy += scalar(&entropy)?;
+                st.kl += kl;
+                st.total += total;
+                count += 1;
+            }
+        }
+        let c = count.max(1) as f64;
+        st.surrogate /= c;
+        st.value /= c;
+        st.entropy /= c;
+        st.kl /= c;
+        st.total /= c;
+        st.grad_norm /= c;
+        st.bc = st.bc.map(|b| b / c);
+        st.lr = self.opt.lr;
+        Ok(st)
+    }
+}
+
+/// Everything a PPO or BC-PPO run needs.
+pub struct PpoRun<E: RlEnv> {
+    /// Settings.
+    pub cfg: PpoConfig,
+    /// The environments.
+    pub env: E,
+    /// The simulator task (evaluation, metadata); `None` for a toy environment.
+    pub spec: Option<TaskSpec>,
+    /// Action layout written into checkpoints.
+    pub action: ActionSpec,
+    /// Expert demos (BC-PPO) and their provenance.
+    pub demos: Option<(DemoSet, DemoSource)>,
+    /// Run folder.
+    pub out: PathBuf,
+    /// Seed.
+    pub seed: u64,
+    /// Continue from `out/checkpoints/last`.
+    pub resume: bool,
+    /// Device.
+    pub device: Device,
+    /// Set to stop early (the last checkpoint is saved).
+    pub stop: Option<StopFlag>,
+}
+
+/// What a PPO run achieved.
+#[derive(Debug, Clone, Serialize)]
+pub struct PpoSummary {
+    /// Iterations completed (including resumed ones).
+    pub iterations: usize,
+    /// Mean reward per step, per iteration of this invocation.
+    pub mean_rewards: Vec<f64>,
+    /// Mean return of finished episodes, per iteration (None when none finished).
+    pub mean_returns: Vec<Option<f64>>,
+    /// Best evaluated success (rate, iteration).
+    pub best_success: Option<(f64, usize)>,
+    /// The last checkpoint.
+    pub last_checkpoint: PathBuf,
+    /// Stopped by the stop flag.
+    pub interrupted: bool,
+    /// Environment steps per second (collection and update together).
+    pub steps_per_s: f64,
+}
+
+/// Runs PPO (or BC-PPO when `cfg.bc_coef > 0` and demos are given).
+pub fn train_ppo<E: RlEnv>(
+    run: PpoRun<E>,
+    progress: super::log::Progress<'_>,
+) -> Result<PpoSummary> {
+    let PpoRun {
+        cfg,
+        mut env,
+        spec,
+        action,
+        demos,
+        out,
+        seed,
+        resume,
+        device,
+        stop,
+    } = run;
+    cfg.validate()?;
+    let (od, ad) = (env.obs_dim(), env.act_dim());
+    let nenv = env.num_envs();
+    let mut learner = PpoLearner::new(&cfg, od, ad, seed, &device)?;
+    let mut source = None;
+    if let Some((set, src)) = demos {
+        if set.is_empty() {
+            return Err(TrainError::Empty(
+                "the expert demos have no state-action pairs".into(),
+            ));
+        }
+        if set.obs_dim != od || set.act_dim != ad {
+            return Err(TrainError::Dimension(format!(
+                "the demos have {} + {} values per step, the environment {od} + {ad}",
+                set.obs_dim, set.act_dim
+            )));
+        }
+        learner.demos = Some(set);
+        source = Some(src);
+    }
+    let algorithm = if learner.demos.is_some() {
+        "bc-ppo"
+    } else {
+        "ppo"
+    };
+    let ck_dir = out.join("checkpoints");
+    std::fs::create_dir_all(&ck_dir).map_err(super::io_err(&ck_dir))?;
+    if let Some(ws) = &cfg.warm_start {
+        let p = std::path::Path::new(ws);
+        let (m, bc_model) = checkpoint::load(p, &device)?;
+        if m.arch.obs_dim != od || m.arch.act_dim != ad || m.arch.actor_hidden != cfg.actor_hidden {
+            return Err(TrainError::Dimension(format!(
+                "warm start {ws}: actor {}-{:?}-{} does not match {od}-{:?}-{ad}",
+                m.arch.obs_dim, m.arch.actor_hidden, m.arch.act_dim, cfg.actor_hidden
+            )));
+        }
+        learner
+            .model
+            .store
+            .load_from(&bc_model.store.to_map(), "actor.", p)?;
+        // Keep the policy's initial exploration noise rather than BC's learned std.
+        let ls = Tensor::full(cfg.init_std.ln() as f32, ad, &device)?;
+        learner.model.policy.log_std.set(&ls)?;
+        if m.obs_norm.dim() == od {
+            learner.norm = m.obs_norm.clone();
+            learner.norm.enabled = cfg.normalize_obs;
+        }
+        tracing::info!("warm start from {ws}");
+    }
+    let mut meta = CheckpointMeta {
+        algorithm: algorithm.into(),
+        code_version: CODE_VERSION.into(),
+        created_unix: 0,
+        task: spec
+            .as_ref()
+            .map(|s| s.kind.name().to_string())
+            .unwrap_or_else(|| "toy".into()),
+        obs_keys: cfg.obs_keys.clone(),
+        arch: learner.model.arch.clone(),
+        obs_norm: learner.norm.clone(),
+        action,
+        dataset: source,
+        hyper_parameters: serde_json::to_value(&cfg).unwrap_or_default(),
+        seed,
+        progress: TrainProgress {
+            lr: cfg.lr,
+            ..Default::default()
+        },
+        action_norm: None,
+    };
+    let mut start = 0usize;
+    let mut env_steps = 0u64;
+    let mut best: Option<(f64, usize)> = None;
+    if resume && ck_dir.join("last.json").is_file() {
+        let (m, loaded) = checkpoint::load(&ck_dir.join("last.json"), &device)?;
+        if m.arch != learner.model.arch || m.algorithm != algorithm {
+            return Err(TrainError::Checkpoint {
+                path: ck_dir.join("last.json"),
+                detail: format!(
+                    "cannot resume: it is a {} run with other shapes",
+                    m.algorithm
+                ),
+            });
+        }
+        learner.model = loaded;
+        learner.opt = AdamW::new(learner.model.store.vars(), m.progress.lr, cfg.weight_decay)?;
+        checkpoint::load_optimizer(
+            &ck_dir,
+            "last",
+            &mut learner.opt,
+            m.progress.optimizer_steps,
+            &device,
+        )?;
+        learner.norm = m.obs_norm.clone();
+        start = m.progress.completed;
+        env_steps = m.progress.env_steps;
+        best = m.progress.best_success.map(|s| (s, start));
+        // Fresh random streams for the continued run.
+        learner.rng = nn::rng(seed.wrapping_add(1).wrapping_add(start as u64 * 7919));
+        learner.bc_rng = nn::rng(seed.wrapping_add(2).wrapping_add(start as u64 * 7919));
+        meta.progress = m.progress;
+        tracing::info!(iteration = start, "resuming PPO");
+    }
+    let mut log = CsvLog::open(&out.join("log.csv"), resume && start > 0)?;
+    let t0 = std::time::Instant::now();
+    let mut obs = env.reset()?;
+    let mut ep_ret = vec![0f64; nenv];
+    let mut summary = PpoSummary {
+        iterations: start,
+        mean_rewards: vec![],
+        mean_returns: vec![],
+        best_success: best,
+        last_checkpoint: PathBuf::new(),
+        interrupted: false,
+        steps_per_s: 0.0,
+    };
+    let mut steps_this_run = 0u64;
+    let gamma = cfg.gamma as f32;
+    for it in start + 1..=cfg.iterations {
+        if stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed)) {
+            summary.interrupted = true;
+            break;
+        }
+        let ti = std::time::Instant::now();
+        let mut r = Rollout::default();
+        let mut finished: Vec<f64> = vec![];
+        let mut succ = 0usize;
+        let sigma = learner.model.policy.std()?;
+        for _ in 0..cfg.steps_per_env {
+            let (o, a, lp, mu, v) = learner.act(&obs)?;
+            let b = env.step(&a)?;
+            for e in 0..nenv {
+                let mut rew = b.rewards[e];
+                ep_ret[e] += f64::from(rew);
+                if b.timeouts[e] {
+                    rew += gamma * v[e];
+                }
+                r.rewards.push(rew);
+                r.dones.push(b.dones[e]);
+                if b.dones[e] {
+                    finished.push(ep_ret[e]);
+                    succ += usize::from(b.successes[e]);
+                    ep_ret[e] = 0.0;
+                }
+                r.sigma.extend_from_slice(&sigma);
+            }
+            r.obs.extend(o);
+            r.actions.extend(a);
+            r.logp.extend(lp);
+            r.mu.extend(mu);
+            r.values.extend(v);
+            obs = b.obs;
+        }
+        let last_v = learner.values(&obs)?;
+        let (ret, adv) = gae(&r.rewards, &r.values, &r.dones, &last_v, cfg.gamma, cfg.lam);
+        let m = adv.iter().map(|&a| f64::from(a)).sum::<f64>() / adv.len() as f64;
+        let var = adv.iter().map(|&a| (f64::from(a) - m).powi(2)).sum::<f64>()
+            / (adv.len().max(2) - 1) as f64;
+        let sd = var.sqrt() + 1e-8;
+        r.advantages = adv
+            .iter()
+            .map(|&a| ((f64::from(a) - m) / sd) as f32)
+            .collect();
+        r.returns = ret;
+        let bc_coef = cfg.bc_coef * cfg.bc_coef_decay.powi(it as i32 - 1);
+        let st = learner.update(&r, bc_coef)?;
+        let n_steps = (nenv * cfg.steps_per_env) as u64;
+        env_steps += n_steps;
+        steps_this_run += n_steps;
+        let mean_reward =
+            r.rewards.iter().map(|&x| f64::from(x)).sum::<f64>() / r.rewards.len() as f64;
+        let mean_return =
+            (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
+        summary.mean_rewards.push(mean_reward);
+        summary.mean_returns.push(mean_return);
+        let mut row = LogRow {
+            iteration: it,
+            env_steps: Some(env_steps),
+            train_loss: Some(st.total),
+            surrogate_loss: Some(st.surrogate),
+            value_loss: Some(st.value),
+            entropy: Some(st.entropy),
+            bc_loss: st.bc,
+            bc_coef: learner.demos.is_some().then_some(bc_coef),
+            kl: Some(st.kl),
+            lr: Some(st.lr),
+            mean_reward: Some(mean_reward),
+            mean_return,
+            success: (!finished.is_empty()).then(|| succ as f64 / finished.len() as f64),
+            grad_norm: Some(st.grad_norm),
+            steps_per_s: Some(n_steps as f64 / ti.elapsed().as_secs_f64().max(1e-9)),
+            seconds: t0.elapsed().as_secs_f64(),
+            ..Default::default()
+        };
+        meta.obs_norm = learner.norm.clone();
+        meta.progress.completed = it;
+        meta.progress.env_steps = env_steps;
+        meta.progress.optimizer_steps = learner.opt.t;
+        meta.progress.lr = learner.opt.lr;
+        meta.progress.bc_coef = learner.demos.is_some().then_some(bc_coef);
+        meta.progress.success = None;
+        if let Some(spec) = spec
+            .as_ref()
+            .filter(|_| cfg.eval_every > 0 && (it % cfg.eval_every == 0 || it == cfg.iterations))
+        {
+            let (model, norm) = (&learner.model, &learner.norm);
+            let rep = eval::evaluate(
+                spec,
+                &cfg.obs_keys,
+                cfg.eval_episodes,
+                seed ^ 0x5eed,
+                cfg.threads,
+                |rows| super::bc::mean_actions(model, norm, rows),
+            )?;
+            row.eval_success = Some(rep.success.rate);
+            meta.progress.success = Some(rep.success.rate);
+            if best.is_none_or(|b| rep.success.rate > b.0) {
+                best = Some((rep.success.rate, it));
+                meta.progress.best_success = Some(rep.success.rate);
+                checkpoint::save(&ck_dir, "best", &learner.model, &meta, None)?;
+            }
+        }
+        if cfg.save_every > 0 && it % cfg.save_every == 0 {
+            checkpoint::save(
+                &ck_dir,
+                &format!("iter_{it:05}"),
+                &learner.model,
+                &meta,
+                None,
+            )?;
+        }
+        summary.last_checkpoint =
+            checkpoint::save(&ck_dir, "last", &learner.model, &meta, Some(&learner.opt))?;
+        summary.iterations = it;
+        log.write(&row)?;
+        progress(&row, cfg.iterations);
+    }
+    summary.last_checkpoint =
+        checkpoint::save(&ck_dir, "last", &learner.model, &meta, Some(&learner.opt))?;
+    summary.best_success = best;
+    summary.steps_per_s = steps_this_run as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+    if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
+        tracing::warn!("could not draw curves: {e}");
+    }
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gae_matches_a_hand_computed_example() {
+        // One environment, three steps, the episode ends after step 1.
+        let rewards = [1.0f32, 2.0, 3.0];
+        let values = [0.5f32, 1.0, 1.5];
+        let dones = [false, true, false];
+        let last = [2.0f32];
+        let (g, l) = (0.9f64, 0.8f64);
+        let (ret, adv) = gae(&rewards, &values, &dones, &last, g, l);
+        // t=2: delta = 3 + 0.9*2 - 1.5 = 3.3; A = 3.3
+        // t=1: terminal: delta = 2 - 1 = 1; A = 1
+        // t=0: delta = 1 + 0.9*1.0 - 0.5 = 1.4; A = 1.4 + 0.72*1 = 2.12
+        let want = [2.12f32, 1.0, 3.3];
+        for i in 0..3 {
+            assert!(
+                (adv[i] - want[i]).abs() < 1e-5,
+                "{i}: {} vs {}",
+                adv[i],
+                want[i]
+            );
+            assert!((ret[i] - (want[i] + values[i])).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn gae_interleaves_environments() {
+        // Two environments, two steps: env 0 never ends, env 1 ends at t=0.
+        let rewards = [1.0f32, 0.0, 1.0, 1.0];
+        let values = [0.0f32; 4];
+        let dones = [false, true, false, false];
+        let (_, adv) = gae(&rewards, &values, &dones, &[0.0, 10.0], 0.5, 1.0);
+        assert!((adv[0] - 1.5).abs() < 1e-6); // 1 + 0.5 * 1
+        assert!((adv[1] - 0.0).abs() < 1e-6); // terminal, reward 0
+        assert!((adv[2] - 1.0).abs() < 1e-6);
+        assert!((adv[3] - 6.0).abs() < 1e-6); // 1 + 0.5 * 10
+    }
+}

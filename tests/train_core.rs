@@ -1,0 +1,604 @@
+//! Library-level tests of the trainers: BC learning, PPO learning on a toy
+//! problem, BC-PPO = PPO at lambda_BC 0, checkpoints, evaluation,
+//! HDF5 demos, and clear errors on bad input.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use candle_core::Device;
+use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::train::bc::{mean_actions, train_bc, BcRun};
+use dexbridge::train::bench::{bench_table, BenchTableArgs};
+use dexbridge::train::checkpoint::{self, ActionSpec, ActorCritic, Arch, Policy};
+use dexbridge::train::demos::{
+    from_expert, load_hdf5, write_expert_dataset, DemoSet, DemoSource, Demos,
+};
+use dexbridge::train::env::{SimVecEnv, ToyEnv};
+use dexbridge::train::eval::evaluate_policy;
+use dexbridge::train::ppo::{train_ppo, PpoRun};
+use dexbridge::train::{default_obs_keys, Activation, BcConfig, BcLoss, PpoConfig, TrainError};
+
+fn small_bc(loss: BcLoss) -> BcConfig {
+    BcConfig {
+        loss,
+        hidden: vec![128, 128],
+        lr: 1e-3,
+        batch_size: 128,
+        epochs: 40,
+        eval_every: 0,
+        ..BcConfig::default()
+    }
+}
+
+fn demos_of(set: DemoSet) -> Demos {
+    Demos {
+        valid: DemoSet::new(set.obs_dim, set.act_dim),
+        train: set,
+        source: DemoSource::default(),
+        action_limits: None,
+    }
+}
+
+fn expert_demos(episodes: usize) -> DemoSet {
+    from_expert(
+        &TaskSpec::new(TaskKind::Lift),
+        &default_obs_keys(),
+        episodes,
+        3,
+    )
+    .unwrap()
+}
+
+fn bc_run(cfg: BcConfig, demos: Demos, out: &Path) -> BcRun {
+    BcRun {
+        cfg,
+        spec: TaskSpec::new(TaskKind::Lift),
+        demos,
+        out: out.to_path_buf(),
+        seed: 1,
+        resume: false,
+        device: Device::Cpu,
+        stop: None,
+    }
+}
+
+#[test]
+fn mse_bc_drives_the_training_loss_down_tenfold() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = expert_demos(2);
+    assert!(set.len() > 200, "{} pairs", set.len());
+    let s = train_bc(
+        bc_run(small_bc(BcLoss::Mse), demos_of(set), dir.path()),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(
+        s.final_train_loss < s.initial_train_loss / 10.0,
+        "loss {} -> {}",
+        s.initial_train_loss,
+        s.final_train_loss
+    );
+    assert!(dir.path().join("checkpoints/best.safetensors").is_file());
+    assert!(dir.path().join("checkpoints/last.json").is_file());
+    let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 41, "header + one row per epoch");
+    assert!(dir.path().join("curves.png").metadata().unwrap().len() > 1000);
+}
+
+#[test]
+fn mle_bc_learns_and_shrinks_the_std() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small_bc(BcLoss::Mle);
+    cfg.epochs = 20;
+    let s = train_bc(
+        bc_run(cfg, demos_of(expert_demos(1)), dir.path()),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(
+        s.final_train_loss < s.initial_train_loss - 5.0,
+        "{} -> {}",
+        s.initial_train_loss,
+        s.final_train_loss
+    );
+    let p = Policy::load(&dir.path().join("checkpoints/last.json")).unwrap();
+    assert_eq!(p.meta.algorithm, "bc-mle");
+    assert!(p.model.policy.std().unwrap().iter().all(|s| *s < 1.0));
+}
+
+#[test]
+fn checkpoint_round_trip_gives_identical_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small_bc(BcLoss::Mle);
+    cfg.epochs = 2;
+    let set = expert_demos(1);
+    let rows: Vec<f32> = set.obs[..set.obs_dim * 7].to_vec();
+    train_bc(bc_run(cfg, demos_of(set), dir.path()), &mut |_, _| {}).unwrap();
+    let (meta, model) = checkpoint::load(
+        &dir.path().join("checkpoints/last.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let a = mean_actions(&model, &meta.obs_norm, rows.clone()).unwrap();
+    let p = Policy::load(dir.path()).unwrap();
+    let b = p.mean_actions(rows.clone()).unwrap();
+    assert_eq!(a, b);
+    // A second save/load cycle keeps every bit.
+    checkpoint::save(&dir.path().join("again"), "x", &model, &meta, None).unwrap();
+    let p2 = Policy::load(&dir.path().join("again/x.json")).unwrap();
+    assert_eq!(p2.mean_actions(rows).unwrap(), a);
+    assert_eq!(p2.meta.obs_keys, default_obs_keys());
+    assert_eq!(p2.meta.action.lower.len(), 21);
+}
+
+#[test]
+fn eval_is_deterministic_for_a_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small_bc(BcLoss::Mse);
+    cfg.epochs = 3;
+    train_bc(
+        bc_run(cfg, demos_of(expert_demos(1)), dir.path()),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let p = Policy::load(dir.path()).unwrap();
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = 120;
+    let a = evaluate_policy(&p, &spec, 3, 9, 1).unwrap();
+    let b = evaluate_policy(&p, &spec, 3, 9, 2).unwrap();
+    assert_eq!(a.success, b.success);
+    assert_eq!(a.failures, b.failures);
+    for (x, y) in a.episodes.iter().zip(&b.episodes) {
+        assert_eq!(
+            (x.seed, x.steps, x.success, x.max_cube_height),
+            (y.seed, y.steps, y.success, y.max_cube_height)
+        );
+    }
+    assert_eq!(a.success.episodes, 3);
+    assert!(a.mean_length > 0.0 && a.mean_length <= 120.0);
+
+    // The results table evaluates the same checkpoint by its recorded task.
+    let (rows, md) = bench_table(&BenchTableArgs {
+        runs: vec![("bc-test".into(), dir.path().to_path_buf())],
+        task: None,
+        episodes: 1,
+        seed: 9,
+        threads: 1,
+    })
+    .unwrap();
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0].task, TaskKind::Lift);
+    assert!(
+        md.lines()
+            .nth(2)
+            .unwrap()
+            .starts_with("| bc-test | bc-mse | lift | "),
+        "{md}"
+    );
+}
+
+fn toy_cfg() -> PpoConfig {
+    PpoConfig {
+        num_envs: 16,
+        steps_per_env: 8,
+        iterations: 12,
+        actor_hidden: vec![32, 32],
+        critic_hidden: vec![32, 32],
+        lr: 1e-3,
+        normalize_obs: false,
+        save_every: 0,
+        ..PpoConfig::default()
+    }
+}
+
+fn toy_run(cfg: PpoConfig, out: &Path, demos: Option<(DemoSet, DemoSource)>) -> PpoRun<ToyEnv> {
+    PpoRun {
+        cfg,
+        env: ToyEnv::new(16, 8, 5),
+        spec: None,
+        action: ActionSpec {
+            names: vec!["a".into()],
+            lower: vec![-1.0],
+            upper: vec![1.0],
+        },
+        demos,
+        out: out.to_path_buf(),
+        seed: 11,
+        resume: false,
+        device: Device::Cpu,
+        stop: None,
+    }
+}
+
+#[test]
+fn ppo_raises_the_return_on_a_toy_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = train_ppo(toy_run(toy_cfg(), dir.path(), None), &mut |_, _| {}).unwrap();
+    let r: Vec<f64> = s.mean_returns.iter().map(|r| r.unwrap()).collect();
+    let first = (r[0] + r[1]) / 2.0;
+    let last = (r[r.len() - 1] + r[r.len() - 2]) / 2.0;
+    eprintln!("toy PPO mean returns: {r:?}");
+    assert!(last > first + 1.0, "returns {r:?}");
+}
+
+fn toy_demos() -> (DemoSet, DemoSource) {
+    let mut d = DemoSet::new(2, 1);
+    let obs: Vec<f32> = (0..64).flat_map(|i| [i as f32 / 40.0 - 0.8, 0.0]).collect();
+    let act: Vec<f32> = (0..64).map(|i| i as f32 / 40.0 - 0.8).collect();
+    d.push_episode("demo_0", &obs, &act).unwrap();
+    (d, DemoSource::default())
+}
+
+fn weights(dir: &Path) -> Vec<(String, Vec<f32>)> {
+    let (_, m) = checkpoint::load(&dir.join("checkpoints/last.json"), &Device::Cpu).unwrap();
+    m.store
+        .entries()
+        .iter()
+        .map(|(n, v)| {
+            (
+                n.clone(),
+                v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn bc_ppo_with_zero_lambda_takes_the_same_step_as_ppo() {
+    let mut cfg = toy_cfg();
+    cfg.iterations = 1;
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    train_ppo(toy_run(cfg.clone(), a.path(), None), &mut |_, _| {}).unwrap();
+    let mut zero = cfg.clone();
+    zero.bc_coef = 0.0;
+    zero.bc_batch_size = 16;
+    train_ppo(
+        toy_run(zero.clone(), b.path(), Some(toy_demos())),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(weights(a.path()), weights(b.path()));
+    let mut some = zero;
+    some.bc_coef = 0.5;
+    train_ppo(toy_run(some, c.path(), Some(toy_demos())), &mut |_, _| {}).unwrap();
+    assert_ne!(weights(a.path()), weights(c.path()));
+    let log = std::fs::read_to_string(c.path().join("log.csv")).unwrap();
+    let row = log.lines().nth(1).unwrap();
+    assert!(
+        row.split(',').nth(7).is_some_and(|v| !v.is_empty()),
+        "bc_loss logged: {row}"
+    );
+}
+
+#[test]
+fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
+    let dir = tempfile::tempdir().unwrap();
+    // A "BC checkpoint" for the toy problem: a 2-32-32-1 actor.
+    let arch = Arch {
+        obs_dim: 2,
+        act_dim: 1,
+        actor_hidden: vec![32, 32],
+        critic_hidden: vec![],
+        activation: Activation::Elu,
+        init_std: 1.0,
+    };
+    let bc = ActorCritic::new(&arch, 99, &Device::Cpu).unwrap();
+    let meta = checkpoint::CheckpointMeta {
+        algorithm: "bc-mle".into(),
+        code_version: "test".into(),
+        created_unix: 0,
+        task: "toy".into(),
+        obs_keys: vec![],
+        arch,
+        obs_norm: dexbridge::train::nn::ObsNorm::new(2, false),
+        action: ActionSpec {
+            names: vec!["a".into()],
+            lower: vec![-1.0],
+            upper: vec![1.0],
+        },
+        dataset: None,
+        hyper_parameters: serde_json::Value::Null,
+        seed: 0,
+        progress: Default::default(),
+        action_norm: None,
+    };
+    let ws = checkpoint::save(&dir.path().join("bc"), "best", &bc, &meta, None).unwrap();
+    let mut cfg = toy_cfg();
+    cfg.iterations = 3;
+    cfg.bc_coef = 0.4;
+    cfg.bc_coef_decay = 0.5;
+    cfg.bc_passes_per_iteration = Some(1.0);
+    cfg.warm_start = Some(ws.display().to_string());
+    cfg.epochs = 1;
+    cfg.mini_batches = 1;
+    cfg.lr = 1e-12; // with a fixed schedule the actor barely moves from the warm start
+    cfg.schedule = "fixed".into();
+    let out = dir.path().join("run");
+    train_ppo(toy_run(cfg, &out, Some(toy_demos())), &mut |_, _| {}).unwrap();
+    let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
+    let coefs: Vec<f64> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(8).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(coefs, vec![0.4, 0.2, 0.1]);
+    let w = weights(&out);
+    let bc_w: Vec<f32> = bc.store.entries()[0]
+        .1
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let diff: f32 = w[0]
+        .1
+        .iter()
+        .zip(&bc_w)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(diff < 1e-6, "warm-started actor moved by {diff}");
+}
+
+#[test]
+fn ppo_runs_in_the_simulator_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = TaskSpec::new(TaskKind::Lift);
+    let cfg = PpoConfig {
+        num_envs: 2,
+        steps_per_env: 8,
+        iterations: 2,
+        actor_hidden: vec![32],
+        critic_hidden: vec![32],
+        threads: 2,
+        ..PpoConfig::default()
+    };
+    let run = |cfg: PpoConfig, resume: bool| {
+        let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 4, cfg.threads).unwrap();
+        let action = ActionSpec::from_limits(env.limits());
+        train_ppo(
+            PpoRun {
+                cfg,
+                env,
+                spec: Some(spec.clone()),
+                action,
+                demos: None,
+                out: dir.path().to_path_buf(),
+                seed: 4,
+                resume,
+                device: Device::Cpu,
+                stop: None,
+            },
+            &mut |_, _| {},
+        )
+        .unwrap()
+    };
+    let s = run(cfg.clone(), false);
+    assert_eq!(s.iterations, 2);
+    assert!(s.mean_rewards.iter().all(|r| r.is_finite()));
+    let mut more = cfg;
+    more.iterations = 3;
+    let s = run(more, true);
+    assert_eq!(s.iterations, 3);
+    assert_eq!(s.mean_rewards.len(), 1, "only the third iteration ran");
+    let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "{log}");
+    let meta = checkpoint::load_meta(&dir.path().join("checkpoints"), "last").unwrap();
+    assert_eq!(meta.progress.env_steps, 3 * 2 * 8);
+    assert_eq!(meta.algorithm, "ppo");
+}
+
+#[test]
+fn a_stop_request_saves_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut run = bc_run(small_bc(BcLoss::Mse), demos_of(expert_demos(1)), dir.path());
+    run.stop = Some(Arc::new(AtomicBool::new(true)));
+    let s = train_bc(run, &mut |_, _| {}).unwrap();
+    assert!(s.interrupted);
+    assert!(dir.path().join("checkpoints/last.safetensors").is_file());
+}
+
+#[test]
+fn hdf5_demos_honour_the_split_and_bad_input_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("demos.h5");
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = 60;
+    write_expert_dataset(&path, &spec, 4, 2, 0.25).unwrap();
+    let d = load_hdf5(&path, &default_obs_keys(), "train", "valid").unwrap();
+    assert_eq!(d.train.episodes.len(), 3);
+    assert_eq!(d.valid.episodes.len(), 1);
+    assert!(d
+        .train
+        .episodes
+        .iter()
+        .all(|e| !d.valid.episodes.contains(e)));
+    assert_eq!(d.train.obs_dim, 24);
+    assert_eq!(d.train.len(), 180);
+    assert!(d.train.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+    // The same expert in memory gives the same pairs.
+    let mem = from_expert(&spec, &default_obs_keys(), 4, 2).unwrap();
+    let first = &d.train.episodes[0];
+    let k: usize = first.trim_start_matches("demo_").parse().unwrap();
+    let off: usize = mem.episode_len[..k].iter().sum();
+    assert_eq!(d.train.obs_row(0), mem.obs_row(off));
+    assert_eq!(d.train.action_row(0), mem.action_row(off));
+
+    let e = load_hdf5(&path, &default_obs_keys(), "no_such_key", "").unwrap_err();
+    assert!(e.to_string().contains("no_such_key"), "{e}");
+    let e = load_hdf5(&path, &["joint_torques".to_string()], "train", "").unwrap_err();
+    assert!(e.to_string().contains("joint_torques"), "{e}");
+}
+
+#[test]
+fn bad_input_gives_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    // Empty dataset.
+    let e = train_bc(
+        bc_run(
+            small_bc(BcLoss::Mse),
+            demos_of(DemoSet::new(24, 21)),
+            dir.path(),
+        ),
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(matches!(e, TrainError::Empty(_)), "{e}");
+    // Demos of the wrong width for the task's observation keys.
+    let mut narrow = DemoSet::new(5, 21);
+    narrow
+        .push_episode("demo_0", &[0.0; 10], &[0.0; 42])
+        .unwrap();
+    let e = train_bc(
+        bc_run(small_bc(BcLoss::Mse), demos_of(narrow), dir.path()),
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(matches!(e, TrainError::Dimension(_)), "{e}");
+    assert!(e.to_string().contains("24"), "{e}");
+    // A checkpoint whose input width does not fit the task.
+    let arch = Arch {
+        obs_dim: 10,
+        act_dim: 21,
+        actor_hidden: vec![8],
+        critic_hidden: vec![],
+        activation: Activation::Relu,
+        init_std: 1.0,
+    };
+    let model = ActorCritic::new(&arch, 0, &Device::Cpu).unwrap();
+    let meta = checkpoint::CheckpointMeta {
+        algorithm: "bc-mse".into(),
+        code_version: "test".into(),
+        created_unix: 0,
+        task: "lift".into(),
+        obs_keys: default_obs_keys(),
+        arch,
+        obs_norm: dexbridge::train::nn::ObsNorm::new(10, false),
+        action: ActionSpec {
+            names: vec![],
+            lower: vec![-1.0; 21],
+            upper: vec![1.0; 21],
+        },
+        dataset: None,
+        hyper_parameters: serde_json::Value::Null,
+        seed: 0,
+        progress: Default::default(),
+        action_norm: None,
+    };
+    checkpoint::save(dir.path(), "odd", &model, &meta, None).unwrap();
+    let p = Policy::load(&dir.path().join("odd.json")).unwrap();
+    let e = evaluate_policy(&p, &TaskSpec::new(TaskKind::Lift), 1, 0, 1).unwrap_err();
+    assert!(
+        e.to_string().contains("expects 10 observation values"),
+        "{e}"
+    );
+    // A missing checkpoint and a bad file name.
+    assert!(Policy::load(&dir.path().join("nothing.json")).is_err());
+    let e = Policy::load(&dir.path().join("weights.bin")).err().unwrap();
+    assert!(e.to_string().contains(".safetensors"), "{e}");
+}
+
+#[test]
+fn folding_the_action_standardisation_is_exact_and_invertible() {
+    use dexbridge::train::checkpoint::{fold_action_norm, ActionNorm};
+    let arch = Arch {
+        obs_dim: 3,
+        act_dim: 2,
+        actor_hidden: vec![8, 8],
+        critic_hidden: vec![],
+        activation: Activation::Relu,
+        init_std: 0.7,
+    };
+    let m = ActorCritic::new(&arch, 5, &Device::Cpu).unwrap();
+    let an = ActionNorm {
+        mean: vec![0.25, -0.5],
+        std: vec![0.01, 2.0],
+    };
+    let folded = fold_action_norm(&m, &an, false).unwrap();
+    let norm = dexbridge::train::nn::ObsNorm::new(3, false);
+    let rows = vec![0.1, -0.3, 0.8, 1.0, 0.0, -1.0];
+    let mut y = mean_actions(&m, &norm, rows.clone()).unwrap();
+    an.invert(&mut y);
+    let z = mean_actions(&folded, &norm, rows).unwrap();
+    for (a, b) in y.iter().zip(&z) {
+        assert!((a - b).abs() < 1e-5, "{y:?} vs {z:?}");
+    }
+    let s = folded.policy.std().unwrap();
+    assert!(
+        (s[0] - 0.007).abs() < 1e-6 && (s[1] - 1.4).abs() < 1e-5,
+        "{s:?}"
+    );
+    let back = fold_action_norm(&folded, &an, true).unwrap();
+    for ((_, a), (_, b)) in back.store.entries().iter().zip(m.store.entries()) {
+        let (a, b): (Vec<f32>, Vec<f32>) = (
+            a.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            b.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5));
+    }
+}
+
+#[test]
+fn resumed_bc_matches_an_uninterrupted_run() {
+    let set = expert_demos(1);
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut cfg = small_bc(BcLoss::Mle);
+    cfg.epochs = 6;
+    let whole = train_bc(
+        bc_run(cfg.clone(), demos_of(set.clone()), a.path()),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let mut half = cfg.clone();
+    half.epochs = 3;
+    train_bc(
+        bc_run(half, demos_of(set.clone()), b.path()),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let mut run = bc_run(cfg, demos_of(set), b.path());
+    run.resume = true;
+    let resumed = train_bc(run, &mut |_, _| {}).unwrap();
+    assert_eq!(resumed.epochs, 6);
+    let rel =
+        (resumed.final_train_loss - whole.final_train_loss).abs() / whole.final_train_loss.abs();
+    assert!(
+        rel < 1e-3,
+        "resumed {} vs whole {}",
+        resumed.final_train_loss,
+        whole.final_train_loss
+    );
+    let log = std::fs::read_to_string(b.path().join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 7);
+}
+
+/// Prints the results table of checkpoints given as
+/// `DEXBRIDGE_TABLE_RUNS="label=PATH,label=PATH"` (30 episodes, seed 0):
+/// `cargo test --test train_core results_table -- --ignored --nocapture`.
+#[test]
+#[ignore = "evaluates real checkpoints; run with --ignored"]
+fn results_table() {
+    let runs = std::env::var("DEXBRIDGE_TABLE_RUNS").unwrap_or_default();
+    let runs: Vec<(String, std::path::PathBuf)> = runs
+        .split(',')
+        .filter_map(|kv| kv.split_once('='))
+        .map(|(k, v)| (k.to_string(), v.into()))
+        .collect();
+    let episodes = std::env::var("DEXBRIDGE_TABLE_EPISODES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(30);
+    let (_, md) = bench_table(&BenchTableArgs {
+        runs,
+        task: None,
+        episodes,
+        seed: 0,
+        threads: 0,
+    })
+    .unwrap();
+    println!("{md}");
+}
