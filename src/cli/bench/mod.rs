@@ -1,10 +1,13 @@
 //! `dexbridge bench`: the measurements behind the `BENCHMARKS*.md` figures.
 //!
-//! Each benchmark is one subcommand with its own module; `sim` (simulator
-//! throughput against MuJoCo) is the first. Others (latency, train, table)
-//! slot in as further [`BenchCommand`] variants.
+//! Each benchmark is one subcommand with its own module: `sim` (simulator
+//! throughput against MuJoCo) and `train` (BC training throughput against
+//! PyTorch).
 
 mod sim;
+mod train;
+
+use std::path::{Path, PathBuf};
 
 use clap::Subcommand;
 
@@ -15,11 +18,33 @@ pub enum BenchCommand {
     /// and pick-and-place, on one thread and on all threads, and the same
     /// episode replayed in MuJoCo for comparison.
     Sim(sim::SimArgs),
+    /// BC training throughput (24-512-512-21 MLE, AdamW, batch 512) in
+    /// candle against PyTorch on the CPU, measured in the same run.
+    Train(train::TrainBenchArgs),
 }
 
 /// Runs a `dexbridge bench` subcommand.
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Sim(args) => sim::run(args),
+        BenchCommand::Train(args) => train::run(args),
     }
+}
+
+/// The Python interpreter of the peer scripts: `explicit`, else the bench
+/// venv (`build/venv-bench`, from the working directory or the source tree),
+/// else `python3`.
+fn bench_python(explicit: Option<&Path>) -> PathBuf {
+    if let Some(p) = explicit {
+        return p.to_path_buf();
+    }
+    let local = Path::new("build/venv-bench/bin/python");
+    if local.exists() {
+        return local.to_path_buf();
+    }
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv-bench/bin/python");
+    if repo.exists() {
+        return repo;
+    }
+    PathBuf::from("python3")
 }

@@ -375,18 +375,7 @@ struct EpisodeFile<'a> {
 
 /// The Python interpreter to run the MuJoCo script with.
 fn python(args: &SimArgs) -> PathBuf {
-    if let Some(p) = &args.python {
-        return p.clone();
-    }
-    let local = Path::new("build/venv-bench/bin/python");
-    if local.exists() {
-        return local.to_path_buf();
-    }
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv-bench/bin/python");
-    if repo.exists() {
-        return repo;
-    }
-    PathBuf::from("python3")
+    super::bench_python(args.python.as_deref())
 }
 
 /// Checks that `python` imports `mujoco` before any long run starts.
