@@ -1,11 +1,16 @@
 //! `dexbridge demo`: the main job on embedded defaults, end to end: scripted
 //! expert episodes on both tasks recorded into HDF5 with success labels,
-//! filtered to the successes and split trajectory-wise, with a summary of
-//! where everything landed.
+//! filtered to the successes and split trajectory-wise, then a brief BC run
+//! on the lift demos evaluated by success rate in the simulator, with a
+//! summary of where everything landed.
+//!
+//! The training and evaluation steps run the very `train bc` and `eval`
+//! commands a user would type.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
+use clap::Parser;
 use dexbridge::sim::TaskKind;
 use dexbridge_datasets::{curation, Dataset};
 
@@ -23,6 +28,9 @@ pub struct DemoArgs {
     /// Seed of the run.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// BC epochs on the lift demos (0 skips training and evaluation).
+    #[arg(long, default_value_t = 40)]
+    pub bc_epochs: usize,
 }
 
 /// Runs `dexbridge demo`.
@@ -69,10 +77,66 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             split.valid.len(),
         );
     }
+    if args.bc_epochs > 0 {
+        let data = args.dir.join("lift.h5");
+        let run_dir = args.dir.join("bc-lift");
+        let (data_s, run_s) = (data.display().to_string(), run_dir.display().to_string());
+        let epochs = args.bc_epochs.to_string();
+        let seed = args.seed.to_string();
+        println!("training BC (MLE) on {data_s} for {epochs} epochs into {run_s}");
+        run_command(&[
+            "train",
+            "bc",
+            "--task",
+            "lift",
+            "--dataset",
+            &data_s,
+            "--train-key",
+            "success_train",
+            "--valid-key",
+            "success_valid",
+            "--epochs",
+            &epochs,
+            "--eval-every",
+            "0",
+            "--seed",
+            &seed,
+            "--out",
+            &run_s,
+        ])?;
+        let ckpt = run_dir
+            .join("checkpoints")
+            .join("last.json")
+            .display()
+            .to_string();
+        println!("evaluating {ckpt} on 10 seeded lift episodes");
+        run_command(&[
+            "eval",
+            &ckpt,
+            "--task",
+            "lift",
+            "--episodes",
+            "10",
+            "--seed",
+            &seed,
+        ])?;
+        println!(
+            "training log {run_s}/log.csv, curves {run_s}/curves.png (a brief CPU run: \
+             see BENCHMARKS.md for what longer runs reach)"
+        );
+    }
     println!(
         "inspect with: dexbridge dataset info {}/lift.h5   or   dexbridge dataset tui {}/lift.h5",
         args.dir.display(),
         args.dir.display()
     );
     Ok(())
+}
+
+/// Runs `dexbridge ARGS` in this process, exactly as typed on the command line.
+fn run_command(args: &[&str]) -> anyhow::Result<()> {
+    let line = format!("dexbridge {}", args.join(" "));
+    let cli = super::Cli::try_parse_from(std::iter::once("dexbridge").chain(args.iter().copied()))
+        .with_context(|| line.clone())?;
+    super::run(cli).with_context(|| line)
 }
