@@ -119,7 +119,6 @@ pub struct ScriptedExpert {
     from_closure: f32,
     style: Style,
     q_arm: [f64; 6],
-    last_g: Vector3<f64>,
 }
 
 impl ScriptedExpert {
@@ -226,18 +225,7 @@ impl ScriptedExpert {
             from_closure: 0.0,
             style,
             q_arm,
-            last_g: from,
         }
-    }
-
-    /// The grasp-centre target of the last action (world frame).
-    pub fn planned_grasp(&self) -> Vector3<f64> {
-        self.last_g
-    }
-
-    /// Total steps of the plan.
-    pub fn planned_steps(&self) -> usize {
-        self.legs.iter().map(|l| l.steps).sum()
     }
 
     /// The next action (21 joint targets).
@@ -247,7 +235,6 @@ impl ScriptedExpert {
         let s = (self.t as f64 / leg.steps as f64).min(1.0);
         let e = s * s * (3.0 - 2.0 * s); // smoothstep: no jerk at the ends
         let g = self.from + (leg.to - self.from) * e;
-        self.last_g = g;
         let closure = self.from_closure + (leg.closure - self.from_closure) * e as f32;
         if self.t >= leg.steps && self.leg + 1 < self.legs.len() {
             self.from = leg.to;

@@ -186,11 +186,6 @@ impl Env {
         Ok(self.observe())
     }
 
-    /// Sets the clock of the penalty curriculum (environment steps so far).
-    pub fn set_curriculum_step(&mut self, step: u64) {
-        self.curriculum_step = step;
-    }
-
     /// Where the cube started this episode.
     pub fn cube_start(&self) -> Vector {
         self.cube_start
@@ -308,11 +303,6 @@ impl Env {
         self.robot.fingertips(&self.world)
     }
 
-    /// Cube centre and orientation.
-    pub fn cube_pose(&self) -> Pose {
-        *self.world.bodies[self.cube].position()
-    }
-
     /// Names of what touches the cube now: robot link names, `box` or `floor`.
     pub fn cube_contacts(&self) -> Vec<String> {
         let mut out = Vec::new();
@@ -353,28 +343,6 @@ impl Env {
     /// The commanded joint targets.
     pub fn target(&self) -> &[f32; ACTION_DIM] {
         &self.target
-    }
-
-    /// Steps taken this episode.
-    pub fn steps(&self) -> usize {
-        self.steps
-    }
-
-    /// World poses of every robot link that has a body (for logs and viewers).
-    pub fn link_poses(&self) -> Vec<(String, Pose)> {
-        let mut out: Vec<(String, Pose)> = self
-            .robot
-            .link_bodies
-            .iter()
-            .filter_map(|(n, h)| {
-                self.world
-                    .bodies
-                    .get(*h)
-                    .map(|b| (n.clone(), *b.position()))
-            })
-            .collect();
-        out.sort_by(|a, b| a.0.cmp(&b.0));
-        out
     }
 
     /// A snapshot of the simulator state, see [`STATE_LAYOUT`]:
