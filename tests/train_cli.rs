@@ -3,14 +3,12 @@
 //! one-line errors on bad input.
 
 use std::path::Path;
-use std::process::Command;
 
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::demos::write_expert_dataset;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dexbridge"))
-}
+mod common;
+use common::bin;
 
 fn dataset(dir: &Path) -> std::path::PathBuf {
     let p = dir.join("demos.h5");

@@ -311,70 +311,17 @@ pub fn write_expert_dataset(
     seed: u64,
     val_ratio: f64,
 ) -> Result<()> {
-    use dexbridge_datasets::{ActionLayout, EnvArgs, EpisodeBuffer, EpisodeMeta, Recorder, Source};
+    use crate::record::{env_args, EpisodeCollector};
+    use dexbridge_datasets::{Recorder, Source};
     let mut env = Env::new(spec.clone(), URDF)?;
-    let limits = env.action_limits().to_vec();
-    let layout = ActionLayout {
-        names: dexbridge_bridge::robot::action_joints()
-            .map(String::from)
-            .collect(),
-        lower: limits.iter().map(|l| l[0]).collect(),
-        upper: limits.iter().map(|l| l[1]).collect(),
-    };
-    let keys: Vec<String> = crate::sim::OBS_KEYS
-        .iter()
-        .map(|(k, _)| k.to_string())
-        .collect();
-    let args = EnvArgs::new(
-        "DexbridgeSim",
-        spec.kind.name(),
-        "ur5_adapt_hand",
-        100.0,
-        keys.clone(),
-        layout,
-    );
-    let mut rec = Recorder::create(path, args)?;
+    let mut rec = Recorder::create(path, env_args(&env))?;
     for i in 0..episodes {
         let s = crate::expert::episode_seed(seed, i);
-        let mut buf = EpisodeBuffer::new();
-        let mut obs = env.reset(s)?;
-        let mut expert = crate::expert::ScriptedExpert::new(env.spec(), &obs, s);
-        let (success, steps) = loop {
-            let state = env.state();
-            let step = env.step(&expert.act())?;
-            let o: Vec<(&str, &[f32])> = keys
-                .iter()
-                .filter_map(|k| obs.key(k).map(|v| (k.as_str(), v)))
-                .collect();
-            let n: Vec<(&str, &[f32])> = keys
-                .iter()
-                .filter_map(|k| step.obs.key(k).map(|v| (k.as_str(), v)))
-                .collect();
-            buf.push(
-                &step.applied,
-                step.reward,
-                step.done,
-                &state,
-                &o,
-                &n,
-                None,
-                &[],
-            );
-            if step.done {
-                break (step.info.progress.success, step.info.step);
-            }
-            obs = step.obs;
-        };
-        let ep = buf.finish(EpisodeMeta {
-            success,
-            source: Source::Synthetic,
-            seed: s,
-            operator: String::new(),
-            created: "1970-01-01T00:00:00Z".into(),
-            duration_s: steps as f64 * 0.01,
-            tags: vec![],
-        });
-        rec.append(&ep)?;
+        let mut collector = EpisodeCollector::new();
+        let out = crate::expert::run_episode(&mut env, s, |obs, state, step| {
+            collector.push(obs, state, step)
+        })?;
+        rec.append(&collector.finish(out.success, Source::Synthetic, s, ""))?;
     }
     drop(rec);
     dexbridge_datasets::curation::split(path, val_ratio, seed, None)?;
