@@ -310,6 +310,86 @@ mod tests {
         assert!(penalty_weight(5_000) > penalty_weight(4_000));
     }
 
+    fn inputs<'a>(
+        cube: Vector,
+        progress: Progress,
+        a: &'a [f32],
+        b: &'a [f32],
+    ) -> RewardInputs<'a> {
+        RewardInputs {
+            grasp_point: Vector::new(0.6, 0.0, 0.3),
+            cube,
+            goal: Vector::new(0.6, 0.0, 0.4),
+            action: a,
+            prev_action: b,
+            joint_vel: &[0.0; 21],
+            progress,
+            curriculum_step: 0,
+        }
+    }
+
+    #[test]
+    fn rewards_follow_the_thesis_terms() {
+        let still = [0.0f32; 21];
+        let near = Vector::new(0.6, 0.0, 0.3);
+        let rest = Progress::default();
+        let lifted = Progress {
+            lifted: true,
+            ever_lifted: true,
+            ..Progress::default()
+        };
+        // Dense: reach is 1 at the cube; lifting adds 15 plus goal tracking.
+        let r0 = reward(RewardKind::Dense, &inputs(near, rest, &still, &still));
+        assert!((r0 - 1.0).abs() < 1e-5, "{r0}");
+        let r1 = reward(RewardKind::Dense, &inputs(near, lifted, &still, &still));
+        assert!(r1 > r0 + 15.0, "{r1}");
+        // The action-rate penalty lowers it.
+        let jerk = [0.5f32; 21];
+        assert!(reward(RewardKind::Dense, &inputs(near, rest, &jerk, &still)) < r0);
+        // Sparse pays only on success.
+        assert_eq!(
+            reward(RewardKind::Sparse, &inputs(near, lifted, &still, &still)),
+            0.0
+        );
+        let done = Progress {
+            success: true,
+            ..lifted
+        };
+        assert_eq!(
+            reward(RewardKind::Sparse, &inputs(near, done, &still, &still)),
+            1.0
+        );
+        // Distance-then-success: closeness first, nothing once in the target area, 10 on success.
+        let far = Vector::new(0.9, 0.0, 0.3);
+        let d_near = reward(
+            RewardKind::DistanceThenSuccess,
+            &inputs(near, rest, &still, &still),
+        );
+        let d_far = reward(
+            RewardKind::DistanceThenSuccess,
+            &inputs(far, rest, &still, &still),
+        );
+        assert!(d_near > d_far);
+        let there = Progress {
+            reached_target: true,
+            ..lifted
+        };
+        assert_eq!(
+            reward(
+                RewardKind::DistanceThenSuccess,
+                &inputs(near, there, &still, &still)
+            ),
+            0.0
+        );
+        assert_eq!(
+            reward(
+                RewardKind::DistanceThenSuccess,
+                &inputs(near, done, &still, &still)
+            ),
+            10.0
+        );
+    }
+
     #[test]
     fn lift_succeeds_only_after_holding() {
         let spec = TaskSpec::new(TaskKind::Lift);
