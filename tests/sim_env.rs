@@ -3,8 +3,7 @@
 //! in parallel, and the scripted expert really grasps.
 
 use dexbridge::expert::{episode_seed, run_episode};
-use dexbridge::sim::{Env, SimError, TaskKind, TaskSpec, VecEnv, URDF};
-use rayon::prelude::*;
+use dexbridge::sim::{par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, URDF};
 
 fn env(kind: TaskKind) -> Env {
     Env::new(TaskSpec::new(kind), URDF).expect("the embedded URDF builds a scene")
@@ -151,18 +150,14 @@ fn many_environments_step_in_parallel_like_one() {
 }
 
 fn expert_success(kind: TaskKind, episodes: usize) -> usize {
-    (0..episodes)
-        .into_par_iter()
-        .map_init(
-            || env(kind),
-            |e, i| {
-                run_episode(e, episode_seed(0, i), |_, _, _| {})
-                    .unwrap()
-                    .success
-            },
-        )
-        .filter(|ok| *ok)
-        .count()
+    let pool = rayon::ThreadPoolBuilder::new().build().unwrap();
+    par_episodes(&pool, &TaskSpec::new(kind), 0..episodes, |e, i| {
+        run_episode(e, episode_seed(0, i), |_, _, _| {}).map(|o| o.success)
+    })
+    .unwrap()
+    .into_iter()
+    .filter(|ok| *ok)
+    .count()
 }
 
 #[test]

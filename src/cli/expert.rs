@@ -8,9 +8,8 @@ use anyhow::Context;
 use dexbridge::expert::{episode_seed, run_episode, EpisodeOutcome};
 use dexbridge::metrics::SuccessRate;
 use dexbridge::record::{env_args, EpisodeCollector};
-use dexbridge::sim::{Env, TaskKind, TaskSpec, URDF};
+use dexbridge::sim::{par_episodes, Env, TaskKind, TaskSpec, URDF};
 use dexbridge_datasets::{Recorder, Source};
-use rayon::prelude::*;
 use serde::Serialize;
 
 /// `dexbridge expert` arguments.
@@ -105,32 +104,21 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     for first in (0..args.episodes).step_by(chunk) {
         let last = (first + chunk).min(args.episodes);
         let results: Vec<(EpisodeOutcome, Option<dexbridge_datasets::Episode>)> =
-            pool.install(|| {
-                (first..last)
-                    .into_par_iter()
-                    .map_init(
-                        || Env::new(spec.clone(), URDF),
-                        |env, i| {
-                            let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
-                            let seed = episode_seed(args.seed, i);
-                            let mut collector = EpisodeCollector::new();
-                            let out = run_episode(env, seed, |obs, state, step| {
-                                if record {
-                                    collector.push(obs, state, step);
-                                }
-                            })
-                            .with_context(|| format!("episode {i}"))?;
-                            let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
-                                + usize::from(out.success);
-                            bar.inc(1);
-                            bar.set_message(format!("{ok} successes"));
-                            let ep = record.then(|| {
-                                collector.finish(out.success, Source::Synthetic, seed, "")
-                            });
-                            Ok((out, ep))
-                        },
-                    )
-                    .collect::<anyhow::Result<Vec<_>>>()
+            par_episodes(&pool, &spec, first..last, |env, i| {
+                let seed = episode_seed(args.seed, i);
+                let mut collector = EpisodeCollector::new();
+                let out = run_episode(env, seed, |obs, state, step| {
+                    if record {
+                        collector.push(obs, state, step);
+                    }
+                })
+                .with_context(|| format!("episode {i}"))?;
+                let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
+                    + usize::from(out.success);
+                bar.inc(1);
+                bar.set_message(format!("{ok} successes"));
+                let ep = record.then(|| collector.finish(out.success, Source::Synthetic, seed, ""));
+                Ok::<_, anyhow::Error>((out, ep))
             })?;
         for (out, ep) in results {
             if let (Some(rec), Some(ep)) = (recorder.as_mut(), ep) {

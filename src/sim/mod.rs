@@ -9,13 +9,13 @@ mod vec_env;
 
 pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
 pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ};
-pub use vec_env::VecEnv;
+pub use vec_env::{par_episodes, VecEnv};
 
 /// The robot description shipped in the binary.
 pub const URDF: &str = include_str!("../../assets/ur5_adapt_hand.urdf");
 
 /// What can go wrong in the simulator.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum SimError {
     /// The URDF could not be turned into a scene.
     #[error("robot model: {0}")]

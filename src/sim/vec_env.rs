@@ -1,8 +1,38 @@
-//! Many environments stepped in parallel on threads.
+//! Many environments stepped in parallel on threads: a [`VecEnv`] stepping
+//! together, or [`par_episodes`] running whole episodes per worker.
+
+use std::ops::Range;
 
 use rayon::prelude::*;
 
-use super::{Env, SimError, Step};
+use super::{Env, SimError, Step, TaskSpec, URDF};
+
+/// Runs `f(env, i)` for every `i` in `indices` on `pool`, each worker thread
+/// building one environment for `spec` and reusing it; results come back in
+/// index order, so they do not depend on the thread count.
+pub fn par_episodes<T, E>(
+    pool: &rayon::ThreadPool,
+    spec: &TaskSpec,
+    indices: Range<usize>,
+    f: impl Fn(&mut Env, usize) -> Result<T, E> + Sync + Send,
+) -> Result<Vec<T>, E>
+where
+    T: Send,
+    E: From<SimError> + Send,
+{
+    pool.install(|| {
+        indices
+            .into_par_iter()
+            .map_init(
+                || Env::new(spec.clone(), URDF),
+                |env, i| match env {
+                    Ok(env) => f(env, i),
+                    Err(e) => Err(E::from(e.clone())),
+                },
+            )
+            .collect()
+    })
+}
 
 /// A batch of environments that step together, spread over a thread pool.
 pub struct VecEnv {

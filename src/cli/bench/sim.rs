@@ -24,9 +24,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use dexbridge::expert::{episode_seed, ScriptedExpert};
-use dexbridge::sim::{task, Env, TaskKind, TaskSpec, SOLVER_ITERATIONS, URDF};
+use dexbridge::sim::{par_episodes, task, Env, TaskKind, TaskSpec, SOLVER_ITERATIONS, URDF};
 use dexbridge_bridge::robot::{self, ACTION_DIM, COUPLINGS};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The MuJoCo side of the benchmark, shipped inside the binary.
@@ -520,21 +519,12 @@ fn bench_task(
         .context("starting worker threads")?;
     let n = args.episodes * threads;
     let start = Instant::now();
-    let parallel: Vec<Episode> = pool.install(|| {
-        (0..n)
-            .into_par_iter()
-            .map_init(
-                || Env::new(spec.clone(), URDF),
-                |env, i| {
-                    let env = env.as_mut().map_err(|e| anyhow::anyhow!("{e}"))?;
-                    let seed = episode_seed(args.seed, i);
-                    let ep = timed_episode(env, seed, false)
-                        .with_context(|| format!("{kind} episode {i} (seed {seed})"))?;
-                    bar.inc(1);
-                    Ok(ep)
-                },
-            )
-            .collect::<anyhow::Result<Vec<_>>>()
+    let parallel: Vec<Episode> = par_episodes(&pool, &spec, 0..n, |env, i| {
+        let seed = episode_seed(args.seed, i);
+        let ep = timed_episode(env, seed, false)
+            .with_context(|| format!("{kind} episode {i} (seed {seed})"))?;
+        bar.inc(1);
+        Ok::<_, anyhow::Error>(ep)
     })?;
     let parallel_stats = stats(threads, start.elapsed().as_secs_f64(), &parallel);
 
