@@ -1,0 +1,329 @@
+//! Retargeting: the operator's tracked hand to 21 robot joint targets.
+//!
+//! Fingers: human angles ([`hand`]) through the linear map of
+//! [`config::RetargetConfig`] (or the fingertip-vector optimisation of
+//! [`optim`]), clamped to the joint limits. Wrist: a calibration maps the
+//! operator's wrist pose at calibration time to the robot's tool pose at that
+//! time; later wrist motion (translation scaled, rotation in the world frame)
+//! moves the tool target, which the UR5's analytic IK turns into arm joints,
+//! nearest to the previous solution. The hand's two wrist joints follow the
+//! forearm-to-wrist rotation when the frame has forearm joints (the arm then
+//! follows the forearm's orientation). Every target is rate-limited and
+//! optionally low-pass filtered.
+
+pub mod config;
+pub mod hand;
+pub mod optim;
+
+use nalgebra::{Isometry3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+use crate::kinematics::{ur5, KinematicsError, RobotModel};
+use crate::robot::{ACTION_DIM, ARM_DOF};
+use crate::tracking::{y_up_to_z_up, Hand, Side};
+pub use config::{RetargetConfig, FINGER_DOF, FIRST_FINGER};
+pub use hand::{AngleError, HandAngles, HandSkeleton, HUMAN_ANGLES};
+
+/// Errors of retargeting.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RetargetError {
+    /// The map file is unreadable or wrong.
+    #[error("retarget map {source_name}: {message}")]
+    Config {
+        /// File name (or "embedded").
+        source_name: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// Finger angles could not be read.
+    #[error(transparent)]
+    Angles(#[from] AngleError),
+    /// The robot model failed.
+    #[error(transparent)]
+    Kinematics(#[from] KinematicsError),
+    /// Retargeting before the first calibration.
+    #[error("not calibrated: no calibration frame yet")]
+    NotCalibrated,
+}
+
+/// How finger targets are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FingerMethod {
+    /// Per-joint linear map of human angles (the default).
+    #[default]
+    Linear,
+    /// Fingertip-vector optimisation ([`optim`]).
+    Optim,
+}
+
+/// Operator-to-robot wrist calibration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Calibration {
+    /// The operator's (arm-driving) wrist pose at calibration, Z-up world.
+    pub operator: Isometry3<f64>,
+    /// The robot's tool0 pose at calibration.
+    pub tool: Isometry3<f64>,
+    /// The arm configuration at calibration (the IK's first seed).
+    pub arm: [f64; ARM_DOF],
+    /// Operator translation to tool translation.
+    pub scale: f64,
+}
+
+impl Calibration {
+    /// The tool pose for an operator pose: translation offsets scaled,
+    /// rotation offsets applied in the world frame.
+    pub fn tool_for(&self, operator: &Isometry3<f64>) -> Isometry3<f64> {
+        let dp = operator.translation.vector - self.operator.translation.vector;
+        let dr = operator.rotation * self.operator.rotation.inverse();
+        Isometry3::from_parts(
+            Translation3::from(self.tool.translation.vector + dp * self.scale),
+            dr * self.tool.rotation,
+        )
+    }
+
+    /// The operator pose that [`Calibration::tool_for`] maps to `tool` (the
+    /// inverse, used by the virtual operator).
+    pub fn operator_for(&self, tool: &Isometry3<f64>) -> Isometry3<f64> {
+        let dp = (tool.translation.vector - self.tool.translation.vector) / self.scale;
+        let dr = tool.rotation * self.tool.rotation.inverse();
+        Isometry3::from_parts(
+            Translation3::from(self.operator.translation.vector + dp),
+            dr * self.operator.rotation,
+        )
+    }
+}
+
+/// A 4x4 pose as an isometry (rotation re-orthonormalised).
+pub fn isometry(m: &Matrix4<f32>) -> Isometry3<f64> {
+    let m = m.cast::<f64>();
+    let r = Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    Isometry3::from_parts(
+        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
+}
+
+/// The operator's arm-driving pose of `hand` in the Z-up world and the
+/// hand-wrist angles (pitch, yaw): with forearm joints, the pose has the
+/// wrist's position and the forearm's orientation and the angles are the
+/// forearm-to-wrist rotation; without, the pose is the wrist and the angles 0.
+pub fn arm_pose(hand: &Hand, use_forearm: bool) -> (Isometry3<f64>, [f32; 2]) {
+    let wrist = isometry(&(y_up_to_z_up() * hand.wrist));
+    match (&hand.forearm, use_forearm) {
+        (Some(f), true) => {
+            // forearmWrist in wrist-local coordinates: its rotation maps
+            // forearm axes into the wrist frame.
+            let local = isometry(&f[0]).rotation;
+            let forearm = wrist.rotation * local;
+            // Wrist relative to forearm: Ry(pitch) * Rz(yaw).
+            let rel = (local.inverse() * Vector3::x()).normalize();
+            let yaw = rel.y.clamp(-1.0, 1.0).asin();
+            let pitch = (-rel.z).atan2(rel.x);
+            (
+                Isometry3::from_parts(wrist.translation, forearm),
+                [pitch as f32, yaw as f32],
+            )
+        }
+        _ => (wrist, [0.0, 0.0]),
+    }
+}
+
+/// Counters of one retargeter.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RetargetStats {
+    /// Frames retargeted.
+    pub frames: u64,
+    /// Frames whose tool pose had no IK solution (the arm kept its targets).
+    pub ik_failures: u64,
+    /// Frames whose finger angles could not be read (fingers kept their targets).
+    pub angle_failures: u64,
+    /// Calibrations taken.
+    pub calibrations: u64,
+}
+
+/// The stateful retargeter of one operator hand.
+pub struct Retargeter {
+    config: RetargetConfig,
+    method: FingerMethod,
+    side: Side,
+    limits: [(f32, f32); ACTION_DIM],
+    optim: Option<optim::FingertipRetargeter>,
+    calibration: Option<Calibration>,
+    /// Targets of the last frame (the rate limiter's and filter's state).
+    last: Option<([f32; ACTION_DIM], f64)>,
+    arm_seed: [f64; ARM_DOF],
+    stats: RetargetStats,
+}
+
+impl Retargeter {
+    /// A retargeter for the operator's `side` hand.
+    pub fn new(
+        config: RetargetConfig,
+        method: FingerMethod,
+        side: Side,
+        model: &RobotModel,
+    ) -> Result<Self, RetargetError> {
+        let limits = model.action_limits().map(|(l, u)| (l as f32, u as f32));
+        let optim = match method {
+            FingerMethod::Linear => None,
+            FingerMethod::Optim => Some(optim::FingertipRetargeter::new(model)?),
+        };
+        Ok(Retargeter {
+            config,
+            method,
+            side,
+            limits,
+            optim,
+            calibration: None,
+            last: None,
+            arm_seed: [0.0; ARM_DOF],
+            stats: RetargetStats::default(),
+        })
+    }
+
+    /// The map in use.
+    pub fn config(&self) -> &RetargetConfig {
+        &self.config
+    }
+
+    /// The finger method in use.
+    pub fn method(&self) -> FingerMethod {
+        self.method
+    }
+
+    /// The calibration, once taken.
+    pub fn calibration(&self) -> Option<&Calibration> {
+        self.calibration.as_ref()
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> RetargetStats {
+        self.stats
+    }
+
+    /// Calibrates: the operator's current pose of `hand` maps to the robot's
+    /// tool pose at `robot` (21 joint positions; its arm part seeds the IK).
+    /// Rate limits restart from `robot`.
+    pub fn calibrate(&mut self, hand: &Hand, robot: &[f32; ACTION_DIM], time_s: f64) {
+        let arm: [f64; ARM_DOF] = std::array::from_fn(|i| robot[i] as f64);
+        let (operator, _) = arm_pose(hand, self.config.wrist.use_forearm);
+        self.calibration = Some(Calibration {
+            operator,
+            tool: ur5::fk(&arm),
+            arm,
+            scale: self.config.wrist.position_scale as f64,
+        });
+        self.arm_seed = arm;
+        self.last = Some((*robot, time_s));
+        self.stats.calibrations += 1;
+    }
+
+    /// Forgets the calibration (the next frame must be calibrated first).
+    pub fn reset(&mut self) {
+        self.calibration = None;
+        self.last = None;
+    }
+
+    /// The 13 finger targets of `hand` before limits and filters.
+    pub fn finger_targets(&mut self, hand: &Hand) -> Result<[f32; FINGER_DOF], RetargetError> {
+        let angles = HandAngles::from_hand(hand, self.side)?;
+        match &mut self.optim {
+            Some(o) => Ok(o.solve(hand, self.side)),
+            None => {
+                let a = angles.to_array();
+                Ok(std::array::from_fn(|k| {
+                    let m = self.config.fingers[k];
+                    m.multiplier * a[m.human] + m.offset
+                }))
+            }
+        }
+    }
+
+    /// Joint targets for `hand` captured at `time_s` (source clock).
+    pub fn retarget(
+        &mut self,
+        hand: &Hand,
+        time_s: f64,
+    ) -> Result<[f32; ACTION_DIM], RetargetError> {
+        let cal = self.calibration.ok_or(RetargetError::NotCalibrated)?;
+        let (last, last_t) = self.last.unwrap_or(([0.0; ACTION_DIM], time_s));
+        let mut raw = last;
+        self.stats.frames += 1;
+
+        let (pose, wrist_angles) = arm_pose(hand, self.config.wrist.use_forearm);
+        match ur5::ik_nearest(&cal.tool_for(&pose), &self.arm_seed) {
+            Ok(q) => {
+                self.arm_seed = q;
+                for (r, v) in raw.iter_mut().zip(q) {
+                    *r = v as f32;
+                }
+            }
+            Err(_) => self.stats.ik_failures += 1,
+        }
+        raw[ARM_DOF] = wrist_angles[0];
+        raw[ARM_DOF + 1] = wrist_angles[1];
+        match self.finger_targets(hand) {
+            Ok(f) => raw[ARM_DOF + FIRST_FINGER..].copy_from_slice(&f),
+            Err(_) => self.stats.angle_failures += 1,
+        }
+
+        let dt = (time_s - last_t).clamp(0.0, 0.1) as f32;
+        let f = self.config.filter;
+        let alpha = if f.lowpass_hz > 0.0 {
+            1.0 - (-2.0 * std::f32::consts::PI * f.lowpass_hz * dt).exp()
+        } else {
+            1.0
+        };
+        let mut out = [0.0; ACTION_DIM];
+        for i in 0..ACTION_DIM {
+            let (lo, hi) = self.limits[i];
+            let target = raw[i].clamp(lo, hi);
+            let filtered = last[i] + alpha * (target - last[i]);
+            let step = f.max_rate(i) * dt;
+            out[i] = (last[i] + (filtered - last[i]).clamp(-step, step)).clamp(lo, hi);
+        }
+        self.last = Some((out, time_s));
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn calibration_inverse_round_trips() {
+        let cal = Calibration {
+            operator: Isometry3::new(Vector3::new(0.2, -0.3, 1.1), Vector3::new(0.1, 0.5, -0.2)),
+            tool: Isometry3::new(Vector3::new(0.5, 0.0, 0.3), Vector3::new(-1.0, 0.2, 0.3)),
+            arm: [0.0; 6],
+            scale: 1.5,
+        };
+        let t = Isometry3::new(Vector3::new(0.55, 0.1, 0.2), Vector3::new(-0.9, 0.3, 0.1));
+        let back = cal.tool_for(&cal.operator_for(&t));
+        assert!((back.translation.vector - t.translation.vector).norm() < 1e-12);
+        assert!(back.rotation.angle_to(&t.rotation) < 1e-12);
+        assert!(
+            (cal.tool_for(&cal.operator).translation.vector - cal.tool.translation.vector).norm()
+                < 1e-12
+        );
+    }
+
+    #[test]
+    fn forearm_rotation_becomes_wrist_angles() {
+        let (pitch, yaw) = (0.3f64, -0.2f64);
+        let rel = Rotation3::from_axis_angle(&Vector3::y_axis(), pitch)
+            * Rotation3::from_axis_angle(&Vector3::z_axis(), yaw);
+        // forearmWrist in wrist-local coordinates is the inverse of wrist-in-forearm.
+        let local = rel.inverse().to_homogeneous().cast::<f32>();
+        let mut hand = Hand::new(Matrix4::identity(), [Matrix4::identity(); 24]);
+        hand.forearm = Some([local, local]);
+        let (_, a) = arm_pose(&hand, true);
+        assert!(
+            (a[0] as f64 - pitch).abs() < 1e-5 && (a[1] as f64 - yaw).abs() < 1e-5,
+            "{a:?}"
+        );
+        let (_, none) = arm_pose(&hand, false);
+        assert_eq!(none, [0.0, 0.0]);
+    }
+}

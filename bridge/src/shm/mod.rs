@@ -1,0 +1,321 @@
+//! The shared-memory side of the pipeline: iceoryx2 services for tracking
+//! frames, joint commands and simulator steps, typed endpoints over them,
+//! and the clean-up of resources that dead nodes left behind.
+//!
+//! Service names are `dexbridge/<session>/<topic>`, so several sessions can
+//! run side by side. Every opener uses the same quality-of-service settings
+//! ([`Topic::settings`]), which iceoryx2 requires for a service to be shared.
+
+pub mod payload;
+
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+pub use payload::{CommandMsg, FrameMsg, HandMsg, StepMsg};
+
+/// Errors of the shared-memory layer.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ShmError {
+    /// An iceoryx2 call failed.
+    #[error("iceoryx2: {what}: {detail}")]
+    Iceoryx {
+        /// What was being done.
+        what: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+}
+
+fn iox<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> ShmError {
+    let what = what.into();
+    move |e| ShmError::Iceoryx {
+        what,
+        detail: format!("{e:?}"),
+    }
+}
+
+/// The three topics of the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Topic {
+    /// Validated tracking frames ([`FrameMsg`]), source to retarget.
+    Frames,
+    /// Joint commands ([`CommandMsg`]), retarget to sim.
+    Commands,
+    /// Simulator steps ([`StepMsg`]), sim to recorder (and to the source and
+    /// retargeter, which follow episodes and simulated time).
+    Steps,
+}
+
+/// Quality-of-service settings of a topic.
+#[derive(Debug, Clone, Copy)]
+pub struct TopicSettings {
+    /// Samples a subscriber can queue.
+    pub buffer: usize,
+    /// Subscribers allowed.
+    pub max_subscribers: usize,
+    /// Publishers allowed.
+    pub max_publishers: usize,
+}
+
+impl Topic {
+    /// The last path element of the service name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Topic::Frames => "frames",
+            Topic::Commands => "commands",
+            Topic::Steps => "steps",
+        }
+    }
+
+    /// Settings every opener uses. Frames and commands are "newest wins"
+    /// (small queues that overwrite the oldest); steps queue 40 s of
+    /// control so the recorder never loses one while it writes a file.
+    pub fn settings(self) -> TopicSettings {
+        match self {
+            Topic::Frames | Topic::Commands => TopicSettings {
+                buffer: 16,
+                max_subscribers: 8,
+                max_publishers: 2,
+            },
+            Topic::Steps => TopicSettings {
+                buffer: 4096,
+                max_subscribers: 8,
+                max_publishers: 2,
+            },
+        }
+    }
+
+    /// The service name of this topic in `session`.
+    pub fn service_name(self, session: &str) -> String {
+        format!("dexbridge/{session}/{}", self.name())
+    }
+}
+
+/// A pipeline node: one per stage (and per thread: iceoryx2's `ipc` ports
+/// stay on the thread that made them).
+pub struct ShmNode {
+    node: Node<ipc::Service>,
+    session: String,
+}
+
+impl ShmNode {
+    /// Creates the node `name` of `session` (no signal handler of its own:
+    /// the binary handles Ctrl-C).
+    pub fn new(session: &str, name: &str) -> Result<Self, ShmError> {
+        let node_name = NodeName::new(&format!("dexbridge-{session}-{name}"))
+            .map_err(iox(format!("node name `{name}`")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(iox("creating a node"))?;
+        Ok(ShmNode {
+            node,
+            session: session.to_string(),
+        })
+    }
+
+    /// Removes the resources of nodes whose process died (a killed stage);
+    /// returns how many were cleaned.
+    pub fn clean_dead_nodes() -> Result<usize, ShmError> {
+        let mut dead = Vec::new();
+        Node::<ipc::Service>::list(Config::global_config(), |state| {
+            if let NodeState::Dead(view) = state {
+                dead.push(view);
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(iox("listing nodes"))?;
+        let mut cleaned = 0;
+        for view in dead {
+            match view.try_remove_stale_resources() {
+                Ok(()) => cleaned += 1,
+                Err(e) => tracing::warn!("could not clean a dead node's resources: {e:?}"),
+            }
+        }
+        Ok(cleaned)
+    }
+
+    fn service<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<PortFactory<ipc::Service, T, ()>, ShmError> {
+        let name = topic.service_name(&self.session);
+        let s = topic.settings();
+        let service_name =
+            ServiceName::new(&name).map_err(iox(format!("service name `{name}`")))?;
+        self.node
+            .service_builder(&service_name)
+            .publish_subscribe::<T>()
+            .history_size(0)
+            .subscriber_max_buffer_size(s.buffer)
+            .enable_safe_overflow(true)
+            .max_subscribers(s.max_subscribers)
+            .max_publishers(s.max_publishers)
+            .open_or_create()
+            .map_err(iox(format!("opening service `{name}`")))
+    }
+
+    /// The event service beside `topic`: publishers notify it after each
+    /// send so subscribers can sleep until data arrives instead of polling.
+    fn event(&self, topic: Topic) -> Result<EventFactory<ipc::Service>, ShmError> {
+        let name = format!("{}/event", topic.service_name(&self.session));
+        let service_name =
+            ServiceName::new(&name).map_err(iox(format!("service name `{name}`")))?;
+        self.node
+            .service_builder(&service_name)
+            .event()
+            .max_notifiers(4)
+            .max_listeners(16)
+            .open_or_create()
+            .map_err(iox(format!("opening event service `{name}`")))
+    }
+
+    /// A publisher on `topic`.
+    pub fn publisher<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<Publisher<T>, ShmError> {
+        let service = self.service::<T>(topic)?;
+        let port = service
+            .publisher_builder()
+            .create()
+            .map_err(iox(format!("publisher on `{}`", topic.name())))?;
+        let event = self.event(topic)?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(iox(format!("notifier on `{}`", topic.name())))?;
+        Ok(Publisher {
+            port,
+            notifier,
+            _service: service,
+            _event: event,
+        })
+    }
+
+    /// A subscriber on `topic`.
+    pub fn subscriber<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<Subscriber<T>, ShmError> {
+        let service = self.service::<T>(topic)?;
+        let port = service
+            .subscriber_builder()
+            .buffer_size(topic.settings().buffer)
+            .create()
+            .map_err(iox(format!("subscriber on `{}`", topic.name())))?;
+        let event = self.event(topic)?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(iox(format!("listener on `{}`", topic.name())))?;
+        Ok(Subscriber {
+            port,
+            listener,
+            _service: service,
+            _event: event,
+        })
+    }
+}
+
+/// A typed publisher.
+pub struct Publisher<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> {
+    port: IoxPublisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    _service: PortFactory<ipc::Service, T, ()>,
+    _event: EventFactory<ipc::Service>,
+}
+
+impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Publisher<T> {
+    /// Sends a copy of `value` into shared memory and wakes the subscribers.
+    pub fn send(&self, value: T) -> Result<(), ShmError> {
+        let sample = self.port.loan_uninit().map_err(iox("loaning a sample"))?;
+        sample
+            .write_payload(value)
+            .send()
+            .map_err(iox("sending a sample"))?;
+        self.notifier
+            .notify()
+            .map_err(iox("notifying subscribers"))?;
+        Ok(())
+    }
+}
+
+/// A typed subscriber.
+pub struct Subscriber<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> {
+    port: IoxSubscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    _service: PortFactory<ipc::Service, T, ()>,
+    _event: EventFactory<ipc::Service>,
+}
+
+impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
+    /// The oldest queued message, if any.
+    pub fn recv(&self) -> Result<Option<T>, ShmError> {
+        Ok(self
+            .port
+            .receive()
+            .map_err(iox("receiving a sample"))?
+            .map(|s| *s))
+    }
+
+    /// Sleeps until a publisher signals new data or `timeout` passes
+    /// (returns at once when data is already queued).
+    pub fn wait(&self, timeout: Duration) -> Result<(), ShmError> {
+        if self
+            .port
+            .has_samples()
+            .map_err(iox("checking for samples"))?
+        {
+            self.listener
+                .try_wait(|_| {})
+                .map_err(iox("draining events"))?;
+            return Ok(());
+        }
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map_err(iox("waiting for data"))?;
+        Ok(())
+    }
+
+    /// Drains the queue and returns the newest message, if any.
+    pub fn recv_latest(&self) -> Result<Option<T>, ShmError> {
+        let mut latest = None;
+        while let Some(v) = self.recv()? {
+            latest = Some(v);
+        }
+        Ok(latest)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_cross_a_service_in_order() {
+        let session = format!("unit-{}", std::process::id());
+        let a = ShmNode::new(&session, "a").expect("node");
+        let b = ShmNode::new(&session, "b").expect("node");
+        let sub = b.subscriber::<FrameMsg>(Topic::Frames).expect("sub");
+        let publ = a.publisher::<FrameMsg>(Topic::Frames).expect("pub");
+        for i in 1..=3 {
+            publ.send(FrameMsg {
+                seq: i,
+                ..FrameMsg::EMPTY
+            })
+            .expect("send");
+        }
+        assert_eq!(sub.recv().expect("recv").map(|f| f.seq), Some(1));
+        assert_eq!(sub.recv_latest().expect("recv").map(|f| f.seq), Some(3));
+        assert!(sub.recv().expect("recv").is_none());
+    }
+}

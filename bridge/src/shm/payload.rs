@@ -1,0 +1,331 @@
+//! The fixed-size `#[repr(C)]` messages of the teleop pipeline. Each carries
+//! a sequence number and monotonic-clock stamps ([`crate::clock::now_ns`]) of
+//! the moments that matter for latency, so any stage can measure them.
+
+use iceoryx2::prelude::ZeroCopySend;
+use nalgebra::Matrix4;
+
+use crate::robot::ACTION_DIM;
+use crate::tracking::frame::FOREARM_JOINT_COUNT;
+use crate::tracking::{Hand, HandStatus, HAND_JOINT_COUNT};
+
+/// Capacity of an observation vector in a [`StepMsg`].
+pub const OBS_CAPACITY: usize = 64;
+/// Capacity of a simulator state vector in a [`StepMsg`].
+pub const STATE_CAPACITY: usize = 96;
+
+/// One tracked hand, as received (native Y-up world, wrist-local joints).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+pub struct HandMsg {
+    /// 1 when the hand was in the frame.
+    pub present: u8,
+    /// 1 when the forearm joints were in the frame.
+    pub has_forearm: u8,
+    /// 0 absent, 1 live, 2 stale (frozen longer than the validator allows).
+    pub status: u8,
+    /// Padding.
+    pub _pad: [u8; 5],
+    /// How long the pose has been frozen, when stale (s).
+    pub frozen_s: f64,
+    /// Wrist pose, column-major.
+    pub wrist: [f32; 16],
+    /// The 24 finger joints (wrist-local), column-major.
+    pub joints: [[f32; 16]; HAND_JOINT_COUNT - 1],
+    /// The forearm joints (wrist-local), when `has_forearm`.
+    pub forearm: [[f32; 16]; FOREARM_JOINT_COUNT],
+}
+
+fn cols(m: &Matrix4<f32>) -> [f32; 16] {
+    std::array::from_fn(|i| m.as_slice()[i])
+}
+
+fn mat(a: &[f32; 16]) -> Matrix4<f32> {
+    Matrix4::from_column_slice(a)
+}
+
+/// Values per hand in [`HandMsg::to_row`]: present, has_forearm, status,
+/// frozen_s, wrist 16, joints 24 x 16, forearm 2 x 16.
+pub const HAND_ROW_LEN: usize = 4 + 16 + 16 * (HAND_JOINT_COUNT - 1) + 16 * FOREARM_JOINT_COUNT;
+
+impl HandMsg {
+    /// No hand.
+    pub const ABSENT: HandMsg = HandMsg {
+        present: 0,
+        has_forearm: 0,
+        status: 0,
+        _pad: [0; 5],
+        frozen_s: 0.0,
+        wrist: [0.0; 16],
+        joints: [[0.0; 16]; HAND_JOINT_COUNT - 1],
+        forearm: [[0.0; 16]; FOREARM_JOINT_COUNT],
+    };
+
+    /// The message of `hand` with its validator status.
+    pub fn new(hand: Option<&Hand>, status: HandStatus) -> Self {
+        let Some(h) = hand else {
+            return Self::ABSENT;
+        };
+        let (status, frozen_s) = match status {
+            HandStatus::Absent => (0, 0.0),
+            HandStatus::Live => (1, 0.0),
+            HandStatus::Stale { frozen_s } => (2, frozen_s),
+        };
+        HandMsg {
+            present: 1,
+            has_forearm: h.forearm.is_some() as u8,
+            status,
+            _pad: [0; 5],
+            frozen_s,
+            wrist: cols(&h.wrist),
+            joints: std::array::from_fn(|i| cols(&h.joints[i + 1])),
+            forearm: h
+                .forearm
+                .map(|f| f.map(|m| cols(&m)))
+                .unwrap_or([[0.0; 16]; FOREARM_JOINT_COUNT]),
+        }
+    }
+
+    /// The hand, if present.
+    pub fn hand(&self) -> Option<Hand> {
+        if self.present == 0 {
+            return None;
+        }
+        let mut h = Hand::new(
+            mat(&self.wrist),
+            std::array::from_fn(|i| mat(&self.joints[i])),
+        );
+        if self.has_forearm != 0 {
+            h.forearm = Some(self.forearm.map(|m| mat(&m)));
+        }
+        Some(h)
+    }
+
+    /// Whether the validator flagged the hand as frozen.
+    pub fn is_stale(&self) -> bool {
+        self.status == 2
+    }
+
+    /// The hand as one flat row of [`HAND_ROW_LEN`] values (dataset `tracking`).
+    pub fn to_row(&self) -> Vec<f32> {
+        let mut r = Vec::with_capacity(HAND_ROW_LEN);
+        r.extend([
+            self.present as f32,
+            self.has_forearm as f32,
+            self.status as f32,
+            self.frozen_s as f32,
+        ]);
+        r.extend(self.wrist);
+        self.joints.iter().for_each(|j| r.extend(j));
+        self.forearm.iter().for_each(|j| r.extend(j));
+        r
+    }
+}
+
+/// A validated tracking frame: the operator's retargeted hand.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+pub struct FrameMsg {
+    /// Sequence number given by the source stage (1, 2, ...).
+    pub seq: u64,
+    /// Sequence number the frame had at its source.
+    pub source_seq: u64,
+    /// Capture time on the source's clock (s).
+    pub capture_time_s: f64,
+    /// Session time of the frame (s): simulated time in paced replay, wall
+    /// time since the session started otherwise. Staleness is measured on it.
+    pub session_time_s: f64,
+    /// When the frame's bytes arrived (monotonic ns).
+    pub received_ns: u64,
+    /// When the source stage published it (monotonic ns).
+    pub published_ns: u64,
+    /// Head pose, column-major.
+    pub head: [f32; 16],
+    /// The operator hand being retargeted.
+    pub hand: HandMsg,
+}
+
+/// Command flag: the retargeter was calibrated (targets are meaningful).
+pub const CMD_CALIBRATED: u32 = 1;
+/// Command flag: the frame's hand was stale (frozen).
+pub const CMD_HAND_STALE: u32 = 2;
+/// Command flag: the frame had no operator hand.
+pub const CMD_HAND_LOST: u32 = 4;
+
+/// Joint targets retargeted from one frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+pub struct CommandMsg {
+    /// Sequence number of the retarget stage.
+    pub seq: u64,
+    /// The episode the retargeter was calibrated for.
+    pub episode: u64,
+    /// When the retarget stage published it (monotonic ns).
+    pub published_ns: u64,
+    /// `CMD_*` flags.
+    pub flags: u32,
+    /// Padding.
+    pub _pad: u32,
+    /// The 21 joint targets.
+    pub targets: [f32; ACTION_DIM],
+    /// Padding.
+    pub _pad2: [f32; 3],
+    /// The frame the targets came from.
+    pub frame: FrameMsg,
+}
+
+/// Step message kind: an episode was reset; `obs` is its first observation.
+pub const STEP_RESET: u32 = 0;
+/// Step message kind: one control step.
+pub const STEP_STEP: u32 = 1;
+/// Step message kind: the session ends; no more messages follow.
+pub const STEP_END: u32 = 2;
+
+/// Step flag: the robot held its last safe command (tracking stale or missing).
+pub const STEP_HOLD: u32 = 1;
+/// Step flag: the robot was moving back to tracking, rate-limited.
+pub const STEP_RECOVERING: u32 = 2;
+/// Step flag: the episode ended with this step.
+pub const STEP_DONE: u32 = 4;
+/// Step flag: the task counts as solved.
+pub const STEP_SUCCESS: u32 = 8;
+/// Step flag: the episode ended on its step limit.
+pub const STEP_TIMED_OUT: u32 = 16;
+/// Step flag: the step missed its deadline by more than a period.
+pub const STEP_OVERRUN: u32 = 32;
+
+/// One simulator step (or an episode reset), with everything the recorder needs.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+pub struct StepMsg {
+    /// Sequence number of the sim stage.
+    pub seq: u64,
+    /// Episode index in the session (0, 1, ...).
+    pub episode: u64,
+    /// Seed of the episode.
+    pub episode_seed: u64,
+    /// Step index in the episode (0 for a reset).
+    pub step: u64,
+    /// `STEP_RESET`, `STEP_STEP` or `STEP_END`.
+    pub kind: u32,
+    /// `STEP_*` flags.
+    pub flags: u32,
+    /// The step's deadline on the 100 Hz grid (monotonic ns).
+    pub deadline_ns: u64,
+    /// When the command was applied in the simulator (monotonic ns).
+    pub applied_ns: u64,
+    /// When this message was published (monotonic ns).
+    pub published_ns: u64,
+    /// Simulated time at the end of the step (s).
+    pub sim_time_s: f64,
+    /// Reward of the step.
+    pub reward: f32,
+    /// Cube height above its rest height (m).
+    pub cube_height: f32,
+    /// Used lengths of `obs`/`next_obs` and `state`.
+    pub obs_len: u32,
+    /// Used length of `state`.
+    pub state_len: u32,
+    /// Observation the step started from (the reset observation for a reset).
+    pub obs: [f32; OBS_CAPACITY],
+    /// Observation after the step.
+    pub next_obs: [f32; OBS_CAPACITY],
+    /// Simulator state the step started from.
+    pub state: [f32; STATE_CAPACITY],
+    /// The joint targets applied (after safety and clamping).
+    pub action: [f32; ACTION_DIM],
+    /// Padding.
+    pub _pad: [f32; 3],
+    /// The command the step used (its `seq` is 0 when none had arrived).
+    pub command: CommandMsg,
+}
+
+impl FrameMsg {
+    /// An all-zero frame (no hand).
+    pub const EMPTY: FrameMsg = FrameMsg {
+        seq: 0,
+        source_seq: 0,
+        capture_time_s: 0.0,
+        session_time_s: 0.0,
+        received_ns: 0,
+        published_ns: 0,
+        head: [0.0; 16],
+        hand: HandMsg::ABSENT,
+    };
+}
+
+impl CommandMsg {
+    /// No command.
+    pub const EMPTY: CommandMsg = CommandMsg {
+        seq: 0,
+        episode: 0,
+        published_ns: 0,
+        flags: 0,
+        _pad: 0,
+        targets: [0.0; ACTION_DIM],
+        _pad2: [0.0; 3],
+        frame: FrameMsg::EMPTY,
+    };
+}
+
+impl StepMsg {
+    /// An all-zero message.
+    pub const EMPTY: StepMsg = StepMsg {
+        seq: 0,
+        episode: 0,
+        episode_seed: 0,
+        step: 0,
+        kind: STEP_STEP,
+        flags: 0,
+        deadline_ns: 0,
+        applied_ns: 0,
+        published_ns: 0,
+        sim_time_s: 0.0,
+        reward: 0.0,
+        cube_height: 0.0,
+        obs_len: 0,
+        state_len: 0,
+        obs: [0.0; OBS_CAPACITY],
+        next_obs: [0.0; OBS_CAPACITY],
+        state: [0.0; STATE_CAPACITY],
+        action: [0.0; ACTION_DIM],
+        _pad: [0.0; 3],
+        command: CommandMsg::EMPTY,
+    };
+
+    /// The used part of `obs`.
+    pub fn obs(&self) -> &[f32] {
+        &self.obs[..(self.obs_len as usize).min(OBS_CAPACITY)]
+    }
+
+    /// The used part of `next_obs`.
+    pub fn next_obs(&self) -> &[f32] {
+        &self.next_obs[..(self.obs_len as usize).min(OBS_CAPACITY)]
+    }
+
+    /// The used part of `state`.
+    pub fn state(&self) -> &[f32] {
+        &self.state[..(self.state_len as usize).min(STATE_CAPACITY)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hand_message_round_trips() {
+        let mut h = Hand::new(
+            Matrix4::new_translation(&nalgebra::Vector3::new(0.1, 1.2, -0.3)),
+            std::array::from_fn(|i| {
+                Matrix4::new_translation(&nalgebra::Vector3::new(i as f32, 0.0, 1.0))
+            }),
+        );
+        h.forearm = Some([Matrix4::identity() * 2.0, Matrix4::identity()]);
+        let m = HandMsg::new(Some(&h), HandStatus::Stale { frozen_s: 0.25 });
+        assert_eq!(m.hand(), Some(h));
+        assert!(m.is_stale());
+        assert_eq!(m.to_row().len(), HAND_ROW_LEN);
+        assert_eq!(HandMsg::new(None, HandStatus::Absent).hand(), None);
+    }
+}
