@@ -139,11 +139,21 @@ pub struct FrameMsg {
     pub received_ns: u64,
     /// When the source stage published it (monotonic ns).
     pub published_ns: u64,
+    /// `FRAME_*` flags.
+    pub flags: u32,
+    /// Padding.
+    pub _pad: u32,
     /// Head pose, column-major.
     pub head: [f32; 16],
     /// The operator hand being retargeted.
     pub hand: HandMsg,
 }
+
+/// Frame flag: not a frame but a clock tick: the source has delivered every
+/// frame due by `session_time_s` (paced replay keeps the stages in lock-step).
+pub const FRAME_TICK: u32 = 1;
+/// Frame flag: the source is exhausted; nothing follows.
+pub const FRAME_END: u32 = 2;
 
 /// Command flag: the retargeter was calibrated (targets are meaningful).
 pub const CMD_CALIBRATED: u32 = 1;
@@ -151,6 +161,10 @@ pub const CMD_CALIBRATED: u32 = 1;
 pub const CMD_HAND_STALE: u32 = 2;
 /// Command flag: the frame had no operator hand.
 pub const CMD_HAND_LOST: u32 = 4;
+/// Command flag: a forwarded clock tick (no targets).
+pub const CMD_TICK: u32 = 8;
+/// Command flag: the source ended.
+pub const CMD_END: u32 = 16;
 
 /// Joint targets retargeted from one frame.
 #[repr(C)]
@@ -216,8 +230,11 @@ pub struct StepMsg {
     pub applied_ns: u64,
     /// When this message was published (monotonic ns).
     pub published_ns: u64,
-    /// Simulated time at the end of the step (s).
+    /// Simulated time at the end of the step (s), counted over the session.
     pub sim_time_s: f64,
+    /// Session time of the message (s): `sim_time_s` in paced replay, the
+    /// monotonic clock otherwise (see [`FrameMsg::session_time_s`]).
+    pub session_time_s: f64,
     /// Reward of the step.
     pub reward: f32,
     /// Cube height above its rest height (m).
@@ -249,6 +266,8 @@ impl FrameMsg {
         session_time_s: 0.0,
         received_ns: 0,
         published_ns: 0,
+        flags: 0,
+        _pad: 0,
         head: [0.0; 16],
         hand: HandMsg::ABSENT,
     };
@@ -281,6 +300,7 @@ impl StepMsg {
         applied_ns: 0,
         published_ns: 0,
         sim_time_s: 0.0,
+        session_time_s: 0.0,
         reward: 0.0,
         cube_height: 0.0,
         obs_len: 0,

@@ -68,7 +68,8 @@ impl FrameSource for JsonlSource {
             return Ok(Poll::End);
         };
         let start = *self.start_s.get_or_insert(now_s);
-        if start + f.offset_s > now_s {
+        let due = start + f.offset_s;
+        if due > now_s {
             return Ok(Poll::Idle);
         }
         let frame = self.pending.take().map(|f| f.frame);
@@ -76,6 +77,7 @@ impl FrameSource for JsonlSource {
             Some(frame) => Poll::Frame(Box::new(Incoming {
                 decoded: Ok(frame),
                 received_ns: now_ns(),
+                due_s: Some(due),
             })),
             None => Poll::Idle,
         })

@@ -45,6 +45,10 @@ pub struct Incoming {
     pub decoded: Result<TrackingFrame, FrameError>,
     /// When its bytes arrived (monotonic ns).
     pub received_ns: u64,
+    /// The session time the frame was due, for paced sources (recordings,
+    /// the virtual operator); `None` for live ones, whose session time is
+    /// their arrival.
+    pub due_s: Option<f64>,
 }
 
 /// The result of polling a source.

@@ -93,6 +93,7 @@ impl FrameSource for ZenohSource {
         Ok(Poll::Frame(Box::new(Incoming {
             decoded: decode_payload(&bytes, self.received),
             received_ns,
+            due_s: None,
         })))
     }
 
