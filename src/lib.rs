@@ -9,4 +9,5 @@ pub mod expert;
 pub mod metrics;
 pub mod record;
 pub mod sim;
+pub mod teleop;
 pub mod train;

@@ -93,6 +93,25 @@ impl EpisodeCollector {
         );
     }
 
+    /// Adds a step given as flat vectors: `obs` and `next_obs` hold every key
+    /// in [`OBS_KEYS`] order (as [`Observation::flat_all`] writes them).
+    #[allow(clippy::too_many_arguments)]
+    pub fn push_flat(
+        &mut self,
+        obs: &[f32],
+        next_obs: &[f32],
+        state: &[f32],
+        action: &[f32],
+        reward: f32,
+        done: bool,
+        tracking: Option<&[f32]>,
+        flags: &[(&str, u8)],
+    ) {
+        let (now, next) = (split_keys(obs), split_keys(next_obs));
+        self.buf
+            .push(action, reward, done, state, &now, &next, tracking, flags);
+    }
+
     /// Steps so far.
     pub fn len(&self) -> usize {
         self.buf.len()
@@ -123,6 +142,21 @@ fn keyed(o: &Observation) -> Vec<(&'static str, &[f32])> {
     OBS_KEYS
         .iter()
         .map(|(k, _)| (*k, o.key(k).unwrap_or(&[])))
+        .collect()
+}
+
+/// A flat [`OBS_KEYS`]-ordered vector cut into its keys (short input gives
+/// short keys; the dataset's shape checks report it).
+fn split_keys(v: &[f32]) -> Vec<(&'static str, &[f32])> {
+    let mut at = 0;
+    OBS_KEYS
+        .iter()
+        .map(|(k, n)| {
+            let end = (at + n).min(v.len());
+            let s = &v[at.min(end)..end];
+            at = end;
+            (*k, s)
+        })
         .collect()
 }
 

@@ -133,13 +133,13 @@ impl LatencySet {
     /// A fixed-width table: name, count, p50, p99, p99.9, max (µs).
     pub fn table(&self) -> String {
         let mut s = format!(
-            "{:<28} {:>8} {:>9} {:>9} {:>9} {:>9}\n",
+            "{:<46} {:>8} {:>9} {:>9} {:>9} {:>9}\n",
             "latency (us)", "count", "p50", "p99", "p99.9", "max"
         );
         for (k, v) in &self.by_name {
             let m = v.summary();
             s.push_str(&format!(
-                "{:<28} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1}\n",
+                "{:<46} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1}\n",
                 k, m.count, m.p50_us, m.p99_us, m.p999_us, m.max_us
             ));
         }

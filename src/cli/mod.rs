@@ -7,6 +7,7 @@ mod demo;
 mod eval;
 mod expert;
 mod robot;
+mod teleop;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -33,6 +34,11 @@ pub enum Command {
     /// Inspect, filter, split, merge and tag HDF5 datasets.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
+    /// A live teleop session: tracking in, the simulated robot following at
+    /// 100 Hz, episodes recorded with success labels.
+    Teleop(teleop::TeleopArgs),
+    /// One stage of a teleop session as its own process.
+    Node(teleop::NodeArgs),
     /// Run the scripted expert and report its success rate.
     Expert(expert::ExpertArgs),
     /// Train a BC, PPO or BC-PPO policy.
@@ -81,6 +87,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Robot(cmd) => robot::run(cmd),
         Command::Dataset(cmd) => dataset::run(cmd),
         Command::Expert(args) => expert::run(args),
+        Command::Teleop(args) => teleop::run_teleop(args),
+        Command::Node(args) => teleop::run_node(args),
         Command::Train(cmd) => train::run(cmd),
         Command::Eval(args) => eval::run(args),
         Command::Bench(cmd) => bench::run(cmd),

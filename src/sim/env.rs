@@ -369,12 +369,43 @@ cube position (3), cube quaternion w x y z (4), cube linear velocity (3), cube a
 commanded targets (21)";
 
 impl Observation {
-    fn flat_all(&self) -> Vec<f32> {
+    /// Every key in [`OBS_KEYS`] order (58 values).
+    pub fn flat_all(&self) -> Vec<f32> {
         let mut v = Vec::with_capacity(64);
         for (k, _) in OBS_KEYS {
             v.extend_from_slice(self.key(k).unwrap_or(&[]));
         }
         v
+    }
+
+    /// The inverse of [`Observation::flat_all`]; `None` if `v` has the wrong length.
+    pub fn from_flat_all(v: &[f32]) -> Option<Observation> {
+        let total: usize = OBS_KEYS.iter().map(|(_, n)| n).sum();
+        if v.len() != total {
+            return None;
+        }
+        let mut o = Observation {
+            arm_joint_pos: [0.0; ARM_DOF],
+            arm_joint_vel: [0.0; ARM_DOF],
+            hand_joint_pos: [0.0; HAND_DOF],
+            eef_pose: [0.0; 7],
+            object_pos: [0.0; 3],
+            prev_action: [0.0; ACTION_DIM],
+        };
+        let mut at = 0;
+        for (k, n) in OBS_KEYS {
+            let dst: &mut [f32] = match k {
+                "arm_joint_pos" => &mut o.arm_joint_pos,
+                "arm_joint_vel" => &mut o.arm_joint_vel,
+                "hand_joint_pos" => &mut o.hand_joint_pos,
+                "eef_pose" => &mut o.eef_pose,
+                "object_pos" => &mut o.object_pos,
+                _ => &mut o.prev_action,
+            };
+            dst.copy_from_slice(&v[at..at + n]);
+            at += n;
+        }
+        Some(o)
     }
 }
 

@@ -98,6 +98,12 @@ impl Topic {
     }
 }
 
+/// iceoryx2 logs a warning for its missing optional config file on every
+/// start; keep its console output to real errors.
+fn quiet_iceoryx2() {
+    set_log_level(LogLevel::Error);
+}
+
 /// A pipeline node: one per stage (and per thread: iceoryx2's `ipc` ports
 /// stay on the thread that made them).
 pub struct ShmNode {
@@ -109,6 +115,7 @@ impl ShmNode {
     /// Creates the node `name` of `session` (no signal handler of its own:
     /// the binary handles Ctrl-C).
     pub fn new(session: &str, name: &str) -> Result<Self, ShmError> {
+        quiet_iceoryx2();
         let node_name = NodeName::new(&format!("dexbridge-{session}-{name}"))
             .map_err(iox(format!("node name `{name}`")))?;
         let node = NodeBuilder::new()
@@ -125,6 +132,7 @@ impl ShmNode {
     /// Removes the resources of nodes whose process died (a killed stage);
     /// returns how many were cleaned.
     pub fn clean_dead_nodes() -> Result<usize, ShmError> {
+        quiet_iceoryx2();
         let mut dead = Vec::new();
         Node::<ipc::Service>::list(Config::global_config(), |state| {
             if let NodeState::Dead(view) = state {
@@ -246,6 +254,12 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Publisher<T> {
             .notify()
             .map_err(iox("notifying subscribers"))?;
         Ok(())
+    }
+
+    /// Subscribers currently connected to the topic (from any process).
+    pub fn subscriber_count(&self) -> usize {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self._service.dynamic_config().number_of_subscribers()
     }
 }
 

@@ -201,6 +201,18 @@ impl DropCounts {
         }
     }
 
+    /// Adds every count of `other`.
+    pub fn merge(&mut self, other: &DropCounts) {
+        self.malformed += other.malformed;
+        self.joint_set += other.joint_set;
+        self.non_finite += other.non_finite;
+        self.not_rotation += other.not_rotation;
+        self.absurd_position += other.absurd_position;
+        self.wrist_jump += other.wrist_jump;
+        self.duplicate += other.duplicate;
+        self.out_of_order += other.out_of_order;
+    }
+
     /// All drops.
     pub fn total(&self) -> u64 {
         self.malformed

@@ -1,0 +1,251 @@
+//! `dexbridge teleop` (a whole session as threads) and `dexbridge node
+//! <stage>` (one stage as its own process), sharing one set of session flags
+//! so that separate processes agree on the session.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::teleop::session::run_session;
+use dexbridge::teleop::stages;
+use dexbridge::teleop::{OperatorConfig, SessionConfig, SourceSpec};
+use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
+use dexbridge_bridge::safety::SafetyConfig;
+use dexbridge_bridge::shm::ShmNode;
+use dexbridge_bridge::tracking::{Side, ValidatorConfig};
+
+/// The operator hand that drives the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum HandArg {
+    /// The right hand.
+    Right,
+    /// The left hand.
+    Left,
+}
+
+/// Finger retargeting method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FingersArg {
+    /// Linear map of human joint angles (assets/retarget/adapt_hand.toml).
+    Linear,
+    /// Fingertip-vector optimisation.
+    Optim,
+}
+
+/// Flags every process of a session shares.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SessionArgs {
+    /// Task.
+    #[arg(long, value_enum)]
+    pub task: TaskKind,
+    /// Frame source: synthetic (the virtual operator), zenoh[:KEY], jsonl:PATH or mcap:PATH.
+    #[arg(long, default_value = "synthetic")]
+    pub source: String,
+    /// zenoh config file (JSON5) for other endpoints, TLS/mTLS or access control;
+    /// without it the session listens on tcp/127.0.0.1:7447 only, scouting off.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 1)]
+    pub episodes: usize,
+    /// Session seed (episode seeds and the virtual operator derive from it).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run on simulated time, in lock-step, as fast as the machine allows
+    /// (recordings and the virtual operator only).
+    #[arg(long)]
+    pub fast: bool,
+    /// Operator hand that drives the robot.
+    #[arg(long, value_enum, default_value = "right")]
+    pub hand: HandArg,
+    /// Finger retargeting method.
+    #[arg(long, value_enum, default_value = "linear")]
+    pub fingers: FingersArg,
+    /// Retargeting map (default: the embedded assets/retarget/adapt_hand.toml).
+    #[arg(long, value_name = "FILE")]
+    pub retarget_map: Option<PathBuf>,
+    /// Virtual operator: probability per episode of one tracking dropout.
+    #[arg(long, default_value_t = 0.0)]
+    pub dropouts: f64,
+    /// Virtual operator: tremor amplitude in millimetres.
+    #[arg(long, default_value_t = 1.5)]
+    pub tremor_mm: f64,
+    /// Shared-memory session name (run several sessions side by side).
+    #[arg(long, default_value = "default")]
+    pub session: String,
+}
+
+/// `dexbridge teleop` arguments.
+#[derive(Debug, clap::Args)]
+pub struct TeleopArgs {
+    /// Session flags.
+    #[command(flatten)]
+    pub session: SessionArgs,
+    /// Record episodes (with success labels and raw tracking) into this dataset.
+    #[arg(long, value_name = "DATA.h5")]
+    pub out: Option<PathBuf>,
+    /// Write an MCAP log (raw frames, commands, simulator state, Foxglove 3D scene).
+    #[arg(long, value_name = "LOG.mcap")]
+    pub mcap: Option<PathBuf>,
+    /// Print the session summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A stage to run as its own process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StageArg {
+    /// Tracking frames in, validated frames out.
+    Source,
+    /// Frames in, joint commands out.
+    Retarget,
+    /// Commands in, 100 Hz simulator steps out.
+    Sim,
+    /// Steps in, HDF5 episodes and the MCAP log out.
+    Recorder,
+}
+
+/// `dexbridge node` arguments.
+#[derive(Debug, clap::Args)]
+pub struct NodeArgs {
+    /// The stage.
+    #[arg(value_enum)]
+    pub stage: StageArg,
+    /// Session flags (the same for every stage of a session).
+    #[command(flatten)]
+    pub session: SessionArgs,
+    /// Recorder: dataset to record into.
+    #[arg(long, value_name = "DATA.h5")]
+    pub out: Option<PathBuf>,
+    /// Recorder: MCAP log to write.
+    #[arg(long, value_name = "LOG.mcap")]
+    pub mcap: Option<PathBuf>,
+    /// Print the stage's report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The session configuration from the flags.
+pub fn session_config(a: &SessionArgs, out: Option<PathBuf>, mcap: Option<PathBuf>) -> Result<SessionConfig> {
+    let source = SourceSpec::parse(&a.source, a.zenoh_config.clone()).map_err(anyhow::Error::msg)?;
+    if a.fast && !source.is_replay() {
+        bail!("--fast paces the session by simulated time; a live zenoh source cannot be paced");
+    }
+    if a.zenoh_config.is_some() && !matches!(source, SourceSpec::Zenoh { .. }) {
+        bail!("--zenoh-config is only for --source zenoh");
+    }
+    if !(0.0..=1.0).contains(&a.dropouts) {
+        bail!("--dropouts is a probability, 0 to 1 (got {})", a.dropouts);
+    }
+    if !(a.tremor_mm >= 0.0 && a.tremor_mm <= 20.0) {
+        bail!("--tremor-mm must be within 0..20 (got {})", a.tremor_mm);
+    }
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let retarget = match &a.retarget_map {
+        Some(p) => RetargetConfig::load(p)?,
+        None => RetargetConfig::embedded()?,
+    };
+    let side = match a.hand {
+        HandArg::Right => Side::Right,
+        HandArg::Left => Side::Left,
+    };
+    Ok(SessionConfig {
+        session: a.session.clone(),
+        spec: TaskSpec::new(a.task),
+        episodes: a.episodes,
+        seed: a.seed,
+        fast: a.fast,
+        source,
+        side,
+        operator: OperatorConfig {
+            side,
+            tremor_m: a.tremor_mm / 1000.0,
+            dropout_probability: a.dropouts,
+            seed: a.seed,
+            ..OperatorConfig::default()
+        },
+        retarget,
+        method: match a.fingers {
+            FingersArg::Linear => FingerMethod::Linear,
+            FingersArg::Optim => FingerMethod::Optim,
+        },
+        validator: ValidatorConfig::default(),
+        safety: SafetyConfig::default(),
+        out,
+        mcap,
+    })
+}
+
+/// A stop flag set by Ctrl-C (or SIGTERM).
+fn stop_on_ctrl_c() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || {
+        if s.swap(true, Ordering::Relaxed) {
+            std::process::exit(130);
+        }
+        eprintln!("stopping: finishing the session (Ctrl-C again to abort)");
+    })
+    .context("installing the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+/// Runs `dexbridge teleop`.
+pub fn run_teleop(args: TeleopArgs) -> Result<()> {
+    let cfg = session_config(&args.session, args.out, args.mcap)?;
+    let stop = stop_on_ctrl_c()?;
+    let report = run_session(&cfg, &stop)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.text());
+    }
+    Ok(())
+}
+
+/// Runs `dexbridge node <stage>`.
+pub fn run_node(args: NodeArgs) -> Result<()> {
+    if (args.out.is_some() || args.mcap.is_some()) && args.stage != StageArg::Recorder {
+        bail!("--out and --mcap belong to the recorder stage");
+    }
+    let cfg = session_config(&args.session, args.out, args.mcap)?;
+    let stop = stop_on_ctrl_c()?;
+    if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {
+        tracing::info!("cleaned the shared-memory resources of {n} dead nodes");
+    }
+    let (json, text) = match args.stage {
+        StageArg::Source => {
+            let r = stages::run_source(&cfg, &stop)?;
+            (serde_json::to_value(&r)?, format!("{}\n{}", r.source, r.latency.table()))
+        }
+        StageArg::Retarget => {
+            let r = stages::run_retarget(&cfg, &stop)?;
+            (serde_json::to_value(&r)?, r.latency.table())
+        }
+        StageArg::Sim => {
+            let r = stages::run_sim(&cfg, &stop)?;
+            (
+                serde_json::to_value(&r)?,
+                format!("{} episodes, {} solved, {} steps\n{}", r.episodes, r.successes, r.steps, r.latency.table()),
+            )
+        }
+        StageArg::Recorder => {
+            let r = stages::run_recorder(&cfg, &stop)?;
+            let solved = r.episodes.iter().filter(|e| e.success).count();
+            (
+                serde_json::to_value(&r)?,
+                format!("{} episodes recorded, {solved} solved\n{}", r.episodes.len(), r.latency.table()),
+            )
+        }
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&json)?);
+    } else {
+        print!("{text}");
+    }
+    Ok(())
+}

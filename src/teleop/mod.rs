@@ -1,0 +1,122 @@
+//! The live teleop session: tracking source -> retarget -> simulator ->
+//! recorder, each stage a loop on iceoryx2 services ([`stages`]), run as
+//! threads of one process ([`session::run_session`], `dexbridge teleop`) or
+//! as separate processes (`dexbridge node <stage>`), plus the virtual
+//! operator that stands in for a person ([`operator`]).
+//!
+//! Two clocks: in a live session every stage runs on the monotonic clock and
+//! the simulator keeps 100 Hz on absolute deadlines, using the newest
+//! command it has; with `--fast` (recordings and the virtual operator only)
+//! the session clock is simulated time and the stages run in lock-step: the
+//! source releases the frames due by the simulator's time and then a clock
+//! tick, and the simulator steps once the tick has come through the
+//! retargeter, so a session is deterministic for a seed.
+
+pub mod operator;
+pub mod session;
+pub mod stages;
+
+use std::path::PathBuf;
+
+use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
+use dexbridge_bridge::safety::SafetyConfig;
+use dexbridge_bridge::tracking::{Side, ValidatorConfig};
+
+use crate::sim::TaskSpec;
+pub use operator::{OperatorConfig, VirtualOperator};
+
+/// Where frames come from (`--source`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum SourceSpec {
+    /// The virtual operator.
+    Synthetic,
+    /// A zenoh subscription on a key, with an optional zenoh config file.
+    Zenoh {
+        /// Key expression.
+        key: String,
+        /// `--zenoh-config FILE`.
+        config: Option<PathBuf>,
+    },
+    /// A Vision Pro JSONL recording.
+    Jsonl(PathBuf),
+    /// A bridge MCAP log.
+    Mcap(PathBuf),
+}
+
+impl SourceSpec {
+    /// Parses `synthetic`, `zenoh[:KEY]`, `jsonl:PATH` or `mcap:PATH`.
+    pub fn parse(s: &str, zenoh_config: Option<PathBuf>) -> Result<Self, String> {
+        let (kind, arg) = match s.split_once(':') {
+            Some((k, a)) => (k, Some(a)),
+            None => (s, None),
+        };
+        let path = |a: Option<&str>| match a {
+            Some(p) if !p.is_empty() => Ok(PathBuf::from(p)),
+            _ => Err(format!("--source {kind}: needs a path, as in `{kind}:FILE`")),
+        };
+        match kind {
+            "synthetic" if arg.is_none() => Ok(SourceSpec::Synthetic),
+            "zenoh" => Ok(SourceSpec::Zenoh {
+                key: arg
+                    .filter(|k| !k.is_empty())
+                    .unwrap_or(dexbridge_bridge::source::zenoh::DEFAULT_KEY)
+                    .to_string(),
+                config: zenoh_config,
+            }),
+            "jsonl" => Ok(SourceSpec::Jsonl(path(arg)?)),
+            "mcap" => Ok(SourceSpec::Mcap(path(arg)?)),
+            _ => Err(format!(
+                "unknown --source `{s}`: use synthetic, zenoh[:KEY], jsonl:PATH or mcap:PATH"
+            )),
+        }
+    }
+
+    /// Whether the source can be paced by simulated time (`--fast`).
+    pub fn is_replay(&self) -> bool {
+        !matches!(self, SourceSpec::Zenoh { .. })
+    }
+
+    /// The operator name written into recorded episodes.
+    pub fn operator_name(&self) -> String {
+        match self {
+            SourceSpec::Synthetic => "virtual-operator".into(),
+            SourceSpec::Zenoh { key, .. } => format!("zenoh:{key}"),
+            SourceSpec::Jsonl(p) => format!("jsonl:{}", p.display()),
+            SourceSpec::Mcap(p) => format!("mcap:{}", p.display()),
+        }
+    }
+}
+
+/// Everything a session's stages need to know; each process of a
+/// multi-process session builds the same one from the same flags.
+#[derive(Debug, Clone)]
+pub struct SessionConfig {
+    /// Name of the shared-memory session (service prefix).
+    pub session: String,
+    /// The task.
+    pub spec: TaskSpec,
+    /// Episodes to run.
+    pub episodes: usize,
+    /// Session seed (episode seeds derive from it).
+    pub seed: u64,
+    /// Paced by simulated time, in lock-step.
+    pub fast: bool,
+    /// The frame source.
+    pub source: SourceSpec,
+    /// The operator hand that drives the robot.
+    pub side: Side,
+    /// The virtual operator's settings.
+    pub operator: OperatorConfig,
+    /// The retargeting map.
+    pub retarget: RetargetConfig,
+    /// Finger retargeting method.
+    pub method: FingerMethod,
+    /// Frame validation thresholds.
+    pub validator: ValidatorConfig,
+    /// Safety gate settings.
+    pub safety: SafetyConfig,
+    /// Dataset to record into.
+    pub out: Option<PathBuf>,
+    /// MCAP log to write.
+    pub mcap: Option<PathBuf>,
+}

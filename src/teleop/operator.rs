@@ -1,0 +1,274 @@
+//! The virtual operator (`--source synthetic`): a simulated person wearing
+//! the headset. It watches the simulator like an operator watches the scene
+//! (episode resets and the cube's pose arrive as step messages), plans the
+//! task with the scripted expert's Cartesian plan, and *moves its own hand*:
+//! the wrist pose comes from inverting the bridge's calibration, the finger
+//! joints from inverting the linear retargeting map onto a human hand
+//! skeleton. Frames are written as Vision Pro JSON and decoded by the same
+//! code as frames from the network, so they take exactly the path real
+//! frames take.
+//!
+//! Per episode it varies what people vary: speed, approach path, grasp
+//! aperture and hesitation (the expert's style), where its hand rests, a few
+//! millimetres of physiological tremor, and optionally tracking dropouts (the
+//! headset freezes the hand's last pose while the head keeps moving).
+
+use std::time::Duration;
+
+use dexbridge_bridge::clock::now_ns;
+use dexbridge_bridge::kinematics::ur5;
+use dexbridge_bridge::retarget::{Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER, HUMAN_ANGLES};
+use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
+use dexbridge_bridge::shm::payload::STEP_RESET;
+use dexbridge_bridge::shm::StepMsg;
+use dexbridge_bridge::source::{decode_payload, FrameSource, Incoming, Poll, SourceError};
+use dexbridge_bridge::tracking::{json, y_up_to_z_up, Hand, Side, TrackingFrame};
+use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::expert::ScriptedExpert;
+use crate::sim::{Observation, TaskSpec, CONTROL_DT};
+
+/// When the operator's hand is back at its rest pose after a reset (s).
+pub const RETURN_S: f64 = 0.15;
+/// When the operator starts the task after a reset (s); between
+/// [`RETURN_S`] and this it holds still for the bridge's calibration.
+pub const START_S: f64 = 0.35;
+
+/// Settings of the virtual operator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorConfig {
+    /// Which hand operates.
+    pub side: Side,
+    /// Headset frame rate (Hz).
+    pub rate_hz: f64,
+    /// Tremor amplitude (m).
+    pub tremor_m: f64,
+    /// Probability that an episode has one tracking dropout (0..1).
+    pub dropout_probability: f64,
+    /// Seed of the operator's own variation.
+    pub seed: u64,
+}
+
+impl Default for OperatorConfig {
+    fn default() -> Self {
+        OperatorConfig {
+            side: Side::Right,
+            rate_hz: 90.0,
+            tremor_m: 0.0015,
+            dropout_probability: 0.0,
+            seed: 0,
+        }
+    }
+}
+
+/// One episode as the operator performs it.
+struct Performance {
+    reset_s: f64,
+    expert: ScriptedExpert,
+    calibration: Calibration,
+    /// Wrist pose (Z-up) when the episode was reset, to return from.
+    from: Isometry3<f64>,
+    steps: usize,
+    targets: [f32; ACTION_DIM],
+    tremor_phase: [f64; 3],
+    dropout: Option<(f64, f64)>,
+}
+
+/// The virtual operator.
+pub struct VirtualOperator {
+    spec: TaskSpec,
+    config: OperatorConfig,
+    map: RetargetConfig,
+    skeleton: HandSkeleton,
+    rng: ChaCha8Rng,
+    rest: Isometry3<f64>,
+    wrist: Isometry3<f64>,
+    performance: Option<Performance>,
+    next_frame_s: Option<f64>,
+    seq: u64,
+    frozen: Option<Hand>,
+}
+
+impl VirtualOperator {
+    /// An operator for `spec`'s task whose hand maps through `map`.
+    pub fn new(spec: TaskSpec, config: OperatorConfig, map: RetargetConfig) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x0be7_a70e);
+        let skeleton = HandSkeleton::default().scaled(rng.random_range(0.9..1.1));
+        // Standing in front of the table, hand at chest height, palm down.
+        let rest = Isometry3::from_parts(
+            Translation3::new(rng.random_range(0.25..0.4), rng.random_range(-0.3..-0.15), rng.random_range(1.0..1.15)),
+            UnitQuaternion::from_euler_angles(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(-0.3..0.3)),
+        );
+        VirtualOperator {
+            spec,
+            config,
+            map,
+            skeleton,
+            rng,
+            rest,
+            wrist: rest,
+            performance: None,
+            next_frame_s: None,
+            seq: 0,
+            frozen: None,
+        }
+    }
+
+    /// Human angles that the linear map turns into the finger part of `targets`.
+    fn finger_angles(&self, targets: &[f32; ACTION_DIM]) -> HandAngles {
+        let mut a = [0.0f32; HUMAN_ANGLES.len()];
+        for (k, m) in self.map.fingers.iter().enumerate() {
+            if m.multiplier != 0.0 {
+                a[m.human] = (targets[ARM_DOF + FIRST_FINGER + k] - m.offset) / m.multiplier;
+            }
+        }
+        let mut angles = HandAngles::from_array(&a);
+        // Joints the robot does not have still move on a person: DIPs follow
+        // PIPs, the other fingers spread with the index.
+        let spread = angles.fingers[0].spread;
+        for (f, g) in angles.fingers.iter_mut().enumerate() {
+            g.dip = 0.7 * g.pip;
+            if f > 0 {
+                g.spread = -spread * f as f32 * 0.5;
+            }
+        }
+        angles
+    }
+
+    fn start(&mut self, step: &StepMsg) {
+        let Some(obs) = Observation::from_flat_all(step.obs()) else {
+            tracing::warn!("virtual operator: reset message with {} observation values", step.obs_len);
+            return;
+        };
+        let arm: [f64; ARM_DOF] = std::array::from_fn(|i| obs.arm_joint_pos[i] as f64);
+        let mut targets = [0.0; ACTION_DIM];
+        targets[..ARM_DOF].copy_from_slice(&obs.arm_joint_pos);
+        targets[ARM_DOF..].copy_from_slice(&obs.hand_joint_pos);
+        let rng = &mut self.rng;
+        let mut jitter = |r: f64| rng.random_range(-r..=r);
+        let rest = Isometry3::from_parts(
+            Translation3::from(self.rest.translation.vector + Vector3::new(jitter(0.03), jitter(0.03), jitter(0.03))),
+            UnitQuaternion::from_euler_angles(jitter(0.05), jitter(0.05), jitter(0.1)) * self.rest.rotation,
+        );
+        let dropout = (self.rng.random_range(0.0..1.0) < self.config.dropout_probability)
+            .then(|| (self.rng.random_range(0.8..2.5), self.rng.random_range(0.12..0.3)));
+        let tremor_phase = std::array::from_fn(|_| self.rng.random_range(0.0..std::f64::consts::TAU));
+        self.performance = Some(Performance {
+            reset_s: step.session_time_s,
+            expert: ScriptedExpert::new(&self.spec, &obs, step.episode_seed ^ 0x09e7_a70e),
+            calibration: Calibration {
+                operator: rest,
+                tool: ur5::fk(&arm),
+                arm,
+                scale: self.map.wrist.position_scale as f64,
+            },
+            from: self.wrist,
+            steps: 0,
+            targets,
+            tremor_phase,
+            dropout,
+        });
+        self.frozen = None;
+    }
+
+    /// The operator's hand at session time `t` (Z-up wrist pose, fingers).
+    fn hand_at(&mut self, t: f64) -> Option<(Isometry3<f64>, HandAngles, bool)> {
+        let p = self.performance.as_mut()?;
+        let since = t - p.reset_s;
+        let wrist = if since < RETURN_S {
+            // Bring the hand back to its rest pose, smoothly.
+            let s = (since / RETURN_S).clamp(0.0, 1.0);
+            let e = s * s * (3.0 - 2.0 * s);
+            let to = p.calibration.operator;
+            p.from.try_lerp_slerp(&to, e, 1e-9).unwrap_or(to)
+        } else {
+            let due = ((since - START_S) / CONTROL_DT as f64).floor().max(0.0) as usize;
+            while p.steps < due {
+                p.targets = p.expert.act();
+                p.steps += 1;
+            }
+            let arm: [f64; ARM_DOF] = std::array::from_fn(|i| p.targets[i] as f64);
+            p.calibration.operator_for(&ur5::fk(&arm))
+        };
+        let amp = self.config.tremor_m;
+        let ph = p.tremor_phase;
+        let w = std::f64::consts::TAU;
+        let tremor = Vector3::new(
+            amp * (w * 8.3 * t + ph[0]).sin(),
+            amp * (w * 9.7 * t + ph[1]).sin(),
+            amp * (w * 10.9 * t + ph[2]).sin(),
+        );
+        let frozen = p.dropout.is_some_and(|(at, len)| since >= at && since < at + len);
+        let targets = p.targets;
+        let wrist = Isometry3::from_parts(Translation3::from(wrist.translation.vector + tremor), wrist.rotation);
+        self.wrist = wrist;
+        Some((wrist, self.finger_angles(&targets), frozen))
+    }
+
+    fn frame_at(&mut self, t: f64) -> Option<TrackingFrame> {
+        let (wrist, angles, frozen) = self.hand_at(t)?;
+        let native = |m: Matrix4<f64>| y_up_to_z_up().transpose() * m.cast::<f32>();
+        let hand = match (&self.frozen, frozen) {
+            (Some(h), true) => h.clone(),
+            _ => {
+                let h = Hand::new(native(wrist.to_homogeneous()), self.skeleton.joints(&angles, self.config.side));
+                self.frozen = frozen.then(|| h.clone());
+                h
+            }
+        };
+        self.seq += 1;
+        let mut frame = TrackingFrame::empty(self.seq, t);
+        // The head sways a little, so a frozen hand is not a duplicate frame.
+        let sway = 0.003 * (std::f64::consts::TAU * 0.3 * t).sin();
+        frame.head = native(Isometry3::translation(0.0, sway - 0.1, 1.6).to_homogeneous());
+        *frame.hand_mut(self.config.side) = Some(hand);
+        Some(frame)
+    }
+}
+
+impl FrameSource for VirtualOperator {
+    fn poll(&mut self, now_s: f64, _timeout: Duration) -> Result<Poll, SourceError> {
+        if self.performance.is_none() {
+            return Ok(Poll::Idle);
+        }
+        let mut t = *self.next_frame_s.get_or_insert(now_s);
+        if t > now_s {
+            return Ok(Poll::Idle);
+        }
+        if t < now_s - 0.05 {
+            // Fell behind (a stalled machine): a headset drops, not bursts, frames.
+            t = now_s;
+        }
+        self.next_frame_s = Some(t + 1.0 / self.config.rate_hz);
+        let Some(frame) = self.frame_at(t) else {
+            return Ok(Poll::Idle);
+        };
+        // The same bytes a headset forwarder would publish, decoded by the
+        // same function as network frames.
+        let text = json::write_frame(&frame);
+        Ok(Poll::Frame(Box::new(Incoming {
+            decoded: decode_payload(text.as_bytes(), self.seq),
+            received_ns: now_ns(),
+            due_s: Some(t),
+        })))
+    }
+
+    fn on_step(&mut self, step: &StepMsg) {
+        if step.kind == STEP_RESET {
+            self.start(step);
+        }
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "synthetic ({} hand, {} Hz)",
+            match self.config.side {
+                Side::Left => "left",
+                Side::Right => "right",
+            },
+            self.config.rate_hz
+        )
+    }
+}

@@ -1,0 +1,180 @@
+//! A whole teleop session as threads of one process (`dexbridge teleop`):
+//! the four stages of [`super::stages`] on their own iceoryx2 nodes, and the
+//! session summary printed at the end (episodes, success rate, frames
+//! accepted and dropped by reason, safety holds, latency percentiles).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{anyhow, Result};
+use dexbridge_bridge::latency::{LatencySet, LatencySummary};
+use dexbridge_bridge::shm::ShmNode;
+use dexbridge_bridge::tracking::DropCounts;
+use serde::Serialize;
+
+use super::stages::{self, EpisodeSummary, RecorderReport, RetargetReport, SimReport, SourceReport};
+use super::SessionConfig;
+use crate::metrics::SuccessRate;
+
+/// The summary of a session (`--json` prints it as is).
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionReport {
+    /// Task name.
+    pub task: String,
+    /// Frame source.
+    pub source: String,
+    /// Paced by simulated time.
+    pub fast: bool,
+    /// Episodes recorded.
+    pub episodes: usize,
+    /// Of those, solved.
+    pub successes: usize,
+    /// successes / episodes.
+    pub success_rate: f64,
+    /// 95% Wilson interval of the success rate.
+    pub success_ci95: [f64; 2],
+    /// Frames accepted by the validator.
+    pub frames_accepted: u64,
+    /// Frames dropped, by reason (validator and source together).
+    pub frames_dropped: DropCounts,
+    /// Accepted frames whose operator hand was frozen.
+    pub frames_stale: u64,
+    /// Control steps.
+    pub steps: u64,
+    /// Steps the robot held.
+    pub hold_steps: u64,
+    /// Steps spent recovering after a hold.
+    pub recovering_steps: u64,
+    /// Steps more than a period late.
+    pub overruns: u64,
+    /// Tool poses IK could not reach.
+    pub ik_failures: u64,
+    /// Why the session ended before all episodes, if it did.
+    pub ended_early: Option<String>,
+    /// Per-episode outcomes.
+    pub per_episode: Vec<EpisodeSummary>,
+    /// Latency percentiles by interval (µs).
+    pub latency: std::collections::BTreeMap<String, LatencySummary>,
+    /// Dataset written, if any.
+    pub dataset: Option<String>,
+    /// MCAP log written, if any.
+    pub mcap: Option<String>,
+    #[serde(skip)]
+    latency_set: LatencySet,
+}
+
+impl SessionReport {
+    /// Builds the summary from the stages' reports.
+    pub fn new(
+        cfg: &SessionConfig,
+        source: SourceReport,
+        retarget: RetargetReport,
+        sim: SimReport,
+        recorder: RecorderReport,
+    ) -> Self {
+        let successes = recorder.episodes.iter().filter(|e| e.success).count();
+        let rate = SuccessRate::new(successes, recorder.episodes.len());
+        let mut dropped = source.frames.dropped;
+        dropped.merge(&source.skipped_by_source);
+        let mut latency = LatencySet::default();
+        for l in [&source.latency, &retarget.latency, &sim.latency, &recorder.latency] {
+            latency.merge(l);
+        }
+        SessionReport {
+            task: cfg.spec.kind.name().to_string(),
+            source: source.source,
+            fast: cfg.fast,
+            episodes: recorder.episodes.len(),
+            successes,
+            success_rate: rate.rate,
+            success_ci95: [rate.ci_low, rate.ci_high],
+            frames_accepted: source.frames.accepted,
+            frames_dropped: dropped,
+            frames_stale: source.frames.stale_left + source.frames.stale_right,
+            steps: sim.steps,
+            hold_steps: sim.hold_steps,
+            recovering_steps: sim.recovering_steps,
+            overruns: sim.overruns,
+            ik_failures: retarget.retarget.ik_failures,
+            ended_early: sim.ended_early,
+            per_episode: recorder.episodes,
+            latency: latency.summaries(),
+            dataset: cfg.out.as_ref().map(|p| p.display().to_string()),
+            mcap: cfg.mcap.as_ref().map(|p| p.display().to_string()),
+            latency_set: latency,
+        }
+    }
+
+    /// The human-readable summary.
+    pub fn text(&self) -> String {
+        let d = &self.frames_dropped;
+        let mut s = format!(
+            "{} via {}: {}/{} episodes solved ({:.1}%, 95% CI {:.1}-{:.1}%)\n",
+            self.task,
+            self.source,
+            self.successes,
+            self.episodes,
+            100.0 * self.success_rate,
+            100.0 * self.success_ci95[0],
+            100.0 * self.success_ci95[1]
+        );
+        s.push_str(&format!(
+            "frames: {} accepted, {} dropped (malformed {}, joint set {}, non-finite {}, not a rotation {}, absurd position {}, \
+wrist jump {}, duplicate {}, out of order {}), {} with a frozen hand\n",
+            self.frames_accepted,
+            d.total(),
+            d.malformed,
+            d.joint_set,
+            d.non_finite,
+            d.not_rotation,
+            d.absurd_position,
+            d.wrist_jump,
+            d.duplicate,
+            d.out_of_order,
+            self.frames_stale
+        ));
+        s.push_str(&format!(
+            "steps: {} ({} held, {} recovering, {} overruns); IK misses {}\n",
+            self.steps, self.hold_steps, self.recovering_steps, self.overruns, self.ik_failures
+        ));
+        if let Some(why) = &self.ended_early {
+            s.push_str(&format!("ended early: {why}\n"));
+        }
+        s.push_str(&self.latency_set.table());
+        if let Some(p) = &self.dataset {
+            s.push_str(&format!("dataset: {p}\n"));
+        }
+        if let Some(p) = &self.mcap {
+            s.push_str(&format!("mcap log: {p}\n"));
+        }
+        s
+    }
+}
+
+/// Runs all four stages as threads until the episodes are done, the source
+/// ends or `stop` is set; a failing stage stops the others.
+pub fn run_session(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SessionReport> {
+    match ShmNode::clean_dead_nodes() {
+        Ok(0) => {}
+        Ok(n) => tracing::info!("cleaned the shared-memory resources of {n} dead nodes"),
+        Err(e) => tracing::warn!("could not look for dead nodes: {e}"),
+    }
+    let fail = |name: &str, e: anyhow::Error| {
+        stop.store(true, Ordering::Relaxed);
+        e.context(format!("{name} stage"))
+    };
+    let (source, retarget, sim, recorder) = std::thread::scope(|s| {
+        let source = s.spawn(|| stages::run_source(cfg, stop).map_err(|e| fail("source", e)));
+        let retarget = s.spawn(|| stages::run_retarget(cfg, stop).map_err(|e| fail("retarget", e)));
+        let recorder = s.spawn(|| stages::run_recorder(cfg, stop).map_err(|e| fail("recorder", e)));
+        let sim = s.spawn(|| stages::run_sim(cfg, stop).map_err(|e| fail("sim", e)));
+        let sim = sim.join().map_err(|_| anyhow!("sim stage panicked")).and_then(|r| r);
+        let source = source.join().map_err(|_| anyhow!("source stage panicked")).and_then(|r| r);
+        let retarget = retarget.join().map_err(|_| anyhow!("retarget stage panicked")).and_then(|r| r);
+        let recorder = recorder.join().map_err(|_| anyhow!("recorder stage panicked")).and_then(|r| r);
+        (source, retarget, sim, recorder)
+    });
+    // The first real error wins over the knock-on ones.
+    let sim = sim?;
+    let recorder = recorder?;
+    Ok(SessionReport::new(cfg, source?, retarget?, sim, recorder))
+}

@@ -1,0 +1,705 @@
+//! The four stage loops of a teleop session. Each makes its own iceoryx2
+//! node and ports, so a stage runs the same as a thread of `teleop` or as
+//! its own process (`dexbridge node <stage>`), and returns its report.
+//!
+//! Start-up order is carried by the services themselves: the simulator
+//! waits until the source, retargeter and recorder have subscribed to its
+//! steps, and the source releases no frame before the first episode reset,
+//! so nothing is published before its readers exist.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use dexbridge_bridge::clock::{now_ns, sleep_until_ns};
+use dexbridge_bridge::kinematics::RobotModel;
+use dexbridge_bridge::latency::LatencySet;
+use dexbridge_bridge::retarget::{RetargetStats, Retargeter};
+use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
+use dexbridge_bridge::safety::{CommandView, GateState, SafetyGate};
+use dexbridge_bridge::shm::payload::*;
+use dexbridge_bridge::shm::{CommandMsg, FrameMsg, HandMsg, ShmNode, StepMsg, Topic};
+use dexbridge_bridge::source::{self, FrameSource, Poll};
+use dexbridge_bridge::tracking::{DropCounts, FrameValidator, ValidationStats, ValidatorConfig};
+use serde::Serialize;
+
+use super::{SessionConfig, SourceSpec, VirtualOperator};
+use crate::record::{env_args, EpisodeCollector};
+use dexbridge_datasets::{Recorder, Source};
+use crate::expert::episode_seed;
+use crate::sim::{Env, CONTROL_DT, URDF};
+
+/// The retargeter calibrates on the first frame at least this long after an
+/// episode reset: the operator's hand is still then (the virtual operator
+/// holds from [`super::operator::RETURN_S`] to [`super::operator::START_S`]).
+pub const CALIBRATION_DELAY_S: f64 = 0.25;
+
+/// Subscribers the simulator waits for on its steps (source, retarget, recorder).
+pub const STEP_SUBSCRIBERS: usize = 3;
+
+/// How long the simulator waits for the other stages to subscribe.
+pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// In lock-step, how long the simulator waits for the tick of a step before
+/// stepping anyway (the tracking then ages and the robot holds).
+pub const LOCKSTEP_TIMEOUT: Duration = Duration::from_millis(500);
+
+const DT: f64 = CONTROL_DT as f64;
+
+fn seconds(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+/// The validator settings of a session: a hand frozen for as long as the
+/// safety gate tolerates old tracking counts as stale.
+pub fn validator_config(cfg: &SessionConfig) -> ValidatorConfig {
+    ValidatorConfig {
+        stale_after_s: cfg.safety.max_age_s,
+        ..cfg.validator
+    }
+}
+
+/// Opens the session's frame source.
+pub fn open_source(cfg: &SessionConfig) -> Result<Box<dyn FrameSource>> {
+    Ok(match &cfg.source {
+        SourceSpec::Synthetic => Box::new(VirtualOperator::new(
+            cfg.spec.clone(),
+            super::OperatorConfig {
+                side: cfg.side,
+                ..cfg.operator
+            },
+            cfg.retarget.clone(),
+        )),
+        SourceSpec::Jsonl(p) => Box::new(source::jsonl::JsonlSource::open(p)?),
+        SourceSpec::Mcap(p) => bail!("mcap replay of {} is not built yet", p.display()),
+        SourceSpec::Zenoh { key, config } => {
+            let c = source::zenoh::session_config(config.as_deref())?;
+            Box::new(source::zenoh::ZenohSource::open(key, c)?)
+        }
+    })
+}
+
+/// What the source stage saw.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SourceReport {
+    /// The source.
+    pub source: String,
+    /// Validator totals (decode errors included).
+    pub frames: ValidationStats,
+    /// Frames the source itself skipped before decoding, by reason.
+    pub skipped_by_source: DropCounts,
+    /// Whether the source ran out.
+    pub exhausted: bool,
+    /// Latency histograms of this stage.
+    #[serde(skip)]
+    pub latency: LatencySet,
+}
+
+/// The source stage: frames in, validated [`FrameMsg`]s out.
+pub fn run_source(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SourceReport> {
+    let node = ShmNode::new(&cfg.session, "source")?;
+    let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
+    let frames = node.publisher::<FrameMsg>(Topic::Frames)?;
+    let mut src = open_source(cfg)?;
+    let mut validator = FrameValidator::new(validator_config(cfg));
+    let mut report = SourceReport {
+        source: src.describe(),
+        ..Default::default()
+    };
+    let mut seq = 0u64;
+    let mut started = false;
+    let mut sim_now: Option<f64> = None;
+    let mut last_warn = Instant::now() - Duration::from_secs(10);
+    let publish = |seq: &mut u64, mut msg: FrameMsg| -> Result<()> {
+        *seq += 1;
+        msg.seq = *seq;
+        msg.published_ns = now_ns();
+        frames.send(msg)?;
+        Ok(())
+    };
+    'session: while !stop.load(Ordering::Relaxed) {
+        let mut ticked = false;
+        while let Some(s) = steps.recv()? {
+            src.on_step(&s);
+            if s.kind == STEP_END {
+                break 'session;
+            }
+            started = true;
+            sim_now = Some(s.session_time_s);
+            ticked = true;
+        }
+        if !started {
+            steps.wait(Duration::from_millis(20))?;
+            continue;
+        }
+        let now_s = if cfg.fast {
+            match sim_now {
+                Some(t) => t,
+                None => continue,
+            }
+        } else {
+            seconds(now_ns())
+        };
+        // Release every frame due by now.
+        loop {
+            match src.poll(now_s, Duration::from_millis(5))? {
+                Poll::Frame(incoming) => {
+                    let received_ns = incoming.received_ns;
+                    let due = incoming.due_s;
+                    match validator.push_decoded(incoming.decoded) {
+                        Ok(acc) => {
+                            let status = acc.status(cfg.side);
+                            let msg = FrameMsg {
+                                source_seq: acc.frame.seq,
+                                capture_time_s: acc.frame.capture_time_s,
+                                session_time_s: match (cfg.fast, due) {
+                                    (true, Some(d)) => d,
+                                    _ => seconds(received_ns),
+                                },
+                                received_ns,
+                                head: std::array::from_fn(|i| acc.frame.head.as_slice()[i]),
+                                hand: HandMsg::new(acc.frame.hand(cfg.side), status),
+                                ..FrameMsg::EMPTY
+                            };
+                            publish(&mut seq, msg)?;
+                            report.latency.record_between("source.decode_validate", received_ns, now_ns());
+                        }
+                        Err(reason) => {
+                            if last_warn.elapsed() > Duration::from_secs(1) {
+                                tracing::warn!("dropped a frame: {reason}");
+                                last_warn = Instant::now();
+                            }
+                        }
+                    }
+                }
+                Poll::Idle => break,
+                Poll::End => {
+                    report.exhausted = true;
+                    publish(
+                        &mut seq,
+                        FrameMsg {
+                            flags: FRAME_END,
+                            session_time_s: now_s,
+                            ..FrameMsg::EMPTY
+                        },
+                    )?;
+                    break 'session;
+                }
+            }
+            if !cfg.fast {
+                break;
+            }
+        }
+        if cfg.fast {
+            if ticked {
+                publish(
+                    &mut seq,
+                    FrameMsg {
+                        flags: FRAME_TICK,
+                        session_time_s: now_s,
+                        ..FrameMsg::EMPTY
+                    },
+                )?;
+            }
+            steps.wait(Duration::from_millis(20))?;
+        } else if !matches!(cfg.source, SourceSpec::Zenoh { .. }) {
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+    report.frames = *validator.stats();
+    report.skipped_by_source = src.decode_drops();
+    Ok(report)
+}
+
+/// What the retarget stage did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RetargetReport {
+    /// Retargeter counters.
+    pub retarget: RetargetStats,
+    /// Commands published.
+    pub commands: u64,
+    /// Frames without the operator hand.
+    pub hand_lost: u64,
+    /// Latency histograms of this stage.
+    #[serde(skip)]
+    pub latency: LatencySet,
+}
+
+/// The retarget stage: [`FrameMsg`]s in, [`CommandMsg`]s out.
+pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetReport> {
+    let node = ShmNode::new(&cfg.session, "retarget")?;
+    let frames = node.subscriber::<FrameMsg>(Topic::Frames)?;
+    let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
+    let commands = node.publisher::<CommandMsg>(Topic::Commands)?;
+    let model = RobotModel::embedded().context("loading the robot model")?;
+    let mut rt = Retargeter::new(cfg.retarget.clone(), cfg.method, cfg.side, &model)?;
+    let mut report = RetargetReport::default();
+    let mut episode = 0u64;
+    // (episode, robot configuration, reset time) awaiting a calibration frame.
+    let mut pending: Option<(u64, [f32; ACTION_DIM], f64)> = None;
+    let mut targets = [0.0f32; ACTION_DIM];
+    let mut seq = 0u64;
+    'session: while !stop.load(Ordering::Relaxed) {
+        while let Some(s) = steps.recv()? {
+            match s.kind {
+                STEP_END => break 'session,
+                STEP_RESET => {
+                    rt.reset();
+                    let mut q = [0.0; ACTION_DIM];
+                    let obs = s.obs();
+                    if obs.len() >= ARM_DOF * 2 + ACTION_DIM - ARM_DOF {
+                        // arm_joint_pos, arm_joint_vel, hand_joint_pos lead the observation.
+                        q[..ARM_DOF].copy_from_slice(&obs[..ARM_DOF]);
+                        q[ARM_DOF..].copy_from_slice(&obs[2 * ARM_DOF..2 * ARM_DOF + ACTION_DIM - ARM_DOF]);
+                    }
+                    targets = q;
+                    pending = Some((s.episode, q, s.session_time_s));
+                }
+                _ => {}
+            }
+        }
+        frames.wait(Duration::from_millis(10))?;
+        while let Some(f) = frames.recv()? {
+            let received = now_ns();
+            report.latency.record_between("hop.frames", f.published_ns, received);
+            let mut flags = 0;
+            if f.flags & (FRAME_TICK | FRAME_END) != 0 {
+                flags |= if f.flags & FRAME_END != 0 { CMD_END } else { CMD_TICK };
+            } else {
+                match f.hand.hand() {
+                    None => {
+                        report.hand_lost += 1;
+                        flags |= CMD_HAND_LOST;
+                    }
+                    Some(hand) => {
+                        if f.hand.is_stale() {
+                            flags |= CMD_HAND_STALE;
+                        }
+                        if let Some((ep, q, reset_s)) = pending {
+                            if f.session_time_s >= reset_s + CALIBRATION_DELAY_S && !f.hand.is_stale() {
+                                rt.calibrate(&hand, &q, f.capture_time_s);
+                                episode = ep;
+                                pending = None;
+                            }
+                        }
+                        if rt.calibration().is_some() && pending.is_none() {
+                            let t0 = now_ns();
+                            match rt.retarget(&hand, f.capture_time_s) {
+                                Ok(t) => targets = t,
+                                Err(e) => tracing::debug!("retarget: {e}"),
+                            }
+                            report.latency.record_between("retarget.compute", t0, now_ns());
+                        }
+                    }
+                }
+                if rt.calibration().is_some() && pending.is_none() {
+                    flags |= CMD_CALIBRATED;
+                }
+            }
+            seq += 1;
+            let published_ns = now_ns();
+            commands.send(CommandMsg {
+                seq,
+                episode,
+                published_ns,
+                flags,
+                targets,
+                frame: f,
+                ..CommandMsg::EMPTY
+            })?;
+            report.commands += 1;
+            if flags & (CMD_TICK | CMD_END) == 0 {
+                report
+                    .latency
+                    .record_between("frame_received_to_command_published", f.received_ns, published_ns);
+            }
+            if flags & CMD_END != 0 {
+                break 'session;
+            }
+        }
+    }
+    report.retarget = rt.stats();
+    Ok(report)
+}
+
+/// What the simulator stage did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SimReport {
+    /// Episodes completed (done by success, failure or time-out).
+    pub episodes: u64,
+    /// Of those, solved.
+    pub successes: u64,
+    /// Control steps taken.
+    pub steps: u64,
+    /// Steps on which the robot held (stale or missing tracking).
+    pub hold_steps: u64,
+    /// Steps spent recovering after a hold.
+    pub recovering_steps: u64,
+    /// Steps that started more than a period late.
+    pub overruns: u64,
+    /// An episode in progress when the session ended, discarded.
+    pub discarded_episode: bool,
+    /// Why the session ended early, if it did.
+    pub ended_early: Option<String>,
+    /// Latency histograms of this stage.
+    #[serde(skip)]
+    pub latency: LatencySet,
+}
+
+/// The simulator stage: commands in, one [`StepMsg`] per 10 ms step out.
+pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
+    let node = ShmNode::new(&cfg.session, "sim")?;
+    let commands = node.subscriber::<CommandMsg>(Topic::Commands)?;
+    let steps = node.publisher::<StepMsg>(Topic::Steps)?;
+    let mut env = Env::new(cfg.spec.clone(), URDF).context("building the simulator")?;
+    let limits = env.action_limits().map(|l| (l[0], l[1]));
+    let mut report = SimReport::default();
+
+    let waited = Instant::now();
+    while steps.subscriber_count() < STEP_SUBSCRIBERS {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(report);
+        }
+        if waited.elapsed() > STARTUP_TIMEOUT {
+            bail!(
+                "session `{}`: only {} of the {STEP_SUBSCRIBERS} stages (source, retarget, recorder) started within {}s",
+                cfg.session,
+                steps.subscriber_count(),
+                STARTUP_TIMEOUT.as_secs()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    let period_ns = (DT * 1e9) as u64;
+    let mut seq = 0u64;
+    let mut sim_time = 0.0f64;
+    let mut deadline = now_ns() + period_ns;
+    let mut latest: Option<CommandMsg> = None;
+    let mut clock_s = 0.0f64; // newest tick or frame time seen (lock-step)
+    let mut source_ended = false;
+    let session_time = |sim_time: f64| if cfg.fast { sim_time } else { seconds(now_ns()) };
+
+    'episodes: for ep in 0..cfg.episodes as u64 {
+        let seed = episode_seed(cfg.seed, ep as usize);
+        let obs = env.reset(seed)?;
+        let flat = obs.flat_all();
+        let state = env.state();
+        let mut home = [0.0; ACTION_DIM];
+        home[..ARM_DOF].copy_from_slice(&obs.arm_joint_pos);
+        home[ARM_DOF..].copy_from_slice(&obs.hand_joint_pos);
+        let mut gate = SafetyGate::new(cfg.safety, limits, home);
+        let mut reset = StepMsg {
+            episode: ep,
+            episode_seed: seed,
+            kind: STEP_RESET,
+            sim_time_s: sim_time,
+            session_time_s: session_time(sim_time),
+            ..StepMsg::EMPTY
+        };
+        fill(&mut reset, &flat, &flat, &state);
+        seq += 1;
+        reset.seq = seq;
+        reset.published_ns = now_ns();
+        steps.send(reset)?;
+        deadline = deadline.max(now_ns());
+        let mut obs_flat = flat;
+
+        loop {
+            // Wait for the step's moment: its deadline (live) or its tick (lock-step).
+            let wait_from = Instant::now();
+            loop {
+                if stop.load(Ordering::Relaxed) {
+                    report.ended_early = Some("interrupted".into());
+                    break 'episodes;
+                }
+                let now = now_ns();
+                let ready = if cfg.fast {
+                    clock_s >= sim_time - 1e-9 || source_ended || wait_from.elapsed() > LOCKSTEP_TIMEOUT
+                } else {
+                    now + 150_000 >= deadline
+                };
+                if ready {
+                    break;
+                }
+                let timeout = if cfg.fast {
+                    Duration::from_millis(5)
+                } else {
+                    Duration::from_nanos(deadline.saturating_sub(now + 150_000))
+                };
+                commands.wait(timeout)?;
+                while let Some(c) = commands.recv()? {
+                    report.latency.record_between("hop.commands", c.published_ns, now_ns());
+                    clock_s = clock_s.max(c.frame.session_time_s);
+                    if c.flags & CMD_END != 0 {
+                        source_ended = true;
+                    } else if c.flags & CMD_TICK == 0 && c.episode == ep && c.flags & CMD_CALIBRATED != 0 {
+                        latest = Some(c);
+                    }
+                }
+            }
+            if !cfg.fast {
+                sleep_until_ns(deadline);
+            }
+            let start = now_ns();
+            if !cfg.fast {
+                report.latency.record_between("loop.jitter", deadline, start);
+                if start > deadline + period_ns {
+                    report.overruns += 1;
+                }
+            }
+            let now_s = session_time(sim_time);
+            let view = latest.as_ref().filter(|c| c.episode == ep).map(|c| CommandView {
+                targets: &c.targets,
+                age_s: now_s - c.frame.session_time_s,
+                stale: c.flags & (CMD_HAND_STALE | CMD_HAND_LOST) != 0,
+            });
+            let action = gate.step(view, CONTROL_DT);
+            let state = env.state();
+            let step = env.step(&action)?;
+            let applied_ns = now_ns();
+            sim_time += DT;
+            report.steps += 1;
+            let mut flags = 0;
+            match gate.state() {
+                GateState::Holding => {
+                    flags |= STEP_HOLD;
+                    report.hold_steps += 1;
+                }
+                GateState::Recovering => {
+                    flags |= STEP_RECOVERING;
+                    report.recovering_steps += 1;
+                }
+                GateState::Following => {}
+            }
+            if step.done {
+                flags |= STEP_DONE;
+            }
+            if step.info.progress.success {
+                flags |= STEP_SUCCESS;
+            }
+            if step.info.timed_out {
+                flags |= STEP_TIMED_OUT;
+            }
+            let next_flat = step.obs.flat_all();
+            let mut msg = StepMsg {
+                episode: ep,
+                episode_seed: seed,
+                step: step.info.step as u64,
+                kind: STEP_STEP,
+                flags,
+                deadline_ns: deadline,
+                applied_ns,
+                sim_time_s: sim_time,
+                session_time_s: session_time(sim_time),
+                reward: step.reward,
+                cube_height: step.info.cube_height,
+                action: step.applied,
+                command: latest.filter(|c| c.episode == ep).unwrap_or(CommandMsg::EMPTY),
+                ..StepMsg::EMPTY
+            };
+            fill(&mut msg, &obs_flat, &next_flat, &state);
+            seq += 1;
+            msg.seq = seq;
+            msg.published_ns = now_ns();
+            steps.send(msg)?;
+            if let Some(c) = &latest {
+                report.latency.record_between("command_published_to_applied", c.published_ns, applied_ns);
+                report
+                    .latency
+                    .record_between("end_to_end.frame_received_to_state_published", c.frame.received_ns, msg.published_ns);
+            }
+            report.latency.record_between("sim.step_compute", start, applied_ns);
+            obs_flat = next_flat;
+            deadline += period_ns;
+            if step.done {
+                report.episodes += 1;
+                report.successes += step.info.progress.success as u64;
+                break;
+            }
+            if source_ended && cfg.fast && clock_s < sim_time - 1.0 {
+                // A finished recording: nothing will move the robot again.
+                report.discarded_episode = true;
+                report.ended_early = Some("the source ended".into());
+                break 'episodes;
+            }
+        }
+        latest = None;
+    }
+    if report.ended_early.is_some() && !report.discarded_episode {
+        report.discarded_episode = true;
+    }
+    seq += 1;
+    steps.send(StepMsg {
+        seq,
+        kind: STEP_END,
+        published_ns: now_ns(),
+        ..StepMsg::EMPTY
+    })?;
+    Ok(report)
+}
+
+fn fill(msg: &mut StepMsg, obs: &[f32], next: &[f32], state: &[f32]) {
+    let n = obs.len().min(OBS_CAPACITY);
+    msg.obs[..n].copy_from_slice(&obs[..n]);
+    msg.next_obs[..n].copy_from_slice(&next[..n.min(next.len())]);
+    msg.obs_len = n as u32;
+    let m = state.len().min(STATE_CAPACITY);
+    msg.state[..m].copy_from_slice(&state[..m]);
+    msg.state_len = m as u32;
+}
+
+/// One recorded episode's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeSummary {
+    /// Episode index in the session.
+    pub episode: u64,
+    /// Its seed.
+    pub seed: u64,
+    /// Solved.
+    pub success: bool,
+    /// Steps.
+    pub steps: u64,
+    /// Steps held.
+    pub hold_steps: u64,
+    /// Demo number in the dataset, when recorded.
+    pub demo: Option<u64>,
+}
+
+/// What the recorder stage wrote.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RecorderReport {
+    /// Finished episodes, in order.
+    pub episodes: Vec<EpisodeSummary>,
+    /// Step messages missed (the episodes they were in were discarded).
+    pub missed_steps: u64,
+    /// Latency histograms of this stage.
+    #[serde(skip)]
+    pub latency: LatencySet,
+}
+
+struct Recording {
+    episode: u64,
+    seed: u64,
+    steps: EpisodeCollector,
+    holds: u64,
+}
+
+/// The recorder stage: [`StepMsg`]s in, finished episodes appended to the
+/// dataset (never a half episode: one is written only when its last step
+/// arrived, through the datasets crate's crash-safe append).
+pub fn run_recorder(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RecorderReport> {
+    let node = ShmNode::new(&cfg.session, "recorder")?;
+    let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
+    let env = Env::new(cfg.spec.clone(), URDF).context("building the simulator")?;
+    let mut dataset = match &cfg.out {
+        Some(p) => {
+            let mut args = env_args(&env);
+            args.env_kwargs.extra.insert(
+                "tracking_layout".into(),
+                format!(
+                    "operator {} hand as sent: present, has_forearm, status (0 absent, 1 live, 2 stale), frozen_s, \
+wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-local (384), 2 forearm joints 4x4 (32)",
+                    cfg.side
+                )
+                .into(),
+            );
+            Some(
+                Recorder::open_or_create(p, args)
+                    .with_context(|| format!("opening dataset {}", p.display()))?,
+            )
+        }
+        None => None,
+    };
+    let operator = cfg.source.operator_name();
+    let mut report = RecorderReport::default();
+    let mut current: Option<Recording> = None;
+    let mut last_seq = 0u64;
+    let mut stop_seen: Option<Instant> = None;
+    'session: loop {
+        if stop.load(Ordering::Relaxed) {
+            // The simulator ends the session with STEP_END; don't wait forever for it.
+            let since = *stop_seen.get_or_insert_with(Instant::now);
+            if since.elapsed() > Duration::from_secs(2) {
+                break;
+            }
+        }
+        steps.wait(Duration::from_millis(50))?;
+        while let Some(s) = steps.recv()? {
+            report.latency.record_between("hop.steps", s.published_ns, now_ns());
+            if last_seq != 0 && s.seq != last_seq + 1 {
+                let missed = s.seq.saturating_sub(last_seq + 1);
+                report.missed_steps += missed;
+                if let Some(r) = current.take() {
+                    tracing::error!(
+                        "recorder missed {missed} step messages; episode {} is discarded",
+                        r.episode
+                    );
+                }
+            }
+            last_seq = s.seq;
+            match s.kind {
+                STEP_END => break 'session,
+                STEP_RESET => {
+                    current = Some(Recording {
+                        episode: s.episode,
+                        seed: s.episode_seed,
+                        steps: EpisodeCollector::new(),
+                        holds: 0,
+                    })
+                }
+                _ => {
+                    let Some(r) = current.as_mut().filter(|r| r.episode == s.episode) else {
+                        continue;
+                    };
+                    let hold = s.flags & STEP_HOLD != 0;
+                    r.holds += hold as u64;
+                    let stale = s.command.flags & (CMD_HAND_STALE | CMD_HAND_LOST) != 0 || s.command.seq == 0;
+                    let row = s.command.frame.hand.to_row();
+                    r.steps.push_flat(
+                        s.obs(),
+                        s.next_obs(),
+                        s.state(),
+                        &s.action,
+                        s.reward,
+                        s.flags & STEP_DONE != 0,
+                        Some(&row),
+                        &[
+                            ("tracking_stale", stale as u8),
+                            ("safety_hold", hold as u8),
+                            ("safety_recovering", (s.flags & STEP_RECOVERING != 0) as u8),
+                        ],
+                    );
+                    if s.flags & STEP_DONE != 0 {
+                        let Some(r) = current.take() else { continue };
+                        let success = s.flags & STEP_SUCCESS != 0;
+                        let steps_n = r.steps.len() as u64;
+                        let ep = r.steps.finish(success, Source::Teleop, r.seed, &operator);
+                        let demo = match dataset.as_mut() {
+                            Some(d) => Some(d.append(&ep).context("recording an episode")?),
+                            None => None,
+                        };
+                        tracing::info!(
+                            "episode {}: {} in {steps_n} steps ({} held)",
+                            r.episode,
+                            if success { "success" } else { "failure" },
+                            r.holds
+                        );
+                        report.episodes.push(EpisodeSummary {
+                            episode: r.episode,
+                            seed: r.seed,
+                            success,
+                            steps: steps_n,
+                            hold_steps: r.holds,
+                            demo,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    if let Some(r) = current {
+        tracing::warn!("episode {} was not finished; it is not recorded", r.episode);
+    }
+    Ok(report)
+}
