@@ -128,8 +128,13 @@ pub struct NodeArgs {
 }
 
 /// The session configuration from the flags.
-pub fn session_config(a: &SessionArgs, out: Option<PathBuf>, mcap: Option<PathBuf>) -> Result<SessionConfig> {
-    let source = SourceSpec::parse(&a.source, a.zenoh_config.clone()).map_err(anyhow::Error::msg)?;
+pub fn session_config(
+    a: &SessionArgs,
+    out: Option<PathBuf>,
+    mcap: Option<PathBuf>,
+) -> Result<SessionConfig> {
+    let source =
+        SourceSpec::parse(&a.source, a.zenoh_config.clone()).map_err(anyhow::Error::msg)?;
     if a.fast && !source.is_replay() {
         bail!("--fast paces the session by simulated time; a live zenoh source cannot be paced");
     }
@@ -220,7 +225,10 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
     let (json, text) = match args.stage {
         StageArg::Source => {
             let r = stages::run_source(&cfg, &stop)?;
-            (serde_json::to_value(&r)?, format!("{}\n{}", r.source, r.latency.table()))
+            (
+                serde_json::to_value(&r)?,
+                format!("{}\n{}", r.source, r.latency.table()),
+            )
         }
         StageArg::Retarget => {
             let r = stages::run_retarget(&cfg, &stop)?;
@@ -230,7 +238,13 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             let r = stages::run_sim(&cfg, &stop)?;
             (
                 serde_json::to_value(&r)?,
-                format!("{} episodes, {} solved, {} steps\n{}", r.episodes, r.successes, r.steps, r.latency.table()),
+                format!(
+                    "{} episodes, {} solved, {} steps\n{}",
+                    r.episodes,
+                    r.successes,
+                    r.steps,
+                    r.latency.table()
+                ),
             )
         }
         StageArg::Recorder => {
@@ -238,7 +252,11 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             let solved = r.episodes.iter().filter(|e| e.success).count();
             (
                 serde_json::to_value(&r)?,
-                format!("{} episodes recorded, {solved} solved\n{}", r.episodes.len(), r.latency.table()),
+                format!(
+                    "{} episodes recorded, {solved} solved\n{}",
+                    r.episodes.len(),
+                    r.latency.table()
+                ),
             )
         }
     };

@@ -52,7 +52,9 @@ impl SourceSpec {
         };
         let path = |a: Option<&str>| match a {
             Some(p) if !p.is_empty() => Ok(PathBuf::from(p)),
-            _ => Err(format!("--source {kind}: needs a path, as in `{kind}:FILE`")),
+            _ => Err(format!(
+                "--source {kind}: needs a path, as in `{kind}:FILE`"
+            )),
         };
         match kind {
             "synthetic" if arg.is_none() => Ok(SourceSpec::Synthetic),

@@ -11,15 +11,18 @@
 //! Per episode it varies what people vary: speed, approach path, grasp
 //! aperture and hesitation (the expert's style), where its hand rests, a few
 //! millimetres of physiological tremor, and optionally tracking dropouts (the
-//! headset freezes the hand's last pose while the head keeps moving).
+//! headset freezes the hand's last pose while the head keeps moving). Like a
+//! person, it waits while the robot holds or recovers.
 
 use std::time::Duration;
 
 use dexbridge_bridge::clock::now_ns;
 use dexbridge_bridge::kinematics::ur5;
-use dexbridge_bridge::retarget::{Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER, HUMAN_ANGLES};
+use dexbridge_bridge::retarget::{
+    Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER, HUMAN_ANGLES,
+};
 use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
-use dexbridge_bridge::shm::payload::STEP_RESET;
+use dexbridge_bridge::shm::payload::{STEP_HOLD, STEP_RECOVERING, STEP_RESET};
 use dexbridge_bridge::shm::StepMsg;
 use dexbridge_bridge::source::{decode_payload, FrameSource, Incoming, Poll, SourceError};
 use dexbridge_bridge::tracking::{json, y_up_to_z_up, Hand, Side, TrackingFrame};
@@ -74,6 +77,11 @@ struct Performance {
     targets: [f32; ACTION_DIM],
     tremor_phase: [f64; 3],
     dropout: Option<(f64, f64)>,
+    /// Time the operator spent waiting for the robot (s): while the robot
+    /// holds or recovers, a person stops and waits for it.
+    waited_s: f64,
+    /// Session time of the last step message seen.
+    last_step_s: f64,
 }
 
 /// The virtual operator.
@@ -98,8 +106,16 @@ impl VirtualOperator {
         let skeleton = HandSkeleton::default().scaled(rng.random_range(0.9..1.1));
         // Standing in front of the table, hand at chest height, palm down.
         let rest = Isometry3::from_parts(
-            Translation3::new(rng.random_range(0.25..0.4), rng.random_range(-0.3..-0.15), rng.random_range(1.0..1.15)),
-            UnitQuaternion::from_euler_angles(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(-0.3..0.3)),
+            Translation3::new(
+                rng.random_range(0.25..0.4),
+                rng.random_range(-0.3..-0.15),
+                rng.random_range(1.0..1.15),
+            ),
+            UnitQuaternion::from_euler_angles(
+                rng.random_range(-0.1..0.1),
+                rng.random_range(-0.1..0.1),
+                rng.random_range(-0.3..0.3),
+            ),
         );
         VirtualOperator {
             spec,
@@ -139,7 +155,10 @@ impl VirtualOperator {
 
     fn start(&mut self, step: &StepMsg) {
         let Some(obs) = Observation::from_flat_all(step.obs()) else {
-            tracing::warn!("virtual operator: reset message with {} observation values", step.obs_len);
+            tracing::warn!(
+                "virtual operator: reset message with {} observation values",
+                step.obs_len
+            );
             return;
         };
         let arm: [f64; ARM_DOF] = std::array::from_fn(|i| obs.arm_joint_pos[i] as f64);
@@ -149,12 +168,22 @@ impl VirtualOperator {
         let rng = &mut self.rng;
         let mut jitter = |r: f64| rng.random_range(-r..=r);
         let rest = Isometry3::from_parts(
-            Translation3::from(self.rest.translation.vector + Vector3::new(jitter(0.03), jitter(0.03), jitter(0.03))),
-            UnitQuaternion::from_euler_angles(jitter(0.05), jitter(0.05), jitter(0.1)) * self.rest.rotation,
+            Translation3::from(
+                self.rest.translation.vector
+                    + Vector3::new(jitter(0.03), jitter(0.03), jitter(0.03)),
+            ),
+            UnitQuaternion::from_euler_angles(jitter(0.05), jitter(0.05), jitter(0.1))
+                * self.rest.rotation,
         );
-        let dropout = (self.rng.random_range(0.0..1.0) < self.config.dropout_probability)
-            .then(|| (self.rng.random_range(0.8..2.5), self.rng.random_range(0.12..0.3)));
-        let tremor_phase = std::array::from_fn(|_| self.rng.random_range(0.0..std::f64::consts::TAU));
+        let dropout =
+            (self.rng.random_range(0.0..1.0) < self.config.dropout_probability).then(|| {
+                (
+                    self.rng.random_range(0.8..2.5),
+                    self.rng.random_range(0.12..0.3),
+                )
+            });
+        let tremor_phase =
+            std::array::from_fn(|_| self.rng.random_range(0.0..std::f64::consts::TAU));
         self.performance = Some(Performance {
             reset_s: step.session_time_s,
             expert: ScriptedExpert::new(&self.spec, &obs, step.episode_seed ^ 0x09e7_a70e),
@@ -169,6 +198,8 @@ impl VirtualOperator {
             targets,
             tremor_phase,
             dropout,
+            waited_s: 0.0,
+            last_step_s: step.session_time_s,
         });
         self.frozen = None;
     }
@@ -184,7 +215,9 @@ impl VirtualOperator {
             let to = p.calibration.operator;
             p.from.try_lerp_slerp(&to, e, 1e-9).unwrap_or(to)
         } else {
-            let due = ((since - START_S) / CONTROL_DT as f64).floor().max(0.0) as usize;
+            let due = ((since - START_S - p.waited_s) / CONTROL_DT as f64)
+                .floor()
+                .max(0.0) as usize;
             while p.steps < due {
                 p.targets = p.expert.act();
                 p.steps += 1;
@@ -200,9 +233,14 @@ impl VirtualOperator {
             amp * (w * 9.7 * t + ph[1]).sin(),
             amp * (w * 10.9 * t + ph[2]).sin(),
         );
-        let frozen = p.dropout.is_some_and(|(at, len)| since >= at && since < at + len);
+        let frozen = p
+            .dropout
+            .is_some_and(|(at, len)| since >= at && since < at + len);
         let targets = p.targets;
-        let wrist = Isometry3::from_parts(Translation3::from(wrist.translation.vector + tremor), wrist.rotation);
+        let wrist = Isometry3::from_parts(
+            Translation3::from(wrist.translation.vector + tremor),
+            wrist.rotation,
+        );
         self.wrist = wrist;
         Some((wrist, self.finger_angles(&targets), frozen))
     }
@@ -213,7 +251,10 @@ impl VirtualOperator {
         let hand = match (&self.frozen, frozen) {
             (Some(h), true) => h.clone(),
             _ => {
-                let h = Hand::new(native(wrist.to_homogeneous()), self.skeleton.joints(&angles, self.config.side));
+                let h = Hand::new(
+                    native(wrist.to_homogeneous()),
+                    self.skeleton.joints(&angles, self.config.side),
+                );
                 self.frozen = frozen.then(|| h.clone());
                 h
             }
@@ -258,6 +299,16 @@ impl FrameSource for VirtualOperator {
     fn on_step(&mut self, step: &StepMsg) {
         if step.kind == STEP_RESET {
             self.start(step);
+            return;
+        }
+        if let Some(p) = self.performance.as_mut().filter(|p| p.steps > 0) {
+            if step.flags & (STEP_HOLD | STEP_RECOVERING) != 0 {
+                p.waited_s += (step.session_time_s - p.last_step_s).max(0.0);
+            }
+            p.last_step_s = step.session_time_s;
+        }
+        if let Some(p) = self.performance.as_mut() {
+            p.last_step_s = step.session_time_s;
         }
     }
 

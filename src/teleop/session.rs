@@ -11,7 +11,9 @@ use dexbridge_bridge::shm::ShmNode;
 use dexbridge_bridge::tracking::DropCounts;
 use serde::Serialize;
 
-use super::stages::{self, EpisodeSummary, RecorderReport, RetargetReport, SimReport, SourceReport};
+use super::stages::{
+    self, EpisodeSummary, RecorderReport, RetargetReport, SimReport, SourceReport,
+};
 use super::SessionConfig;
 use crate::metrics::SuccessRate;
 
@@ -76,7 +78,12 @@ impl SessionReport {
         let mut dropped = source.frames.dropped;
         dropped.merge(&source.skipped_by_source);
         let mut latency = LatencySet::default();
-        for l in [&source.latency, &retarget.latency, &sim.latency, &recorder.latency] {
+        for l in [
+            &source.latency,
+            &retarget.latency,
+            &sim.latency,
+            &recorder.latency,
+        ] {
             latency.merge(l);
         }
         SessionReport {
@@ -167,10 +174,22 @@ pub fn run_session(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SessionRepo
         let retarget = s.spawn(|| stages::run_retarget(cfg, stop).map_err(|e| fail("retarget", e)));
         let recorder = s.spawn(|| stages::run_recorder(cfg, stop).map_err(|e| fail("recorder", e)));
         let sim = s.spawn(|| stages::run_sim(cfg, stop).map_err(|e| fail("sim", e)));
-        let sim = sim.join().map_err(|_| anyhow!("sim stage panicked")).and_then(|r| r);
-        let source = source.join().map_err(|_| anyhow!("source stage panicked")).and_then(|r| r);
-        let retarget = retarget.join().map_err(|_| anyhow!("retarget stage panicked")).and_then(|r| r);
-        let recorder = recorder.join().map_err(|_| anyhow!("recorder stage panicked")).and_then(|r| r);
+        let sim = sim
+            .join()
+            .map_err(|_| anyhow!("sim stage panicked"))
+            .and_then(|r| r);
+        let source = source
+            .join()
+            .map_err(|_| anyhow!("source stage panicked"))
+            .and_then(|r| r);
+        let retarget = retarget
+            .join()
+            .map_err(|_| anyhow!("retarget stage panicked"))
+            .and_then(|r| r);
+        let recorder = recorder
+            .join()
+            .map_err(|_| anyhow!("recorder stage panicked"))
+            .and_then(|r| r);
         (source, retarget, sim, recorder)
     });
     // The first real error wins over the knock-on ones.

@@ -24,10 +24,10 @@ use dexbridge_bridge::tracking::{DropCounts, FrameValidator, ValidationStats, Va
 use serde::Serialize;
 
 use super::{SessionConfig, SourceSpec, VirtualOperator};
-use crate::record::{env_args, EpisodeCollector};
-use dexbridge_datasets::{Recorder, Source};
 use crate::expert::episode_seed;
+use crate::record::{env_args, EpisodeCollector};
 use crate::sim::{Env, CONTROL_DT, URDF};
+use dexbridge_datasets::{Recorder, Source};
 
 /// The retargeter calibrates on the first frame at least this long after an
 /// episode reset: the operator's hand is still then (the virtual operator
@@ -162,7 +162,11 @@ pub fn run_source(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SourceReport
                                 ..FrameMsg::EMPTY
                             };
                             publish(&mut seq, msg)?;
-                            report.latency.record_between("source.decode_validate", received_ns, now_ns());
+                            report.latency.record_between(
+                                "source.decode_validate",
+                                received_ns,
+                                now_ns(),
+                            );
                         }
                         Err(reason) => {
                             if last_warn.elapsed() > Duration::from_secs(1) {
@@ -250,7 +254,8 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
                     if obs.len() >= ARM_DOF * 2 + ACTION_DIM - ARM_DOF {
                         // arm_joint_pos, arm_joint_vel, hand_joint_pos lead the observation.
                         q[..ARM_DOF].copy_from_slice(&obs[..ARM_DOF]);
-                        q[ARM_DOF..].copy_from_slice(&obs[2 * ARM_DOF..2 * ARM_DOF + ACTION_DIM - ARM_DOF]);
+                        q[ARM_DOF..]
+                            .copy_from_slice(&obs[2 * ARM_DOF..2 * ARM_DOF + ACTION_DIM - ARM_DOF]);
                     }
                     targets = q;
                     pending = Some((s.episode, q, s.session_time_s));
@@ -261,10 +266,16 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
         frames.wait(Duration::from_millis(10))?;
         while let Some(f) = frames.recv()? {
             let received = now_ns();
-            report.latency.record_between("hop.frames", f.published_ns, received);
+            report
+                .latency
+                .record_between("hop.frames", f.published_ns, received);
             let mut flags = 0;
             if f.flags & (FRAME_TICK | FRAME_END) != 0 {
-                flags |= if f.flags & FRAME_END != 0 { CMD_END } else { CMD_TICK };
+                flags |= if f.flags & FRAME_END != 0 {
+                    CMD_END
+                } else {
+                    CMD_TICK
+                };
             } else {
                 match f.hand.hand() {
                     None => {
@@ -276,7 +287,9 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
                             flags |= CMD_HAND_STALE;
                         }
                         if let Some((ep, q, reset_s)) = pending {
-                            if f.session_time_s >= reset_s + CALIBRATION_DELAY_S && !f.hand.is_stale() {
+                            if f.session_time_s >= reset_s + CALIBRATION_DELAY_S
+                                && !f.hand.is_stale()
+                            {
                                 rt.calibrate(&hand, &q, f.capture_time_s);
                                 episode = ep;
                                 pending = None;
@@ -288,7 +301,9 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
                                 Ok(t) => targets = t,
                                 Err(e) => tracing::debug!("retarget: {e}"),
                             }
-                            report.latency.record_between("retarget.compute", t0, now_ns());
+                            report
+                                .latency
+                                .record_between("retarget.compute", t0, now_ns());
                         }
                     }
                 }
@@ -309,9 +324,11 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
             })?;
             report.commands += 1;
             if flags & (CMD_TICK | CMD_END) == 0 {
-                report
-                    .latency
-                    .record_between("frame_received_to_command_published", f.received_ns, published_ns);
+                report.latency.record_between(
+                    "frame_received_to_command_published",
+                    f.received_ns,
+                    published_ns,
+                );
             }
             if flags & CMD_END != 0 {
                 break 'session;
@@ -378,7 +395,13 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
     let mut latest: Option<CommandMsg> = None;
     let mut clock_s = 0.0f64; // newest tick or frame time seen (lock-step)
     let mut source_ended = false;
-    let session_time = |sim_time: f64| if cfg.fast { sim_time } else { seconds(now_ns()) };
+    let session_time = |sim_time: f64| {
+        if cfg.fast {
+            sim_time
+        } else {
+            seconds(now_ns())
+        }
+    };
 
     'episodes: for ep in 0..cfg.episodes as u64 {
         let seed = episode_seed(cfg.seed, ep as usize);
@@ -415,7 +438,9 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
                 }
                 let now = now_ns();
                 let ready = if cfg.fast {
-                    clock_s >= sim_time - 1e-9 || source_ended || wait_from.elapsed() > LOCKSTEP_TIMEOUT
+                    clock_s >= sim_time - 1e-9
+                        || source_ended
+                        || wait_from.elapsed() > LOCKSTEP_TIMEOUT
                 } else {
                     now + 150_000 >= deadline
                 };
@@ -429,11 +454,16 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
                 };
                 commands.wait(timeout)?;
                 while let Some(c) = commands.recv()? {
-                    report.latency.record_between("hop.commands", c.published_ns, now_ns());
+                    report
+                        .latency
+                        .record_between("hop.commands", c.published_ns, now_ns());
                     clock_s = clock_s.max(c.frame.session_time_s);
                     if c.flags & CMD_END != 0 {
                         source_ended = true;
-                    } else if c.flags & CMD_TICK == 0 && c.episode == ep && c.flags & CMD_CALIBRATED != 0 {
+                    } else if c.flags & CMD_TICK == 0
+                        && c.episode == ep
+                        && c.flags & CMD_CALIBRATED != 0
+                    {
                         latest = Some(c);
                     }
                 }
@@ -443,17 +473,22 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
             }
             let start = now_ns();
             if !cfg.fast {
-                report.latency.record_between("loop.jitter", deadline, start);
+                report
+                    .latency
+                    .record_between("loop.jitter", deadline, start);
                 if start > deadline + period_ns {
                     report.overruns += 1;
                 }
             }
             let now_s = session_time(sim_time);
-            let view = latest.as_ref().filter(|c| c.episode == ep).map(|c| CommandView {
-                targets: &c.targets,
-                age_s: now_s - c.frame.session_time_s,
-                stale: c.flags & (CMD_HAND_STALE | CMD_HAND_LOST) != 0,
-            });
+            let view = latest
+                .as_ref()
+                .filter(|c| c.episode == ep)
+                .map(|c| CommandView {
+                    targets: &c.targets,
+                    age_s: now_s - c.frame.session_time_s,
+                    stale: c.flags & (CMD_HAND_STALE | CMD_HAND_LOST) != 0,
+                });
             let action = gate.step(view, CONTROL_DT);
             let state = env.state();
             let step = env.step(&action)?;
@@ -495,7 +530,9 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
                 reward: step.reward,
                 cube_height: step.info.cube_height,
                 action: step.applied,
-                command: latest.filter(|c| c.episode == ep).unwrap_or(CommandMsg::EMPTY),
+                command: latest
+                    .filter(|c| c.episode == ep)
+                    .unwrap_or(CommandMsg::EMPTY),
                 ..StepMsg::EMPTY
             };
             fill(&mut msg, &obs_flat, &next_flat, &state);
@@ -504,12 +541,20 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
             msg.published_ns = now_ns();
             steps.send(msg)?;
             if let Some(c) = &latest {
-                report.latency.record_between("command_published_to_applied", c.published_ns, applied_ns);
-                report
-                    .latency
-                    .record_between("end_to_end.frame_received_to_state_published", c.frame.received_ns, msg.published_ns);
+                report.latency.record_between(
+                    "command_published_to_applied",
+                    c.published_ns,
+                    applied_ns,
+                );
+                report.latency.record_between(
+                    "end_to_end.frame_received_to_state_published",
+                    c.frame.received_ns,
+                    msg.published_ns,
+                );
             }
-            report.latency.record_between("sim.step_compute", start, applied_ns);
+            report
+                .latency
+                .record_between("sim.step_compute", start, applied_ns);
             obs_flat = next_flat;
             deadline += period_ns;
             if step.done {
@@ -517,16 +562,16 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
                 report.successes += step.info.progress.success as u64;
                 break;
             }
-            if source_ended && cfg.fast && clock_s < sim_time - 1.0 {
-                // A finished recording: nothing will move the robot again.
-                report.discarded_episode = true;
-                report.ended_early = Some("the source ended".into());
-                break 'episodes;
-            }
         }
         latest = None;
+        if source_ended {
+            // A finished recording: the episode it was in ran to its end
+            // (the robot held once tracking aged); start no other.
+            report.ended_early = Some("the source ended".into());
+            break;
+        }
     }
-    if report.ended_early.is_some() && !report.discarded_episode {
+    if report.ended_early.as_deref() == Some("interrupted") {
         report.discarded_episode = true;
     }
     seq += 1;
@@ -626,7 +671,9 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
         }
         steps.wait(Duration::from_millis(50))?;
         while let Some(s) = steps.recv()? {
-            report.latency.record_between("hop.steps", s.published_ns, now_ns());
+            report
+                .latency
+                .record_between("hop.steps", s.published_ns, now_ns());
             if last_seq != 0 && s.seq != last_seq + 1 {
                 let missed = s.seq.saturating_sub(last_seq + 1);
                 report.missed_steps += missed;
@@ -654,7 +701,8 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
                     };
                     let hold = s.flags & STEP_HOLD != 0;
                     r.holds += hold as u64;
-                    let stale = s.command.flags & (CMD_HAND_STALE | CMD_HAND_LOST) != 0 || s.command.seq == 0;
+                    let stale = s.command.flags & (CMD_HAND_STALE | CMD_HAND_LOST) != 0
+                        || s.command.seq == 0;
                     let row = s.command.frame.hand.to_row();
                     r.steps.push_flat(
                         s.obs(),
