@@ -13,8 +13,8 @@ use rand::seq::SliceRandom;
 use serde::Serialize;
 
 use super::checkpoint::{
-    self, fold_action_norm, ActionNorm, ActionSpec, ActorCritic, Arch, CheckpointMeta,
-    TrainProgress,
+    self, fold_action_norm, fold_residual, residual_hidden, ActionNorm, ActionSpec, ActorCritic,
+    Arch, CheckpointMeta, ResidualBase, TrainProgress,
 };
 use super::config::{BcConfig, BcLoss};
 use super::demos::{DemoSet, Demos};
@@ -167,6 +167,24 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     } else {
         None
     };
+    let mut norm = match &resume_meta {
+        Some(m) => m.obs_norm.clone(),
+        None => {
+            let mut n = ObsNorm::new(obs_dim, cfg.normalize_obs);
+            n.update(&demos.train.obs);
+            n
+        }
+    };
+    // Residual targets: the normalised action minus its base, from the
+    // observation the policy sees at that step.
+    let base = ResidualBase::new(cfg.residual, &cfg.obs_keys, &limits)?;
+    if let Some(b) = &base {
+        for set in [&mut demos.train, &mut demos.valid] {
+            if !set.is_empty() && set.obs_dim == obs_dim && set.act_dim == limits.len() {
+                b.apply(&norm, &set.obs, &mut set.actions, -1.0);
+            }
+        }
+    }
     let act_norm = match &resume_meta {
         Some(m) => m.action_norm.clone(),
         None => cfg
@@ -187,9 +205,15 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         activation: cfg.activation,
         init_std: 1.0,
     };
+    // The checkpoints' shapes: the residual's carrier units are folded in.
+    let saved_arch = match &base {
+        Some(b) => Arch {
+            actor_hidden: residual_hidden(&arch.actor_hidden, b),
+            ..arch.clone()
+        },
+        None => arch.clone(),
+    };
     let mut model = ActorCritic::new(&arch, seed, &device)?;
-    let mut norm = ObsNorm::new(obs_dim, cfg.normalize_obs);
-    norm.update(&demos.train.obs);
     let mut opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
     let algorithm = match cfg.loss {
         BcLoss::Mse => "bc-mse",
@@ -201,7 +225,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         created_unix: 0,
         task: spec.kind.name().into(),
         obs_keys: cfg.obs_keys.clone(),
-        arch: arch.clone(),
+        arch: saved_arch.clone(),
         obs_norm: norm.clone(),
         action: ActionSpec::from_limits(&limits),
         dataset: Some(demos.source.clone()),
@@ -213,28 +237,34 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         },
         action_norm: act_norm.clone(),
     };
-    // Checkpoints hold the policy in [-1, 1] action units (standardisation folded in).
+    // Checkpoints hold the policy in absolute [-1, 1] action units
+    // (standardisation and residual base folded in).
+    let fold = |model: &ActorCritic, norm: &ObsNorm| -> Result<ActorCritic> {
+        let m = match &act_norm {
+            Some(an) => fold_action_norm(model, an, false)?,
+            None => model.clone(),
+        };
+        match &base {
+            Some(b) => fold_residual(&m, b, norm, false),
+            None => Ok(m),
+        }
+    };
     let save = |name: &str,
                 model: &ActorCritic,
                 meta: &CheckpointMeta,
                 opt: Option<&AdamW>|
      -> Result<PathBuf> {
-        match &act_norm {
-            Some(an) => checkpoint::save(
-                &ck_dir,
-                name,
-                &fold_action_norm(model, an, false)?,
-                meta,
-                opt,
-            ),
-            None => checkpoint::save(&ck_dir, name, model, meta, opt),
-        }
+        checkpoint::save(&ck_dir, name, &fold(model, &meta.obs_norm)?, meta, opt)
     };
     let policy_actions =
         |model: &ActorCritic, norm: &ObsNorm, rows: Vec<f32>| -> Result<Vec<f32>> {
+            let raw = base.as_ref().map(|_| rows.clone());
             let mut a = mean_actions(model, norm, rows)?;
             if let Some(an) = &act_norm {
                 an.invert(&mut a);
+            }
+            if let (Some(b), Some(raw)) = (&base, raw) {
+                b.apply(norm, &raw, &mut a, 1.0);
             }
             Ok(a)
         };
@@ -243,7 +273,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     let mut best_valid = f64::INFINITY;
     if resume && ck_dir.join("last.json").is_file() {
         let (m, loaded) = checkpoint::load(&ck_dir.join("last.json"), &device)?;
-        if m.arch != arch || m.algorithm != algorithm {
+        if m.arch != saved_arch || m.algorithm != algorithm {
             return Err(TrainError::Checkpoint {
                 path: ck_dir.join("last.json"),
                 detail: format!(
@@ -252,6 +282,10 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                 ),
             });
         }
+        let loaded = match &base {
+            Some(b) => fold_residual(&loaded, b, &m.obs_norm, true)?,
+            None => loaded,
+        };
         model = match &act_norm {
             Some(an) => fold_action_norm(&loaded, an, true)?,
             None => loaded,

@@ -10,11 +10,12 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::config::Activation;
+use super::config::{Activation, Residual};
 use super::demos::{denormalise_action, DemoSource};
 use super::nn::{self, AdamW, GaussianPolicy, Mlp, ObsNorm, ParamStore};
 use super::{io_err, Result, TrainError};
-use crate::sim::Observation;
+use crate::sim::{Observation, OBS_KEYS};
+use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF, HAND_DOF};
 
 /// Network shapes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -227,6 +228,229 @@ pub fn fold_action_norm(model: &ActorCritic, an: &ActionNorm, unfold: bool) -> R
     let out = ActorCritic::new(&model.arch, 0, dev)?;
     out.store.load_from(&map, "", Path::new("<fold>"))?;
     Ok(out)
+}
+
+/// The residual parameterisation of BC: the network predicts each action
+/// component relative to a joint position it observes (in the normalised
+/// action units of the joint limits), and checkpoints carry that skip
+/// connection inside the weights (see [`fold_residual`]), so they map
+/// observations to absolute actions in [-1, 1] like any other.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResidualBase {
+    /// For each action component, the column of the flattened observation
+    /// holding the joint position it is relative to.
+    pub obs_index: Vec<usize>,
+    /// Slope from that raw joint position (rad) to normalised action units.
+    pub scale: Vec<f32>,
+    /// Offset from that raw joint position to normalised action units.
+    pub offset: Vec<f32>,
+}
+
+impl ResidualBase {
+    /// The base of `kind` for observations concatenated from `obs_keys` and
+    /// actions with joint `limits`; `None` for absolute actions. An error
+    /// when the keys lack what the base needs.
+    pub fn new(kind: Residual, obs_keys: &[String], limits: &[[f32; 2]]) -> Result<Option<Self>> {
+        let offset_of = |key: &str| -> Option<usize> {
+            let mut at = 0;
+            for k in obs_keys {
+                let (_, n) = OBS_KEYS.iter().find(|(name, _)| name == k)?;
+                if k == key {
+                    return Some(at);
+                }
+                at += n;
+            }
+            None
+        };
+        let missing = |what: &str| {
+            TrainError::Config(format!(
+                "residual = {kind:?} needs the observation key{what} in obs_keys"
+            ))
+        };
+        let obs_index: Vec<usize> = match kind {
+            Residual::Absolute => return Ok(None),
+            Residual::JointPos => {
+                let arm = offset_of("arm_joint_pos")
+                    .ok_or_else(|| missing("s arm_joint_pos and hand_joint_pos"))?;
+                let hand = offset_of("hand_joint_pos")
+                    .ok_or_else(|| missing("s arm_joint_pos and hand_joint_pos"))?;
+                (0..ARM_DOF)
+                    .map(|i| arm + i)
+                    .chain((0..HAND_DOF).map(|i| hand + i))
+                    .collect()
+            }
+            Residual::PrevAction => {
+                let p = offset_of("prev_action").ok_or_else(|| missing(" prev_action"))?;
+                (0..ACTION_DIM).map(|i| p + i).collect()
+            }
+        };
+        if obs_index.len() != limits.len() {
+            return Err(TrainError::Dimension(format!(
+                "the residual base has {} joints, the task {} actions",
+                obs_index.len(),
+                limits.len()
+            )));
+        }
+        let scale = limits.iter().map(|[lo, hi]| 2.0 / (hi - lo)).collect();
+        let offset = limits
+            .iter()
+            .map(|[lo, hi]| -(hi + lo) / (hi - lo))
+            .collect();
+        Ok(Some(ResidualBase {
+            obs_index,
+            scale,
+            offset,
+        }))
+    }
+
+    /// The raw joint position of column `j` as an affine function `a x + c`
+    /// of its normalised (and clipped) value `x`, as the network sees it.
+    fn denorm(norm: &ObsNorm, j: usize) -> (f32, f32) {
+        if norm.enabled {
+            (
+                (norm.var[j].sqrt() + nn::STD_EPS) as f32,
+                norm.mean[j] as f32,
+            )
+        } else {
+            (1.0, 0.0)
+        }
+    }
+
+    /// Adds (`sign` 1) or subtracts (`sign` -1) the base of each raw
+    /// observation row to the normalised action row beside it, computed
+    /// from the normalised observation exactly as the folded network does.
+    pub fn apply(&self, norm: &ObsNorm, obs: &[f32], actions: &mut [f32], sign: f32) {
+        let (od, ad) = (norm.dim(), self.obs_index.len());
+        if od == 0 || ad == 0 {
+            return;
+        }
+        for (o, a) in obs.chunks_exact(od).zip(actions.chunks_exact_mut(ad)) {
+            let mut xn = o.to_vec();
+            norm.apply(&mut xn);
+            for (i, ai) in a.iter_mut().enumerate() {
+                let j = self.obs_index[i];
+                let (s, c) = Self::denorm(norm, j);
+                *ai += sign * ((s * xn[j] + c) * self.scale[i] + self.offset[i]);
+            }
+        }
+    }
+}
+
+/// The hidden sizes of a policy with `base` folded in: two carrier units
+/// per action component in every hidden layer.
+pub fn residual_hidden(hidden: &[usize], base: &ResidualBase) -> Vec<usize> {
+    hidden
+        .iter()
+        .map(|h| h + 2 * base.obs_index.len())
+        .collect()
+}
+
+/// A copy of `model` whose policy adds `base` (computed from its normalised
+/// input under `norm`) to its mean action, as a plain ReLU MLP: each hidden
+/// layer gains units carrying `relu(x_j)` and `relu(-x_j)` of the base's
+/// observation columns (exact, since `x = relu(x) - relu(-x)` and those
+/// units stay non-negative), and the output layer adds them with the
+/// base's slope. `unfold` undoes it on a folded model (dropping those units).
+pub fn fold_residual(
+    model: &ActorCritic,
+    base: &ResidualBase,
+    norm: &ObsNorm,
+    unfold: bool,
+) -> Result<ActorCritic> {
+    if model.arch.activation != Activation::Relu {
+        return Err(TrainError::Config(
+            "the residual parameterisation needs the relu activation".into(),
+        ));
+    }
+    let dev = &model.device;
+    let k = base.obs_index.len();
+    let layers = model.arch.actor_hidden.len() + 1;
+    let map = model.store.to_map();
+    let get = |name: &str| -> Result<Tensor> {
+        map.get(name)
+            .cloned()
+            .ok_or_else(|| TrainError::Dimension(format!("model has no {name}")))
+    };
+    if base.obs_index.iter().any(|j| *j >= model.arch.obs_dim) || k != model.arch.act_dim {
+        return Err(TrainError::Dimension(
+            "the residual base does not fit the policy".into(),
+        ));
+    }
+    // Per action component: the output gain on the carried value and the constant.
+    let (gain, konst): (Vec<f32>, Vec<f32>) = (0..k)
+        .map(|i| {
+            let (s, c) = ResidualBase::denorm(norm, base.obs_index[i]);
+            (s * base.scale[i], c * base.scale[i] + base.offset[i])
+        })
+        .unzip();
+    let mut out = model.store.to_map();
+    let mut hidden = Vec::with_capacity(layers - 1);
+    for l in 0..layers {
+        let (wn, bn) = (format!("actor.{l}.weight"), format!("actor.{l}.bias"));
+        let w = get(&wn)?.to_vec2::<f32>()?;
+        let mut b = get(&bn)?.to_vec1::<f32>()?;
+        let (fi, fo) = (w.len(), w.first().map_or(0, Vec::len));
+        let last = l + 1 == layers;
+        // Rows: inputs, columns: outputs; carriers are the last 2k of a hidden width.
+        let (ri, ro) = match (unfold, l == 0, last) {
+            (false, true, _) => (fi, if last { fo } else { fo + 2 * k }),
+            (false, false, false) => (fi + 2 * k, fo + 2 * k),
+            (false, false, true) => (fi + 2 * k, fo),
+            (true, true, _) => (fi, if last { fo } else { fo - 2 * k }),
+            (true, false, false) => (fi - 2 * k, fo - 2 * k),
+            (true, false, true) => (fi - 2 * k, fo),
+        };
+        let mut w2 = vec![0f32; ri * ro];
+        let (ci, co) = (ri.min(fi), ro.min(fo));
+        for (r, row) in w.iter().enumerate().take(ci) {
+            w2[r * ro..r * ro + co].copy_from_slice(&row[..co]);
+        }
+        if !unfold {
+            let (hin, hout) = (fi, fo); // first carrier row / column
+            for p in 0..k {
+                let j = base.obs_index[p];
+                match (l == 0, last) {
+                    (true, true) => {
+                        w2[j * ro + p] += gain[p];
+                    }
+                    (true, false) => {
+                        w2[j * ro + hout + p] = 1.0;
+                        w2[j * ro + hout + k + p] = -1.0;
+                    }
+                    (false, false) => {
+                        w2[(hin + p) * ro + hout + p] = 1.0;
+                        w2[(hin + k + p) * ro + hout + k + p] = 1.0;
+                    }
+                    (false, true) => {
+                        w2[(hin + p) * ro + p] = gain[p];
+                        w2[(hin + k + p) * ro + p] = -gain[p];
+                    }
+                }
+            }
+        } else if l == 0 && last {
+            for p in 0..k {
+                w2[base.obs_index[p] * ro + p] -= gain[p];
+            }
+        }
+        b.resize(ro, 0.0);
+        if last {
+            let sign = if unfold { -1.0 } else { 1.0 };
+            for (bi, c) in b.iter_mut().zip(&konst) {
+                *bi += sign * c;
+            }
+        } else {
+            hidden.push(ro);
+        }
+        out.insert(wn, Tensor::from_vec(w2, (ri, ro), dev)?);
+        out.insert(bn, Tensor::from_vec(b, ro, dev)?);
+    }
+    let arch = Arch {
+        actor_hidden: hidden,
+        ..model.arch.clone()
+    };
+    let folded = ActorCritic::new(&arch, 0, dev)?;
+    folded.store.load_from(&out, "", Path::new("<fold>"))?;
+    Ok(folded)
 }
 
 /// Training progress stored in a checkpoint.
@@ -460,5 +684,62 @@ impl Policy {
             .chunks(self.meta.arch.act_dim)
             .map(|a| denormalise_action(a, &limits))
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn folding_the_residual_base_is_exact_and_invertible() {
+        let keys: Vec<String> = ["object_pos", "arm_joint_pos", "hand_joint_pos"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let limits: Vec<[f32; 2]> = (0..ACTION_DIM).map(|i| [-1.0 - i as f32, 2.0]).collect();
+        let base = ResidualBase::new(Residual::JointPos, &keys, &limits)
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            base.obs_index[0], 3,
+            "arm joints follow the cube's 3 values"
+        );
+        assert!(ResidualBase::new(Residual::PrevAction, &keys, &limits).is_err());
+        let od = 3 + ACTION_DIM;
+        let mut rng = nn::rng(2);
+        let rows = nn::randn(&mut rng, 4 * od);
+        let mut norm = ObsNorm::new(od, true);
+        norm.update(&nn::randn(&mut rng, 50 * od));
+        for hidden in [vec![], vec![8], vec![8, 6]] {
+            let arch = Arch {
+                obs_dim: od,
+                act_dim: ACTION_DIM,
+                actor_hidden: hidden.clone(),
+                critic_hidden: vec![],
+                activation: Activation::Relu,
+                init_std: 0.5,
+            };
+            let m = ActorCritic::new(&arch, 5, &Device::Cpu).unwrap();
+            let folded = fold_residual(&m, &base, &norm, false).unwrap();
+            assert_eq!(folded.arch.actor_hidden, residual_hidden(&hidden, &base));
+            let mean = |m: &ActorCritic| {
+                let mut x = rows.clone();
+                norm.apply(&mut x);
+                let t = nn::matrix(x, od, &Device::Cpu).unwrap();
+                let y = m.policy.forward_mean(&t).unwrap();
+                y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            };
+            let mut want = mean(&m);
+            base.apply(&norm, &rows, &mut want, 1.0);
+            for (a, b) in want.iter().zip(mean(&folded)) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b} ({hidden:?})");
+            }
+            let back = fold_residual(&folded, &base, &norm, true).unwrap();
+            assert_eq!(back.arch, arch);
+            for (a, b) in mean(&back).iter().zip(mean(&m)) {
+                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            }
+        }
     }
 }

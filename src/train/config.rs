@@ -30,6 +30,19 @@ pub enum BcLoss {
     Mle,
 }
 
+/// What BC's network predicts each joint target relative to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Residual {
+    /// The absolute joint target (the thesis' parameterisation).
+    Absolute,
+    /// The target minus the measured joint position (`arm_joint_pos`,
+    /// `hand_joint_pos`): the tracking lead the controller needs.
+    JointPos,
+    /// The target minus the previous commanded target (`prev_action`).
+    PrevAction,
+}
+
 /// Behavioural cloning settings (section 3.3.5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -67,6 +80,16 @@ pub struct BcConfig {
     /// normalised by ±2 pi limits move by ~0.005 per step, below what an
     /// unstandardised regression resolves.
     pub standardize_actions: bool,
+    /// Residual parameterisation: the network predicts the joint target
+    /// relative to an observed joint position (`joint_pos`) or to the
+    /// previous target (`prev_action`), and the checkpoint carries that
+    /// skip connection in its (ReLU) weights, so `eval` and the action
+    /// layout do not change. Default `absolute`, the thesis' choice: on 88
+    /// lift demos x 30 epochs neither residual beat it in closed loop
+    /// (0-3/30 vs 1-4/30 with MSE at lr 1e-3), although the residual's
+    /// per-joint regression target is the tracking lead rather than a
+    /// position a few percent of whose spread moves the arm.
+    pub residual: Residual,
     /// Filter key of the training demos.
     pub train_key: String,
     /// Filter key of the validation demos (empty = no validation).
@@ -93,6 +116,7 @@ impl Default for BcConfig {
             obs_keys: super::default_obs_keys(),
             normalize_obs: true,
             standardize_actions: true,
+            residual: Residual::Absolute,
             train_key: "train".into(),
             valid_key: "valid".into(),
             threads: 0,
@@ -269,6 +293,9 @@ impl BcConfig {
         }
         if self.train_key.is_empty() {
             return bad("train_key is empty");
+        }
+        if self.residual != Residual::Absolute && self.activation != Activation::Relu {
+            return bad("a residual parameterisation needs activation = \"relu\"");
         }
         Ok(())
     }

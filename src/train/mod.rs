@@ -29,7 +29,7 @@ pub mod log;
 pub mod nn;
 pub mod ppo;
 
-pub use config::{Activation, BcConfig, BcLoss, PpoConfig};
+pub use config::{Activation, BcConfig, BcLoss, PpoConfig, Residual};
 
 use std::path::PathBuf;
 
