@@ -285,15 +285,154 @@ pub fn run_episode(
     seed: u64,
     mut on_step: impl FnMut(&Observation, &[f32], &crate::sim::Step),
 ) -> Result<EpisodeOutcome, SimError> {
+    run_episode_with(env, seed, &ActionNoise::default(), |obs, state, step, _| {
+        on_step(obs, state, step)
+    })
+}
+
+/// DART-style exploration noise of an expert episode (Laskey et al. 2017):
+/// the simulator executes `expert action + noise`, so the demonstrations
+/// visit the states a slightly-off policy drifts into, while the label is
+/// the clean expert action, which (the expert's targets being IK of a
+/// Cartesian plan) pulls back towards the plan.
+///
+/// The noise is a seeded first-order autoregressive process per joint with
+/// stationary standard deviation `arm_sigma` (arm joints) or `hand_sigma`
+/// (hand joints) and correlation time `correlation_steps`: white noise
+/// behind a PD controller averages out within a few steps, a slow
+/// perturbation is what drifts the hand away from the cube.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, serde::Deserialize)]
+pub struct ActionNoise {
+    /// Standard deviation of the arm joint target noise (rad).
+    pub arm_sigma: f32,
+    /// Standard deviation of the hand joint target noise (rad).
+    pub hand_sigma: f32,
+    /// Correlation time in control steps (0 or 1 = white noise).
+    pub correlation_steps: f32,
+}
+
+impl ActionNoise {
+    /// Whether no noise is injected.
+    pub fn is_zero(&self) -> bool {
+        self.arm_sigma == 0.0 && self.hand_sigma == 0.0
+    }
+
+    /// Refuses negative or non-finite settings.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("arm sigma", self.arm_sigma),
+            ("hand sigma", self.hand_sigma),
+            ("correlation steps", self.correlation_steps),
+        ] {
+            if !v.is_finite() || v < 0.0 {
+                return Err(format!(
+                    "action noise {name} must be finite and >= 0, not {v}"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The episode tag that records this noise in a dataset
+    /// (`action_noise:arm=SIGMA,hand=SIGMA,steps=TAU`).
+    pub fn tag(&self) -> String {
+        format!(
+            "action_noise:arm={},hand={},steps={}",
+            self.arm_sigma, self.hand_sigma, self.correlation_steps
+        )
+    }
+}
+
+/// The noise process of one episode.
+struct NoiseProcess {
+    cfg: ActionNoise,
+    rho: f32,
+    state: [f32; ACTION_DIM],
+    rng: ChaCha8Rng,
+}
+
+impl NoiseProcess {
+    fn new(cfg: ActionNoise, seed: u64) -> Self {
+        let rho = if cfg.correlation_steps > 1.0 {
+            (-1.0 / cfg.correlation_steps).exp()
+        } else {
+            0.0
+        };
+        let mut p = NoiseProcess {
+            cfg,
+            rho,
+            state: [0.0; ACTION_DIM],
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0xda27_0a5e_d15e_ab1e),
+        };
+        // Start from the stationary distribution.
+        for i in 0..ACTION_DIM {
+            p.state[i] = p.sigma(i) * p.gauss();
+        }
+        p
+    }
+
+    fn sigma(&self, joint: usize) -> f32 {
+        if joint < ARM_DOF {
+            self.cfg.arm_sigma
+        } else {
+            self.cfg.hand_sigma
+        }
+    }
+
+    /// A standard normal sample (Box-Muller).
+    fn gauss(&mut self) -> f32 {
+        let u1: f32 = self.rng.random_range(f32::EPSILON..1.0);
+        let u2: f32 = self.rng.random_range(0.0..1.0);
+        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    }
+
+    /// The next noise vector.
+    fn sample(&mut self) -> [f32; ACTION_DIM] {
+        let innovation = (1.0 - self.rho * self.rho).sqrt();
+        for i in 0..ACTION_DIM {
+            let e = self.gauss();
+            self.state[i] = self.rho * self.state[i] + innovation * self.sigma(i) * e;
+        }
+        self.state
+    }
+}
+
+/// [`run_episode`] with `noise` injected into the executed actions:
+/// `on_step(obs, state, step, label)` also gets the label, the joint targets
+/// the simulator would have commanded for the clean expert action from the
+/// same state ([`Env::command_for`]); `step.applied` is what was executed.
+/// Without noise the label is `step.applied`. The noise is seeded from
+/// `seed` and leaves the expert's own per-episode style unchanged.
+pub fn run_episode_with(
+    env: &mut Env,
+    seed: u64,
+    noise: &ActionNoise,
+    mut on_step: impl FnMut(&Observation, &[f32], &crate::sim::Step, &[f32; ACTION_DIM]),
+) -> Result<EpisodeOutcome, SimError> {
     let mut obs = env.reset(seed)?;
     let mut expert = ScriptedExpert::new(env.spec(), &obs, seed);
+    let mut process = (!noise.is_zero()).then(|| NoiseProcess::new(*noise, seed));
     let mut max_h = f32::MIN;
     loop {
         let a = expert.act();
         let state = env.state();
-        let step = env.step(&a)?;
+        let (step, label) = match process.as_mut() {
+            Some(p) => {
+                let label = env.command_for(&a);
+                let mut noisy = a;
+                for (v, n) in noisy.iter_mut().zip(p.sample()) {
+                    *v += n;
+                }
+                (env.step(&noisy)?, label)
+            }
+            None => {
+                let step = env.step(&a)?;
+                let label = step.applied;
+                (step, label)
+            }
+        };
         max_h = max_h.max(step.info.cube_height);
-        on_step(&obs, &state, &step);
+        on_step(&obs, &state, &step, &label);
         if step.done {
             return Ok(EpisodeOutcome {
                 seed,

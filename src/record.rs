@@ -49,6 +49,7 @@ pub fn env_name(task: TaskKind) -> String {
 pub struct EpisodeCollector {
     buf: EpisodeBuffer,
     started: Instant,
+    tags: Vec<String>,
 }
 
 impl Default for EpisodeCollector {
@@ -63,6 +64,7 @@ impl EpisodeCollector {
         EpisodeCollector {
             buf: EpisodeBuffer::new(),
             started: Instant::now(),
+            tags: Vec::new(),
         }
     }
 
@@ -93,6 +95,34 @@ impl EpisodeCollector {
         );
     }
 
+    /// Adds a step labelled with `action` instead of the executed
+    /// `step.applied` (noise-injected expert episodes record the clean
+    /// expert action; see [`crate::expert::run_episode_with`]).
+    pub fn push_labelled(
+        &mut self,
+        obs: &Observation,
+        state: &[f32],
+        step: &Step,
+        action: &[f32; dexbridge_bridge::robot::ACTION_DIM],
+    ) {
+        let (now, next) = (keyed(obs), keyed(&step.obs));
+        self.buf.push(
+            action,
+            step.reward,
+            step.done,
+            state,
+            &now,
+            &next,
+            None,
+            &[],
+        );
+    }
+
+    /// Adds a tag to the finished episode's metadata.
+    pub fn tag(&mut self, tag: impl Into<String>) {
+        self.tags.push(tag.into());
+    }
+
     /// Steps so far.
     pub fn len(&self) -> usize {
         self.buf.len()
@@ -112,7 +142,7 @@ impl EpisodeCollector {
             operator: operator.to_string(),
             created: now_rfc3339(),
             duration_s: self.started.elapsed().as_secs_f64(),
-            tags: Vec::new(),
+            tags: std::mem::take(&mut self.tags),
         };
         self.buf.finish(meta)
     }

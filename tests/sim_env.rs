@@ -1,8 +1,9 @@
 //! The simulator's contract: a cube at rest stays put, episodes are
 //! deterministic, bad actions are clamped or refused, many environments step
-//! in parallel, and the scripted expert really grasps.
+//! in parallel, the scripted expert really grasps, and its noise-injected
+//! episodes execute noisy actions while labelling them with clean ones.
 
-use dexbridge::expert::{episode_seed, run_episode};
+use dexbridge::expert::{episode_seed, run_episode, run_episode_with, ActionNoise};
 use dexbridge::sim::{par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, URDF};
 
 fn env(kind: TaskKind) -> Env {
@@ -186,4 +187,64 @@ fn success_is_the_simulators_verdict_not_the_scripts() {
             break;
         }
     }
+}
+
+#[test]
+fn noise_injected_expert_executes_noise_and_labels_with_the_clean_action() {
+    type Trace = Vec<([f32; 21], [f32; 21], [f32; 21])>;
+    let run = |noise: &ActionNoise| -> (Trace, bool) {
+        let mut e = env(TaskKind::Lift);
+        let mut trace = Vec::new();
+        let out = run_episode_with(&mut e, 7, noise, |obs, _, s, label| {
+            trace.push((obs.prev_action, s.applied, *label))
+        })
+        .expect("the episode runs");
+        (trace, out.success)
+    };
+    // Without noise the label is what was executed, step for step as run_episode.
+    let (clean, _) = run(&ActionNoise::default());
+    let mut e = env(TaskKind::Lift);
+    let mut applied = Vec::new();
+    run_episode(&mut e, 7, |_, _, s| applied.push(s.applied)).expect("the episode runs");
+    assert_eq!(clean.len(), applied.len());
+    for ((_, a, l), b) in clean.iter().zip(&applied) {
+        assert_eq!(a, b);
+        assert_eq!(a, l);
+    }
+    let noise = ActionNoise {
+        arm_sigma: 0.01,
+        hand_sigma: 0.0,
+        correlation_steps: 20.0,
+    };
+    assert!(noise.validate().is_ok());
+    assert!(ActionNoise {
+        arm_sigma: -1.0,
+        ..noise
+    }
+    .validate()
+    .is_err());
+    let (noisy, _) = run(&noise);
+    assert_eq!(noisy, run(&noise).0, "the noise is seeded");
+    let max_delta = std::f32::consts::PI * 0.01 + 1e-6;
+    let mut arm_gap = 0.0f32;
+    for (prev, applied, label) in &noisy {
+        for j in 0..21 {
+            // Both respect the velocity limit from the executed previous target.
+            assert!((label[j] - prev[j]).abs() <= max_delta, "label joint {j}");
+            assert!(
+                (applied[j] - prev[j]).abs() <= max_delta,
+                "applied joint {j}"
+            );
+        }
+        // No hand noise was asked for.
+        assert_eq!(applied[6..], label[6..]);
+        for j in 0..6 {
+            arm_gap = arm_gap.max((applied[j] - label[j]).abs());
+        }
+    }
+    assert!(
+        arm_gap > 0.005,
+        "the arm noise was executed (max gap {arm_gap})"
+    );
+    assert!(noise.tag().contains("arm=0.01"), "{}", noise.tag());
 }

@@ -49,6 +49,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             seed: args.seed,
             threads: 0,
             out: Some(out.clone()),
+            action_noise: 0.0,
+            hand_noise: None,
+            noise_steps: 20.0,
             json: false,
         })?;
         let filter = curation::FilterSpec {

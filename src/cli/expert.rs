@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context;
-use dexbridge::expert::{episode_seed, run_episode, EpisodeOutcome};
+use dexbridge::expert::{episode_seed, run_episode_with, ActionNoise, EpisodeOutcome};
 use dexbridge::metrics::SuccessRate;
 use dexbridge::record::{env_args, EpisodeCollector};
 use dexbridge::sim::{par_episodes, Env, TaskKind, TaskSpec, URDF};
@@ -31,9 +31,32 @@ pub struct ExpertArgs {
     /// an existing dataset of the same task is appended to.
     #[arg(long, value_name = "DATA.h5")]
     pub out: Option<PathBuf>,
+    /// DART noise injection: execute the expert's arm joint targets plus
+    /// noise of this standard deviation (rad) while recording the clean
+    /// expert action as the label; recorded episodes are tagged with it.
+    #[arg(long, value_name = "SIGMA", default_value_t = 0.0)]
+    pub action_noise: f32,
+    /// Standard deviation of the hand joint noise (rad; default half of
+    /// `--action-noise`).
+    #[arg(long, value_name = "SIGMA")]
+    pub hand_noise: Option<f32>,
+    /// Correlation time of the injected noise in control steps (1 = white).
+    #[arg(long, value_name = "STEPS", default_value_t = 20.0)]
+    pub noise_steps: f32,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+impl ExpertArgs {
+    /// The injected noise these arguments ask for.
+    pub fn noise(&self) -> ActionNoise {
+        ActionNoise {
+            arm_sigma: self.action_noise,
+            hand_sigma: self.hand_noise.unwrap_or(self.action_noise / 2.0),
+            correlation_steps: self.noise_steps,
+        }
+    }
 }
 
 /// What `dexbridge expert --json` prints.
@@ -49,6 +72,8 @@ pub struct Summary {
     pub success_rate: f64,
     /// 95% Wilson interval of the success rate.
     pub ci95: [f64; 2],
+    /// Noise injected into the executed actions (all zero: none).
+    pub action_noise: ActionNoise,
     /// Mean episode length in steps.
     pub mean_steps: f64,
     /// Wall-clock seconds.
@@ -78,6 +103,8 @@ pub fn run(args: ExpertArgs) -> anyhow::Result<()> {
 /// Runs the expert episodes of `args` (recording them with `--out`).
 pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
+    let noise = args.noise();
+    noise.validate().map_err(anyhow::Error::msg)?;
     let spec = TaskSpec::new(args.task);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads)
@@ -107,12 +134,15 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
             par_episodes(&pool, &spec, first..last, |env, i| {
                 let seed = episode_seed(args.seed, i);
                 let mut collector = EpisodeCollector::new();
-                let out = run_episode(env, seed, |obs, state, step| {
+                let out = run_episode_with(env, seed, &noise, |obs, state, step, label| {
                     if record {
-                        collector.push(obs, state, step);
+                        collector.push_labelled(obs, state, step, label);
                     }
                 })
                 .with_context(|| format!("episode {i}"))?;
+                if !noise.is_zero() {
+                    collector.tag(noise.tag());
+                }
                 let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
                     + usize::from(out.success);
                 bar.inc(1);
@@ -138,6 +168,7 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
         successes: rate.successes,
         success_rate: rate.rate,
         ci95: [rate.ci_low, rate.ci_high],
+        action_noise: noise,
         mean_steps: outcomes.iter().map(|o| o.steps as f64).sum::<f64>() / outcomes.len() as f64,
         seconds: start.elapsed().as_secs_f64(),
         outcomes,

@@ -209,13 +209,7 @@ impl Env {
             return Err(SimError::EpisodeOver);
         }
         let prev = self.target;
-        let max_delta = VELOCITY_LIMIT * CONTROL_DT;
-        let mut applied = [0.0; ACTION_DIM];
-        for i in 0..ACTION_DIM {
-            let [lo, hi] = self.limits[i];
-            let a = action[i].clamp(lo, hi);
-            applied[i] = a.clamp(prev[i] - max_delta, prev[i] + max_delta);
-        }
+        let applied = self.command_for(action);
         self.target = applied;
         let mut rate = [0.0; ACTION_DIM];
         for i in 0..ACTION_DIM {
@@ -267,6 +261,23 @@ impl Env {
             },
             applied,
         })
+    }
+
+    /// The joint targets [`Env::step`] would command for `action` now: clamped
+    /// to the joint limits and to what the velocity limit allows from the
+    /// previous target. Entries past the action width are ignored, missing
+    /// ones hold the previous target.
+    pub fn command_for(&self, action: &[f32]) -> [f32; ACTION_DIM] {
+        let prev = self.target;
+        let max_delta = VELOCITY_LIMIT * CONTROL_DT;
+        let mut applied = prev;
+        for (i, a) in action.iter().enumerate().take(ACTION_DIM) {
+            let [lo, hi] = self.limits[i];
+            applied[i] = a
+                .clamp(lo, hi)
+                .clamp(prev[i] - max_delta, prev[i] + max_delta);
+        }
+        applied
     }
 
     /// The observation of the current state.
