@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use hdrhistogram::Histogram;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// A histogram of intervals in nanoseconds (1 ns to 100 s, 3 significant digits).
 #[derive(Debug, Clone)]
@@ -20,7 +20,7 @@ impl Default for LatencyHistogram {
 }
 
 /// Percentiles of a histogram, in microseconds.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct LatencySummary {
     /// Samples.
     pub count: u64,

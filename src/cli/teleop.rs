@@ -222,44 +222,40 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {
         tracing::info!("cleaned the shared-memory resources of {n} dead nodes");
     }
-    let (json, text) = match args.stage {
+    let (report, latency, text) = match args.stage {
         StageArg::Source => {
             let r = stages::run_source(&cfg, &stop)?;
             (
                 serde_json::to_value(&r)?,
-                format!("{}\n{}", r.source, r.latency.table()),
+                r.latency.clone(),
+                r.source.clone(),
             )
         }
         StageArg::Retarget => {
             let r = stages::run_retarget(&cfg, &stop)?;
-            (serde_json::to_value(&r)?, r.latency.table())
+            (
+                serde_json::to_value(&r)?,
+                r.latency.clone(),
+                format!("{} commands", r.commands),
+            )
         }
         StageArg::Sim => {
             let r = stages::run_sim(&cfg, &stop)?;
-            (
-                serde_json::to_value(&r)?,
-                format!(
-                    "{} episodes, {} solved, {} steps\n{}",
-                    r.episodes,
-                    r.successes,
-                    r.steps,
-                    r.latency.table()
-                ),
-            )
+            let text = format!(
+                "{} episodes, {} solved, {} steps",
+                r.episodes, r.successes, r.steps
+            );
+            (serde_json::to_value(&r)?, r.latency.clone(), text)
         }
         StageArg::Recorder => {
             let r = stages::run_recorder(&cfg, &stop)?;
             let solved = r.episodes.iter().filter(|e| e.success).count();
-            (
-                serde_json::to_value(&r)?,
-                format!(
-                    "{} episodes recorded, {solved} solved\n{}",
-                    r.episodes.len(),
-                    r.latency.table()
-                ),
-            )
+            let text = format!("{} episodes recorded, {solved} solved", r.episodes.len());
+            (serde_json::to_value(&r)?, r.latency.clone(), text)
         }
     };
+    let json = serde_json::json!({ "report": report, "latency": latency.summaries() });
+    let text = format!("{text}\n{}", latency.table());
     if args.json {
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {

@@ -4,6 +4,7 @@
 //! throughput against MuJoCo) and `train` (BC training throughput against
 //! PyTorch).
 
+mod latency;
 mod sim;
 mod train;
 
@@ -14,6 +15,9 @@ use clap::Subcommand;
 /// `dexbridge bench` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
+    /// Teleop latency: a real-time session across separate processes, idle
+    /// and with the other core loaded, against a Unix socket copy.
+    Latency(latency::LatencyArgs),
     /// Simulator throughput: control steps/s of the scripted expert on lift
     /// and pick-and-place, on one thread and on all threads, and the same
     /// episode replayed in MuJoCo for comparison.
@@ -26,6 +30,7 @@ pub enum BenchCommand {
 /// Runs a `dexbridge bench` subcommand.
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        BenchCommand::Latency(args) => latency::run(args),
         BenchCommand::Sim(args) => sim::run(args),
         BenchCommand::Train(args) => train::run(args),
     }

@@ -1,0 +1,482 @@
+//! The teleop bridge end to end: the `dexbridge teleop` and `dexbridge node`
+//! binaries with real iceoryx2 services between stages, the virtual
+//! operator's success, JSONL replay through retargeting into the simulator,
+//! bad frames, tracking stalls and the safety hold, separate processes, a
+//! real-time session's 100 Hz loop, and Ctrl-C.
+
+mod common;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{bin, json};
+use dexbridge_bridge::retarget::{HandAngles, HandSkeleton};
+use dexbridge_bridge::tracking::{json::frame_to_value, Hand, Side, TrackingFrame};
+use dexbridge_datasets::Dataset;
+use nalgebra::{Matrix4, Vector3};
+use serde_json::Value;
+
+/// A session name no other test (or run) uses.
+fn session(name: &str) -> String {
+    format!("test-{name}-{}", std::process::id())
+}
+
+/// The operator's hand at closure `c` (0 open, 1 closed), wrist displaced
+/// by `d` (Z-up world, m) from its start, as a Vision Pro frame at time `t`.
+fn hand_frame(seq: u64, t: f64, c: f32, d: Vector3<f32>) -> TrackingFrame {
+    let mut a = HandAngles::default();
+    a.thumb.cmc_flex = 0.2 + 0.6 * c;
+    a.thumb.mcp = 0.5 * c;
+    a.thumb.ip = 0.4 * c;
+    for f in a.fingers.iter_mut() {
+        f.mcp = 1.0 * c;
+        f.pip = 0.9 * c;
+        f.dip = 0.6 * c;
+    }
+    // Native Y-up: Z-up (x, y, z) is native (x, z, -y). A real hand is never
+    // perfectly still: 0.3 mm of tremor (a bit-identical pose counts as frozen).
+    let mut wrist = Matrix4::identity();
+    let tremor = 0.0003 * (std::f64::consts::TAU * 9.0 * t).sin() as f32;
+    wrist[(0, 3)] = 0.3 + d.x + tremor;
+    wrist[(1, 3)] = 1.1 + d.z;
+    wrist[(2, 3)] = -0.2 - d.y;
+    let mut f = TrackingFrame::empty(seq, t);
+    f.head[(1, 3)] = 1.6 + 0.001 * (t as f32).sin();
+    f.right = Some(Hand::new(
+        wrist,
+        HandSkeleton::default().joints(&a, Side::Right),
+    ));
+    f
+}
+
+fn smooth(x: f64) -> f32 {
+    let s = x.clamp(0.0, 1.0);
+    (s * s * (3.0 - 2.0 * s)) as f32
+}
+
+/// A closing hand that also moves the wrist by `D`: still 0.5 s, closing and
+/// moving over 1.5 s, still for 1 s (90 Hz).
+const D: [f32; 3] = [0.05, 0.0, 0.03];
+
+fn closing_hand_lines() -> Vec<Value> {
+    (0..270)
+        .map(|i| {
+            let t = i as f64 / 90.0;
+            let c = smooth((t - 0.5) / 1.5);
+            frame_to_value(&hand_frame(i + 1, 100.0 + t, c, Vector3::from(D) * c))
+        })
+        .collect()
+}
+
+fn write_jsonl(path: &Path, lines: &[String]) {
+    let mut f = std::fs::File::create(path).expect("create jsonl");
+    for l in lines {
+        writeln!(f, "{l}").expect("write jsonl");
+    }
+}
+
+fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join(name);
+    (dir, p)
+}
+
+fn read(ds: &Dataset, demo: &str, key: &str) -> (usize, Vec<f32>) {
+    let m = ds.read_key(demo, key).expect(key);
+    (m.cols, m.data)
+}
+
+#[test]
+fn virtual_operator_solves_lift_and_pick_place_through_the_bridge() {
+    for (task, min) in [("lift", 24), ("pick-place", 21)] {
+        let s = session(&format!("vo-{task}"));
+        let r = json(&[
+            "teleop",
+            "--task",
+            task,
+            "--episodes",
+            "30",
+            "--seed",
+            "0",
+            "--fast",
+            "--session",
+            &s,
+            "--json",
+        ]);
+        let successes = r["successes"].as_u64().expect("successes");
+        assert_eq!(r["episodes"], 30, "{r}");
+        assert!(
+            successes >= min,
+            "{task}: {successes}/30 through the bridge"
+        );
+        assert_eq!(r["frames_dropped"]["malformed"], 0);
+        assert!(r["latency"]["frame_received_to_command_published"]["count"].as_u64() > Some(1000));
+    }
+}
+
+#[test]
+fn fast_sessions_are_deterministic_and_record_tracking() {
+    let (_d, out) = tmp("a.h5");
+    let (_e, out2) = tmp("b.h5");
+    for (o, s) in [(&out, session("det-a")), (&out2, session("det-b"))] {
+        json(&[
+            "teleop",
+            "--task",
+            "lift",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--fast",
+            "--session",
+            &s,
+            "--json",
+            "--out",
+            o.to_str().expect("path"),
+        ]);
+    }
+    let (a, b) = (
+        Dataset::open(&out).expect("a"),
+        Dataset::open(&out2).expect("b"),
+    );
+    assert_eq!(a.demos().len(), 2);
+    for (da, db) in a.demos().iter().zip(b.demos()) {
+        assert_eq!(read(&a, &da.name, "actions"), read(&b, &db.name, "actions"));
+        let (cols, tr) = read(&a, &da.name, "tracking");
+        assert_eq!(cols, dexbridge_bridge::shm::payload::HAND_ROW_LEN);
+        assert_eq!(tr.len() / cols, da.num_samples as usize);
+        assert_eq!(
+            a.read_u8(&da.name, "safety_hold").expect("flags").len(),
+            da.num_samples as usize
+        );
+        assert_eq!(da.meta.operator, "virtual-operator");
+    }
+}
+
+#[test]
+fn jsonl_closing_hand_raises_every_flexion_target_and_moves_the_tool_where_ik_says() {
+    let (dir, out) = tmp("close.h5");
+    let jsonl = dir.path().join("close.jsonl");
+    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
+    write_jsonl(&jsonl, &lines);
+    let r = json(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--source",
+        &format!("jsonl:{}", jsonl.display()),
+        "--fast",
+        "--session",
+        &session("close"),
+        "--json",
+        "--out",
+        out.to_str().expect("path"),
+    ]);
+    assert_eq!(r["frames_accepted"], 270, "{r}");
+    assert_eq!(r["ended_early"], "the source ended");
+    let ds = Dataset::open(&out).expect("dataset");
+    let demo = &ds.demos()[0].name;
+    let (cols, applied) = read(&ds, demo, "next_obs/prev_action");
+    assert_eq!(cols, 21);
+    let n = applied.len() / cols;
+    let flexion = [
+        "thumb_cmc1_joint",
+        "thumb_mcp_joint",
+        "thumb_ip_joint",
+        "index_mcp_joint",
+        "index_pip_joint",
+        "middle_mcp_joint",
+        "middle_pip_joint",
+        "ring_mcp_joint",
+        "ring_pip_joint",
+        "little_mcp_joint",
+        "little_pip_joint",
+    ];
+    for name in flexion {
+        let j = dexbridge_bridge::robot::action_index(name).expect("joint");
+        let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
+        for w in v.windows(2) {
+            assert!(
+                w[1] >= w[0] - 1e-6,
+                "{name} went down: {} -> {}",
+                w[0],
+                w[1]
+            );
+        }
+        assert!(
+            v[n - 1] - v[0] > 0.3,
+            "{name} rose only {} -> {}",
+            v[0],
+            v[n - 1]
+        );
+    }
+    // The wrist moved D; the tool (simulated, at the end) moved D too.
+    let (c, eef) = read(&ds, demo, "obs/eef_pose");
+    let start = Vector3::new(eef[0], eef[1], eef[2]);
+    let end = Vector3::new(eef[(n - 1) * c], eef[(n - 1) * c + 1], eef[(n - 1) * c + 2]);
+    let err = (end - start - Vector3::from(D)).norm();
+    assert!(
+        err < 0.01,
+        "tool moved {:?}, the wrist {D:?}: off by {err} m",
+        end - start
+    );
+}
+
+#[test]
+fn bad_frames_of_every_kind_are_counted_and_the_session_goes_on() {
+    let (dir, _) = tmp("x");
+    let jsonl = dir.path().join("bad.jsonl");
+    let good = closing_hand_lines();
+    let mut lines: Vec<String> = Vec::new();
+    let bad = |i: usize, f: &dyn Fn(&mut Value)| {
+        let mut v = good[i].clone();
+        f(&mut v);
+        v.to_string()
+    };
+    let set = |v: &mut Value, joint: &str, k: usize, x: f64| v["rightHand"][joint][k] = x.into();
+    let bad_lines = [
+        "this is not json".to_string(),
+        bad(40, &|v| {
+            v["rightHand"]
+                .as_object_mut()
+                .expect("hand")
+                .remove("thumbTip");
+        }),
+        bad(41, &|v| {
+            let h = v["rightHand"].as_object_mut().expect("hand");
+            let m = h.remove("indexFingerTip").expect("joint");
+            h.insert("indexTip".into(), m);
+        }),
+        bad(42, &|v| set(v, "wrist", 12, 1e39)),
+        bad(43, &|v| set(v, "wrist", 0, 3.0)),
+        bad(44, &|v| set(v, "wrist", 12, 1000.0)),
+        bad(45, &|v| set(v, "wrist", 12, 0.3 + 0.6)),
+    ];
+    for (i, g) in good.iter().enumerate() {
+        lines.push(g.to_string());
+        if i == 40 {
+            lines.extend(bad_lines.iter().cloned());
+        }
+        if i == 60 {
+            lines.push(g.to_string()); // duplicate
+            let mut old = good[10].clone();
+            old["seq"] = 999.into();
+            lines.push(old.to_string()); // out of order (older capture time)
+        }
+    }
+    write_jsonl(&jsonl, &lines);
+    let r = json(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--source",
+        &format!("jsonl:{}", jsonl.display()),
+        "--fast",
+        "--session",
+        &session("bad"),
+        "--json",
+    ]);
+    let d = &r["frames_dropped"];
+    for (kind, n) in [
+        ("malformed", 1),
+        ("joint_set", 2),
+        ("non_finite", 1),
+        ("not_rotation", 1),
+        ("absurd_position", 1),
+        ("wrist_jump", 1),
+        ("duplicate", 1),
+        ("out_of_order", 1),
+    ] {
+        assert_eq!(d[kind], n, "{kind}: {d}");
+    }
+    assert_eq!(r["frames_accepted"], 270);
+    assert_eq!(r["episodes"], 1);
+}
+
+#[test]
+fn a_tracking_stall_holds_the_robot_and_recovery_is_rate_limited() {
+    let (dir, out) = tmp("stall.h5");
+    let jsonl = dir.path().join("stall.jsonl");
+    // Still for 0.5 s, then the wrist moves 8 cm over 0.5 s while tracking
+    // is lost (no frames for 1 s), then tracking returns at the new pose.
+    let mut lines = Vec::new();
+    for i in 0..360u64 {
+        let t = i as f64 / 90.0;
+        if (0.6..1.6).contains(&t) {
+            continue;
+        }
+        let d = Vector3::new(0.0, 0.08, 0.0) * smooth((t - 0.7) / 0.5);
+        lines.push(frame_to_value(&hand_frame(i + 1, t, 0.0, d)).to_string());
+    }
+    write_jsonl(&jsonl, &lines);
+    let r = json(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--source",
+        &format!("jsonl:{}", jsonl.display()),
+        "--fast",
+        "--session",
+        &session("stall"),
+        "--json",
+        "--out",
+        out.to_str().expect("path"),
+    ]);
+    assert!(r["hold_steps"].as_u64() > Some(80), "{r}");
+    assert!(r["recovering_steps"].as_u64() > Some(5), "{r}");
+    let ds = Dataset::open(&out).expect("dataset");
+    let demo = &ds.demos()[0].name;
+    let hold = ds.read_u8(demo, "safety_hold").expect("hold");
+    let recovering = ds.read_u8(demo, "safety_recovering").expect("recovering");
+    let (cols, applied) = read(&ds, demo, "next_obs/prev_action");
+    // The stall starts at 0.6 s; 100 ms later (plus a step) the robot holds.
+    let first_hold_after_calibration = (30..hold.len()).find(|&i| hold[i] == 1).expect("a hold");
+    assert!(
+        (65..=73).contains(&first_hold_after_calibration),
+        "hold began at step {first_hold_after_calibration}"
+    );
+    for i in first_hold_after_calibration + 1..hold.len() {
+        let step: Vec<f32> = (0..6)
+            .map(|j| (applied[i * cols + j] - applied[(i - 1) * cols + j]).abs())
+            .collect();
+        if hold[i] == 1 {
+            assert!(
+                step.iter().all(|&s| s == 0.0),
+                "moved while holding at step {i}"
+            );
+        }
+        if recovering[i] == 1 {
+            assert!(
+                step.iter().all(|&s| s <= 0.5 * 0.01 + 1e-5),
+                "jumped while recovering at step {i}: {step:?}"
+            );
+        }
+    }
+}
+
+fn node(stage: &str, s: &str, extra: &[&str]) -> Command {
+    let mut c = bin();
+    c.args([
+        "node",
+        stage,
+        "--task",
+        "lift",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--fast",
+        "--session",
+        s,
+        "--json",
+    ])
+    .args(extra)
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped());
+    c
+}
+
+#[test]
+fn separate_processes_run_a_session_over_iceoryx2_and_a_killed_node_is_cleaned_up() {
+    let s = session("procs");
+    // A node killed mid-session leaves its shared-memory resources behind.
+    let mut dead = node("retarget", &s, &[]).spawn().expect("spawn");
+    std::thread::sleep(Duration::from_millis(500));
+    dead.kill().expect("kill");
+    dead.wait().expect("wait");
+
+    let (_d, out) = tmp("procs.h5");
+    let out_s = out.to_str().expect("path").to_string();
+    let children: Vec<_> = [
+        ("recorder", vec!["--out", out_s.as_str()]),
+        ("retarget", vec![]),
+        ("source", vec![]),
+        ("sim", vec![]),
+    ]
+    .into_iter()
+    .map(|(stage, extra)| (stage, node(stage, &s, &extra).spawn().expect("spawn")))
+    .collect();
+    let mut reports = std::collections::HashMap::new();
+    for (stage, child) in children {
+        let o = child.wait_with_output().expect("wait");
+        assert!(
+            o.status.success(),
+            "{stage}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let v: Value = serde_json::from_slice(&o.stdout).expect("json");
+        reports.insert(stage, v);
+    }
+    assert_eq!(reports["sim"]["episodes"], 2, "{:?}", reports["sim"]);
+    assert_eq!(
+        reports["recorder"]["episodes"].as_array().map(|a| a.len()),
+        Some(2)
+    );
+    let ds = Dataset::open(&out).expect("dataset");
+    assert_eq!(ds.demos().len(), 2);
+    assert!(reports["retarget"]["report"]["commands"].as_u64() > Some(300));
+}
+
+#[test]
+fn a_real_time_session_keeps_100_hz_and_reports_its_jitter() {
+    let t0 = Instant::now();
+    let r = json(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--session",
+        &session("rt"),
+        "--json",
+    ]);
+    let wall = t0.elapsed().as_secs_f64();
+    let steps = r["steps"].as_f64().expect("steps");
+    let jitter = &r["latency"]["loop.jitter"];
+    assert_eq!(jitter["count"].as_f64(), Some(steps), "{r}");
+    assert!(jitter["p99_us"].as_f64().is_some());
+    // Absolute deadlines: the steps took their 10 ms each, no more, no less.
+    assert!(wall > steps * 0.01 * 0.99, "{steps} steps in {wall} s");
+    assert!(wall < steps * 0.01 + 5.0, "{steps} steps in {wall} s");
+}
+
+#[test]
+fn ctrl_c_ends_the_session_cleanly_and_keeps_only_whole_episodes() {
+    let (_d, out) = tmp("int.h5");
+    let child = bin()
+        .args([
+            "teleop",
+            "--task",
+            "lift",
+            "--episodes",
+            "50",
+            "--session",
+            &session("int"),
+            "--json",
+            "--out",
+        ])
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    std::thread::sleep(Duration::from_millis(6500));
+    // SAFETY: sending SIGINT to our own child process.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGINT);
+    }
+    let o = child.wait_with_output().expect("wait");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert_eq!(r["ended_early"], "interrupted");
+    let n = r["episodes"].as_u64().expect("episodes");
+    assert!(n >= 1, "{r}");
+    let ds = Dataset::open(&out).expect("dataset");
+    assert_eq!(ds.demos().len() as u64, n);
+    for d in ds.demos() {
+        let dones = ds.read_u8(&d.name, "dones").expect("dones");
+        assert_eq!(dones.last(), Some(&1), "{} is not a whole episode", d.name);
+    }
+}
