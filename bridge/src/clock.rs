@@ -38,6 +38,22 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Puts the calling thread in the `SCHED_FIFO` real-time class at
+/// `priority` (1-99), as control loops usually run; fails without the
+/// privilege (root or `CAP_SYS_NICE`, or an `rtprio` limit).
+pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -72,6 +72,10 @@ pub struct SessionArgs {
     /// Virtual operator: tremor amplitude in millimetres.
     #[arg(long, default_value_t = 1.5)]
     pub tremor_mm: f64,
+    /// Run the source, retarget and sim loops at this SCHED_FIFO priority
+    /// (1-99; needs root or CAP_SYS_NICE); 0 keeps normal scheduling.
+    #[arg(long, default_value_t = 0)]
+    pub rt_priority: i32,
     /// Shared-memory session name (run several sessions side by side).
     #[arg(long, default_value = "default")]
     pub session: String,
@@ -147,6 +151,12 @@ pub fn session_config(
     if !(a.tremor_mm >= 0.0 && a.tremor_mm <= 20.0) {
         bail!("--tremor-mm must be within 0..20 (got {})", a.tremor_mm);
     }
+    if !(0..=99).contains(&a.rt_priority) {
+        bail!(
+            "--rt-priority must be 0 (off) or 1..99 (got {})",
+            a.rt_priority
+        );
+    }
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -182,6 +192,7 @@ pub fn session_config(
         safety: SafetyConfig::default(),
         out,
         mcap,
+        rt_priority: a.rt_priority,
     })
 }
 

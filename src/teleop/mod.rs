@@ -121,4 +121,6 @@ pub struct SessionConfig {
     pub out: Option<PathBuf>,
     /// MCAP log to write.
     pub mcap: Option<PathBuf>,
+    /// `SCHED_FIFO` priority of the stage loops (0 = normal scheduling).
+    pub rt_priority: i32,
 }

@@ -59,6 +59,19 @@ pub fn validator_config(cfg: &SessionConfig) -> ValidatorConfig {
     }
 }
 
+/// Raises the calling stage thread to the session's real-time priority,
+/// if one was asked for; without the privilege it says so and goes on.
+fn realtime(cfg: &SessionConfig, stage: &str) {
+    if cfg.rt_priority > 0 {
+        if let Err(e) = dexbridge_bridge::clock::set_realtime_priority(cfg.rt_priority) {
+            tracing::warn!(
+                "{stage}: no real-time priority {} ({e}); running at normal priority",
+                cfg.rt_priority
+            );
+        }
+    }
+}
+
 /// Opens the session's frame source.
 pub fn open_source(cfg: &SessionConfig) -> Result<Box<dyn FrameSource>> {
     Ok(match &cfg.source {
@@ -98,6 +111,7 @@ pub struct SourceReport {
 /// The source stage: frames in, validated [`FrameMsg`]s out.
 pub fn run_source(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SourceReport> {
     let node = ShmNode::new(&cfg.session, "source")?;
+    realtime(cfg, "source");
     let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
     let frames = node.publisher::<FrameMsg>(Topic::Frames)?;
     let mut src = open_source(cfg)?;
@@ -232,6 +246,7 @@ pub struct RetargetReport {
 /// The retarget stage: [`FrameMsg`]s in, [`CommandMsg`]s out.
 pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetReport> {
     let node = ShmNode::new(&cfg.session, "retarget")?;
+    realtime(cfg, "retarget");
     let frames = node.subscriber::<FrameMsg>(Topic::Frames)?;
     let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
     let commands = node.publisher::<CommandMsg>(Topic::Commands)?;
@@ -366,6 +381,7 @@ pub struct SimReport {
 /// The simulator stage: commands in, one [`StepMsg`] per 10 ms step out.
 pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
     let node = ShmNode::new(&cfg.session, "sim")?;
+    realtime(cfg, "sim");
     let commands = node.subscriber::<CommandMsg>(Topic::Commands)?;
     let steps = node.publisher::<StepMsg>(Topic::Steps)?;
     let mut env = Env::new(cfg.spec.clone(), URDF).context("building the simulator")?;

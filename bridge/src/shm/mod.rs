@@ -283,20 +283,42 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
 
     /// Sleeps until a publisher signals new data or `timeout` passes
     /// (returns at once when data is already queued).
+    ///
+    /// It polls the listener's file descriptor with `ppoll`, whose timeout
+    /// has nanosecond resolution: iceoryx2's own `timed_wait` overshot short
+    /// timeouts by 4-10 ms here, which a 10 ms control loop cannot afford.
     pub fn wait(&self, timeout: Duration) -> Result<(), ShmError> {
-        if self
+        if !self
             .port
             .has_samples()
             .map_err(iox("checking for samples"))?
         {
-            self.listener
-                .try_wait(|_| {})
-                .map_err(iox("draining events"))?;
-            return Ok(());
+            // SAFETY: the descriptor belongs to the listener, which outlives this call.
+            let fd = unsafe { self.listener.file_descriptor().native_handle() };
+            let mut pfd = libc::pollfd {
+                fd,
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            let ts = libc::timespec {
+                tv_sec: timeout.as_secs() as libc::time_t,
+                tv_nsec: timeout.subsec_nanos() as libc::c_long,
+            };
+            // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+            let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+            if rc < 0 {
+                let e = std::io::Error::last_os_error();
+                if e.kind() != std::io::ErrorKind::Interrupted {
+                    return Err(ShmError::Iceoryx {
+                        what: "waiting for data".into(),
+                        detail: e.to_string(),
+                    });
+                }
+            }
         }
         self.listener
-            .timed_wait(|_| {}, timeout)
-            .map_err(iox("waiting for data"))?;
+            .try_wait(|_| {})
+            .map_err(iox("draining events"))?;
         Ok(())
     }
 

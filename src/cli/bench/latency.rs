@@ -28,6 +28,9 @@ pub struct LatencyArgs {
     /// Skip the run with the other core loaded.
     #[arg(long)]
     pub idle_only: bool,
+    /// SCHED_FIFO priority for the stage loops (0 = normal scheduling).
+    #[arg(long, default_value_t = 0)]
+    pub rt_priority: i32,
     /// Print the results as JSON.
     #[arg(long)]
     pub json: bool,
