@@ -12,6 +12,7 @@
 pub mod clock;
 pub mod kinematics;
 pub mod latency;
+pub mod mcap_log;
 pub mod retarget;
 pub mod robot;
 pub mod safety;
