@@ -12,6 +12,7 @@
 //! ignore the clock.
 
 pub mod jsonl;
+pub mod mcap;
 pub mod zenoh;
 
 use std::time::Duration;
