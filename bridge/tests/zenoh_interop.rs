@@ -1,0 +1,195 @@
+//! Interop: bridge/python/avp_forward.py (eclipse-zenoh, Python) publishes
+//! a JSONL recording of a closing hand; `ZenohSource` (Rust zenoh, listening
+//! on a free loopback port with scouting off, from a JSON5 config file)
+//! receives it, and every frame decodes, validates and retargets, with the
+//! finger flexion targets rising.
+//!
+//! Python comes from `DEXBRIDGE_PYTHON` or build/venv/bin/python; without
+//! one that has `zenoh` the test is skipped, except under `CI=true`, where
+//! it fails (`make pydeps`, part of `make test`, installs it).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use dexbridge_bridge::kinematics::RobotModel;
+use dexbridge_bridge::retarget::{
+    FingerMethod, HandAngles, HandSkeleton, RetargetConfig, Retargeter,
+};
+use dexbridge_bridge::robot::{action_index, ACTION_DIM};
+use dexbridge_bridge::source::zenoh::{session_config, ZenohSource, DEFAULT_KEY};
+use dexbridge_bridge::source::{FrameSource, Poll};
+use dexbridge_bridge::tracking::json::write_frame;
+use dexbridge_bridge::tracking::{FrameValidator, Hand, Side, TrackingFrame, ValidatorConfig};
+use nalgebra::{Matrix4, Vector3};
+
+const FRAMES: usize = 40;
+
+fn python_with(module: &str) -> Option<PathBuf> {
+    let p = std::env::var_os("DEXBRIDGE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../build/venv/bin/python"));
+    let works = Command::new(&p)
+        .args(["-c", &format!("import {module}")])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if works {
+        return Some(p);
+    }
+    let msg = format!(
+        "no python with `{module}` at {} (run `make pydeps`, which `make test` does)",
+        p.display()
+    );
+    if std::env::var("CI").as_deref() == Ok("true") {
+        panic!("{msg}");
+    }
+    eprintln!("skipping: {msg}");
+    None
+}
+
+/// Frame `k` of a right hand closing from open (k = 0) to a fist.
+fn closing_frame(k: usize) -> TrackingFrame {
+    let s = k as f32 / (FRAMES - 1) as f32;
+    let mut a = HandAngles::default();
+    for f in &mut a.fingers {
+        f.mcp = 1.2 * s;
+        f.pip = 1.3 * s;
+        f.dip = 0.7 * s;
+    }
+    a.thumb.mcp = 0.5 * s;
+    a.thumb.ip = 0.6 * s;
+    let fingers = HandSkeleton::default().joints(&a, Side::Right);
+    // Native Y-up world: the wrist in front of the operator at desk height.
+    let wrist = Matrix4::new_translation(&Vector3::new(0.2, 1.0, -0.4));
+    let mut f = TrackingFrame::empty(k as u64 + 1, 100.0 + k as f64 / 90.0);
+    f.head = Matrix4::new_translation(&Vector3::new(0.0, 1.6, 0.0));
+    f.right = Some(Hand::new(wrist, fingers));
+    f
+}
+
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
+    l.local_addr().expect("local addr").port()
+}
+
+#[test]
+fn avp_forward_to_zenoh_source_retargets_a_closing_hand() {
+    let Some(py) = python_with("zenoh") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let jsonl = dir.path().join("closing.jsonl");
+    {
+        let mut f = std::fs::File::create(&jsonl).unwrap();
+        for k in 0..FRAMES {
+            writeln!(f, "{}", write_frame(&closing_frame(k))).unwrap();
+        }
+    }
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let conf = dir.path().join("zenoh.json5");
+    std::fs::write(
+        &conf,
+        format!(
+            "{{\n  // the bridge side: a peer on one loopback port, no scouting\n  \
+             mode: \"peer\",\n  listen: {{ endpoints: [\"{endpoint}\"] }},\n  \
+             scouting: {{ multicast: {{ enabled: false }} }},\n}}\n"
+        ),
+    )
+    .unwrap();
+    let config = session_config(Some(&conf)).expect("config file loads");
+    let mut source = ZenohSource::open(DEFAULT_KEY, config).expect("zenoh source");
+
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/avp_forward.py");
+    let mut child = Command::new(&py)
+        .arg(&script)
+        .arg("--from-jsonl")
+        .arg(&jsonl)
+        .args(["--connect", &endpoint, "--rate", "200"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start avp_forward.py");
+
+    let model = RobotModel::embedded().expect("robot model");
+    let mut retargeter = Retargeter::new(
+        RetargetConfig::embedded().expect("retarget map"),
+        FingerMethod::Linear,
+        Side::Right,
+        &model,
+    )
+    .expect("retargeter");
+    let mut home = [0.0f32; ACTION_DIM];
+    // The UR5 reference pose (elbow up, tool down), as `dexbridge robot ik` uses.
+    let h = std::f32::consts::FRAC_PI_2;
+    let arm = [0.0, -h, h, -h, -h, 0.0];
+    home[..6].copy_from_slice(&arm);
+    let mut validator = FrameValidator::new(ValidatorConfig::default());
+    let mut targets = Vec::new();
+    let mut received = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while received.len() < FRAMES && Instant::now() < deadline {
+        match source.poll(0.0, Duration::from_millis(50)).expect("poll") {
+            Poll::Frame(inc) => {
+                let frame = inc.decoded.expect("every frame decodes");
+                let accepted = validator
+                    .push(frame.clone())
+                    .expect("every frame validates");
+                let hand = accepted.frame.right.as_ref().expect("right hand");
+                if targets.is_empty() {
+                    retargeter.calibrate(hand, &home, frame.capture_time_s);
+                }
+                targets.push(
+                    retargeter
+                        .retarget(hand, frame.capture_time_s)
+                        .expect("retargets"),
+                );
+                received.push(frame);
+            }
+            Poll::Idle => {}
+            Poll::End => break,
+        }
+        if let Ok(Some(status)) = child.try_wait() {
+            if !status.success() {
+                break;
+            }
+        }
+    }
+    let out = child.wait_with_output().expect("avp_forward.py ends");
+    assert!(
+        out.status.success(),
+        "avp_forward.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        received.len(),
+        FRAMES,
+        "frames received (forwarder said: {})",
+        String::from_utf8_lossy(&out.stderr).trim()
+    );
+    let expected: Vec<_> = (0..FRAMES).map(closing_frame).collect();
+    assert_eq!(received, expected, "frames arrive unchanged and in order");
+    assert_eq!(validator.stats().accepted, FRAMES as u64);
+    assert_eq!(retargeter.stats().angle_failures, 0);
+    for joint in [
+        "index_mcp_joint",
+        "index_pip_joint",
+        "middle_mcp_joint",
+        "ring_pip_joint",
+    ] {
+        let i = action_index(joint).expect("joint");
+        let first = targets[0][i];
+        let last = targets[FRAMES - 1][i];
+        assert!(last > first + 0.3, "{joint}: {first} -> {last}");
+        for w in targets.windows(2) {
+            assert!(
+                w[1][i] >= w[0][i] - 1e-4,
+                "{joint} fell: {} -> {}",
+                w[0][i],
+                w[1][i]
+            );
+        }
+    }
+}
