@@ -480,3 +480,160 @@ fn ctrl_c_ends_the_session_cleanly_and_keeps_only_whole_episodes() {
         assert_eq!(dones.last(), Some(&1), "{} is not a whole episode", d.name);
     }
 }
+
+#[test]
+fn an_mcap_session_log_replays_into_the_same_episode() {
+    let (dir, a) = tmp("a.h5");
+    let (b, log) = (dir.path().join("b.h5"), dir.path().join("s.mcap"));
+    let first = json(&[
+        "teleop",
+        "--task",
+        "pick-place",
+        "--episodes",
+        "1",
+        "--seed",
+        "4",
+        "--fast",
+        "--session",
+        &session("mcap-a"),
+        "--json",
+        "--out",
+        a.to_str().expect("path"),
+        "--mcap",
+        log.to_str().expect("path"),
+    ]);
+    let again = json(&[
+        "teleop",
+        "--task",
+        "pick-place",
+        "--episodes",
+        "1",
+        "--seed",
+        "4",
+        "--fast",
+        "--session",
+        &session("mcap-b"),
+        "--json",
+        "--source",
+        &format!("mcap:{}", log.display()),
+        "--out",
+        b.to_str().expect("path"),
+    ]);
+    assert_eq!(first["successes"], 1, "{first}");
+    assert_eq!(again["successes"], 1, "{again}");
+    let (da, db) = (Dataset::open(&a).expect("a"), Dataset::open(&b).expect("b"));
+    let (na, nb) = (&da.demos()[0].name, &db.demos()[0].name);
+    assert_eq!(
+        read(&da, na, "actions"),
+        read(&db, nb, "actions"),
+        "the replay retargeted differently"
+    );
+    // An existing log is never overwritten.
+    let e = common::fails_one_line(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--fast",
+        "--session",
+        &session("mcap-c"),
+        "--mcap",
+        log.to_str().expect("path"),
+    ]);
+    assert!(e.contains("exists"), "{e}");
+}
+
+fn python_with_zenoh() -> Option<PathBuf> {
+    let p = std::env::var_os("DEXBRIDGE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv/bin/python"));
+    let works = Command::new(&p)
+        .args(["-c", "import zenoh"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if works {
+        return Some(p);
+    }
+    let msg = format!(
+        "no python with `zenoh` at {} (run `make pydeps`, which `make test` does)",
+        p.display()
+    );
+    assert!(std::env::var("CI").as_deref() != Ok("true"), "{msg}");
+    eprintln!("skipping: {msg}");
+    None
+}
+
+#[test]
+fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
+    let Some(py) = python_with_zenoh() else {
+        return;
+    };
+    let (dir, out) = tmp("zenoh.h5");
+    let jsonl = dir.path().join("close.jsonl");
+    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
+    write_jsonl(&jsonl, &lines);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("free port")
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let conf = dir.path().join("bridge.json5");
+    std::fs::write(
+        &conf,
+        format!("{{ mode: \"peer\", listen: {{ endpoints: [\"{endpoint}\"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}"),
+    )
+    .expect("config");
+    let bridge = bin()
+        .args([
+            "teleop",
+            "--task",
+            "lift",
+            "--episodes",
+            "1",
+            "--session",
+            &session("zenoh"),
+            "--json",
+            "--source",
+            "zenoh",
+        ])
+        .arg("--zenoh-config")
+        .arg(&conf)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn teleop");
+    let forwarder = Command::new(&py)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("bridge/python/avp_forward.py"))
+        .arg("--from-jsonl")
+        .arg(&jsonl)
+        .args(["--connect", &endpoint])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn avp_forward.py");
+    let f = forwarder.wait_with_output().expect("forwarder");
+    assert!(
+        f.status.success(),
+        "avp_forward.py: {}",
+        String::from_utf8_lossy(&f.stderr)
+    );
+    let o = bridge.wait_with_output().expect("teleop");
+    assert!(
+        o.status.success(),
+        "teleop: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let r: Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert!(r["frames_accepted"].as_u64() > Some(200), "{r}");
+    let ds = Dataset::open(&out).expect("dataset");
+    let demo = &ds.demos()[0].name;
+    let (cols, applied) = read(&ds, demo, "next_obs/prev_action");
+    let n = applied.len() / cols;
+    let j = dexbridge_bridge::robot::action_index("index_mcp_joint").expect("joint");
+    assert!(
+        applied[(n - 1) * cols + j] - applied[j] > 0.5,
+        "the hand did not close"
+    );
+    assert!(ds.has_key(demo, "tracking"));
+}

@@ -14,6 +14,7 @@ use anyhow::{bail, Context, Result};
 use dexbridge_bridge::clock::{now_ns, sleep_until_ns};
 use dexbridge_bridge::kinematics::RobotModel;
 use dexbridge_bridge::latency::LatencySet;
+use dexbridge_bridge::mcap_log::{McapLog, SceneSpec};
 use dexbridge_bridge::retarget::{RetargetStats, Retargeter};
 use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
 use dexbridge_bridge::safety::{CommandView, GateState, SafetyGate};
@@ -21,12 +22,14 @@ use dexbridge_bridge::shm::payload::*;
 use dexbridge_bridge::shm::{CommandMsg, FrameMsg, HandMsg, ShmNode, StepMsg, Topic};
 use dexbridge_bridge::source::{self, FrameSource, Poll};
 use dexbridge_bridge::tracking::{DropCounts, FrameValidator, ValidationStats, ValidatorConfig};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde::Serialize;
 
 use super::{SessionConfig, SourceSpec, VirtualOperator};
 use crate::expert::episode_seed;
 use crate::record::{env_args, EpisodeCollector};
-use crate::sim::{Env, CONTROL_DT, URDF};
+use crate::sim::task::{BOX_SIDE, CUBE_SIDE};
+use crate::sim::{Env, TaskKind, CONTROL_DT, URDF};
 use dexbridge_datasets::{Recorder, Source};
 
 /// The retargeter calibrates on the first frame at least this long after an
@@ -84,7 +87,7 @@ pub fn open_source(cfg: &SessionConfig) -> Result<Box<dyn FrameSource>> {
             cfg.retarget.clone(),
         )),
         SourceSpec::Jsonl(p) => Box::new(source::jsonl::JsonlSource::open(p)?),
-        SourceSpec::Mcap(p) => bail!("mcap replay of {} is not built yet", p.display()),
+        SourceSpec::Mcap(p) => Box::new(source::mcap::McapSource::open(p)?),
         SourceSpec::Zenoh { key, config } => {
             let c = source::zenoh::session_config(config.as_deref())?;
             Box::new(source::zenoh::ZenohSource::open(key, c)?)
@@ -409,6 +412,7 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
     let mut sim_time = 0.0f64;
     let mut deadline = now_ns() + period_ns;
     let mut latest: Option<CommandMsg> = None;
+    let mut newest: Option<CommandMsg> = None;
     let mut clock_s = 0.0f64; // newest tick or frame time seen (lock-step)
     let mut source_ended = false;
     let session_time = |sim_time: f64| {
@@ -476,11 +480,11 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
                     clock_s = clock_s.max(c.frame.session_time_s);
                     if c.flags & CMD_END != 0 {
                         source_ended = true;
-                    } else if c.flags & CMD_TICK == 0
-                        && c.episode == ep
-                        && c.flags & CMD_CALIBRATED != 0
-                    {
-                        latest = Some(c);
+                    } else if c.flags & CMD_TICK == 0 {
+                        newest = Some(c);
+                        if c.episode == ep && c.flags & CMD_CALIBRATED != 0 {
+                            latest = Some(c);
+                        }
                     }
                 }
             }
@@ -546,9 +550,9 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
                 reward: step.reward,
                 cube_height: step.info.cube_height,
                 action: step.applied,
-                command: latest
-                    .filter(|c| c.episode == ep)
-                    .unwrap_or(CommandMsg::EMPTY),
+                // The newest frame's command, used or not (before calibration
+                // it is not), so the record and the log hold every frame.
+                command: newest.unwrap_or(CommandMsg::EMPTY),
                 ..StepMsg::EMPTY
             };
             fill(&mut msg, &obs_flat, &next_flat, &state);
@@ -580,6 +584,7 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
             }
         }
         latest = None;
+        newest = None;
         if source_ended {
             // A finished recording: the episode it was in ran to its end
             // (the robot held once tracking aged); start no other.
@@ -634,6 +639,8 @@ pub struct RecorderReport {
     pub episodes: Vec<EpisodeSummary>,
     /// Step messages missed (the episodes they were in were discarded).
     pub missed_steps: u64,
+    /// Messages written to the MCAP log, when one was asked for.
+    pub mcap_messages: Option<u64>,
     /// Latency histograms of this stage.
     #[serde(skip)]
     pub latency: LatencySet,
@@ -652,6 +659,10 @@ struct Recording {
 pub fn run_recorder(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RecorderReport> {
     let node = ShmNode::new(&cfg.session, "recorder")?;
     let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
+    let mut log = match &cfg.mcap {
+        Some(p) => Some(SessionLog::open(cfg, p)?),
+        None => None,
+    };
     let env = Env::new(cfg.spec.clone(), URDF).context("building the simulator")?;
     let mut dataset = match &cfg.out {
         Some(p) => {
@@ -685,11 +696,14 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
                 break;
             }
         }
-        steps.wait(Duration::from_millis(50))?;
+        steps.wait(Duration::from_millis(20))?;
         while let Some(s) = steps.recv()? {
             report
                 .latency
                 .record_between("hop.steps", s.published_ns, now_ns());
+            if let Some(l) = log.as_mut() {
+                l.step(&s)?;
+            }
             if last_seq != 0 && s.seq != last_seq + 1 {
                 let missed = s.seq.saturating_sub(last_seq + 1);
                 report.missed_steps += missed;
@@ -765,5 +779,108 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
     if let Some(r) = current {
         tracing::warn!("episode {} was not finished; it is not recorded", r.episode);
     }
+    if let Some(l) = log {
+        let summary = l.finish()?;
+        report.mcap_messages = Some(summary.messages.values().sum());
+    }
     Ok(report)
+}
+
+/// The MCAP session log of the recorder: every step with the robot's link
+/// poses and the cube, and the frame and command that drove it (each logged
+/// once, when the first step using it arrives: the steps queue never drops,
+/// so the log is complete even in a `--fast` session; a frame superseded
+/// before any step used it is not logged).
+struct SessionLog {
+    log: McapLog,
+    model: RobotModel,
+    link_names: Vec<String>,
+    last_frame: u64,
+    last_command: u64,
+}
+
+impl SessionLog {
+    fn open(cfg: &SessionConfig, path: &std::path::Path) -> Result<Self> {
+        let half = BOX_SIDE / 2.0;
+        let spec = &cfg.spec;
+        let scene = SceneSpec {
+            boxes: spec.boxes.iter().map(|c| (*c, [BOX_SIDE; 3])).collect(),
+            cube_size: CUBE_SIDE,
+            target_region: (spec.kind == TaskKind::PickPlace && spec.boxes.len() > 1).then(|| {
+                let b = spec.boxes[1];
+                ([b[0] - half, b[0] + half], [b[1] - half, b[1] + half])
+            }),
+            target_z: spec.boxes.last().map_or(0.0, |b| b[2] + half),
+        };
+        let model = RobotModel::embedded().context("loading the robot model")?;
+        let link_names = model.links().iter().map(|l| l.name.clone()).collect();
+        Ok(SessionLog {
+            log: McapLog::create(path, scene, cfg.side)?,
+            model,
+            link_names,
+            last_frame: 0,
+            last_command: 0,
+        })
+    }
+
+    fn step(&mut self, s: &StepMsg) -> Result<()> {
+        if s.kind == STEP_END {
+            return Ok(());
+        }
+        let c = &s.command;
+        if c.seq != 0 && c.frame.seq > self.last_frame {
+            self.last_frame = c.frame.seq;
+            self.log.frame(&c.frame)?;
+        }
+        if c.seq > self.last_command {
+            self.last_command = c.seq;
+            self.log.command(c)?;
+        }
+        let o = if s.kind == STEP_RESET {
+            s.obs()
+        } else {
+            s.next_obs()
+        };
+        if o.len() < 2 * ARM_DOF + ACTION_DIM - ARM_DOF {
+            return Ok(());
+        }
+        // arm_joint_pos, arm_joint_vel, hand_joint_pos lead the observation.
+        let mut a = [0.0f64; ACTION_DIM];
+        for i in 0..ARM_DOF {
+            a[i] = o[i] as f64;
+        }
+        for i in ARM_DOF..ACTION_DIM {
+            a[i] = o[ARM_DOF + i] as f64;
+        }
+        let poses = self
+            .model
+            .link_poses(&self.model.full_joint_positions(&a))?;
+        let links: Vec<(&str, Isometry3<f64>)> = self
+            .link_names
+            .iter()
+            .map(String::as_str)
+            .zip(poses)
+            .collect();
+        // The cube's pose follows the robot's positions and velocities in the state.
+        let st = s.state();
+        let nd = (st.len().saturating_sub(3 + 4 + 6 + ACTION_DIM)) / 2;
+        let cube = match st.get(2 * nd..2 * nd + 7) {
+            Some(c) => Isometry3::from_parts(
+                Translation3::new(c[0] as f64, c[1] as f64, c[2] as f64),
+                UnitQuaternion::from_quaternion(Quaternion::new(
+                    c[3] as f64,
+                    c[4] as f64,
+                    c[5] as f64,
+                    c[6] as f64,
+                )),
+            ),
+            None => Isometry3::identity(),
+        };
+        self.log.step(s, &links, cube)?;
+        Ok(())
+    }
+
+    fn finish(self) -> Result<dexbridge_bridge::mcap_log::McapSummary> {
+        Ok(self.log.finish()?)
+    }
 }

@@ -1,8 +1,10 @@
 //! `--source mcap:PATH`: replay of the `/tracking/frames` channel of a
 //! bridge session log ([`crate::mcap_log`]), through the same decoding as
-//! live frames ([`super::decode_payload`]), at recorded timing: a message is
-//! released once the session clock reaches its log-time offset from the
-//! first frame's.
+//! live frames ([`super::decode_payload`]), at recorded timing: a frame is
+//! released once the session clock reaches its capture-time offset from the
+//! first frame's (as JSONL replay does; a `--fast` session's log times are
+//! wall time, its capture times simulated time). A frame that does not decode
+//! is paced by its log time instead.
 //!
 //! The file is streamed, not loaded. A log cut short (the session was
 //! killed, so there is no summary section, perhaps half a record at the
@@ -25,6 +27,8 @@ use crate::mcap_log::FRAMES_TOPIC;
 struct Pending {
     log_time: u64,
     data: Vec<u8>,
+    /// Capture time of the frame, when it decodes.
+    capture_s: Option<f64>,
 }
 
 /// An MCAP session log being replayed.
@@ -33,6 +37,7 @@ pub struct McapSource {
     reader: MessageReader<BufReader<File>>,
     pending: Option<Pending>,
     first_log_time: u64,
+    first_capture_s: Option<f64>,
     start_s: Option<f64>,
     replayed: u64,
     ended: bool,
@@ -59,6 +64,7 @@ impl McapSource {
             reader: MessageReader::new(BufReader::new(file)),
             pending: None,
             first_log_time: 0,
+            first_capture_s: None,
             start_s: None,
             replayed: 0,
             ended: false,
@@ -66,7 +72,10 @@ impl McapSource {
         };
         src.advance();
         match &src.pending {
-            Some(p) => src.first_log_time = p.log_time,
+            Some(p) => {
+                src.first_log_time = p.log_time;
+                src.first_capture_s = p.capture_s;
+            }
             None => {
                 return Err(io(match &src.truncated {
                     Some(e) => {
@@ -95,9 +104,12 @@ impl McapSource {
             match self.reader.next() {
                 Some(Ok(m)) => {
                     if m.channel.topic == FRAMES_TOPIC {
+                        let data = m.data.into_owned();
+                        let capture_s = decode_payload(&data, 0).ok().map(|f| f.capture_time_s);
                         self.pending = Some(Pending {
                             log_time: m.log_time,
-                            data: m.data.into_owned(),
+                            data,
+                            capture_s,
                         });
                         return;
                     }
@@ -131,7 +143,10 @@ impl FrameSource for McapSource {
             return Ok(Poll::End);
         };
         let start = *self.start_s.get_or_insert(now_s);
-        let offset_s = p.log_time.saturating_sub(self.first_log_time) as f64 * 1e-9;
+        let offset_s = match (p.capture_s, self.first_capture_s) {
+            (Some(c), Some(first)) => (c - first).max(0.0),
+            _ => p.log_time.saturating_sub(self.first_log_time) as f64 * 1e-9,
+        };
         if start + offset_s > now_s {
             return Ok(Poll::Idle);
         }
@@ -142,6 +157,7 @@ impl FrameSource for McapSource {
         let incoming = Incoming {
             decoded: decode_payload(&p.data, self.replayed),
             received_ns: now_ns(),
+            due_s: Some(start + offset_s),
         };
         self.advance();
         if self.pending.is_none() {
