@@ -409,11 +409,18 @@ fn separate_processes_run_a_session_over_iceoryx2_and_a_killed_node_is_cleaned_u
         let v: Value = serde_json::from_slice(&o.stdout).expect("json");
         reports.insert(stage, v);
     }
-    assert_eq!(reports["sim"]["episodes"], 2, "{:?}", reports["sim"]);
     assert_eq!(
-        reports["recorder"]["episodes"].as_array().map(|a| a.len()),
+        reports["sim"]["report"]["episodes"], 2,
+        "{:?}",
+        reports["sim"]
+    );
+    assert_eq!(
+        reports["recorder"]["report"]["episodes"]
+            .as_array()
+            .map(|a| a.len()),
         Some(2)
     );
+    assert!(reports["retarget"]["latency"]["hop.frames"]["count"].as_u64() > Some(300));
     let ds = Dataset::open(&out).expect("dataset");
     assert_eq!(ds.demos().len(), 2);
     assert!(reports["retarget"]["report"]["commands"].as_u64() > Some(300));
