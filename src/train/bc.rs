@@ -318,6 +318,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     let mut epoch = start_epoch;
     while epoch < cfg.epochs {
         epoch += 1;
+        opt.lr = cfg.lr_schedule.at(cfg.lr, cfg.lr_final, epoch, cfg.epochs);
         let te = std::time::Instant::now();
         let mut idx: Vec<usize> = (0..demos.train.len()).collect();
         idx.shuffle(&mut nn::rng(
@@ -365,6 +366,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         };
         meta.progress.completed = epoch;
         meta.progress.optimizer_steps = opt.t;
+        meta.progress.lr = opt.lr;
         meta.progress.success = None;
         let evaluate_now =
             cfg.eval_every > 0 && (epoch % cfg.eval_every == 0 || epoch == cfg.epochs);

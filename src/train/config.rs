@@ -43,6 +43,32 @@ pub enum Residual {
     PrevAction,
 }
 
+/// Learning-rate schedule of BC over its epochs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `lr` throughout (the thesis).
+    Constant,
+    /// Half a cosine from `lr` at the first epoch down to `lr_final` at the
+    /// last.
+    Cosine,
+}
+
+impl LrSchedule {
+    /// The learning rate of epoch `epoch` (1-based) of `epochs`, going from
+    /// `lr` to `lr_final`.
+    pub fn at(self, lr: f64, lr_final: f64, epoch: usize, epochs: usize) -> f64 {
+        match self {
+            LrSchedule::Constant => lr,
+            LrSchedule::Cosine => {
+                let span = epochs.saturating_sub(1).max(1) as f64;
+                let t = (epoch.saturating_sub(1) as f64 / span).clamp(0.0, 1.0);
+                lr_final + 0.5 * (lr - lr_final) * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        }
+    }
+}
+
 /// Behavioural cloning settings (section 3.3.5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -55,6 +81,10 @@ pub struct BcConfig {
     pub activation: Activation,
     /// AdamW learning rate.
     pub lr: f64,
+    /// Learning-rate schedule over the epochs.
+    pub lr_schedule: LrSchedule,
+    /// Learning rate of the last epoch under a decaying schedule.
+    pub lr_final: f64,
     /// AdamW weight decay (decoupled).
     pub weight_decay: f64,
     /// Training mini-batch size.
@@ -105,6 +135,8 @@ impl Default for BcConfig {
             hidden: vec![512, 512],
             activation: Activation::Relu,
             lr: 1e-4,
+            lr_schedule: LrSchedule::Constant,
+            lr_final: 1e-5,
             weight_decay: 1e-4,
             batch_size: 512,
             valid_batch_size: 512,
@@ -288,6 +320,9 @@ impl BcConfig {
         if self.lr.is_nan() || self.lr <= 0.0 || self.weight_decay < 0.0 {
             return bad("lr must be positive and weight_decay non-negative");
         }
+        if !(self.lr_final > 0.0 && self.lr_final <= self.lr) {
+            return bad("lr_final must be positive and at most lr");
+        }
         if self.obs_keys.is_empty() {
             return bad("obs_keys is empty");
         }
@@ -339,6 +374,16 @@ pub fn load_config<T: Serialize + serde::de::DeserializeOwned + Default>(path: &
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cosine_goes_from_lr_to_lr_final() {
+        let c = LrSchedule::Cosine;
+        assert!((c.at(1e-3, 1e-5, 1, 11) - 1e-3).abs() < 1e-12);
+        assert!((c.at(1e-3, 1e-5, 6, 11) - 0.505e-3).abs() < 1e-9);
+        assert!((c.at(1e-3, 1e-5, 11, 11) - 1e-5).abs() < 1e-12);
+        assert!((c.at(1e-3, 1e-5, 1, 1) - 1e-3).abs() < 1e-12);
+        assert_eq!(LrSchedule::Constant.at(1e-3, 1e-5, 9, 11), 1e-3);
+    }
 
     #[test]
     fn a_partial_file_overrides_only_what_it_sets() {

@@ -29,7 +29,7 @@ pub mod log;
 pub mod nn;
 pub mod ppo;
 
-pub use config::{Activation, BcConfig, BcLoss, PpoConfig, Residual};
+pub use config::{Activation, BcConfig, BcLoss, LrSchedule, PpoConfig, Residual};
 
 use std::path::PathBuf;
 
