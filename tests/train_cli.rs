@@ -60,7 +60,7 @@ fn train_bc_then_eval_end_to_end() {
             .unwrap();
     assert_eq!(side["algorithm"], "bc-mse");
     assert_eq!(side["dataset"]["train_key"], "train");
-    assert_eq!(side["obs_keys"][2], "object_pos");
+    assert_eq!(side["obs_keys"][4], "object_pos");
 
     // Resume to five epochs: two more rows in the log.
     let out = bin()

@@ -19,6 +19,8 @@ use dexbridge::train::eval::evaluate_policy;
 use dexbridge::train::ppo::{train_ppo, PpoRun};
 use dexbridge::train::{default_obs_keys, Activation, BcConfig, BcLoss, PpoConfig, TrainError};
 
+/// A small network on the thesis' observation and absolute targets at a
+/// constant rate, which these tests' loss thresholds were set for.
 fn small_bc(loss: BcLoss) -> BcConfig {
     BcConfig {
         loss,
@@ -27,7 +29,7 @@ fn small_bc(loss: BcLoss) -> BcConfig {
         batch_size: 128,
         epochs: 40,
         eval_every: 0,
-        ..BcConfig::default()
+        ..BcConfig::thesis()
     }
 }
 
@@ -130,6 +132,37 @@ fn checkpoint_round_trip_gives_identical_actions() {
     assert_eq!(p2.mean_actions(rows).unwrap(), a);
     assert_eq!(p2.meta.obs_keys, default_obs_keys());
     assert_eq!(p2.meta.action.lower.len(), 21);
+}
+
+#[test]
+fn default_bc_trains_prev_action_residuals_with_a_decaying_rate() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = BcConfig {
+        hidden: vec![32, 32],
+        epochs: 3,
+        eval_every: 0,
+        ..BcConfig::default()
+    };
+    let keys = cfg.obs_keys.clone();
+    assert!(keys.iter().any(|k| k == "prev_action"));
+    let set = from_expert(&TaskSpec::new(TaskKind::Lift), &keys, 1, 3).unwrap();
+    let s = train_bc(bc_run(cfg, demos_of(set), dir.path()), &mut |_, _| {}).unwrap();
+    assert!(s.final_train_loss < s.initial_train_loss, "{s:?}");
+    let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
+    let head: Vec<&str> = log.lines().next().unwrap().split(',').collect();
+    let col = head.iter().position(|c| *c == "lr").unwrap();
+    let lrs: Vec<f64> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(lrs.len(), 3);
+    assert!(
+        (lrs[0] - 1e-3).abs() < 1e-12 && (lrs[2] - 1e-5).abs() < 1e-12,
+        "{lrs:?}"
+    );
+    let p = Policy::load(dir.path()).unwrap();
+    assert_eq!(p.meta.algorithm, "bc-mse");
 }
 
 #[test]

@@ -69,19 +69,31 @@ impl LrSchedule {
     }
 }
 
-/// Behavioural cloning settings (section 3.3.5).
+/// Behavioural cloning settings (section 3.3.5). The defaults are not the
+/// thesis' ([`BcConfig::thesis`]): they are the settings that took BC to
+/// 29/30 on lift (300 DART-noised expert demos) and 20/30 on pick-and-place
+/// (100 clean + 100 at noise 0.005 + 100 at 0.01), 30 episodes at seed 123,
+/// with the checkpoint chosen by the trainer's own evaluation: MSE on
+/// `prev_action` residuals with the 58-value observation, lr 1e-3 decayed
+/// by a cosine, and a 30-episode success evaluation after every epoch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BcConfig {
-    /// Loss.
+    /// Loss. Default `mse`: the deterministic evaluation uses only the
+    /// mean, which MSE fits directly; the settings below were tuned with it.
     pub loss: BcLoss,
     /// Hidden layer sizes of the policy.
     pub hidden: Vec<usize>,
     /// Hidden activation.
     pub activation: Activation,
-    /// AdamW learning rate.
+    /// AdamW (initial) learning rate. Default 1e-3, with which the
+    /// residual policy reached 83-93% lift success within 1-5 epochs.
     pub lr: f64,
-    /// Learning-rate schedule over the epochs.
+    /// Learning-rate schedule over the epochs. Default `cosine`, with which
+    /// the figures above were measured. It does not by itself steady
+    /// closed-loop success: over 15 lift epochs it went 83 90 83 57 93 17
+    /// 30 57 67 40 30 37 60 70 70% while the rate fell to 1e-5 (at a
+    /// constant 1e-3: 100% at epoch 5, 0% at 10), hence `eval_every` 1.
     pub lr_schedule: LrSchedule,
     /// Learning rate of the last epoch under a decaying schedule.
     pub lr_final: f64,
@@ -91,17 +103,26 @@ pub struct BcConfig {
     pub batch_size: usize,
     /// Validation batch size.
     pub valid_batch_size: usize,
-    /// Epochs (full passes over the training demos).
+    /// Epochs (full passes over the training demos). Default 10: the best
+    /// epochs came early (lift 5 of 15, pick-and-place 6 of 10) and later
+    /// ones were no better.
     pub epochs: usize,
     /// Gradient-norm clip (0 disables).
     pub max_grad_norm: f64,
     /// Evaluate success in the simulator every this many epochs (0 = never).
+    /// Default 1: the validation loss does not predict closed-loop success
+    /// (it kept falling while lift success fell from 93% to 17%), and the
+    /// one good pick-and-place epoch (77%, between 0% and 0%) is only found
+    /// by evaluating every epoch; evaluating every other epoch chose a
+    /// checkpoint that reached 14/30.
     pub eval_every: usize,
-    /// Episodes per success evaluation.
+    /// Episodes per success evaluation (seeds other than the reported
+    /// evaluation's). Default 30, the size of the reported evaluation.
     pub eval_episodes: usize,
     /// Save a numbered checkpoint every this many epochs (0 = only best/last).
     pub save_every: usize,
-    /// Observation keys (concatenated in this order).
+    /// Observation keys (concatenated in this order). Default
+    /// [`super::BC_OBS_KEYS`].
     pub obs_keys: Vec<String>,
     /// Normalise observations by the training demos' mean and std.
     pub normalize_obs: bool,
@@ -114,11 +135,10 @@ pub struct BcConfig {
     /// relative to an observed joint position (`joint_pos`) or to the
     /// previous target (`prev_action`), and the checkpoint carries that
     /// skip connection in its (ReLU) weights, so `eval` and the action
-    /// layout do not change. Default `absolute`, the thesis' choice: on 88
-    /// lift demos x 30 epochs neither residual beat it in closed loop
-    /// (0-3/30 vs 1-4/30 with MSE at lr 1e-3), although the residual's
-    /// per-joint regression target is the tracking lead rather than a
-    /// position a few percent of whose spread moves the arm.
+    /// layout do not change. Default `prev_action`, with which the figures
+    /// above were measured (on 88 clean lift demos neither residual had
+    /// beaten `absolute`, 0-3/30 against 1-4/30; `absolute` was not rerun
+    /// on the DART demos). Needs `prev_action` among the observation keys.
     pub residual: Residual,
     /// Filter key of the training demos.
     pub train_key: String,
@@ -131,27 +151,46 @@ pub struct BcConfig {
 impl Default for BcConfig {
     fn default() -> Self {
         BcConfig {
-            loss: BcLoss::Mle,
+            loss: BcLoss::Mse,
             hidden: vec![512, 512],
             activation: Activation::Relu,
-            lr: 1e-4,
-            lr_schedule: LrSchedule::Constant,
+            lr: 1e-3,
+            lr_schedule: LrSchedule::Cosine,
             lr_final: 1e-5,
             weight_decay: 1e-4,
             batch_size: 512,
             valid_batch_size: 512,
-            epochs: 200,
+            epochs: 10,
             max_grad_norm: 0.0,
-            eval_every: 20,
-            eval_episodes: 10,
+            eval_every: 1,
+            eval_episodes: 30,
             save_every: 0,
-            obs_keys: super::default_obs_keys(),
+            obs_keys: super::bc_obs_keys(),
             normalize_obs: true,
             standardize_actions: true,
-            residual: Residual::Absolute,
+            residual: Residual::PrevAction,
             train_key: "train".into(),
             valid_key: "valid".into(),
             threads: 0,
+        }
+    }
+}
+
+impl BcConfig {
+    /// The thesis' BC (section 3.3.5): MLE, lr 1e-4 constant, 200 epochs,
+    /// absolute targets on the 24-value observation, 10 evaluation
+    /// episodes every 20 epochs.
+    pub fn thesis() -> Self {
+        BcConfig {
+            loss: BcLoss::Mle,
+            lr: 1e-4,
+            lr_schedule: LrSchedule::Constant,
+            epochs: 200,
+            eval_every: 20,
+            eval_episodes: 10,
+            obs_keys: super::default_obs_keys(),
+            residual: Residual::Absolute,
+            ..BcConfig::default()
         }
     }
 }

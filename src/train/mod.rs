@@ -41,6 +41,24 @@ pub fn default_obs_keys() -> Vec<String> {
     DEFAULT_OBS_KEYS.iter().map(|s| s.to_string()).collect()
 }
 
+/// BC's default observation (58 values): the thesis' keys plus joint
+/// velocities, the end-effector pose and the previous commanded target,
+/// which the `prev_action` residual needs and without which 300 DART lift
+/// demos did not reach 90% success.
+pub const BC_OBS_KEYS: [&str; 6] = [
+    "arm_joint_pos",
+    "arm_joint_vel",
+    "hand_joint_pos",
+    "eef_pose",
+    "object_pos",
+    "prev_action",
+];
+
+/// BC's default observation keys as owned strings.
+pub fn bc_obs_keys() -> Vec<String> {
+    BC_OBS_KEYS.iter().map(|s| s.to_string()).collect()
+}
+
 /// Version of the code that wrote a checkpoint.
 pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
 
