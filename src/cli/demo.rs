@@ -1,8 +1,10 @@
 //! `dexbridge demo`: the main job on embedded defaults, end to end: scripted
 //! expert episodes on both tasks recorded into HDF5 with success labels,
 //! filtered to the successes and split trajectory-wise, then a brief BC run
-//! on the lift demos evaluated by success rate in the simulator, with a
-//! summary of where everything landed.
+//! on the lift demos (the `train bc` defaults: MSE on `prev_action`
+//! residuals, cosine-decayed lr, the best of the epochs' 10-episode
+//! success evaluations kept) evaluated by success rate in the simulator,
+//! with a summary of where everything landed.
 //!
 //! The training and evaluation steps run the very `train bc` and `eval`
 //! commands a user would type.
@@ -16,20 +18,30 @@ use dexbridge_datasets::{curation, Dataset};
 
 use super::expert::{run_expert, ExpertArgs};
 
+/// BC epochs of the demo: the default schedule's lr has decayed by then and
+/// each epoch on the demo's few lift episodes takes seconds.
+const BC_EPOCHS: usize = 10;
+
+/// Episodes of each of the demo's per-epoch success evaluations.
+const BC_EVAL_EPISODES: &str = "10";
+
 /// `dexbridge demo` arguments.
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
     /// Folder for the datasets (created; existing datasets there are appended to).
     #[arg(long, default_value = "build/demo")]
     pub dir: PathBuf,
-    /// Episodes per task.
-    #[arg(long, default_value_t = 20)]
+    /// Episodes per task. Default 60: BC on 16 clean lift demos stays near
+    /// 0% success; on 48 it reaches about half, and the whole demo takes
+    /// about a minute on two cores.
+    #[arg(long, default_value_t = 60)]
     pub episodes: usize,
     /// Seed of the run.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// BC epochs on the lift demos (0 skips training and evaluation).
-    #[arg(long, default_value_t = 40)]
+    /// BC epochs on the lift demos (0 skips training and evaluation); the
+    /// default keeps the BC step near a minute on two cores.
+    #[arg(long, default_value_t = BC_EPOCHS)]
     pub bc_epochs: usize,
 }
 
@@ -86,7 +98,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let (data_s, run_s) = (data.display().to_string(), run_dir.display().to_string());
         let epochs = args.bc_epochs.to_string();
         let seed = args.seed.to_string();
-        println!("training BC (MLE) on {data_s} for {epochs} epochs into {run_s}");
+        println!(
+            "training BC (MSE, prev_action residual, cosine lr) on {data_s} for {epochs} epochs \
+             into {run_s}"
+        );
         run_command(&[
             "train",
             "bc",
@@ -101,7 +116,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "--epochs",
             &epochs,
             "--eval-every",
-            "0",
+            "1",
+            "--eval-episodes",
+            BC_EVAL_EPISODES,
             "--seed",
             &seed,
             "--out",
@@ -109,7 +126,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         ])?;
         let ckpt = run_dir
             .join("checkpoints")
-            .join("last.json")
+            .join("best.json")
             .display()
             .to_string();
         println!("evaluating {ckpt} on 10 seeded lift episodes");
