@@ -71,8 +71,9 @@ impl LrSchedule {
 
 /// Behavioural cloning settings (section 3.3.5). The defaults are not the
 /// thesis' ([`BcConfig::thesis`]): they are the settings that took BC to
-/// 29/30 on lift (300 DART-noised expert demos) and 20/30 on pick-and-place
-/// (100 clean + 100 at noise 0.005 + 100 at 0.01), 30 episodes at seed 123,
+/// 28/30 on lift (300 DART-noised expert demos; 29/30 with 15 epochs) and
+/// 20/30 on pick-and-place (100 clean + 100 at noise 0.005 + 100 at 0.01),
+/// 30 episodes at seed 123,
 /// with the checkpoint chosen by the trainer's own evaluation: MSE on
 /// `prev_action` residuals with the 58-value observation, lr 1e-3 decayed
 /// by a cosine, and a 30-episode success evaluation after every epoch.
