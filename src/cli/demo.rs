@@ -1,5 +1,8 @@
-//! `dexbridge demo`: the main job on embedded defaults, end to end: scripted
-//! expert episodes on both tasks recorded into HDF5 with success labels,
+//! `dexbridge demo`: the main job on embedded defaults, end to end: teleop
+//! sessions on both tasks, the virtual operator's tracking frames going
+//! through the whole bridge (JSON decoding, validation, retargeting, the
+//! iceoryx2 pipeline, the simulator), episodes recorded into HDF5 with
+//! success labels,
 //! filtered to the successes and split trajectory-wise, then a brief BC run
 //! on the lift demos (the `train bc` defaults: MSE on `prev_action`
 //! residuals, cosine-decayed lr, the best of the epochs' 10-episode
@@ -16,7 +19,9 @@ use clap::Parser;
 use dexbridge::sim::TaskKind;
 use dexbridge_datasets::{curation, Dataset};
 
-use super::expert::{run_expert, ExpertArgs};
+use dexbridge::teleop::session::run_session;
+
+use super::teleop::{session_config, FingersArg, HandArg, SessionArgs};
 
 /// BC epochs of the demo: the default schedule's lr has decayed by then and
 /// each epoch on the demo's few lift episodes takes seconds.
@@ -50,22 +55,32 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating {}", args.dir.display()))?;
     println!(
-        "dexbridge demo: scripted expert on the UR5 + Adapt Hand, {} episodes per task",
+        "dexbridge demo: virtual operator through the teleop bridge onto the UR5 + Adapt Hand, \
+         {} episodes per task",
         args.episodes
     );
     for task in [TaskKind::Lift, TaskKind::PickPlace] {
         let out = args.dir.join(format!("{}.h5", task.name()));
-        let summary = run_expert(&ExpertArgs {
+        let session = SessionArgs {
             task,
+            source: "synthetic".into(),
+            zenoh_config: None,
             episodes: args.episodes,
             seed: args.seed,
-            threads: 0,
-            out: Some(out.clone()),
-            action_noise: 0.0,
-            hand_noise: None,
-            noise_steps: 20.0,
-            json: false,
-        })?;
+            fast: true,
+            hand: HandArg::Right,
+            fingers: FingersArg::Linear,
+            retarget_map: None,
+            dropouts: 0.0,
+            tremor_mm: 1.5,
+            rt_priority: 0,
+            session: format!("demo-{}-{}", task.name(), std::process::id()),
+        };
+        let cfg = session_config(&session, Some(out.clone()), None)?;
+        let started = std::time::Instant::now();
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let summary = run_session(&cfg, &stop)?;
+        let seconds = started.elapsed().as_secs_f64();
         let filter = curation::FilterSpec {
             success_only: true,
             ..Default::default()
@@ -83,7 +98,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             100.0 * summary.success_rate,
             summary.successes,
             summary.episodes,
-            summary.seconds,
+            seconds,
             out.display(),
             info.episodes,
             info.steps,
