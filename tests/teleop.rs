@@ -644,3 +644,37 @@ fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
     );
     assert!(ds.has_key(demo, "tracking"));
 }
+
+#[test]
+fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
+    use dexbridge::sim::{TaskKind, TaskSpec};
+    use dexbridge::teleop::{
+        session::run_session, OperatorConfig, SessionConfig, SessionControl, SourceSpec,
+    };
+    use std::sync::atomic::Ordering;
+    let cfg = SessionConfig {
+        session: session("recal"),
+        spec: TaskSpec::new(TaskKind::Lift),
+        episodes: 2,
+        seed: 1,
+        fast: true,
+        source: SourceSpec::Synthetic,
+        side: Side::Right,
+        operator: OperatorConfig::default(),
+        retarget: dexbridge_bridge::retarget::RetargetConfig::embedded().expect("map"),
+        method: dexbridge_bridge::retarget::FingerMethod::Linear,
+        validator: Default::default(),
+        safety: Default::default(),
+        out: None,
+        mcap: None,
+        rt_priority: 0,
+    };
+    let control = SessionControl::default();
+    // Asked before the session starts: taken on the first live frame after
+    // the first calibration, then never again.
+    control.recalibrate.store(true, Ordering::Relaxed);
+    let r = run_session(&cfg, &control).expect("session");
+    assert_eq!(r.calibrations, 3, "2 episodes + 1 re-calibration");
+    assert!(!control.recalibrate.load(Ordering::Relaxed));
+    assert_eq!(r.successes, 2);
+}

@@ -9,7 +9,7 @@
 //! it fails (`make pydeps`, part of `make test`, installs it).
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -26,28 +26,8 @@ use nalgebra::{Matrix4, Vector3};
 
 const FRAMES: usize = 40;
 
-fn python_with(module: &str) -> Option<PathBuf> {
-    let p = std::env::var_os("DEXBRIDGE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../build/venv/bin/python"));
-    let works = Command::new(&p)
-        .args(["-c", &format!("import {module}")])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if works {
-        return Some(p);
-    }
-    let msg = format!(
-        "no python with `{module}` at {} (run `make pydeps`, which `make test` does)",
-        p.display()
-    );
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{msg}");
-    }
-    eprintln!("skipping: {msg}");
-    None
-}
+mod common;
+use common::python_with;
 
 /// Frame `k` of a right hand closing from open (k = 0) to a fist.
 fn closing_frame(k: usize) -> TrackingFrame {

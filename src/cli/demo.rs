@@ -78,8 +78,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         };
         let cfg = session_config(&session, Some(out.clone()), None)?;
         let started = std::time::Instant::now();
-        let stop = std::sync::atomic::AtomicBool::new(false);
-        let summary = run_session(&cfg, &stop)?;
+        let summary = run_session(&cfg, &dexbridge::teleop::SessionControl::default())?;
         let seconds = started.elapsed().as_secs_f64();
         let filter = curation::FilterSpec {
             success_only: true,

@@ -2,15 +2,16 @@
 //! <stage>` (one stage as its own process), sharing one set of session flags
 //! so that separate processes agree on the session.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::teleop::session::run_session;
 use dexbridge::teleop::stages;
-use dexbridge::teleop::{OperatorConfig, SessionConfig, SourceSpec};
+use dexbridge::teleop::{OperatorConfig, SessionConfig, SessionControl, SourceSpec};
 use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
 use dexbridge_bridge::safety::SafetyConfig;
 use dexbridge_bridge::shm::ShmNode;
@@ -81,21 +82,29 @@ pub struct SessionArgs {
     pub session: String,
 }
 
-/// `dexbridge teleop` arguments.
+/// What a session writes and how it reports (the recorder's outputs).
 #[derive(Debug, clap::Args)]
-pub struct TeleopArgs {
-    /// Session flags.
-    #[command(flatten)]
-    pub session: SessionArgs,
+pub struct OutputArgs {
     /// Record episodes (with success labels and raw tracking) into this dataset.
     #[arg(long, value_name = "DATA.h5")]
     pub out: Option<PathBuf>,
     /// Write an MCAP log (raw frames, commands, simulator state, Foxglove 3D scene).
     #[arg(long, value_name = "LOG.mcap")]
     pub mcap: Option<PathBuf>,
-    /// Print the session summary as JSON.
+    /// Print the summary (or a node's report) as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `dexbridge teleop` arguments.
+#[derive(Debug, clap::Args)]
+pub struct TeleopArgs {
+    /// Session flags.
+    #[command(flatten)]
+    pub session: SessionArgs,
+    /// Outputs.
+    #[command(flatten)]
+    pub output: OutputArgs,
 }
 
 /// A stage to run as its own process.
@@ -120,15 +129,9 @@ pub struct NodeArgs {
     /// Session flags (the same for every stage of a session).
     #[command(flatten)]
     pub session: SessionArgs,
-    /// Recorder: dataset to record into.
-    #[arg(long, value_name = "DATA.h5")]
-    pub out: Option<PathBuf>,
-    /// Recorder: MCAP log to write.
-    #[arg(long, value_name = "LOG.mcap")]
-    pub mcap: Option<PathBuf>,
-    /// Print the stage's report as JSON.
-    #[arg(long)]
-    pub json: bool,
+    /// Outputs (`--out` and `--mcap` belong to the recorder).
+    #[command(flatten)]
+    pub output: OutputArgs,
 }
 
 /// The session configuration from the flags.
@@ -196,26 +199,39 @@ pub fn session_config(
     })
 }
 
-/// A stop flag set by Ctrl-C (or SIGTERM).
-fn stop_on_ctrl_c() -> Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
+/// The session's controls: Ctrl-C stops it; on a terminal, `c` + Enter
+/// re-calibrates the wrist.
+fn session_control() -> Result<Arc<SessionControl>> {
+    let control = Arc::new(SessionControl::default());
+    let c = control.clone();
     ctrlc::set_handler(move || {
-        if s.swap(true, Ordering::Relaxed) {
+        if c.stop.swap(true, Ordering::Relaxed) {
             std::process::exit(130);
         }
         eprintln!("stopping: finishing the session (Ctrl-C again to abort)");
     })
     .context("installing the Ctrl-C handler")?;
-    Ok(stop)
+    if std::io::stdin().is_terminal() {
+        eprintln!("type c + Enter to re-calibrate the wrist (hand still, where the robot is)");
+        let c = control.clone();
+        std::thread::spawn(move || {
+            for line in std::io::stdin().lines().map_while(Result::ok) {
+                if line.trim() == "c" {
+                    c.recalibrate.store(true, Ordering::Relaxed);
+                    eprintln!("re-calibrating on the next live frame");
+                }
+            }
+        });
+    }
+    Ok(control)
 }
 
 /// Runs `dexbridge teleop`.
 pub fn run_teleop(args: TeleopArgs) -> Result<()> {
-    let cfg = session_config(&args.session, args.out, args.mcap)?;
-    let stop = stop_on_ctrl_c()?;
-    let report = run_session(&cfg, &stop)?;
-    if args.json {
+    let cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
+    let control = session_control()?;
+    let report = run_session(&cfg, &control)?;
+    if args.output.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print!("{}", report.text());
@@ -225,17 +241,19 @@ pub fn run_teleop(args: TeleopArgs) -> Result<()> {
 
 /// Runs `dexbridge node <stage>`.
 pub fn run_node(args: NodeArgs) -> Result<()> {
-    if (args.out.is_some() || args.mcap.is_some()) && args.stage != StageArg::Recorder {
+    let out = args.output;
+    if (out.out.is_some() || out.mcap.is_some()) && args.stage != StageArg::Recorder {
         bail!("--out and --mcap belong to the recorder stage");
     }
-    let cfg = session_config(&args.session, args.out, args.mcap)?;
-    let stop = stop_on_ctrl_c()?;
+    let cfg = session_config(&args.session, out.out, out.mcap)?;
+    let control = session_control()?;
+    let stop = &*control;
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {
         tracing::info!("cleaned the shared-memory resources of {n} dead nodes");
     }
     let (report, latency, text) = match args.stage {
         StageArg::Source => {
-            let r = stages::run_source(&cfg, &stop)?;
+            let r = stages::run_source(&cfg, stop)?;
             (
                 serde_json::to_value(&r)?,
                 r.latency.clone(),
@@ -243,7 +261,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             )
         }
         StageArg::Retarget => {
-            let r = stages::run_retarget(&cfg, &stop)?;
+            let r = stages::run_retarget(&cfg, stop)?;
             (
                 serde_json::to_value(&r)?,
                 r.latency.clone(),
@@ -251,7 +269,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             )
         }
         StageArg::Sim => {
-            let r = stages::run_sim(&cfg, &stop)?;
+            let r = stages::run_sim(&cfg, stop)?;
             let text = format!(
                 "{} episodes, {} solved, {} steps",
                 r.episodes, r.successes, r.steps
@@ -259,7 +277,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             (serde_json::to_value(&r)?, r.latency.clone(), text)
         }
         StageArg::Recorder => {
-            let r = stages::run_recorder(&cfg, &stop)?;
+            let r = stages::run_recorder(&cfg, stop)?;
             let solved = r.episodes.iter().filter(|e| e.success).count();
             let text = format!("{} episodes recorded, {solved} solved", r.episodes.len());
             (serde_json::to_value(&r)?, r.latency.clone(), text)
@@ -267,7 +285,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
     };
     let json = serde_json::json!({ "report": report, "latency": latency.summaries() });
     let text = format!("{text}\n{}", latency.table());
-    if args.json {
+    if out.json {
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
         print!("{text}");

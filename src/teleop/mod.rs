@@ -17,6 +17,7 @@ pub mod session;
 pub mod stages;
 
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
 
 use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
 use dexbridge_bridge::safety::SafetyConfig;
@@ -24,6 +25,17 @@ use dexbridge_bridge::tracking::{Side, ValidatorConfig};
 
 use crate::sim::TaskSpec;
 pub use operator::{OperatorConfig, VirtualOperator};
+
+/// Requests to a running session, shared by its stage threads (and set
+/// from a signal handler or the terminal).
+#[derive(Debug, Default)]
+pub struct SessionControl {
+    /// End the session: the episode in progress is discarded.
+    pub stop: AtomicBool,
+    /// Re-calibrate the wrist on the next live frame: the operator's hand
+    /// then maps to the robot's current pose.
+    pub recalibrate: AtomicBool,
+}
 
 /// Where frames come from (`--source`).
 #[derive(Debug, Clone, PartialEq)]

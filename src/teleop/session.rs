@@ -3,7 +3,7 @@
 //! session summary printed at the end (episodes, success rate, frames
 //! accepted and dropped by reason, safety holds, latency percentiles).
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 
 use anyhow::{anyhow, Result};
 use dexbridge_bridge::latency::{LatencySet, LatencySummary};
@@ -14,7 +14,7 @@ use serde::Serialize;
 use super::stages::{
     self, EpisodeSummary, RecorderReport, RetargetReport, SimReport, SourceReport,
 };
-use super::SessionConfig;
+use super::{SessionConfig, SessionControl};
 use crate::metrics::SuccessRate;
 
 /// The summary of a session (`--json` prints it as is).
@@ -50,6 +50,8 @@ pub struct SessionReport {
     pub overruns: u64,
     /// Tool poses IK could not reach.
     pub ik_failures: u64,
+    /// Wrist calibrations taken (one per episode, plus re-calibrations).
+    pub calibrations: u64,
     /// Why the session ended before all episodes, if it did.
     pub ended_early: Option<String>,
     /// Per-episode outcomes.
@@ -102,6 +104,7 @@ impl SessionReport {
             recovering_steps: sim.recovering_steps,
             overruns: sim.overruns,
             ik_failures: retarget.retarget.ik_failures,
+            calibrations: retarget.retarget.calibrations,
             ended_early: sim.ended_early,
             per_episode: recorder.episodes,
             latency: latency.summaries(),
@@ -158,22 +161,24 @@ wrist jump {}, duplicate {}, out of order {}), {} with a frozen hand\n",
 }
 
 /// Runs all four stages as threads until the episodes are done, the source
-/// ends or `stop` is set; a failing stage stops the others.
-pub fn run_session(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SessionReport> {
+/// ends or `control.stop` is set; a failing stage stops the others.
+pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<SessionReport> {
     match ShmNode::clean_dead_nodes() {
         Ok(0) => {}
         Ok(n) => tracing::info!("cleaned the shared-memory resources of {n} dead nodes"),
         Err(e) => tracing::warn!("could not look for dead nodes: {e}"),
     }
     let fail = |name: &str, e: anyhow::Error| {
-        stop.store(true, Ordering::Relaxed);
+        control.stop.store(true, Ordering::Relaxed);
         e.context(format!("{name} stage"))
     };
     let (source, retarget, sim, recorder) = std::thread::scope(|s| {
-        let source = s.spawn(|| stages::run_source(cfg, stop).map_err(|e| fail("source", e)));
-        let retarget = s.spawn(|| stages::run_retarget(cfg, stop).map_err(|e| fail("retarget", e)));
-        let recorder = s.spawn(|| stages::run_recorder(cfg, stop).map_err(|e| fail("recorder", e)));
-        let sim = s.spawn(|| stages::run_sim(cfg, stop).map_err(|e| fail("sim", e)));
+        let source = s.spawn(|| stages::run_source(cfg, control).map_err(|e| fail("source", e)));
+        let retarget =
+            s.spawn(|| stages::run_retarget(cfg, control).map_err(|e| fail("retarget", e)));
+        let recorder =
+            s.spawn(|| stages::run_recorder(cfg, control).map_err(|e| fail("recorder", e)));
+        let sim = s.spawn(|| stages::run_sim(cfg, control).map_err(|e| fail("sim", e)));
         let sim = sim
             .join()
             .map_err(|_| anyhow!("sim stage panicked"))

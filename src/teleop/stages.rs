@@ -7,7 +7,7 @@
 //! steps, and the source releases no frame before the first episode reset,
 //! so nothing is published before its readers exist.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -25,7 +25,7 @@ use dexbridge_bridge::tracking::{DropCounts, FrameValidator, ValidationStats, Va
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde::Serialize;
 
-use super::{SessionConfig, SourceSpec, VirtualOperator};
+use super::{SessionConfig, SessionControl, SourceSpec, VirtualOperator};
 use crate::expert::episode_seed;
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::task::{BOX_SIDE, CUBE_SIDE};
@@ -44,8 +44,11 @@ pub const STEP_SUBSCRIBERS: usize = 3;
 pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// In lock-step, how long the simulator waits for the tick of a step before
-/// stepping anyway (the tracking then ages and the robot holds).
-pub const LOCKSTEP_TIMEOUT: Duration = Duration::from_millis(500);
+/// stepping anyway (the tracking then ages and the robot holds). Only a
+/// dead or stuck source stage takes this long: on a loaded machine a live
+/// one can take hundreds of milliseconds, and stepping without its tick
+/// would make the session depend on timing.
+pub const LOCKSTEP_TIMEOUT: Duration = Duration::from_secs(10);
 
 const DT: f64 = CONTROL_DT as f64;
 
@@ -112,7 +115,7 @@ pub struct SourceReport {
 }
 
 /// The source stage: frames in, validated [`FrameMsg`]s out.
-pub fn run_source(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SourceReport> {
+pub fn run_source(cfg: &SessionConfig, control: &SessionControl) -> Result<SourceReport> {
     let node = ShmNode::new(&cfg.session, "source")?;
     realtime(cfg, "source");
     let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
@@ -134,7 +137,7 @@ pub fn run_source(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SourceReport
         frames.send(msg)?;
         Ok(())
     };
-    'session: while !stop.load(Ordering::Relaxed) {
+    'session: while !control.stop.load(Ordering::Relaxed) {
         let mut ticked = false;
         while let Some(s) = steps.recv()? {
             src.on_step(&s);
@@ -247,7 +250,7 @@ pub struct RetargetReport {
 }
 
 /// The retarget stage: [`FrameMsg`]s in, [`CommandMsg`]s out.
-pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetReport> {
+pub fn run_retarget(cfg: &SessionConfig, control: &SessionControl) -> Result<RetargetReport> {
     let node = ShmNode::new(&cfg.session, "retarget")?;
     realtime(cfg, "retarget");
     let frames = node.subscriber::<FrameMsg>(Topic::Frames)?;
@@ -260,8 +263,10 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
     // (episode, robot configuration, reset time) awaiting a calibration frame.
     let mut pending: Option<(u64, [f32; ACTION_DIM], f64)> = None;
     let mut targets = [0.0f32; ACTION_DIM];
+    // The robot's configuration after the newest step (for re-calibration).
+    let mut robot = [0.0f32; ACTION_DIM];
     let mut seq = 0u64;
-    'session: while !stop.load(Ordering::Relaxed) {
+    'session: while !control.stop.load(Ordering::Relaxed) {
         while let Some(s) = steps.recv()? {
             match s.kind {
                 STEP_END => break 'session,
@@ -276,9 +281,17 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
                             .copy_from_slice(&obs[2 * ARM_DOF..2 * ARM_DOF + ACTION_DIM - ARM_DOF]);
                     }
                     targets = q;
+                    robot = q;
                     pending = Some((s.episode, q, s.session_time_s));
                 }
-                _ => {}
+                _ => {
+                    let obs = s.next_obs();
+                    if obs.len() >= ARM_DOF * 2 + ACTION_DIM - ARM_DOF {
+                        robot[..ARM_DOF].copy_from_slice(&obs[..ARM_DOF]);
+                        robot[ARM_DOF..]
+                            .copy_from_slice(&obs[2 * ARM_DOF..2 * ARM_DOF + ACTION_DIM - ARM_DOF]);
+                    }
+                }
             }
         }
         frames.wait(Duration::from_millis(10))?;
@@ -312,6 +325,15 @@ pub fn run_retarget(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RetargetRe
                                 episode = ep;
                                 pending = None;
                             }
+                        }
+                        if rt.calibration().is_some()
+                            && pending.is_none()
+                            && !f.hand.is_stale()
+                            && control.recalibrate.swap(false, Ordering::Relaxed)
+                        {
+                            // The operator's hand now maps to where the robot is now.
+                            rt.calibrate(&hand, &robot, f.capture_time_s);
+                            tracing::info!("re-calibrated on frame {}", f.source_seq);
                         }
                         if rt.calibration().is_some() && pending.is_none() {
                             let t0 = now_ns();
@@ -382,7 +404,7 @@ pub struct SimReport {
 }
 
 /// The simulator stage: commands in, one [`StepMsg`] per 10 ms step out.
-pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
+pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimReport> {
     let node = ShmNode::new(&cfg.session, "sim")?;
     realtime(cfg, "sim");
     let commands = node.subscriber::<CommandMsg>(Topic::Commands)?;
@@ -393,7 +415,7 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
 
     let waited = Instant::now();
     while steps.subscriber_count() < STEP_SUBSCRIBERS {
-        if stop.load(Ordering::Relaxed) {
+        if control.stop.load(Ordering::Relaxed) {
             return Ok(report);
         }
         if waited.elapsed() > STARTUP_TIMEOUT {
@@ -452,7 +474,7 @@ pub fn run_sim(cfg: &SessionConfig, stop: &AtomicBool) -> Result<SimReport> {
             // Wait for the step's moment: its deadline (live) or its tick (lock-step).
             let wait_from = Instant::now();
             loop {
-                if stop.load(Ordering::Relaxed) {
+                if control.stop.load(Ordering::Relaxed) {
                     report.ended_early = Some("interrupted".into());
                     break 'episodes;
                 }
@@ -656,7 +678,7 @@ struct Recording {
 /// The recorder stage: [`StepMsg`]s in, finished episodes appended to the
 /// dataset (never a half episode: one is written only when its last step
 /// arrived, through the datasets crate's crash-safe append).
-pub fn run_recorder(cfg: &SessionConfig, stop: &AtomicBool) -> Result<RecorderReport> {
+pub fn run_recorder(cfg: &SessionConfig, control: &SessionControl) -> Result<RecorderReport> {
     let node = ShmNode::new(&cfg.session, "recorder")?;
     let steps = node.subscriber::<StepMsg>(Topic::Steps)?;
     let mut log = match &cfg.mcap {
@@ -689,7 +711,7 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
     let mut last_seq = 0u64;
     let mut stop_seen: Option<Instant> = None;
     'session: loop {
-        if stop.load(Ordering::Relaxed) {
+        if control.stop.load(Ordering::Relaxed) {
             // The simulator ends the session with STEP_END; don't wait forever for it.
             let since = *stop_seen.get_or_insert_with(Instant::now);
             if since.elapsed() > Duration::from_secs(2) {
