@@ -129,6 +129,8 @@ pub fn run_source(cfg: &SessionConfig, control: &SessionControl) -> Result<Sourc
     let mut seq = 0u64;
     let mut started = false;
     let mut sim_now: Option<f64> = None;
+    // The newest step message seen: a tick acknowledges it.
+    let mut last_step_seq = 0u64;
     let mut last_warn = Instant::now() - Duration::from_secs(10);
     let publish = |seq: &mut u64, mut msg: FrameMsg| -> Result<()> {
         *seq += 1;
@@ -140,6 +142,7 @@ pub fn run_source(cfg: &SessionConfig, control: &SessionControl) -> Result<Sourc
     'session: while !control.stop.load(Ordering::Relaxed) {
         let mut ticked = false;
         while let Some(s) = steps.recv()? {
+            last_step_seq = s.seq;
             src.on_step(&s);
             if s.kind == STEP_END {
                 break 'session;
@@ -220,6 +223,9 @@ pub fn run_source(cfg: &SessionConfig, control: &SessionControl) -> Result<Sourc
                     &mut seq,
                     FrameMsg {
                         flags: FRAME_TICK,
+                        // Every frame due by `now_s` was released after the
+                        // source saw step message `last_step_seq`.
+                        source_seq: last_step_seq,
                         session_time_s: now_s,
                         ..FrameMsg::EMPTY
                     },
@@ -294,8 +300,13 @@ pub fn run_retarget(cfg: &SessionConfig, control: &SessionControl) -> Result<Ret
                 }
             }
         }
-        frames.wait(Duration::from_millis(10))?;
-        while let Some(f) = frames.recv()? {
+        // One frame at a time, steps first: an episode reset published
+        // before a frame is always seen before it.
+        let Some(f) = frames.recv()? else {
+            frames.wait(Duration::from_millis(10))?;
+            continue;
+        };
+        {
             let received = now_ns();
             report
                 .latency
@@ -435,7 +446,8 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
     let mut deadline = now_ns() + period_ns;
     let mut latest: Option<CommandMsg> = None;
     let mut newest: Option<CommandMsg> = None;
-    let mut clock_s = 0.0f64; // newest tick or frame time seen (lock-step)
+    // Lock-step: the newest step message the source acknowledged with a tick.
+    let mut acked = 0u64;
     let mut source_ended = false;
     let session_time = |sim_time: f64| {
         if cfg.fast {
@@ -480,9 +492,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                 }
                 let now = now_ns();
                 let ready = if cfg.fast {
-                    clock_s >= sim_time - 1e-9
-                        || source_ended
-                        || wait_from.elapsed() > LOCKSTEP_TIMEOUT
+                    acked >= seq || source_ended || wait_from.elapsed() > LOCKSTEP_TIMEOUT
                 } else {
                     now + 150_000 >= deadline
                 };
@@ -499,7 +509,9 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                     report
                         .latency
                         .record_between("hop.commands", c.published_ns, now_ns());
-                    clock_s = clock_s.max(c.frame.session_time_s);
+                    if c.flags & CMD_TICK != 0 {
+                        acked = acked.max(c.frame.source_seq);
+                    }
                     if c.flags & CMD_END != 0 {
                         source_ended = true;
                     } else if c.flags & CMD_TICK == 0 {
