@@ -389,6 +389,14 @@ impl Observation {
         v
     }
 
+    /// The 21 joint positions, arm then hand (the action layout).
+    pub fn joint_positions(&self) -> [f32; ACTION_DIM] {
+        let mut q = [0.0; ACTION_DIM];
+        q[..ARM_DOF].copy_from_slice(&self.arm_joint_pos);
+        q[ARM_DOF..].copy_from_slice(&self.hand_joint_pos);
+        q
+    }
+
     /// The inverse of [`Observation::flat_all`]; `None` if `v` has the wrong length.
     pub fn from_flat_all(v: &[f32]) -> Option<Observation> {
         let total: usize = OBS_KEYS.iter().map(|(_, n)| n).sum();

@@ -162,9 +162,7 @@ impl VirtualOperator {
             return;
         };
         let arm: [f64; ARM_DOF] = std::array::from_fn(|i| obs.arm_joint_pos[i] as f64);
-        let mut targets = [0.0; ACTION_DIM];
-        targets[..ARM_DOF].copy_from_slice(&obs.arm_joint_pos);
-        targets[ARM_DOF..].copy_from_slice(&obs.hand_joint_pos);
+        let targets = obs.joint_positions();
         let rng = &mut self.rng;
         let mut jitter = |r: f64| rng.random_range(-r..=r);
         let rest = Isometry3::from_parts(

@@ -16,7 +16,7 @@ use dexbridge_bridge::kinematics::RobotModel;
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::mcap_log::{McapLog, SceneSpec};
 use dexbridge_bridge::retarget::{RetargetStats, Retargeter};
-use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
+use dexbridge_bridge::robot::ACTION_DIM;
 use dexbridge_bridge::safety::{CommandView, GateState, SafetyGate};
 use dexbridge_bridge::shm::payload::*;
 use dexbridge_bridge::shm::{CommandMsg, FrameMsg, HandMsg, ShmNode, StepMsg, Topic};
@@ -29,7 +29,7 @@ use super::{SessionConfig, SessionControl, SourceSpec, VirtualOperator};
 use crate::expert::episode_seed;
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::task::{BOX_SIDE, CUBE_SIDE};
-use crate::sim::{Env, TaskKind, CONTROL_DT, URDF};
+use crate::sim::{Env, Observation, TaskKind, CONTROL_DT, URDF};
 use dexbridge_datasets::{Recorder, Source};
 
 /// The retargeter calibrates on the first frame at least this long after an
@@ -278,24 +278,14 @@ pub fn run_retarget(cfg: &SessionConfig, control: &SessionControl) -> Result<Ret
                 STEP_END => break 'session,
                 STEP_RESET => {
                     rt.reset();
-                    let mut q = [0.0; ACTION_DIM];
-                    let obs = s.obs();
-                    if obs.len() >= ARM_DOF * 2 + ACTION_DIM - ARM_DOF {
-                        // arm_joint_pos, arm_joint_vel, hand_joint_pos lead the observation.
-                        q[..ARM_DOF].copy_from_slice(&obs[..ARM_DOF]);
-                        q[ARM_DOF..]
-                            .copy_from_slice(&obs[2 * ARM_DOF..2 * ARM_DOF + ACTION_DIM - ARM_DOF]);
-                    }
+                    let q = joint_positions(s.obs()).unwrap_or([0.0; ACTION_DIM]);
                     targets = q;
                     robot = q;
                     pending = Some((s.episode, q, s.session_time_s));
                 }
                 _ => {
-                    let obs = s.next_obs();
-                    if obs.len() >= ARM_DOF * 2 + ACTION_DIM - ARM_DOF {
-                        robot[..ARM_DOF].copy_from_slice(&obs[..ARM_DOF]);
-                        robot[ARM_DOF..]
-                            .copy_from_slice(&obs[2 * ARM_DOF..2 * ARM_DOF + ACTION_DIM - ARM_DOF]);
+                    if let Some(q) = joint_positions(s.next_obs()) {
+                        robot = q;
                     }
                 }
             }
@@ -462,9 +452,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
         let obs = env.reset(seed)?;
         let flat = obs.flat_all();
         let state = env.state();
-        let mut home = [0.0; ACTION_DIM];
-        home[..ARM_DOF].copy_from_slice(&obs.arm_joint_pos);
-        home[ARM_DOF..].copy_from_slice(&obs.hand_joint_pos);
+        let home = obs.joint_positions();
         let mut gate = SafetyGate::new(cfg.safety, limits, home);
         let mut reset = StepMsg {
             episode: ep,
@@ -637,6 +625,12 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
         ..StepMsg::EMPTY
     })?;
     Ok(report)
+}
+
+/// The 21 joint positions of a flat observation ([`Observation::flat_all`]
+/// order), as the step messages carry it.
+fn joint_positions(flat: &[f32]) -> Option<[f32; ACTION_DIM]> {
+    Observation::from_flat_all(flat).map(|o| o.joint_positions())
 }
 
 fn fill(msg: &mut StepMsg, obs: &[f32], next: &[f32], state: &[f32]) {
@@ -875,17 +869,10 @@ impl SessionLog {
         } else {
             s.next_obs()
         };
-        if o.len() < 2 * ARM_DOF + ACTION_DIM - ARM_DOF {
+        let Some(q) = joint_positions(o) else {
             return Ok(());
-        }
-        // arm_joint_pos, arm_joint_vel, hand_joint_pos lead the observation.
-        let mut a = [0.0f64; ACTION_DIM];
-        for i in 0..ARM_DOF {
-            a[i] = o[i] as f64;
-        }
-        for i in ARM_DOF..ACTION_DIM {
-            a[i] = o[ARM_DOF + i] as f64;
-        }
+        };
+        let a: [f64; ACTION_DIM] = q.map(f64::from);
         let poses = self
             .model
             .link_poses(&self.model.full_joint_positions(&a))?;
