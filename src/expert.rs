@@ -343,8 +343,10 @@ impl ActionNoise {
     }
 }
 
-/// The noise process of one episode.
-struct NoiseProcess {
+/// The noise process of one episode: a seeded first-order autoregressive
+/// process per joint with the stationary standard deviations of its
+/// [`ActionNoise`].
+pub struct NoiseProcess {
     cfg: ActionNoise,
     rho: f32,
     state: [f32; ACTION_DIM],
@@ -352,7 +354,9 @@ struct NoiseProcess {
 }
 
 impl NoiseProcess {
-    fn new(cfg: ActionNoise, seed: u64) -> Self {
+    /// The process of the episode with this seed, started from its
+    /// stationary distribution.
+    pub fn new(cfg: ActionNoise, seed: u64) -> Self {
         let rho = if cfg.correlation_steps > 1.0 {
             (-1.0 / cfg.correlation_steps).exp()
         } else {
@@ -386,8 +390,8 @@ impl NoiseProcess {
         (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
     }
 
-    /// The next noise vector.
-    fn sample(&mut self) -> [f32; ACTION_DIM] {
+    /// The next noise vector (rad per joint target).
+    pub fn sample(&mut self) -> [f32; ACTION_DIM] {
         let innovation = (1.0 - self.rho * self.rho).sqrt();
         for i in 0..ACTION_DIM {
             let e = self.gauss();

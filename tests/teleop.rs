@@ -668,6 +668,7 @@ fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
         out: None,
         mcap: None,
         rt_priority: 0,
+        action_noise: Default::default(),
     };
     let control = SessionControl::default();
     // Asked before the session starts: taken on the first live frame after
@@ -677,4 +678,73 @@ fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
     assert_eq!(r.calibrations, 3, "2 episodes + 1 re-calibration");
     assert!(!control.recalibrate.load(Ordering::Relaxed));
     assert_eq!(r.successes, 2);
+}
+
+#[test]
+fn dart_noise_executes_perturbed_targets_and_records_the_clean_command() {
+    // Without noise the recorded target is the one executed (the next
+    // observation's prev_action); with it they differ, the episode is tagged.
+    let mut gaps = Vec::new();
+    for noise in ["0", "0.02"] {
+        let (_d, out) = tmp("n.h5");
+        let s = session(&format!("dart-{noise}"));
+        json(&[
+            "teleop",
+            "--task",
+            "lift",
+            "--episodes",
+            "1",
+            "--seed",
+            "5",
+            "--fast",
+            "--action-noise",
+            noise,
+            "--session",
+            &s,
+            "--json",
+            "--out",
+            out.to_str().expect("path"),
+        ]);
+        let ds = Dataset::open(&out).expect("dataset");
+        let demo = &ds.demos()[0];
+        let (_, label) = read(&ds, &demo.name, "actions_raw");
+        let (_, executed) = read(&ds, &demo.name, "next_obs/prev_action");
+        let gap = label
+            .iter()
+            .zip(&executed)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        let tagged = demo
+            .meta
+            .tags
+            .iter()
+            .any(|t| t.starts_with("action_noise:"));
+        assert_eq!(tagged, noise != "0", "{:?}", demo.meta.tags);
+        gaps.push(gap);
+        // BC leaves out the steps the safety gate held (before calibration).
+        let held = ds
+            .read_u8(&demo.name, "safety_hold")
+            .expect("flags")
+            .iter()
+            .filter(|&&h| h != 0)
+            .count();
+        assert!(held > 0, "the robot holds until the wrist is calibrated");
+        let steps = demo.num_samples as usize;
+        drop(ds);
+        dexbridge_datasets::curation::filter(&out, "all", &Default::default()).expect("filter");
+        let demos =
+            dexbridge::train::demos::load_hdf5(&out, &dexbridge::train::bc_obs_keys(), "all", "")
+                .expect("demos");
+        assert_eq!(demos.train.len(), steps - held);
+    }
+    assert!(
+        gaps[0] < 1e-6,
+        "clean session: label and executed differ by {}",
+        gaps[0]
+    );
+    assert!(
+        gaps[1] > 5e-3,
+        "noisy session: label and executed differ by only {}",
+        gaps[1]
+    );
 }

@@ -15,13 +15,12 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::Parser;
 use dexbridge::sim::TaskKind;
 use dexbridge_datasets::{curation, Dataset};
 
 use dexbridge::teleop::session::run_session;
 
-use super::teleop::{session_config, FingersArg, HandArg, SessionArgs};
+use super::teleop::{session_config, SessionArgs};
 
 /// BC epochs of the demo: the default schedule's lr has decayed by then and
 /// each epoch on the demo's few lift episodes takes seconds.
@@ -61,21 +60,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     );
     for task in [TaskKind::Lift, TaskKind::PickPlace] {
         let out = args.dir.join(format!("{}.h5", task.name()));
-        let session = SessionArgs {
+        let session = SessionArgs::virtual_operator(
             task,
-            source: "synthetic".into(),
-            zenoh_config: None,
-            episodes: args.episodes,
-            seed: args.seed,
-            fast: true,
-            hand: HandArg::Right,
-            fingers: FingersArg::Linear,
-            retarget_map: None,
-            dropouts: 0.0,
-            tremor_mm: 1.5,
-            rt_priority: 0,
-            session: format!("demo-{}-{}", task.name(), std::process::id()),
-        };
+            args.episodes,
+            args.seed,
+            format!("demo-{}-{}", task.name(), std::process::id()),
+        );
         let cfg = session_config(&session, Some(out.clone()), None)?;
         let started = std::time::Instant::now();
         let summary = run_session(&cfg, &dexbridge::teleop::SessionControl::default())?;
@@ -116,7 +106,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "training BC (MSE, prev_action residual, cosine lr) on {data_s} for {epochs} epochs \
              into {run_s}"
         );
-        run_command(&[
+        super::run_command(&[
             "train",
             "bc",
             "--task",
@@ -144,7 +134,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .display()
             .to_string();
         println!("evaluating {ckpt} on 10 seeded lift episodes");
-        run_command(&[
+        super::run_command(&[
             "eval",
             &ckpt,
             "--task",
@@ -165,12 +155,4 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         args.dir.display()
     );
     Ok(())
-}
-
-/// Runs `dexbridge ARGS` in this process, exactly as typed on the command line.
-fn run_command(args: &[&str]) -> anyhow::Result<()> {
-    let line = format!("dexbridge {}", args.join(" "));
-    let cli = super::Cli::try_parse_from(std::iter::once("dexbridge").chain(args.iter().copied()))
-        .with_context(|| line.clone())?;
-    super::run(cli).with_context(|| line)
 }

@@ -31,9 +31,21 @@ pub struct ExpertArgs {
     /// an existing dataset of the same task is appended to.
     #[arg(long, value_name = "DATA.h5")]
     pub out: Option<PathBuf>,
-    /// DART noise injection: execute the expert's arm joint targets plus
-    /// noise of this standard deviation (rad) while recording the clean
-    /// expert action as the label; recorded episodes are tagged with it.
+    /// DART noise injection into the executed actions.
+    #[command(flatten)]
+    pub noise: NoiseArgs,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// DART noise injection flags, shared by `expert` and `teleop`: the
+/// simulator executes the commanded joint targets plus noise while the
+/// clean command is recorded as the label.
+#[derive(Debug, Clone, clap::Args)]
+pub struct NoiseArgs {
+    /// Standard deviation (rad) of the noise added to the executed arm joint
+    /// targets; recorded episodes are tagged with it. 0 = none.
     #[arg(long, value_name = "SIGMA", default_value_t = 0.0)]
     pub action_noise: f32,
     /// Standard deviation of the hand joint noise (rad; default half of
@@ -43,18 +55,27 @@ pub struct ExpertArgs {
     /// Correlation time of the injected noise in control steps (1 = white).
     #[arg(long, value_name = "STEPS", default_value_t = 20.0)]
     pub noise_steps: f32,
-    /// Print the summary as JSON.
-    #[arg(long)]
-    pub json: bool,
 }
 
-impl ExpertArgs {
-    /// The injected noise these arguments ask for.
-    pub fn noise(&self) -> ActionNoise {
-        ActionNoise {
+impl NoiseArgs {
+    /// The injected noise these arguments ask for, checked.
+    pub fn noise(&self) -> anyhow::Result<ActionNoise> {
+        let noise = ActionNoise {
             arm_sigma: self.action_noise,
             hand_sigma: self.hand_noise.unwrap_or(self.action_noise / 2.0),
             correlation_steps: self.noise_steps,
+        };
+        noise.validate().map_err(anyhow::Error::msg)?;
+        Ok(noise)
+    }
+}
+
+impl Default for NoiseArgs {
+    fn default() -> Self {
+        NoiseArgs {
+            action_noise: 0.0,
+            hand_noise: None,
+            noise_steps: 20.0,
         }
     }
 }
@@ -103,8 +124,7 @@ pub fn run(args: ExpertArgs) -> anyhow::Result<()> {
 /// Runs the expert episodes of `args` (recording them with `--out`).
 pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
-    let noise = args.noise();
-    noise.validate().map_err(anyhow::Error::msg)?;
+    let noise = args.noise.noise()?;
     let spec = TaskSpec::new(args.task);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads)

@@ -10,6 +10,7 @@ mod robot;
 mod teleop;
 mod train;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 /// Teleoperation bridge, simulator and dataset tool for a UR5 + Adapt Hand.
@@ -93,4 +94,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run(args),
         Command::Bench(cmd) => bench::run(cmd),
     }
+}
+
+/// Runs `dexbridge ARGS` in this process, exactly as typed on the command
+/// line (`demo` and `bench table` chain the commands a user would type).
+fn run_command(args: &[&str]) -> anyhow::Result<()> {
+    let line = format!("dexbridge {}", args.join(" "));
+    let cli = Cli::try_parse_from(std::iter::once("dexbridge").chain(args.iter().copied()))
+        .with_context(|| line.clone())?;
+    run(cli).with_context(|| line)
 }

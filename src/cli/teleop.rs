@@ -17,6 +17,8 @@ use dexbridge_bridge::safety::SafetyConfig;
 use dexbridge_bridge::shm::ShmNode;
 use dexbridge_bridge::tracking::{Side, ValidatorConfig};
 
+use super::expert::NoiseArgs;
+
 /// The operator hand that drives the robot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum HandArg {
@@ -80,6 +82,34 @@ pub struct SessionArgs {
     /// Shared-memory session name (run several sessions side by side).
     #[arg(long, default_value = "default")]
     pub session: String,
+    /// DART noise injection: the simulator executes the command plus this
+    /// noise and records the clean command, so demonstrations show how to
+    /// recover from small deviations.
+    #[command(flatten)]
+    pub noise: NoiseArgs,
+}
+
+impl SessionArgs {
+    /// A `--fast` session of the virtual operator with every other flag at
+    /// its default: what `demo` and `bench table` record demonstrations with.
+    pub fn virtual_operator(task: TaskKind, episodes: usize, seed: u64, session: String) -> Self {
+        SessionArgs {
+            task,
+            source: "synthetic".into(),
+            zenoh_config: None,
+            episodes,
+            seed,
+            fast: true,
+            hand: HandArg::Right,
+            fingers: FingersArg::Linear,
+            retarget_map: None,
+            dropouts: 0.0,
+            tremor_mm: 1.5,
+            rt_priority: 0,
+            session,
+            noise: NoiseArgs::default(),
+        }
+    }
 }
 
 /// What a session writes and how it reports (the recorder's outputs).
@@ -196,6 +226,7 @@ pub fn session_config(
         out,
         mcap,
         rt_priority: a.rt_priority,
+        action_noise: a.noise.noise()?,
     })
 }
 

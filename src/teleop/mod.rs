@@ -23,6 +23,7 @@ use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
 use dexbridge_bridge::safety::SafetyConfig;
 use dexbridge_bridge::tracking::{Side, ValidatorConfig};
 
+use crate::expert::ActionNoise;
 use crate::sim::TaskSpec;
 pub use operator::{OperatorConfig, VirtualOperator};
 
@@ -135,4 +136,7 @@ pub struct SessionConfig {
     pub mcap: Option<PathBuf>,
     /// `SCHED_FIFO` priority of the stage loops (0 = normal scheduling).
     pub rt_priority: i32,
+    /// DART noise the simulator adds to the joint targets it executes; the
+    /// clean command is what the step messages (and so the dataset) carry.
+    pub action_noise: ActionNoise,
 }

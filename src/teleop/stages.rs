@@ -26,7 +26,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde::Serialize;
 
 use super::{SessionConfig, SessionControl, SourceSpec, VirtualOperator};
-use crate::expert::episode_seed;
+use crate::expert::{episode_seed, NoiseProcess};
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::task::{BOX_SIDE, CUBE_SIDE};
 use crate::sim::{Env, Observation, TaskKind, CONTROL_DT, URDF};
@@ -454,6 +454,8 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
         let state = env.state();
         let home = obs.joint_positions();
         let mut gate = SafetyGate::new(cfg.safety, limits, home);
+        let mut noise =
+            (!cfg.action_noise.is_zero()).then(|| NoiseProcess::new(cfg.action_noise, seed));
         let mut reset = StepMsg {
             episode: ep,
             episode_seed: seed,
@@ -533,7 +535,23 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                 });
             let action = gate.step(view, CONTROL_DT);
             let state = env.state();
-            let step = env.step(&action)?;
+            // With DART noise the label is the clean command as the
+            // simulator would have applied it from this state.
+            let (step, label) = match noise.as_mut() {
+                Some(p) => {
+                    let label = env.command_for(&action);
+                    let mut noisy = action;
+                    for (v, n) in noisy.iter_mut().zip(p.sample()) {
+                        *v += n;
+                    }
+                    (env.step(&noisy)?, label)
+                }
+                None => {
+                    let step = env.step(&action)?;
+                    let label = step.applied;
+                    (step, label)
+                }
+            };
             let applied_ns = now_ns();
             sim_time += DT;
             report.steps += 1;
@@ -571,7 +589,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                 session_time_s: session_time(sim_time),
                 reward: step.reward,
                 cube_height: step.info.cube_height,
-                action: step.applied,
+                action: label,
                 // The newest frame's command, used or not (before calibration
                 // it is not), so the record and the log hold every frame.
                 command: newest.unwrap_or(CommandMsg::EMPTY),
@@ -746,10 +764,14 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
             match s.kind {
                 STEP_END => break 'session,
                 STEP_RESET => {
+                    let mut steps = EpisodeCollector::new();
+                    if !cfg.action_noise.is_zero() {
+                        steps.tag(cfg.action_noise.tag());
+                    }
                     current = Some(Recording {
                         episode: s.episode,
                         seed: s.episode_seed,
-                        steps: EpisodeCollector::new(),
+                        steps,
                         holds: 0,
                     })
                 }

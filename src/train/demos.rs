@@ -153,9 +153,15 @@ impl Demos {
     }
 }
 
+/// The per-step flag of teleop recordings that marks steps the safety gate
+/// held the robot on.
+pub const HELD_FLAG: &str = "safety_hold";
+
 /// Loads the demos of filter keys `train_key` and `valid_key` (empty =
 /// none) from an HDF5 dataset, concatenating `obs/<key>` for `obs_keys` and
-/// reading the normalised `actions`.
+/// reading the normalised `actions`. Steps flagged [`HELD_FLAG`] are left
+/// out: there the robot held still whatever the operator did, and the
+/// identical held states would teach a policy to wait at the start.
 pub fn load_hdf5(
     path: &Path,
     obs_keys: &[String],
@@ -181,12 +187,30 @@ pub fn load_hdf5(
                 }
                 cols.push(m);
             }
+            // Steps the teleop safety gate held carry the gate's hold, not
+            // the operator's command (before calibration, during dropouts).
+            let held = if ds.has_key(name, HELD_FLAG) {
+                ds.read_u8(name, HELD_FLAG)?
+            } else {
+                Vec::new()
+            };
+            if !held.is_empty() && held.len() != t {
+                return Err(TrainError::Dimension(format!(
+                    "{name}: {HELD_FLAG} has {} steps but actions have {t}",
+                    held.len()
+                )));
+            }
+            let keep: Vec<usize> = (0..t)
+                .filter(|&i| held.get(i).is_none_or(|&h| h == 0))
+                .collect();
             let obs_dim: usize = cols.iter().map(|m| m.cols).sum();
-            let mut obs = Vec::with_capacity(t * obs_dim);
-            for i in 0..t {
+            let mut obs = Vec::with_capacity(keep.len() * obs_dim);
+            let mut acts = Vec::with_capacity(keep.len() * actions.cols);
+            for &i in &keep {
                 for m in &cols {
                     obs.extend_from_slice(m.row(i));
                 }
+                acts.extend_from_slice(actions.row(i));
             }
             let s = set.get_or_insert_with(|| DemoSet::new(obs_dim, actions.cols));
             if s.obs_dim != obs_dim || s.act_dim != actions.cols {
@@ -195,7 +219,7 @@ pub fn load_hdf5(
                     actions.cols, s.obs_dim, s.act_dim
                 )));
             }
-            s.push_episode(name, &obs, &actions.data)?;
+            s.push_episode(name, &obs, &acts)?;
         }
         Ok(set.unwrap_or_else(|| DemoSet::new(0, act_dim)))
     };
