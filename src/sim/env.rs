@@ -37,13 +37,14 @@ const CUBE_GROUP: Group = Group::GROUP_3;
 const FLOOR_GROUP: Group = Group::GROUP_4;
 
 /// Observation keys and their sizes, in the order of [`Observation::flat`].
-pub const OBS_KEYS: [(&str, usize); 6] = [
+pub const OBS_KEYS: [(&str, usize); 7] = [
     ("arm_joint_pos", ARM_DOF),
     ("arm_joint_vel", ARM_DOF),
     ("hand_joint_pos", HAND_DOF),
     ("eef_pose", 7),
     ("object_pos", 3),
     ("prev_action", ACTION_DIM),
+    ("object_in_eef", 3),
 ];
 
 /// What a policy sees after a step, one field per observation key.
@@ -61,6 +62,10 @@ pub struct Observation {
     pub object_pos: [f32; 3],
     /// The previous (clamped) action.
     pub prev_action: [f32; ACTION_DIM],
+    /// Cube centre in the tool0 frame (m): where the cube is relative to
+    /// the hand, which a policy would otherwise have to compute from
+    /// `eef_pose` and `object_pos`.
+    pub object_in_eef: [f32; 3],
 }
 
 impl Observation {
@@ -73,6 +78,7 @@ impl Observation {
             "eef_pose" => &self.eef_pose,
             "object_pos" => &self.object_pos,
             "prev_action" => &self.prev_action,
+            "object_in_eef" => &self.object_in_eef,
             _ => return None,
         })
     }
@@ -292,6 +298,7 @@ impl Env {
         arm_joint_vel.copy_from_slice(&qd[..ARM_DOF]);
         hand_joint_pos.copy_from_slice(&q[ARM_DOF..]);
         let (t, r) = (tool.translation, tool.rotation);
+        let rel = r.inverse() * (cube - t);
         Observation {
             arm_joint_pos,
             arm_joint_vel,
@@ -299,6 +306,7 @@ impl Env {
             eef_pose: [t.x, t.y, t.z, r.w, r.x, r.y, r.z],
             object_pos: [cube.x, cube.y, cube.z],
             prev_action: self.target,
+            object_in_eef: [rel.x, rel.y, rel.z],
         }
     }
 
@@ -380,7 +388,7 @@ cube position (3), cube quaternion w x y z (4), cube linear velocity (3), cube a
 commanded targets (21)";
 
 impl Observation {
-    /// Every key in [`OBS_KEYS`] order (58 values).
+    /// Every key in [`OBS_KEYS`] order (61 values).
     pub fn flat_all(&self) -> Vec<f32> {
         let mut v = Vec::with_capacity(64);
         for (k, _) in OBS_KEYS {
@@ -410,6 +418,7 @@ impl Observation {
             eef_pose: [0.0; 7],
             object_pos: [0.0; 3],
             prev_action: [0.0; ACTION_DIM],
+            object_in_eef: [0.0; 3],
         };
         let mut at = 0;
         for (k, n) in OBS_KEYS {
@@ -419,6 +428,7 @@ impl Observation {
                 "hand_joint_pos" => &mut o.hand_joint_pos,
                 "eef_pose" => &mut o.eef_pose,
                 "object_pos" => &mut o.object_pos,
+                "object_in_eef" => &mut o.object_in_eef,
                 _ => &mut o.prev_action,
             };
             dst.copy_from_slice(&v[at..at + n]);

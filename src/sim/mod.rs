@@ -43,6 +43,6 @@ pub enum SimError {
         index: usize,
     },
     /// An observation key that does not exist.
-    #[error("unknown observation key {0:?} (known: arm_joint_pos, arm_joint_vel, hand_joint_pos, eef_pose, object_pos, prev_action)")]
+    #[error("unknown observation key {0:?} (known: arm_joint_pos, arm_joint_vel, hand_joint_pos, eef_pose, object_pos, prev_action, object_in_eef)")]
     UnknownKey(String),
 }
