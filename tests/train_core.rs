@@ -378,6 +378,78 @@ fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
 }
 
 #[test]
+fn a_warm_start_from_a_residual_bc_checkpoint_acts_as_bc_does() {
+    // BC's defaults: standardised actions relative to prev_action, folded
+    // into the checkpoint. BC-PPO trains that network unfolded and must
+    // start from, and save, the very policy BC saved.
+    let dir = tempfile::tempdir().unwrap();
+    let spec = TaskSpec::new(TaskKind::Lift);
+    let keys = dexbridge::train::bc_obs_keys();
+    let set = from_expert(&spec, &keys, 2, 3).unwrap();
+    let bc_cfg = BcConfig {
+        hidden: vec![32, 32],
+        epochs: 2,
+        eval_every: 0,
+        ..BcConfig::default()
+    };
+    let mut bc = bc_run(bc_cfg, demos_of(set.clone()), &dir.path().join("bc"));
+    bc.spec = spec.clone();
+    train_bc(bc, &mut |_, _| {}).unwrap();
+    let ws = dir.path().join("bc/checkpoints/best.json");
+    let cfg = PpoConfig {
+        num_envs: 2,
+        steps_per_env: 4,
+        iterations: 1,
+        epochs: 1,
+        mini_batches: 1,
+        lr: 1e-12,
+        schedule: "fixed".into(),
+        obs_keys: keys.clone(),
+        warm_start: Some(ws.display().to_string()),
+        bc_coef: 0.5,
+        ..PpoConfig::bc_ppo()
+    };
+    let env = SimVecEnv::new(&spec, cfg.num_envs, &keys, 4, 1).unwrap();
+    let action = ActionSpec::from_limits(env.limits());
+    let out = dir.path().join("bc-ppo");
+    let s = train_ppo(
+        PpoRun {
+            cfg,
+            env,
+            spec: Some(spec.clone()),
+            action,
+            demos: Some((set.clone(), DemoSource::default())),
+            out: out.clone(),
+            seed: 4,
+            resume: false,
+            device: Device::Cpu,
+            stop: None,
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(s.mean_rewards[0].is_finite());
+    let bc_policy = Policy::load(&ws).unwrap();
+    let ppo_policy = Policy::load(&out.join("checkpoints/last.json")).unwrap();
+    assert_eq!(
+        ppo_policy.meta.arch.actor_hidden,
+        bc_policy.meta.arch.actor_hidden
+    );
+    let rows = set.obs[..20 * set.obs_dim].to_vec();
+    let a = bc_policy.mean_actions(rows.clone()).unwrap();
+    let b = ppo_policy.mean_actions(rows).unwrap();
+    let diff = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    assert!(
+        diff < 1e-4,
+        "BC-PPO's saved policy differs from BC's by {diff}"
+    );
+}
+
+#[test]
 fn ppo_runs_in_the_simulator_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let spec = TaskSpec::new(TaskKind::Lift);

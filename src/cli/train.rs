@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use anyhow::Context;
 use dexbridge::sim::{TaskKind, TaskSpec};
@@ -128,19 +128,32 @@ pub struct BcPpoArgs {
     train_key: Option<String>,
 }
 
-fn stop_flag() -> StopFlag {
-    let flag: StopFlag = Arc::new(AtomicBool::new(false));
-    let f = flag.clone();
-    if let Err(e) = ctrlc::set_handler(move || {
-        if f.swap(true, Ordering::Relaxed) {
-            // A second Ctrl-C: give up at once.
-            std::process::exit(130);
+/// The process's Ctrl-C flag, its handler installed on first use: every
+/// training run of the process (one, or several under `demo` and `bench
+/// table`) watches the same flag, so one Ctrl-C saves the run in progress
+/// and the chain stops after it.
+pub fn stop_flag() -> StopFlag {
+    static FLAG: OnceLock<StopFlag> = OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag: StopFlag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        if let Err(e) = ctrlc::set_handler(move || {
+            if f.swap(true, Ordering::Relaxed) {
+                // A second Ctrl-C: give up at once.
+                std::process::exit(130);
+            }
+            eprintln!("\ninterrupted: saving a checkpoint (Ctrl-C again to quit now)");
+        }) {
+            tracing::warn!("no Ctrl-C handler: {e}");
         }
-        eprintln!("\ninterrupted: saving a checkpoint (Ctrl-C again to quit now)");
-    }) {
-        tracing::warn!("no Ctrl-C handler: {e}");
-    }
-    flag
+        flag
+    })
+    .clone()
+}
+
+/// Whether Ctrl-C was pressed during a training run of this process.
+pub fn interrupted() -> bool {
+    stop_flag().load(Ordering::Relaxed)
 }
 
 fn write_config<T: serde::Serialize>(out: &std::path::Path, cfg: &T) -> anyhow::Result<()> {

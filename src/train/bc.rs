@@ -13,8 +13,8 @@ use rand::seq::SliceRandom;
 use serde::Serialize;
 
 use super::checkpoint::{
-    self, fold_action_norm, fold_residual, residual_hidden, ActionNorm, ActionSpec, ActorCritic,
-    Arch, CheckpointMeta, ResidualBase, TrainProgress,
+    self, residual_hidden, ActionNorm, ActionSpec, ActionTransform, ActorCritic, Arch,
+    CheckpointMeta, ResidualBase, TrainProgress,
 };
 use super::config::{BcConfig, BcLoss};
 use super::demos::{DemoSet, Demos};
@@ -171,6 +171,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         Some(m) => m.obs_norm.clone(),
         None => {
             let mut n = ObsNorm::new(obs_dim, cfg.normalize_obs);
+            n.std_eps = cfg.obs_std_eps;
             n.update(&demos.train.obs);
             n
         }
@@ -239,16 +240,11 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     };
     // Checkpoints hold the policy in absolute [-1, 1] action units
     // (standardisation and residual base folded in).
-    let fold = |model: &ActorCritic, norm: &ObsNorm| -> Result<ActorCritic> {
-        let m = match &act_norm {
-            Some(an) => fold_action_norm(model, an, false)?,
-            None => model.clone(),
-        };
-        match &base {
-            Some(b) => fold_residual(&m, b, norm, false),
-            None => Ok(m),
-        }
+    let transform = ActionTransform {
+        action_norm: act_norm.clone(),
+        base: base.clone(),
     };
+    let fold = |model: &ActorCritic, norm: &ObsNorm| transform.fold(model, norm);
     let save = |name: &str,
                 model: &ActorCritic,
                 meta: &CheckpointMeta,
@@ -258,16 +254,20 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     };
     let policy_actions =
         |model: &ActorCritic, norm: &ObsNorm, rows: Vec<f32>| -> Result<Vec<f32>> {
-            let raw = base.as_ref().map(|_| rows.clone());
+            let raw = (!transform.is_identity()).then(|| rows.clone());
             let mut a = mean_actions(model, norm, rows)?;
-            if let Some(an) = &act_norm {
-                an.invert(&mut a);
-            }
-            if let (Some(b), Some(raw)) = (&base, raw) {
-                b.apply(norm, &raw, &mut a, 1.0);
+            if let Some(raw) = raw {
+                transform.to_env(norm, &raw, &mut a);
             }
             Ok(a)
         };
+    // Observation noise spares the residual base's columns.
+    let mut clean_columns = vec![false; obs_dim];
+    if let Some(b) = &base {
+        for &j in &b.obs_index {
+            clean_columns[j] = true;
+        }
+    }
     let mut start_epoch = 0;
     let mut best: Option<(f64, f64, usize)> = None; // (success, -valid loss, epoch)
     let mut best_valid = f64::INFINITY;
@@ -282,14 +282,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                 ),
             });
         }
-        let loaded = match &base {
-            Some(b) => fold_residual(&loaded, b, &m.obs_norm, true)?,
-            None => loaded,
-        };
-        model = match &act_norm {
-            Some(an) => fold_action_norm(&loaded, an, true)?,
-            None => loaded,
-        };
+        model = transform.unfold(&loaded, &m.obs_norm)?;
         opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
         checkpoint::load_optimizer(
             &ck_dir,
@@ -324,13 +317,32 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         idx.shuffle(&mut nn::rng(
             seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
         ));
+        let mut noise_rng = nn::rng(seed.wrapping_mul(7_919).wrapping_add(epoch as u64));
         let (mut sum, mut n, mut gsum, mut nb) = (0.0, 0usize, 0.0, 0usize);
         for chunk in idx.chunks(cfg.batch_size) {
             if stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed)) {
                 interrupted = true;
                 break;
             }
-            let (o, a) = batch(&demos.train, chunk, &norm, &device)?;
+            let (o, a) = if cfg.obs_noise > 0.0 {
+                let (mut o, a) = demos.train.gather(chunk);
+                norm.apply(&mut o);
+                for (v, (e, clean)) in o.iter_mut().zip(
+                    nn::randn(&mut noise_rng, chunk.len() * obs_dim)
+                        .iter()
+                        .zip(clean_columns.iter().cycle()),
+                ) {
+                    if !clean {
+                        *v += cfg.obs_noise as f32 * e;
+                    }
+                }
+                (
+                    nn::matrix(o, obs_dim, &device)?,
+                    nn::matrix(a, demos.train.act_dim, &device)?,
+                )
+            } else {
+                batch(&demos.train, chunk, &norm, &device)?
+            };
             let loss = bc_loss(&model, cfg.loss, o, &a)?;
             let l = f64::from(loss.to_scalar::<f32>()?);
             if !l.is_finite() {

@@ -308,7 +308,7 @@ impl ResidualBase {
     fn denorm(norm: &ObsNorm, j: usize) -> (f32, f32) {
         if norm.enabled {
             (
-                (norm.var[j].sqrt() + nn::STD_EPS) as f32,
+                (norm.var[j].sqrt() + norm.std_eps) as f32,
                 norm.mean[j] as f32,
             )
         } else {
@@ -451,6 +451,88 @@ pub fn fold_residual(
     let folded = ActorCritic::new(&arch, 0, dev)?;
     folded.store.load_from(&out, "", Path::new("<fold>"))?;
     Ok(folded)
+}
+
+/// How a policy trained in BC's action space (standardised, relative to a
+/// residual base) maps to the environment's absolute normalised actions,
+/// and how its weights fold into a plain checkpoint and back. BC trains
+/// through it and a warm-started BC-PPO keeps training through it, so
+/// optimiser steps have the scale BC's did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ActionTransform {
+    /// Per-joint standardisation of the (residual) actions.
+    pub action_norm: Option<ActionNorm>,
+    /// The residual base added back in.
+    pub base: Option<ResidualBase>,
+}
+
+impl ActionTransform {
+    /// Whether the transform is the identity.
+    pub fn is_identity(&self) -> bool {
+        self.action_norm.is_none() && self.base.is_none()
+    }
+
+    /// Policy-space action rows to environment actions, in place, given
+    /// the raw observation rows they were chosen for.
+    pub fn to_env(&self, norm: &ObsNorm, raw_obs: &[f32], actions: &mut [f32]) {
+        if let Some(an) = &self.action_norm {
+            an.invert(actions);
+        }
+        if let Some(b) = &self.base {
+            b.apply(norm, raw_obs, actions, 1.0);
+        }
+    }
+
+    /// Environment action rows to policy space, in place (the inverse of
+    /// [`ActionTransform::to_env`]).
+    pub fn from_env(&self, norm: &ObsNorm, raw_obs: &[f32], actions: &mut [f32]) {
+        if let Some(b) = &self.base {
+            b.apply(norm, raw_obs, actions, -1.0);
+        }
+        if let Some(an) = &self.action_norm {
+            an.apply(actions);
+        }
+    }
+
+    /// The checkpoint form of a policy-space `model`: the transform folded
+    /// into its weights (see [`fold_action_norm`], [`fold_residual`]).
+    pub fn fold(&self, model: &ActorCritic, norm: &ObsNorm) -> Result<ActorCritic> {
+        let m = match &self.action_norm {
+            Some(an) => fold_action_norm(model, an, false)?,
+            None => model.clone(),
+        };
+        match &self.base {
+            Some(b) => fold_residual(&m, b, norm, false),
+            None => Ok(m),
+        }
+    }
+
+    /// The policy-space model of a folded checkpoint (the inverse of
+    /// [`ActionTransform::fold`]).
+    pub fn unfold(&self, folded: &ActorCritic, norm: &ObsNorm) -> Result<ActorCritic> {
+        let m = match &self.base {
+            Some(b) => fold_residual(folded, b, norm, true)?,
+            None => folded.clone(),
+        };
+        match &self.action_norm {
+            Some(an) => fold_action_norm(&m, an, true),
+            None => Ok(m),
+        }
+    }
+
+    /// The transform a BC checkpoint was trained through, from its sidecar
+    /// (the `residual` hyper-parameter and the action standardisation).
+    pub fn of_checkpoint(meta: &CheckpointMeta, limits: &[[f32; 2]]) -> Result<Self> {
+        let residual = match meta.hyper_parameters.get("residual") {
+            Some(v) => serde_json::from_value::<Residual>(v.clone())
+                .map_err(|e| TrainError::Config(format!("checkpoint residual setting: {e}")))?,
+            None => Residual::Absolute,
+        };
+        Ok(ActionTransform {
+            action_norm: meta.action_norm.clone(),
+            base: ResidualBase::new(residual, &meta.obs_keys, limits)?,
+        })
+    }
 }
 
 /// Training progress stored in a checkpoint.

@@ -127,6 +127,11 @@ pub struct BcConfig {
     pub obs_keys: Vec<String>,
     /// Normalise observations by the training demos' mean and std.
     pub normalize_obs: bool,
+    /// Added to each observation std before dividing (in the observation's
+    /// units: rad, rad/s, m, quaternion). On a hundred demos the wrist joints
+    /// and the tool orientation vary by only 0.002-0.004; 0.1 instead of the
+    /// default 0.01 did not change lift success (27-33% at the best epoch).
+    pub obs_std_eps: f64,
     /// Train on actions standardised by the training demos' per-joint mean
     /// and std (folded back into the saved weights). Joint targets
     /// normalised by ±2 pi limits move by ~0.005 per step, below what an
@@ -141,6 +146,11 @@ pub struct BcConfig {
     /// beaten `absolute`, 0-3/30 against 1-4/30; `absolute` was not rerun
     /// on the DART demos). Needs `prev_action` among the observation keys.
     pub residual: Residual,
+    /// Standard deviation of Gaussian noise added to the normalised
+    /// training observations, each batch afresh (0 = none): the policy sees
+    /// states a little off the demos with the demos' actions. The residual
+    /// base's columns stay clean, since the targets are relative to them.
+    pub obs_noise: f64,
     /// Filter key of the training demos.
     pub train_key: String,
     /// Filter key of the validation demos (empty = no validation).
@@ -168,8 +178,10 @@ impl Default for BcConfig {
             save_every: 0,
             obs_keys: super::bc_obs_keys(),
             normalize_obs: true,
+            obs_std_eps: super::nn::STD_EPS,
             standardize_actions: true,
             residual: Residual::PrevAction,
+            obs_noise: 0.0,
             train_key: "train".into(),
             valid_key: "valid".into(),
             threads: 0,
@@ -262,7 +274,9 @@ pub struct PpoConfig {
     pub bc_passes_per_iteration: Option<f64>,
     /// DAPG-style geometric decay of lambda_BC per iteration (1 = constant).
     pub bc_coef_decay: f64,
-    /// Warm start: a BC checkpoint whose actor initialises the policy.
+    /// Warm start: a BC checkpoint whose actor initialises the policy; the
+    /// actor then takes the checkpoint's hidden sizes and activation (which
+    /// replace `actor_hidden` and `activation`, the critic's too).
     pub warm_start: Option<String>,
     /// Filter key of the expert demos.
     pub train_key: String,
@@ -366,6 +380,12 @@ impl BcConfig {
         if self.obs_keys.is_empty() {
             return bad("obs_keys is empty");
         }
+        if !(self.obs_std_eps.is_finite() && self.obs_std_eps > 0.0) {
+            return bad("obs_std_eps must be positive");
+        }
+        if !(self.obs_noise.is_finite() && self.obs_noise >= 0.0) {
+            return bad("obs_noise must be finite and >= 0");
+        }
         if self.train_key.is_empty() {
             return bad("train_key is empty");
         }
@@ -377,7 +397,8 @@ impl BcConfig {
 }
 
 /// Reads a config file over `base`: TOML for `.toml`, JSON otherwise; the
-/// fields it sets replace those of `base`, unknown fields are an error.
+/// fields it sets replace those of `base` (nested tables field by field),
+/// unknown fields are an error.
 pub fn load_config_over<T: Serialize + serde::de::DeserializeOwned>(
     path: &Path,
     base: T,
@@ -399,10 +420,26 @@ pub fn load_config_over<T: Serialize + serde::de::DeserializeOwned>(
         return Err(perr("expected a table of settings".into()));
     };
     let mut merged = serde_json::to_value(base).map_err(|e| perr(e.to_string()))?;
-    if let serde_json::Value::Object(m) = &mut merged {
-        m.extend(over);
-    }
+    merge(&mut merged, serde_json::Value::Object(over));
     serde_json::from_value(merged).map_err(|e| perr(e.to_string()))
+}
+
+/// Writes `over` onto `base`: tables merge key by key (so a nested table
+/// sets only the fields it names), anything else replaces.
+fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
 }
 
 /// Reads a config file: TOML for `.toml`, JSON otherwise; missing fields
@@ -439,6 +476,12 @@ mod tests {
         let j = dir.path().join("c.json");
         std::fs::write(&j, "{\"loss\": \"mse\", \"hidden\": [64]}").unwrap();
         let b: BcConfig = load_config(&j).unwrap();
+        let mut nested = serde_json::json!({"a": {"x": 1, "y": 2}, "b": 3});
+        merge(&mut nested, serde_json::json!({"a": {"y": 5}, "c": 4}));
+        assert_eq!(
+            nested,
+            serde_json::json!({"a": {"x": 1, "y": 5}, "b": 3, "c": 4})
+        );
         assert_eq!(
             (b.loss, b.hidden.clone(), b.batch_size),
             (BcLoss::Mse, vec![64], 512)

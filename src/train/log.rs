@@ -172,6 +172,29 @@ pub fn read_csv(path: &Path) -> Result<Vec<Column>> {
     Ok(cols)
 }
 
+/// When a run first reached its best evaluated success: `(best success,
+/// iteration, seconds since the run started)` from the `eval_success` and
+/// `seconds` columns of its log; `None` when it never evaluated.
+pub fn time_to_best(path: &Path) -> Result<Option<(f64, usize, f64)>> {
+    let cols = read_csv(path)?;
+    let column = |name: &str| cols.iter().find(|(n, _)| n == name).map(|(_, p)| p);
+    let (Some(success), Some(seconds)) = (column("eval_success"), column("seconds")) else {
+        return Ok(None);
+    };
+    let best = success
+        .iter()
+        .map(|p| p.1)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let Some(&(iteration, _)) = success.iter().find(|p| p.1 >= best) else {
+        return Ok(None);
+    };
+    let at = seconds
+        .iter()
+        .find(|p| p.0 == iteration)
+        .map_or(0.0, |p| p.1);
+    Ok(Some((best, iteration as usize, at)))
+}
+
 fn register_font() -> bool {
     static FONT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *FONT.get_or_init(|| {
@@ -260,3 +283,39 @@ pub fn plot_csv(csv: &Path, png: &Path) -> Result<usize> {
 /// A progress report handed to the caller after each epoch or iteration
 /// (the CLI draws a progress bar from it).
 pub type Progress<'a> = &'a mut dyn FnMut(&LogRow, usize);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_to_best_is_the_first_row_reaching_the_best_success() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("log.csv");
+        let mut log = CsvLog::open(&p, false).unwrap();
+        for (it, s, t) in [(1, None, 1.0), (2, Some(0.5), 2.5), (3, Some(0.9), 4.0)]
+            .into_iter()
+            .chain([(4, Some(0.9), 6.0), (5, Some(0.2), 8.0)])
+        {
+            log.write(&LogRow {
+                iteration: it,
+                eval_success: s,
+                seconds: t,
+                ..Default::default()
+            })
+            .unwrap();
+        }
+        drop(log);
+        assert_eq!(time_to_best(&p).unwrap(), Some((0.9, 3, 4.0)));
+        let q = dir.path().join("none.csv");
+        let mut log = CsvLog::open(&q, false).unwrap();
+        log.write(&LogRow {
+            iteration: 1,
+            seconds: 1.0,
+            ..Default::default()
+        })
+        .unwrap();
+        drop(log);
+        assert_eq!(time_to_best(&q).unwrap(), None);
+    }
+}

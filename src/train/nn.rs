@@ -369,11 +369,16 @@ impl AdamW {
 
 /// Added to the standard deviation before dividing (RSL-RL's empirical
 /// normalisation uses the same): a dimension that never varies in the data
-/// does not blow up tiny deviations at run time.
+/// does not blow up tiny deviations at run time. The default of
+/// [`ObsNorm::std_eps`], and what checkpoints without one used.
 pub const STD_EPS: f64 = 1e-2;
 
+fn default_std_eps() -> f64 {
+    STD_EPS
+}
+
 /// Empirical observation normalisation: running mean and variance
-/// (parallel-combined batches), applied as `(x - mean) / (std + 0.01)`
+/// (parallel-combined batches), applied as `(x - mean) / (std + std_eps)`
 /// and clipped to ±`clip`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObsNorm {
@@ -387,6 +392,9 @@ pub struct ObsNorm {
     pub enabled: bool,
     /// Clip of the normalised values.
     pub clip: f64,
+    /// Added to each standard deviation (in the observation's own units).
+    #[serde(default = "default_std_eps")]
+    pub std_eps: f64,
 }
 
 impl ObsNorm {
@@ -398,6 +406,7 @@ impl ObsNorm {
             count: 0.0,
             enabled,
             clip: 10.0,
+            std_eps: STD_EPS,
         }
     }
 
@@ -446,7 +455,7 @@ impl ObsNorm {
         }
         for r in rows.chunks_exact_mut(d) {
             for ((x, m), v) in r.iter_mut().zip(&self.mean).zip(&self.var) {
-                let z = (f64::from(*x) - m) / (v.sqrt() + STD_EPS);
+                let z = (f64::from(*x) - m) / (v.sqrt() + self.std_eps);
                 *x = z.clamp(-self.clip, self.clip) as f32;
             }
         }

@@ -9,7 +9,7 @@
 //! schedule, a geometric decay of lambda_BC and a warm start from a BC
 //! checkpoint.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 
 use candle_core::{Device, Tensor};
@@ -18,7 +18,9 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::checkpoint::{self, ActionSpec, ActorCritic, Arch, CheckpointMeta, TrainProgress};
+use super::checkpoint::{
+    self, ActionSpec, ActionTransform, ActorCritic, Arch, CheckpointMeta, TrainProgress,
+};
 use super::config::PpoConfig;
 use super::demos::{DemoSet, DemoSource};
 use super::env::RlEnv;
@@ -122,6 +124,13 @@ pub struct PpoLearner {
     bc_rng: ChaCha8Rng,
     /// Expert pairs (BC-PPO).
     pub demos: Option<DemoSet>,
+    /// Whether rollouts update the observation normaliser (not after a warm
+    /// start, whose actor was trained on the checkpoint's statistics).
+    pub update_norm: bool,
+    /// From the policy's action space to the environment's: the identity,
+    /// or after a warm start the BC checkpoint's standardisation and
+    /// residual base, so PPO's steps keep BC's scale.
+    pub transform: ActionTransform,
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
@@ -156,6 +165,8 @@ impl PpoLearner {
             rng: nn::rng(seed.wrapping_add(1)),
             bc_rng: nn::rng(seed.wrapping_add(2)),
             demos: None,
+            update_norm: true,
+            transform: ActionTransform::default(),
         })
     }
 
@@ -167,7 +178,9 @@ impl PpoLearner {
         &mut self,
         raw: &[f32],
     ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>)> {
-        self.norm.update(raw);
+        if self.update_norm {
+            self.norm.update(raw);
+        }
         let mut o = raw.to_vec();
         self.norm.apply(&mut o);
         let dev = self.model.device.clone();
@@ -187,6 +200,25 @@ impl PpoLearner {
         let logp: Vec<f32> = self.model.policy.log_prob(&mu_t, &at)?.to_vec1()?;
         let v: Vec<f32> = self.model.value(&x)?.to_vec1()?;
         Ok((o, a, logp, mu, v))
+    }
+
+    /// The policy as a checkpoint holds it: [`PpoLearner::transform`]
+    /// folded into the weights.
+    pub fn saved_model(&self) -> Result<ActorCritic> {
+        if self.transform.is_identity() {
+            return Ok(self.model.clone());
+        }
+        self.transform.fold(&self.model, &self.norm)
+    }
+
+    /// Mean environment actions (deterministic policy) for raw observation rows.
+    pub fn mean_env_actions(&self, rows: Vec<f32>) -> Result<Vec<f32>> {
+        let raw = (!self.transform.is_identity()).then(|| rows.clone());
+        let mut a = super::bc::mean_actions(&self.model, &self.norm, rows)?;
+        if let Some(raw) = raw {
+            self.transform.to_env(&self.norm, &raw, &mut a);
+        }
+        Ok(a)
     }
 
     /// Values of raw observations (normaliser not updated).
@@ -368,7 +400,7 @@ pub fn train_ppo<E: RlEnv>(
     progress: super::log::Progress<'_>,
 ) -> Result<PpoSummary> {
     let PpoRun {
-        cfg,
+        mut cfg,
         mut env,
         spec,
         action,
@@ -382,6 +414,27 @@ pub fn train_ppo<E: RlEnv>(
     cfg.validate()?;
     let (od, ad) = (env.obs_dim(), env.act_dim());
     let nenv = env.num_envs();
+    // A warm start's actor is the BC network as it was trained (its
+    // standardisation and residual base unfolded from the checkpoint), with
+    // its shape and activation.
+    let warm = match &cfg.warm_start {
+        Some(ws) => {
+            let (m, bc_model) = checkpoint::load(Path::new(ws), &device)?;
+            if m.arch.obs_dim != od || m.arch.act_dim != ad {
+                return Err(TrainError::Dimension(format!(
+                    "warm start {ws}: its actor maps {} observation values to {} actions, \
+                     the environment has {od} and {ad}",
+                    m.arch.obs_dim, m.arch.act_dim
+                )));
+            }
+            let transform = ActionTransform::of_checkpoint(&m, &action.limits())?;
+            let unfolded = transform.unfold(&bc_model, &m.obs_norm)?;
+            cfg.actor_hidden = unfolded.arch.actor_hidden.clone();
+            cfg.activation = m.arch.activation;
+            Some((ws.clone(), m, unfolded, transform))
+        }
+        None => None,
+    };
     let mut learner = PpoLearner::new(&cfg, od, ad, seed, &device)?;
     let mut source = None;
     if let Some((set, src)) = demos {
@@ -406,27 +459,22 @@ pub fn train_ppo<E: RlEnv>(
     };
     let ck_dir = out.join("checkpoints");
     std::fs::create_dir_all(&ck_dir).map_err(super::io_err(&ck_dir))?;
-    if let Some(ws) = &cfg.warm_start {
-        let p = std::path::Path::new(ws);
-        let (m, bc_model) = checkpoint::load(p, &device)?;
-        if m.arch.obs_dim != od || m.arch.act_dim != ad || m.arch.actor_hidden != cfg.actor_hidden {
-            return Err(TrainError::Dimension(format!(
-                "warm start {ws}: actor {}-{:?}-{} does not match {od}-{:?}-{ad}",
-                m.arch.obs_dim, m.arch.actor_hidden, m.arch.act_dim, cfg.actor_hidden
-            )));
-        }
+    if let Some((ws, m, bc_model, transform)) = warm {
         learner
             .model
             .store
-            .load_from(&bc_model.store.to_map(), "actor.", p)?;
-        // Keep the policy's initial exploration noise rather than BC's learned std.
-        let ls = Tensor::full(cfg.init_std.ln() as f32, ad, &device)?;
-        learner.model.policy.log_std.set(&ls)?;
+            .load_from(&bc_model.store.to_map(), "actor.", Path::new(&ws))?;
         if m.obs_norm.dim() == od {
             learner.norm = m.obs_norm.clone();
             learner.norm.enabled = cfg.normalize_obs;
+            learner.update_norm = false;
         }
-        tracing::info!("warm start from {ws}");
+        // BC-PPO's expert pairs in the policy's action space.
+        if let Some(d) = learner.demos.as_mut() {
+            transform.from_env(&learner.norm, &d.obs, &mut d.actions);
+        }
+        learner.transform = transform;
+        tracing::info!("warm start from {ws} (exploration from BC's learned std)");
     }
     let mut meta = CheckpointMeta {
         algorithm: algorithm.into(),
@@ -437,7 +485,7 @@ pub fn train_ppo<E: RlEnv>(
             .map(|s| s.kind.name().to_string())
             .unwrap_or_else(|| "toy".into()),
         obs_keys: cfg.obs_keys.clone(),
-        arch: learner.model.arch.clone(),
+        arch: learner.saved_model()?.arch.clone(),
         obs_norm: learner.norm.clone(),
         action,
         dataset: source,
@@ -454,7 +502,7 @@ pub fn train_ppo<E: RlEnv>(
     let mut best: Option<(f64, usize)> = None;
     if resume && ck_dir.join("last.json").is_file() {
         let (m, loaded) = checkpoint::load(&ck_dir.join("last.json"), &device)?;
-        if m.arch != learner.model.arch || m.algorithm != algorithm {
+        if m.arch != meta.arch || m.algorithm != algorithm {
             return Err(TrainError::Checkpoint {
                 path: ck_dir.join("last.json"),
                 detail: format!(
@@ -463,7 +511,7 @@ pub fn train_ppo<E: RlEnv>(
                 ),
             });
         }
-        learner.model = loaded;
+        learner.model = learner.transform.unfold(&loaded, &m.obs_norm)?;
         learner.opt = AdamW::new(learner.model.store.vars(), m.progress.lr, cfg.weight_decay)?;
         checkpoint::load_optimizer(
             &ck_dir,
@@ -509,7 +557,13 @@ pub fn train_ppo<E: RlEnv>(
         let sigma = learner.model.policy.std()?;
         for _ in 0..cfg.steps_per_env {
             let (o, a, lp, mu, v) = learner.act(&obs)?;
-            let b = env.step(&a)?;
+            let b = if learner.transform.is_identity() {
+                env.step(&a)?
+            } else {
+                let mut env_a = a.clone();
+                learner.transform.to_env(&learner.norm, &obs, &mut env_a);
+                env.step(&env_a)?
+            };
             for e in 0..nenv {
                 let mut rew = b.rewards[e];
                 ep_ret[e] += f64::from(rew);
@@ -584,40 +638,49 @@ pub fn train_ppo<E: RlEnv>(
             .as_ref()
             .filter(|_| cfg.eval_every > 0 && (it % cfg.eval_every == 0 || it == cfg.iterations))
         {
-            let (model, norm) = (&learner.model, &learner.norm);
             let rep = eval::evaluate(
                 spec,
                 &cfg.obs_keys,
                 cfg.eval_episodes,
                 seed ^ 0x5eed,
                 cfg.threads,
-                |rows| super::bc::mean_actions(model, norm, rows),
+                |rows| learner.mean_env_actions(rows),
             )?;
             row.eval_success = Some(rep.success.rate);
             meta.progress.success = Some(rep.success.rate);
             if best.is_none_or(|b| rep.success.rate > b.0) {
                 best = Some((rep.success.rate, it));
                 meta.progress.best_success = Some(rep.success.rate);
-                checkpoint::save(&ck_dir, "best", &learner.model, &meta, None)?;
+                checkpoint::save(&ck_dir, "best", &learner.saved_model()?, &meta, None)?;
             }
         }
         if cfg.save_every > 0 && it % cfg.save_every == 0 {
             checkpoint::save(
                 &ck_dir,
                 &format!("iter_{it:05}"),
-                &learner.model,
+                &learner.saved_model()?,
                 &meta,
                 None,
             )?;
         }
-        summary.last_checkpoint =
-            checkpoint::save(&ck_dir, "last", &learner.model, &meta, Some(&learner.opt))?;
+        summary.last_checkpoint = checkpoint::save(
+            &ck_dir,
+            "last",
+            &learner.saved_model()?,
+            &meta,
+            Some(&learner.opt),
+        )?;
         summary.iterations = it;
         log.write(&row)?;
         progress(&row, cfg.iterations);
     }
-    summary.last_checkpoint =
-        checkpoint::save(&ck_dir, "last", &learner.model, &meta, Some(&learner.opt))?;
+    summary.last_checkpoint = checkpoint::save(
+        &ck_dir,
+        "last",
+        &learner.saved_model()?,
+        &meta,
+        Some(&learner.opt),
+    )?;
     summary.best_success = best;
     summary.steps_per_s = steps_this_run as f64 / t0.elapsed().as_secs_f64().max(1e-9);
     if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
