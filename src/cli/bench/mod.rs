@@ -1,11 +1,13 @@
 //! `dexbridge bench`: the measurements behind the `BENCHMARKS*.md` figures.
 //!
-//! Each benchmark is one subcommand with its own module: `sim` (simulator
-//! throughput against MuJoCo) and `train` (BC training throughput against
-//! PyTorch).
+//! Each benchmark is one subcommand with its own module: `latency` (the
+//! teleop pipeline against a Unix socket), `sim` (simulator throughput
+//! against MuJoCo), `table` (the thesis' results table on our simulator)
+//! and `train` (BC training throughput against PyTorch).
 
 mod latency;
 mod sim;
+mod table;
 mod train;
 
 use std::path::{Path, PathBuf};
@@ -22,6 +24,10 @@ pub enum BenchCommand {
     /// and pick-and-place, on one thread and on all threads, and the same
     /// episode replayed in MuJoCo for comparison.
     Sim(sim::SimArgs),
+    /// The thesis' Table 4.1 on our simulator: virtual-operator demos
+    /// through the bridge, then BC, BC-PPO (thesis and fixes) and PPO,
+    /// each scored by success rate, with time to converge and total time.
+    Table(table::TableArgs),
     /// BC training throughput (24-512-512-21 MLE, AdamW, batch 512) in
     /// candle against PyTorch on the CPU, measured in the same run.
     Train(train::TrainBenchArgs),
@@ -32,6 +38,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Latency(args) => latency::run(args),
         BenchCommand::Sim(args) => sim::run(args),
+        BenchCommand::Table(args) => table::run(args),
         BenchCommand::Train(args) => train::run(args),
     }
 }

@@ -1,0 +1,504 @@
+//! `dexbridge bench table`: the thesis' Table 4.1 on our simulator. For
+//! each task it records demonstrations with the virtual operator through the
+//! teleop bridge, keeps the successes and splits them trajectory-wise, then
+//! trains pure BC (MLE), BC-PPO as the thesis ran it, BC-PPO with the fixes
+//! (warm start from the BC run, several passes over the demos per
+//! iteration, lambda_BC annealed) and, on lift, PPO on the dense reward. Each
+//! run's best checkpoint (chosen by the trainer's own success evaluations)
+//! is scored on fresh seeds; the time to that best evaluation and the run's
+//! total time are reported beside the thesis' figures.
+//!
+//! Every step runs the command a user would type (`teleop`, `dataset
+//! filter/split`, `train ...`), and every run's configuration is written
+//! into its folder, so each row can be reproduced on its own.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use dexbridge::expert::ActionNoise;
+use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::teleop::session::run_session;
+use dexbridge::teleop::SessionControl;
+use dexbridge::train::checkpoint::Policy;
+use dexbridge::train::config::load_config_over;
+use dexbridge::train::eval::{evaluate_policy, EvalReport};
+use dexbridge::train::log::time_to_best;
+use dexbridge::train::{BcConfig, BcLoss, PpoConfig};
+use dexbridge_datasets::curation;
+use serde::{Deserialize, Serialize};
+
+use crate::cli::run_command;
+use crate::cli::teleop::{session_config, SessionArgs};
+
+/// `dexbridge bench table` arguments.
+#[derive(Debug, clap::Args)]
+pub struct TableArgs {
+    /// Folder for the demonstrations, the runs and the table (created; it
+    /// must not hold an earlier table's datasets unless `--reuse-demos`).
+    #[arg(long, default_value = "build/table")]
+    pub dir: PathBuf,
+    /// Tasks, in order.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [TaskKind::Lift, TaskKind::PickPlace])]
+    pub tasks: Vec<TaskKind>,
+    /// Settings over the embedded defaults (TOML or JSON; nested tables
+    /// `[bc]`, `[bc_ppo_thesis]`, `[bc_ppo_fixes]`, `[ppo]` set single fields).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Seed of the demonstrations, the splits and the trainers.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Use the demonstration datasets already in `--dir` instead of
+    /// recording them (their recording time is then not in the total).
+    #[arg(long)]
+    pub reuse_demos: bool,
+    /// Print the rows as JSON as well.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Everything the table runs, with the defaults that fit the whole table
+/// in under an hour on a 2-core machine.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TableConfig {
+    /// Virtual-operator episodes recorded per task.
+    pub demos: usize,
+    /// Fraction of the successful episodes held out for validation.
+    pub val_ratio: f64,
+    /// DART noise the simulator adds while the demos are recorded (the
+    /// clean commands are the labels).
+    pub action_noise: ActionNoise,
+    /// Episodes of the final evaluation of each run's best checkpoint.
+    pub eval_episodes: usize,
+    /// Seed of the final evaluation (the trainers evaluate on others).
+    pub eval_seed: u64,
+    /// Pure BC.
+    pub bc: BcConfig,
+    /// BC-PPO as the thesis ran it (appendix B), for a budget of iterations.
+    pub bc_ppo_thesis: PpoConfig,
+    /// BC-PPO with the fixes: its actor starts from BC's best checkpoint
+    /// (taking its shape and activation) on BC's observation.
+    pub bc_ppo_fixes: PpoConfig,
+    /// PPO on the dense reward (lift only, as in the thesis).
+    pub ppo: PpoConfig,
+}
+
+impl Default for TableConfig {
+    fn default() -> Self {
+        // MLE as in the thesis, on BC's other defaults; its best epoch came
+        // early (epoch 2 of 30 on 80 lift demos), hence 20 epochs each
+        // evaluated.
+        let bc = BcConfig {
+            loss: BcLoss::Mle,
+            epochs: 20,
+            eval_every: 1,
+            eval_episodes: 30,
+            train_key: "success_train".into(),
+            valid_key: "success_valid".into(),
+            ..BcConfig::default()
+        };
+        let bc_ppo_thesis = PpoConfig {
+            iterations: 200,
+            eval_every: 20,
+            eval_episodes: 30,
+            save_every: 0,
+            train_key: "success_train".into(),
+            ..PpoConfig::bc_ppo()
+        };
+        // The fixes: BC's network as the start (trained on in BC's action
+        // space), a full pass over the demos every iteration, lambda_BC from
+        // 1 decaying by 1% per iteration, and a small fixed rate: at 1e-5 a
+        // few iterations of 384 noisy transitions already cost half of BC's
+        // success, at 3e-6 it held (47-60% against BC's 57% on 80 lift demos).
+        let bc_ppo_fixes = PpoConfig {
+            iterations: 60,
+            eval_every: 5,
+            lr: 3e-6,
+            schedule: "fixed".into(),
+            bc_coef: 1.0,
+            bc_coef_decay: 0.99,
+            bc_passes_per_iteration: Some(1.0),
+            ..bc_ppo_thesis.clone()
+        };
+        let ppo = PpoConfig {
+            iterations: 200,
+            eval_every: 20,
+            eval_episodes: 30,
+            save_every: 0,
+            ..PpoConfig::default()
+        };
+        TableConfig {
+            demos: 100,
+            val_ratio: 0.2,
+            // Clean demos: at 0.005 / 0.01 rad the virtual operator (which
+            // does not correct the perturbation) failed 16% / 42% of lift
+            // episodes and BC on the successes did no better.
+            action_noise: ActionNoise::default(),
+            eval_episodes: 30,
+            eval_seed: 123,
+            bc,
+            bc_ppo_thesis,
+            bc_ppo_fixes,
+            ppo,
+        }
+    }
+}
+
+/// The methods of the table, in row order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Behavioural cloning alone.
+    Bc,
+    /// BC-PPO with the thesis' settings.
+    BcPpoThesis,
+    /// BC-PPO with the fixes.
+    BcPpoFixes,
+    /// PPO on the dense reward.
+    Ppo,
+}
+
+impl Method {
+    fn label(self) -> &'static str {
+        match self {
+            Method::Bc => "Pure BC",
+            Method::BcPpoThesis => "BC-PPO (thesis)",
+            Method::BcPpoFixes => "BC-PPO (fixes)",
+            Method::Ppo => "Pure PPO (dense)",
+        }
+    }
+
+    fn folder(self) -> &'static str {
+        match self {
+            Method::Bc => "bc",
+            Method::BcPpoThesis => "bc-ppo-thesis",
+            Method::BcPpoFixes => "bc-ppo-fixes",
+            Method::Ppo => "ppo",
+        }
+    }
+
+    /// The thesis' Table 4.1 figures on the UR5 + Adapt Hand: success,
+    /// convergence and total seconds (PPO: the Franka lift, the only robot
+    /// it was run on).
+    fn thesis(self, task: TaskKind) -> &'static str {
+        match (task, self) {
+            (TaskKind::Lift, Method::Bc) => "86.7%, 101 s, 380 s",
+            (TaskKind::Lift, Method::BcPpoThesis) => "83.3%, 1449 s, 2898 s",
+            (TaskKind::PickPlace, Method::Bc) => "70.0%, 169 s, 508 s",
+            (TaskKind::PickPlace, Method::BcPpoThesis) => "63.3%, 1598 s, 3994 s",
+            (_, Method::Ppo) => "Franka lift only: 100%, 286 s, 537 s",
+            (_, Method::BcPpoFixes) => "proposed, not run",
+        }
+    }
+}
+
+/// One row of the table.
+#[derive(Debug, Clone, Serialize)]
+pub struct TableRow {
+    /// Task.
+    pub task: TaskKind,
+    /// Method.
+    pub method: Method,
+    /// Final evaluation of the run's best checkpoint.
+    pub eval: EvalReport,
+    /// Iteration (BC: epoch) of the best of the trainer's evaluations.
+    pub best_iteration: Option<usize>,
+    /// Seconds from the start of training to that evaluation.
+    pub converge_s: Option<f64>,
+    /// Seconds the whole training run took.
+    pub total_s: f64,
+    /// The checkpoint scored.
+    pub checkpoint: PathBuf,
+}
+
+/// What the demonstrations of one task were.
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoSummary {
+    /// Task.
+    pub task: TaskKind,
+    /// The dataset.
+    pub dataset: PathBuf,
+    /// Episodes recorded.
+    pub episodes: usize,
+    /// Of those, successful (the demos).
+    pub successes: usize,
+    /// Training and validation episodes of the split.
+    pub train: usize,
+    /// Validation episodes.
+    pub valid: usize,
+    /// Seconds of recording (0 when reused).
+    pub seconds: f64,
+}
+
+/// Runs `dexbridge bench table`.
+pub fn run(args: TableArgs) -> Result<()> {
+    let cfg = match &args.config {
+        Some(p) => load_config_over(p, TableConfig::default())
+            .with_context(|| format!("reading {}", p.display()))?,
+        None => TableConfig::default(),
+    };
+    anyhow::ensure!(cfg.demos > 0, "demos must be at least 1");
+    anyhow::ensure!(cfg.eval_episodes > 0, "eval_episodes must be at least 1");
+    std::fs::create_dir_all(&args.dir)
+        .with_context(|| format!("creating {}", args.dir.display()))?;
+    write_json(&args.dir.join("table-config.json"), &cfg)?;
+    let started = Instant::now();
+    let mut demos = Vec::new();
+    let mut rows = Vec::new();
+    for &task in &args.tasks {
+        let d = record_demos(&args, &cfg, task)?;
+        println!(
+            "{task}: {}/{} demos successful ({} train / {} valid) in {:.0} s -> {}",
+            d.successes,
+            d.episodes,
+            d.train,
+            d.valid,
+            d.seconds,
+            d.dataset.display()
+        );
+        let mut methods = vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes];
+        if task == TaskKind::Lift {
+            methods.push(Method::Ppo);
+        }
+        for method in methods {
+            let row = train_and_score(&args, &cfg, task, method, &d.dataset)?;
+            println!(
+                "{task} {}: {} (best at {}), {:.0} s",
+                method.label(),
+                row.eval.success,
+                row.converge_s.map_or("-".into(), |s| format!("{s:.0} s")),
+                row.total_s
+            );
+            rows.push(row);
+        }
+        demos.push(d);
+    }
+    let total = started.elapsed().as_secs_f64();
+    let md = markdown(&demos, &rows, &cfg, total);
+    let md_path = args.dir.join("table.md");
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    write_json(
+        &args.dir.join("table.json"),
+        &serde_json::json!({ "demos": demos, "rows": rows, "total_s": total }),
+    )?;
+    println!("\n{md}\n(written to {})", md_path.display());
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    }
+    Ok(())
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(value)?)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Records (or reuses) the task's virtual-operator demos, filters the
+/// successes into `mask/success` and splits them into
+/// `success_train` / `success_valid`.
+fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<DemoSummary> {
+    let path = args.dir.join(format!("{}.h5", task.name()));
+    let mut seconds = 0.0;
+    let episodes;
+    if path.exists() {
+        if !args.reuse_demos {
+            bail!(
+                "{} exists: pass --reuse-demos to train on it, or choose another --dir",
+                path.display()
+            );
+        }
+        let ds = dexbridge_datasets::Dataset::open(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        episodes = curation::info(&ds)?.episodes;
+    } else {
+        let mut session = SessionArgs::virtual_operator(
+            task,
+            cfg.demos,
+            args.seed,
+            format!("table-{}-{}", task.name(), std::process::id()),
+        );
+        session.noise.action_noise = cfg.action_noise.arm_sigma;
+        session.noise.hand_noise = Some(cfg.action_noise.hand_sigma);
+        session.noise.noise_steps = cfg.action_noise.correlation_steps;
+        let session_cfg = session_config(&session, Some(path.clone()), None)?;
+        let t = Instant::now();
+        let report = run_session(&session_cfg, &SessionControl::default())
+            .with_context(|| format!("recording {task} demos"))?;
+        seconds = t.elapsed().as_secs_f64();
+        episodes = report.episodes as usize;
+    }
+    let kept = curation::filter(
+        &path,
+        "success",
+        &curation::FilterSpec {
+            success_only: true,
+            ..Default::default()
+        },
+    )
+    .with_context(|| format!("filtering {}", path.display()))?;
+    anyhow::ensure!(
+        kept.len() >= 2,
+        "{}: {} successful episodes, too few to split",
+        path.display(),
+        kept.len()
+    );
+    let split = curation::split(&path, cfg.val_ratio, args.seed, Some("success"))
+        .with_context(|| format!("splitting {}", path.display()))?;
+    Ok(DemoSummary {
+        task,
+        dataset: path,
+        episodes,
+        successes: kept.len(),
+        train: split.train.len(),
+        valid: split.valid.len(),
+        seconds,
+    })
+}
+
+/// Trains one method on the task's demos and scores its best checkpoint.
+fn train_and_score(
+    args: &TableArgs,
+    cfg: &TableConfig,
+    task: TaskKind,
+    method: Method,
+    dataset: &Path,
+) -> Result<TableRow> {
+    let task_dir = args.dir.join(task.name());
+    let out = task_dir.join(method.folder());
+    if out.exists() {
+        bail!(
+            "{} exists from an earlier table: remove it or choose another --dir",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(&task_dir)
+        .with_context(|| format!("creating {}", task_dir.display()))?;
+    let config_path = task_dir.join(format!("{}.json", method.folder()));
+    let (command, config) = match method {
+        Method::Bc => ("bc", serde_json::to_value(&cfg.bc)?),
+        Method::BcPpoThesis => ("bc-ppo", serde_json::to_value(&cfg.bc_ppo_thesis)?),
+        Method::BcPpoFixes => {
+            let warm = task_dir
+                .join(Method::Bc.folder())
+                .join("checkpoints/best.json");
+            anyhow::ensure!(
+                warm.is_file(),
+                "{}: the fixes start from BC's best checkpoint, which the BC run did not write \
+                 (give bc.eval_every > 0)",
+                warm.display()
+            );
+            let fixes = PpoConfig {
+                obs_keys: cfg.bc.obs_keys.clone(),
+                normalize_obs: cfg.bc.normalize_obs,
+                warm_start: Some(warm.display().to_string()),
+                ..cfg.bc_ppo_fixes.clone()
+            };
+            ("bc-ppo", serde_json::to_value(&fixes)?)
+        }
+        Method::Ppo => ("ppo", serde_json::to_value(&cfg.ppo)?),
+    };
+    write_json(&config_path, &config)?;
+    let (out_s, config_s, data_s) = (
+        out.display().to_string(),
+        config_path.display().to_string(),
+        dataset.display().to_string(),
+    );
+    let seed = args.seed.to_string();
+    let mut line = vec![
+        "train",
+        command,
+        "--task",
+        task.name(),
+        "--config",
+        &config_s,
+        "--out",
+        &out_s,
+        "--seed",
+        &seed,
+    ];
+    if method != Method::Ppo {
+        line.extend(["--dataset", &data_s]);
+    }
+    println!("{task} {}: dexbridge {}", method.label(), line.join(" "));
+    let t = Instant::now();
+    run_command(&line)?;
+    let total_s = t.elapsed().as_secs_f64();
+    if crate::cli::train::interrupted() {
+        bail!(
+            "interrupted: {} holds the checkpoint of the run in progress; the table is incomplete",
+            out.display()
+        );
+    }
+    let best = time_to_best(&out.join("log.csv"))?;
+    let checkpoints = out.join("checkpoints");
+    let checkpoint = [checkpoints.join("best.json"), checkpoints.join("last.json")]
+        .into_iter()
+        .find(|p| p.is_file())
+        .with_context(|| format!("{} holds no checkpoint", checkpoints.display()))?;
+    let policy = Policy::load(&checkpoint)?;
+    let eval = evaluate_policy(
+        &policy,
+        &TaskSpec::new(task),
+        cfg.eval_episodes,
+        cfg.eval_seed,
+        0,
+    )
+    .with_context(|| format!("evaluating {}", checkpoint.display()))?;
+    Ok(TableRow {
+        task,
+        method,
+        eval,
+        best_iteration: best.map(|b| b.1),
+        converge_s: best.map(|b| b.2),
+        total_s,
+        checkpoint,
+    })
+}
+
+/// The table in Markdown, with the thesis' figures beside ours.
+fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s: f64) -> String {
+    let mut md = String::from(
+        "| task | method | success (95% CI) | time to best | total time | failures (never grasped / dropped / not released / timed out) | thesis (success, conv., total) |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        let s = &r.eval.success;
+        let f = &r.eval.failures;
+        md.push_str(&format!(
+            "| {} | {} | {}/{} ({:.1}%, {:.0}-{:.0}%) | {} | {:.0} s | {} / {} / {} / {} | {} |\n",
+            r.task,
+            r.method.label(),
+            s.successes,
+            s.episodes,
+            100.0 * s.rate,
+            100.0 * s.ci_low,
+            100.0 * s.ci_high,
+            match (r.converge_s, r.best_iteration) {
+                (Some(t), Some(i)) => format!("{t:.0} s (it. {i})"),
+                _ => "-".into(),
+            },
+            r.total_s,
+            f.never_grasped,
+            f.dropped_in_transport,
+            f.not_released,
+            f.timed_out,
+            r.method.thesis(r.task),
+        ));
+    }
+    md.push('\n');
+    for d in demos {
+        md.push_str(&format!(
+            "- {}: {} virtual-operator episodes through the bridge, {} successful ({} train / {} valid), recorded in {:.0} s\n",
+            d.task, d.episodes, d.successes, d.train, d.valid, d.seconds
+        ));
+    }
+    md.push_str(&format!(
+        "- final evaluation: {} episodes at seed {} of each run's best checkpoint; whole table {:.0} s ({:.1} min)\n",
+        cfg.eval_episodes,
+        cfg.eval_seed,
+        total_s,
+        total_s / 60.0
+    ));
+    md
+}
