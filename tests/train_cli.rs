@@ -167,3 +167,78 @@ fn bad_input_is_a_one_line_error() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing"));
 }
+
+#[test]
+fn bench_table_runs_every_method_and_keeps_earlier_results() {
+    // The whole chain on a tiny budget: demos through the bridge, the
+    // success filter and split, the four trainers, the final evaluations.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("tiny.toml");
+    let small = "iterations = 1\neval_every = 1\neval_episodes = 2\nnum_envs = 2\n";
+    std::fs::write(
+        &cfg,
+        format!(
+            "demos = 3\neval_episodes = 2\n[bc]\nepochs = 1\neval_episodes = 2\nhidden = [32, 32]\n\
+             [bc_ppo_thesis]\n{small}[bc_ppo_fixes]\n{small}[ppo]\n{small}"
+        ),
+    )
+    .unwrap();
+    let table = dir.path().join("table");
+    let args = |extra: &[&str]| {
+        let mut a = vec![
+            "bench".to_string(),
+            "table".into(),
+            "--tasks".into(),
+            "lift".into(),
+            "--dir".into(),
+            table.display().to_string(),
+            "--config".into(),
+            cfg.display().to_string(),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let out = bin().args(args(&["--json"])).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let md = std::fs::read_to_string(table.join("table.md")).unwrap();
+    for method in [
+        "Pure BC",
+        "BC-PPO (thesis)",
+        "BC-PPO (fixes)",
+        "Pure PPO (dense)",
+    ] {
+        assert!(
+            md.contains(&format!("| lift | {method} |")),
+            "{method}:\n{md}"
+        );
+    }
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(table.join("table.json")).unwrap()).unwrap();
+    assert_eq!(rows["rows"].as_array().map(Vec::len), Some(4));
+    assert_eq!(rows["rows"][0]["eval"]["success"]["episodes"], 2);
+    // The fixes started from BC's checkpoint, on BC's observation.
+    let fixes: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(table.join("lift/bc-ppo-fixes.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(fixes["warm_start"]
+        .as_str()
+        .unwrap()
+        .ends_with("bc/checkpoints/best.json"));
+    // A second table in the same folder refuses rather than overwrite.
+    let before = std::fs::metadata(table.join("lift.h5")).unwrap().len();
+    let again = bin().args(args(&[])).output().unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--reuse-demos"));
+    let again = bin().args(args(&["--reuse-demos"])).output().unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("exists from an earlier table"));
+    assert_eq!(
+        std::fs::metadata(table.join("lift.h5")).unwrap().len(),
+        before
+    );
+}
