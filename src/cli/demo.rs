@@ -2,8 +2,9 @@
 //! sessions on both tasks, the virtual operator's tracking frames going
 //! through the whole bridge (JSON decoding, validation, retargeting, the
 //! iceoryx2 pipeline, the simulator), episodes recorded into HDF5 with
-//! success labels,
-//! filtered to the successes and split trajectory-wise, then a brief BC run
+//! success labels (a third of them with DART noise of 0.005 rad and a third
+//! with 0.01 rad injected into the executed targets), filtered to the
+//! successes and split trajectory-wise, then a brief BC run
 //! on the lift demos (the `train bc` defaults: MSE on `prev_action`
 //! residuals, cosine-decayed lr, the best of the epochs' 10-episode
 //! success evaluations kept) evaluated by success rate in the simulator,
@@ -18,9 +19,12 @@ use anyhow::Context;
 use dexbridge::sim::TaskKind;
 use dexbridge_datasets::{curation, Dataset};
 
-use dexbridge::teleop::session::run_session;
+use super::teleop::record_virtual_operator;
 
-use super::teleop::{session_config, SessionArgs};
+/// DART noise levels of the demo's episodes, a third each (arm sigma, rad):
+/// BC on clean virtual-operator demos alone reaches about half the lift
+/// success it reaches on this mix.
+const NOISE_LEVELS: [f32; 3] = [0.0, 0.005, 0.01];
 
 /// BC epochs of the demo: the default schedule's lr has decayed by then and
 /// each epoch on the demo's few lift episodes takes seconds.
@@ -60,15 +64,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     );
     for task in [TaskKind::Lift, TaskKind::PickPlace] {
         let out = args.dir.join(format!("{}.h5", task.name()));
-        let session = SessionArgs::virtual_operator(
-            task,
-            args.episodes,
-            args.seed,
-            format!("demo-{}-{}", task.name(), std::process::id()),
-        );
-        let cfg = session_config(&session, Some(out.clone()), None)?;
         let started = std::time::Instant::now();
-        let summary = run_session(&cfg, &dexbridge::teleop::SessionControl::default())?;
+        let parts =
+            record_virtual_operator(task, args.episodes, args.seed, &NOISE_LEVELS, &out, "demo")?;
         let seconds = started.elapsed().as_secs_f64();
         let filter = curation::FilterSpec {
             success_only: true,
@@ -80,13 +78,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .with_context(|| format!("splitting {}", out.display()))?;
         let ds = Dataset::open(&out).with_context(|| format!("reading back {}", out.display()))?;
         let info = curation::info(&ds)?;
+        let by_level: Vec<String> = parts
+            .iter()
+            .map(|(sigma, r)| format!("{}/{} at noise {sigma}", r.successes, r.episodes))
+            .collect();
         println!(
-            "  {:<10} success {:>5.1}% ({}/{} episodes, {:.1} s)  dataset {} ({} episodes, {} steps; \
+            "  {:<10} success {} ({:.1} s)  dataset {} ({} episodes, {} steps; \
              mask/success {}, train {} / valid {})",
             task.name(),
-            100.0 * summary.success_rate,
-            summary.successes,
-            summary.episodes,
+            by_level.join(", "),
             seconds,
             out.display(),
             info.episodes,

@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::teleop::session::run_session;
+use dexbridge::teleop::session::{run_session, SessionReport};
 use dexbridge::teleop::stages;
 use dexbridge::teleop::{OperatorConfig, SessionConfig, SessionControl, SourceSpec};
 use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
@@ -110,6 +110,44 @@ impl SessionArgs {
             noise: NoiseArgs::default(),
         }
     }
+}
+
+/// Records `episodes` virtual-operator episodes of `task` into the dataset
+/// `out` (created or appended to) in equal parts, one `--fast` session per
+/// DART noise level of `noise_levels` (arm sigma in rad; the first parts take
+/// the remainder), each with its own seed. Returns each part's level and
+/// session report.
+pub fn record_virtual_operator(
+    task: TaskKind,
+    episodes: usize,
+    seed: u64,
+    noise_levels: &[f32],
+    out: &std::path::Path,
+    name: &str,
+) -> Result<Vec<(f32, SessionReport)>> {
+    if noise_levels.is_empty() {
+        bail!("no noise levels to record at");
+    }
+    let parts = noise_levels.len();
+    let mut reports = Vec::with_capacity(parts);
+    for (part, &sigma) in noise_levels.iter().enumerate() {
+        let n = episodes / parts + usize::from(part < episodes % parts);
+        if n == 0 {
+            continue;
+        }
+        let mut session = SessionArgs::virtual_operator(
+            task,
+            n,
+            seed.wrapping_mul(parts as u64).wrapping_add(part as u64),
+            format!("{name}-{}-{part}-{}", task.name(), std::process::id()),
+        );
+        session.noise.action_noise = sigma;
+        let cfg = session_config(&session, Some(out.to_path_buf()), None)?;
+        let report = run_session(&cfg, &SessionControl::default())
+            .with_context(|| format!("recording {task} episodes at noise {sigma}"))?;
+        reports.push((sigma, report));
+    }
+    Ok(reports)
 }
 
 /// What a session writes and how it reports (the recorder's outputs).

@@ -16,10 +16,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use dexbridge::expert::ActionNoise;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::teleop::session::run_session;
-use dexbridge::teleop::SessionControl;
 use dexbridge::train::checkpoint::Policy;
 use dexbridge::train::config::load_config_over;
 use dexbridge::train::eval::{evaluate_policy, EvalReport};
@@ -29,7 +26,7 @@ use dexbridge_datasets::curation;
 use serde::{Deserialize, Serialize};
 
 use crate::cli::run_command;
-use crate::cli::teleop::{session_config, SessionArgs};
+use crate::cli::teleop::record_virtual_operator;
 
 /// `dexbridge bench table` arguments.
 #[derive(Debug, clap::Args)]
@@ -66,9 +63,11 @@ pub struct TableConfig {
     pub demos: usize,
     /// Fraction of the successful episodes held out for validation.
     pub val_ratio: f64,
-    /// DART noise the simulator adds while the demos are recorded (the
-    /// clean commands are the labels).
-    pub action_noise: ActionNoise,
+    /// DART noise levels of the demos: the episodes are recorded in equal
+    /// parts, one session per level, with this arm-joint sigma (rad; the
+    /// hand joints get half, correlated over 20 steps). The simulator
+    /// executes the perturbed targets and the clean commands are the labels.
+    pub noise_levels: Vec<f32>,
     /// Episodes of the final evaluation of each run's best checkpoint.
     pub eval_episodes: usize,
     /// Seed of the final evaluation (the trainers evaluate on others).
@@ -131,10 +130,11 @@ impl Default for TableConfig {
         TableConfig {
             demos: 100,
             val_ratio: 0.2,
-            // Clean demos: at 0.005 / 0.01 rad the virtual operator (which
-            // does not correct the perturbation) failed 16% / 42% of lift
-            // episodes and BC on the successes did no better.
-            action_noise: ActionNoise::default(),
+            // A third clean, a third at 0.005 rad and a third at 0.01 rad: BC
+            // (MSE) on 80 clean lift demos peaked at 30-57% in one epoch; on
+            // this mix (64 demos kept) it reached 73% on the final
+            // evaluation, MLE 97% at its best epoch.
+            noise_levels: vec![0.0, 0.005, 0.01],
             eval_episodes: 30,
             eval_seed: 123,
             bc,
@@ -312,21 +312,17 @@ fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<D
             .with_context(|| format!("reading {}", path.display()))?;
         episodes = curation::info(&ds)?.episodes;
     } else {
-        let mut session = SessionArgs::virtual_operator(
+        let t = Instant::now();
+        let reports = record_virtual_operator(
             task,
             cfg.demos,
             args.seed,
-            format!("table-{}-{}", task.name(), std::process::id()),
-        );
-        session.noise.action_noise = cfg.action_noise.arm_sigma;
-        session.noise.hand_noise = Some(cfg.action_noise.hand_sigma);
-        session.noise.noise_steps = cfg.action_noise.correlation_steps;
-        let session_cfg = session_config(&session, Some(path.clone()), None)?;
-        let t = Instant::now();
-        let report = run_session(&session_cfg, &SessionControl::default())
-            .with_context(|| format!("recording {task} demos"))?;
+            &cfg.noise_levels,
+            &path,
+            "table",
+        )?;
         seconds = t.elapsed().as_secs_f64();
-        episodes = report.episodes as usize;
+        episodes = reports.iter().map(|(_, r)| r.episodes).sum();
     }
     let kept = curation::filter(
         &path,
@@ -489,8 +485,8 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
     md.push('\n');
     for d in demos {
         md.push_str(&format!(
-            "- {}: {} virtual-operator episodes through the bridge, {} successful ({} train / {} valid), recorded in {:.0} s\n",
-            d.task, d.episodes, d.successes, d.train, d.valid, d.seconds
+            "- {}: {} virtual-operator episodes through the bridge (DART noise {:?} rad in equal parts), {} successful ({} train / {} valid), recorded in {:.0} s\n",
+            d.task, d.episodes, cfg.noise_levels, d.successes, d.train, d.valid, d.seconds
         ));
     }
     md.push_str(&format!(
