@@ -9,7 +9,6 @@ use std::sync::Arc;
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::bc::{mean_actions, train_bc, BcRun};
-use dexbridge::train::bench::{bench_table, BenchTableArgs};
 use dexbridge::train::checkpoint::{self, ActionSpec, ActorCritic, Arch, Policy};
 use dexbridge::train::demos::{
     from_expert, load_hdf5, write_expert_dataset, DemoSet, DemoSource, Demos,
@@ -190,25 +189,6 @@ fn eval_is_deterministic_for_a_seed() {
     }
     assert_eq!(a.success.episodes, 3);
     assert!(a.mean_length > 0.0 && a.mean_length <= 120.0);
-
-    // The results table evaluates the same checkpoint by its recorded task.
-    let (rows, md) = bench_table(&BenchTableArgs {
-        runs: vec![("bc-test".into(), dir.path().to_path_buf())],
-        task: None,
-        episodes: 1,
-        seed: 9,
-        threads: 1,
-    })
-    .unwrap();
-    assert_eq!(rows.len(), 1);
-    assert_eq!(rows[0].task, TaskKind::Lift);
-    assert!(
-        md.lines()
-            .nth(2)
-            .unwrap()
-            .starts_with("| bc-test | bc-mse | lift | "),
-        "{md}"
-    );
 }
 
 fn toy_cfg() -> PpoConfig {
@@ -679,31 +659,4 @@ fn resumed_bc_matches_an_uninterrupted_run() {
     );
     let log = std::fs::read_to_string(b.path().join("log.csv")).unwrap();
     assert_eq!(log.lines().count(), 7);
-}
-
-/// Prints the results table of checkpoints given as
-/// `DEXBRIDGE_TABLE_RUNS="label=PATH,label=PATH"` (30 episodes, seed 0):
-/// `cargo test --test train_core results_table -- --ignored --nocapture`.
-#[test]
-#[ignore = "evaluates real checkpoints; run with --ignored"]
-fn results_table() {
-    let runs = std::env::var("DEXBRIDGE_TABLE_RUNS").unwrap_or_default();
-    let runs: Vec<(String, std::path::PathBuf)> = runs
-        .split(',')
-        .filter_map(|kv| kv.split_once('='))
-        .map(|(k, v)| (k.to_string(), v.into()))
-        .collect();
-    let episodes = std::env::var("DEXBRIDGE_TABLE_EPISODES")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(30);
-    let (_, md) = bench_table(&BenchTableArgs {
-        runs,
-        task: None,
-        episodes,
-        seed: 0,
-        threads: 0,
-    })
-    .unwrap();
-    println!("{md}");
 }

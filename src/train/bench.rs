@@ -1,7 +1,7 @@
 //! Benchmarks of the trainers: BC training throughput of candle against
 //! PyTorch on the same network (24-512-512-21 ReLU, MLE loss, AdamW, batch
-//! 512), measured in the same run (`bench/torch_bc.py`), and the results
-//! table (success rate with 95% interval of each checkpoint on its task).
+//! 512), measured in the same run (`bench/torch_bc.py`). The results table
+//! is `dexbridge bench table`.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -9,11 +9,10 @@ use std::process::Command;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{ActorCritic, Arch, Policy};
+use super::checkpoint::{ActorCritic, Arch};
 use super::config::Activation;
 use super::nn::{self, AdamW};
-use super::{eval, Result, TrainError};
-use crate::sim::{TaskKind, TaskSpec};
+use super::Result;
 
 /// Arguments of [`bench_train`].
 #[derive(Debug, Clone)]
@@ -155,92 +154,6 @@ pub fn bench_train(args: &BenchTrainArgs) -> Result<BenchTrainReport> {
         results,
         pytorch_error,
     })
-}
-
-/// Arguments of [`bench_table`].
-#[derive(Debug, Clone)]
-pub struct BenchTableArgs {
-    /// (label, checkpoint) pairs; the checkpoint's task is used unless `task` is set.
-    pub runs: Vec<(String, PathBuf)>,
-    /// Evaluate every checkpoint on this task instead.
-    pub task: Option<TaskKind>,
-    /// Episodes per checkpoint.
-    pub episodes: usize,
-    /// Seed.
-    pub seed: u64,
-    /// Threads (0 = one per core).
-    pub threads: usize,
-}
-
-/// One row of the table.
-#[derive(Debug, Clone, Serialize)]
-pub struct TableRow {
-    /// Label.
-    pub label: String,
-    /// Algorithm from the checkpoint.
-    pub algorithm: String,
-    /// Task.
-    pub task: TaskKind,
-    /// The evaluation.
-    pub report: eval::EvalReport,
-}
-
-/// Evaluates each checkpoint and returns the rows and a Markdown table.
-pub fn bench_table(args: &BenchTableArgs) -> Result<(Vec<TableRow>, String)> {
-    let mut rows = Vec::new();
-    for (label, path) in &args.runs {
-        let policy = Policy::load(path)?;
-        let task = match args.task {
-            Some(t) => t,
-            None => match policy.meta.task.as_str() {
-                "lift" => TaskKind::Lift,
-                "pick-place" => TaskKind::PickPlace,
-                other => {
-                    return Err(TrainError::Config(format!(
-                        "{}: checkpoint task {other:?} is not a simulator task; pass a task",
-                        path.display()
-                    )))
-                }
-            },
-        };
-        let report = eval::evaluate_policy(
-            &policy,
-            &TaskSpec::new(task),
-            args.episodes,
-            args.seed,
-            args.threads,
-        )?;
-        rows.push(TableRow {
-            label: label.clone(),
-            algorithm: policy.meta.algorithm.clone(),
-            task,
-            report,
-        });
-    }
-    let mut md = String::from(
-        "| run | algorithm | task | success | 95% CI | mean length | never grasped | dropped | not released | timed out |\n|---|---|---|---|---|---|---|---|---|---|\n",
-    );
-    for r in &rows {
-        let s = &r.report.success;
-        let f = &r.report.failures;
-        md.push_str(&format!(
-            "| {} | {} | {} | {}/{} ({:.0}%) | {:.0}-{:.0}% | {:.0} | {} | {} | {} | {} |\n",
-            r.label,
-            r.algorithm,
-            r.task,
-            s.successes,
-            s.episodes,
-            100.0 * s.rate,
-            100.0 * s.ci_low,
-            100.0 * s.ci_high,
-            r.report.mean_length,
-            f.never_grasped,
-            f.dropped_in_transport,
-            f.not_released,
-            f.timed_out
-        ));
-    }
-    Ok((rows, md))
 }
 
 #[cfg(test)]

@@ -15,8 +15,7 @@
 //!   toy problem);
 //! - [`eval`]: success rate, episode length and failure modes in the simulator;
 //! - [`log`]: the CSV log of iterations and its PNG plots;
-//! - [`bench`]: the training-throughput benchmark against PyTorch and the
-//!   results table.
+//! - [`bench`]: the training-throughput benchmark against PyTorch.
 
 pub mod bc;
 pub mod bench;
