@@ -401,6 +401,32 @@ impl NoiseProcess {
     }
 }
 
+/// One simulator step of `action`, with the next sample of `noise` added to
+/// the executed targets when there is one. Returns the step and its label:
+/// the joint targets the clean action commands from this state (without
+/// noise, what was executed).
+pub fn step_with_noise(
+    env: &mut Env,
+    action: [f32; ACTION_DIM],
+    noise: Option<&mut NoiseProcess>,
+) -> Result<(crate::sim::Step, [f32; ACTION_DIM]), SimError> {
+    match noise {
+        Some(p) => {
+            let label = env.command_for(&action);
+            let mut noisy = action;
+            for (v, n) in noisy.iter_mut().zip(p.sample()) {
+                *v += n;
+            }
+            Ok((env.step(&noisy)?, label))
+        }
+        None => {
+            let step = env.step(&action)?;
+            let label = step.applied;
+            Ok((step, label))
+        }
+    }
+}
+
 /// [`run_episode`] with `noise` injected into the executed actions:
 /// `on_step(obs, state, step, label)` also gets the label, the joint targets
 /// the simulator would have commanded for the clean expert action from the
@@ -420,21 +446,7 @@ pub fn run_episode_with(
     loop {
         let a = expert.act();
         let state = env.state();
-        let (step, label) = match process.as_mut() {
-            Some(p) => {
-                let label = env.command_for(&a);
-                let mut noisy = a;
-                for (v, n) in noisy.iter_mut().zip(p.sample()) {
-                    *v += n;
-                }
-                (env.step(&noisy)?, label)
-            }
-            None => {
-                let step = env.step(&a)?;
-                let label = step.applied;
-                (step, label)
-            }
-        };
+        let (step, label) = step_with_noise(env, a, process.as_mut())?;
         max_h = max_h.max(step.info.cube_height);
         on_step(&obs, &state, &step, &label);
         if step.done {

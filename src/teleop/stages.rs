@@ -26,7 +26,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde::Serialize;
 
 use super::{SessionConfig, SessionControl, SourceSpec, VirtualOperator};
-use crate::expert::{episode_seed, NoiseProcess};
+use crate::expert::{episode_seed, step_with_noise, NoiseProcess};
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::task::{BOX_SIDE, CUBE_SIDE};
 use crate::sim::{Env, Observation, TaskKind, CONTROL_DT, URDF};
@@ -537,21 +537,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
             let state = env.state();
             // With DART noise the label is the clean command as the
             // simulator would have applied it from this state.
-            let (step, label) = match noise.as_mut() {
-                Some(p) => {
-                    let label = env.command_for(&action);
-                    let mut noisy = action;
-                    for (v, n) in noisy.iter_mut().zip(p.sample()) {
-                        *v += n;
-                    }
-                    (env.step(&noisy)?, label)
-                }
-                None => {
-                    let step = env.step(&action)?;
-                    let label = step.applied;
-                    (step, label)
-                }
-            };
+            let (step, label) = step_with_noise(&mut env, action, noise.as_mut())?;
             let applied_ns = now_ns();
             sim_time += DT;
             report.steps += 1;
