@@ -532,6 +532,35 @@ pub fn train_ppo<E: RlEnv>(
     }
     let mut log = CsvLog::open(&out.join("log.csv"), resume && start > 0)?;
     let t0 = std::time::Instant::now();
+    let success_of = |spec: &TaskSpec, learner: &PpoLearner| -> Result<f64> {
+        let rep = eval::evaluate(
+            spec,
+            &cfg.obs_keys,
+            cfg.eval_episodes,
+            seed ^ 0x5eed,
+            cfg.threads,
+            |rows| learner.mean_env_actions(rows),
+        )?;
+        Ok(rep.success.rate)
+    };
+    // A warm start is scored before any update (logged as iteration 0), so
+    // `best` is never worse, on the trainer's evaluation, than the policy
+    // the run started from.
+    if let Some(spec) = spec
+        .as_ref()
+        .filter(|_| cfg.warm_start.is_some() && start == 0 && cfg.eval_every > 0)
+    {
+        let rate = success_of(spec, &learner)?;
+        best = Some((rate, 0));
+        meta.progress.best_success = Some(rate);
+        checkpoint::save(&ck_dir, "best", &learner.saved_model()?, &meta, None)?;
+        log.write(&LogRow {
+            iteration: 0,
+            eval_success: Some(rate),
+            seconds: t0.elapsed().as_secs_f64(),
+            ..Default::default()
+        })?;
+    }
     let mut obs = env.reset()?;
     let mut ep_ret = vec![0f64; nenv];
     let mut summary = PpoSummary {
@@ -638,19 +667,12 @@ pub fn train_ppo<E: RlEnv>(
             .as_ref()
             .filter(|_| cfg.eval_every > 0 && (it % cfg.eval_every == 0 || it == cfg.iterations))
         {
-            let rep = eval::evaluate(
-                spec,
-                &cfg.obs_keys,
-                cfg.eval_episodes,
-                seed ^ 0x5eed,
-                cfg.threads,
-                |rows| learner.mean_env_actions(rows),
-            )?;
-            row.eval_success = Some(rep.success.rate);
-            meta.progress.success = Some(rep.success.rate);
-            if best.is_none_or(|b| rep.success.rate > b.0) {
-                best = Some((rep.success.rate, it));
-                meta.progress.best_success = Some(rep.success.rate);
+            let rate = success_of(spec, &learner)?;
+            row.eval_success = Some(rate);
+            meta.progress.success = Some(rate);
+            if best.is_none_or(|b| rate > b.0) {
+                best = Some((rate, it));
+                meta.progress.best_success = Some(rate);
                 checkpoint::save(&ck_dir, "best", &learner.saved_model()?, &meta, None)?;
             }
         }
