@@ -30,8 +30,12 @@ const NOISE_LEVELS: [f32; 3] = [0.0, 0.005, 0.01];
 /// each epoch on the demo's few lift episodes takes seconds.
 const BC_EPOCHS: usize = 10;
 
-/// Episodes of each of the demo's per-epoch success evaluations.
-const BC_EVAL_EPISODES: &str = "10";
+/// Episodes of each of the demo's per-epoch success evaluations (about 3 s
+/// each on two cores).
+const BC_EVAL_EPISODES: &str = "20";
+
+/// Episodes of the final evaluation of the demo's BC checkpoint.
+const FINAL_EVAL_EPISODES: &str = "30";
 
 /// `dexbridge demo` arguments.
 #[derive(Debug, clap::Args)]
@@ -39,10 +43,10 @@ pub struct DemoArgs {
     /// Folder for the datasets (created; existing datasets there are appended to).
     #[arg(long, default_value = "build/demo")]
     pub dir: PathBuf,
-    /// Episodes per task. Default 60: BC on 16 clean lift demos stays near
-    /// 0% success; on 48 it reaches about half, and the whole demo takes
-    /// about a minute on two cores.
-    #[arg(long, default_value_t = 60)]
+    /// Episodes per task. Default 90 (about 65 lift demos kept of the
+    /// noise mix): on 36 demos the brief BC run reached 20%; the whole demo
+    /// takes about two minutes on two cores.
+    #[arg(long, default_value_t = 90)]
     pub episodes: usize,
     /// Seed of the run.
     #[arg(long, default_value_t = 0)]
@@ -133,14 +137,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .join("best.json")
             .display()
             .to_string();
-        println!("evaluating {ckpt} on 10 seeded lift episodes");
+        println!("evaluating {ckpt} on {FINAL_EVAL_EPISODES} seeded lift episodes");
         super::run_command(&[
             "eval",
             &ckpt,
             "--task",
             "lift",
             "--episodes",
-            "10",
+            FINAL_EVAL_EPISODES,
             "--seed",
             &seed,
         ])?;
