@@ -99,6 +99,22 @@ pub fn mean_actions(model: &ActorCritic, norm: &ObsNorm, mut rows: Vec<f32>) -> 
     Ok(model.policy.forward_mean(&x)?.flatten_all()?.to_vec1()?)
 }
 
+/// Mean environment actions of raw observation rows for a `model` that
+/// acts in the space of `transform` (BC's standardised residuals).
+pub fn env_actions(
+    model: &ActorCritic,
+    norm: &ObsNorm,
+    transform: &ActionTransform,
+    rows: Vec<f32>,
+) -> Result<Vec<f32>> {
+    let raw = (!transform.is_identity()).then(|| rows.clone());
+    let mut a = mean_actions(model, norm, rows)?;
+    if let Some(raw) = raw {
+        transform.to_env(norm, &raw, &mut a);
+    }
+    Ok(a)
+}
+
 /// The observation width a task gives for `keys` and its action width.
 pub fn task_dims(spec: &TaskSpec, keys: &[String]) -> Result<(usize, Vec<[f32; 2]>)> {
     let mut env = Env::new(spec.clone(), URDF)?;
@@ -252,15 +268,6 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
      -> Result<PathBuf> {
         checkpoint::save(&ck_dir, name, &fold(model, &meta.obs_norm)?, meta, opt)
     };
-    let policy_actions =
-        |model: &ActorCritic, norm: &ObsNorm, rows: Vec<f32>| -> Result<Vec<f32>> {
-            let raw = (!transform.is_identity()).then(|| rows.clone());
-            let mut a = mean_actions(model, norm, rows)?;
-            if let Some(raw) = raw {
-                transform.to_env(norm, &raw, &mut a);
-            }
-            Ok(a)
-        };
     // Observation noise spares the residual base's columns.
     let mut clean_columns = vec![false; obs_dim];
     if let Some(b) = &base {
@@ -324,25 +331,15 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                 interrupted = true;
                 break;
             }
-            let (o, a) = if cfg.obs_noise > 0.0 {
-                let (mut o, a) = demos.train.gather(chunk);
-                norm.apply(&mut o);
-                for (v, (e, clean)) in o.iter_mut().zip(
-                    nn::randn(&mut noise_rng, chunk.len() * obs_dim)
-                        .iter()
-                        .zip(clean_columns.iter().cycle()),
-                ) {
-                    if !clean {
-                        *v += cfg.obs_noise as f32 * e;
-                    }
-                }
-                (
-                    nn::matrix(o, obs_dim, &device)?,
-                    nn::matrix(a, demos.train.act_dim, &device)?,
-                )
-            } else {
-                batch(&demos.train, chunk, &norm, &device)?
-            };
+            let (mut o, a) = batch(&demos.train, chunk, &norm, &device)?;
+            if cfg.obs_noise > 0.0 {
+                let noise: Vec<f32> = nn::randn(&mut noise_rng, chunk.len() * obs_dim)
+                    .into_iter()
+                    .zip(clean_columns.iter().cycle())
+                    .map(|(e, &clean)| if clean { 0.0 } else { cfg.obs_noise as f32 * e })
+                    .collect();
+                o = (o + nn::matrix(noise, obs_dim, &device)?)?;
+            }
             let loss = bc_loss(&model, cfg.loss, o, &a)?;
             let l = f64::from(loss.to_scalar::<f32>()?);
             if !l.is_finite() {
@@ -389,7 +386,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                 cfg.eval_episodes,
                 seed ^ 0x5eed,
                 cfg.threads,
-                |r| policy_actions(&model, &norm, r),
+                |r| env_actions(&model, &norm, &transform, r),
             )?;
             row.eval_success = Some(rep.success.rate);
             row.success = Some(rep.success.rate);

@@ -205,20 +205,12 @@ impl PpoLearner {
     /// The policy as a checkpoint holds it: [`PpoLearner::transform`]
     /// folded into the weights.
     pub fn saved_model(&self) -> Result<ActorCritic> {
-        if self.transform.is_identity() {
-            return Ok(self.model.clone());
-        }
         self.transform.fold(&self.model, &self.norm)
     }
 
     /// Mean environment actions (deterministic policy) for raw observation rows.
     pub fn mean_env_actions(&self, rows: Vec<f32>) -> Result<Vec<f32>> {
-        let raw = (!self.transform.is_identity()).then(|| rows.clone());
-        let mut a = super::bc::mean_actions(&self.model, &self.norm, rows)?;
-        if let Some(raw) = raw {
-            self.transform.to_env(&self.norm, &raw, &mut a);
-        }
-        Ok(a)
+        super::bc::env_actions(&self.model, &self.norm, &self.transform, rows)
     }
 
     /// Values of raw observations (normaliser not updated).
@@ -696,13 +688,17 @@ pub fn train_ppo<E: RlEnv>(
         log.write(&row)?;
         progress(&row, cfg.iterations);
     }
-    summary.last_checkpoint = checkpoint::save(
-        &ck_dir,
-        "last",
-        &learner.saved_model()?,
-        &meta,
-        Some(&learner.opt),
-    )?;
+    // Every iteration saved `last`; a run that did none (already complete,
+    // or stopped before its first) saves the state it holds.
+    if summary.iterations == start {
+        summary.last_checkpoint = checkpoint::save(
+            &ck_dir,
+            "last",
+            &learner.saved_model()?,
+            &meta,
+            Some(&learner.opt),
+        )?;
+    }
     summary.best_success = best;
     summary.steps_per_s = steps_this_run as f64 / t0.elapsed().as_secs_f64().max(1e-9);
     if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
