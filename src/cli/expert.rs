@@ -53,9 +53,12 @@ pub struct NoiseArgs {
     #[arg(long, value_name = "SIGMA")]
     pub hand_noise: Option<f32>,
     /// Correlation time of the injected noise in control steps (1 = white).
-    #[arg(long, value_name = "STEPS", default_value_t = 20.0)]
+    #[arg(long, value_name = "STEPS", default_value_t = DEFAULT_NOISE_STEPS)]
     pub noise_steps: f32,
 }
+
+/// Default correlation time of the injected noise (control steps).
+const DEFAULT_NOISE_STEPS: f32 = 20.0;
 
 impl NoiseArgs {
     /// The injected noise these arguments ask for, checked.
@@ -75,7 +78,7 @@ impl Default for NoiseArgs {
         NoiseArgs {
             action_noise: 0.0,
             hand_noise: None,
-            noise_steps: 20.0,
+            noise_steps: DEFAULT_NOISE_STEPS,
         }
     }
 }
