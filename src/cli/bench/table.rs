@@ -160,6 +160,15 @@ pub enum Method {
 }
 
 impl Method {
+    /// The rows of a task: PPO on the dense reward only on lift, as in the thesis.
+    fn of(task: TaskKind) -> Vec<Method> {
+        let mut methods = vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes];
+        if task == TaskKind::Lift {
+            methods.push(Method::Ppo);
+        }
+        methods
+    }
+
     fn label(self) -> &'static str {
         match self {
             Method::Bc => "Pure BC",
@@ -240,6 +249,7 @@ pub fn run(args: TableArgs) -> Result<()> {
     };
     anyhow::ensure!(cfg.demos > 0, "demos must be at least 1");
     anyhow::ensure!(cfg.eval_episodes > 0, "eval_episodes must be at least 1");
+    refuse_to_overwrite(&args)?;
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating {}", args.dir.display()))?;
     write_json(&args.dir.join("table-config.json"), &cfg)?;
@@ -257,11 +267,7 @@ pub fn run(args: TableArgs) -> Result<()> {
             d.seconds,
             d.dataset.display()
         );
-        let mut methods = vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes];
-        if task == TaskKind::Lift {
-            methods.push(Method::Ppo);
-        }
-        for method in methods {
+        for method in Method::of(task) {
             let row = train_and_score(&args, &cfg, task, method, &d.dataset)?;
             println!(
                 "{task} {}: {} (best at {}), {:.0} s",
@@ -289,6 +295,30 @@ pub fn run(args: TableArgs) -> Result<()> {
     Ok(())
 }
 
+/// Refuses, before anything is written, a `--dir` that holds an earlier
+/// table's datasets (unless `--reuse-demos`) or runs.
+fn refuse_to_overwrite(args: &TableArgs) -> Result<()> {
+    for &task in &args.tasks {
+        let data = args.dir.join(format!("{}.h5", task.name()));
+        if data.exists() && !args.reuse_demos {
+            bail!(
+                "{} exists: pass --reuse-demos to train on it, or choose another --dir",
+                data.display()
+            );
+        }
+        for method in Method::of(task) {
+            let out = args.dir.join(task.name()).join(method.folder());
+            if out.exists() {
+                bail!(
+                    "{} exists from an earlier table: remove it or choose another --dir",
+                    out.display()
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(value)?)
         .with_context(|| format!("writing {}", path.display()))
@@ -302,12 +332,6 @@ fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<D
     let mut seconds = 0.0;
     let episodes;
     if path.exists() {
-        if !args.reuse_demos {
-            bail!(
-                "{} exists: pass --reuse-demos to train on it, or choose another --dir",
-                path.display()
-            );
-        }
         let ds = dexbridge_datasets::Dataset::open(&path)
             .with_context(|| format!("reading {}", path.display()))?;
         episodes = curation::info(&ds)?.episodes;
@@ -362,12 +386,6 @@ fn train_and_score(
 ) -> Result<TableRow> {
     let task_dir = args.dir.join(task.name());
     let out = task_dir.join(method.folder());
-    if out.exists() {
-        bail!(
-            "{} exists from an earlier table: remove it or choose another --dir",
-            out.display()
-        );
-    }
     std::fs::create_dir_all(&task_dir)
         .with_context(|| format!("creating {}", task_dir.display()))?;
     let config_path = task_dir.join(format!("{}.json", method.folder()));
