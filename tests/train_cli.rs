@@ -231,6 +231,7 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         .ends_with("bc/checkpoints/best.json"));
     // A second table in the same folder refuses rather than overwrite.
     let before = std::fs::metadata(table.join("lift.h5")).unwrap().len();
+    let config = std::fs::read_to_string(table.join("table-config.json")).unwrap();
     let again = bin().args(args(&[])).output().unwrap();
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("--reuse-demos"));
@@ -240,5 +241,14 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
     assert_eq!(
         std::fs::metadata(table.join("lift.h5")).unwrap().len(),
         before
+    );
+    assert_eq!(
+        std::fs::read_to_string(table.join("table.md")).unwrap(),
+        md,
+        "the earlier table is untouched"
+    );
+    assert_eq!(
+        std::fs::read_to_string(table.join("table-config.json")).unwrap(),
+        config
     );
 }
