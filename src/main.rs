@@ -5,7 +5,26 @@ mod cli;
 
 use clap::Parser;
 
+/// glibc hands freed blocks of 128 KiB and more straight back to the kernel,
+/// so every fresh tensor of a training step (a 512 x 512 activation is 1 MiB)
+/// page-faults in newly zeroed memory: that was two thirds of a BC step.
+/// Keep blocks up to 32 MiB (glibc's ceiling) in the heap and trim it only
+/// past 256 MiB free; the pipeline's own buffers are small and long-lived.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory_for_reuse() {
+    // SAFETY: mallopt only sets allocator parameters; it runs before any
+    // other thread exists. A refused value leaves glibc's default.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory_for_reuse() {}
+
 fn main() -> std::process::ExitCode {
+    keep_freed_memory_for_reuse();
     let args = cli::Cli::parse();
     cli::init_tracing(args.verbose);
     match cli::run(args) {
