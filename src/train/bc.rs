@@ -19,7 +19,8 @@ use super::checkpoint::{
 use super::config::{BcConfig, BcLoss};
 use super::demos::{DemoSet, Demos};
 use super::log::{CsvLog, LogRow};
-use super::nn::{self, AdamW, ObsNorm};
+use super::nn::{self, ObsNorm};
+use super::optim::AdamW;
 use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
 use crate::sim::{Env, TaskSpec, URDF};
 

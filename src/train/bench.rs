@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{ActorCritic, Arch};
 use super::config::Activation;
-use super::nn::{self, AdamW};
+use super::nn;
+use super::optim::AdamW;
 use super::Result;
 
 /// Arguments of [`bench_train`].

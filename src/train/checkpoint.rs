@@ -12,7 +12,8 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{Activation, Residual};
 use super::demos::{denormalise_action, DemoSource};
-use super::nn::{self, AdamW, GaussianPolicy, Mlp, ObsNorm, ParamStore};
+use super::nn::{self, GaussianPolicy, Mlp, ObsNorm, ParamStore};
+use super::optim::AdamW;
 use super::{io_err, Result, TrainError};
 use crate::sim::{Observation, OBS_KEYS};
 use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF, HAND_DOF};

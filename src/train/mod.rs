@@ -26,6 +26,7 @@ pub mod env;
 pub mod eval;
 pub mod log;
 pub mod nn;
+pub mod optim;
 pub mod ppo;
 
 pub use config::{Activation, BcConfig, BcLoss, LrSchedule, PpoConfig, Residual};

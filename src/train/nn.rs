@@ -1,12 +1,12 @@
 //! Neural-network pieces on candle: a named parameter store with seeded
 //! initialisation, MLPs, the Gaussian policy (mean network and a
-//! state-independent learned log std), Adam(W) with gradient-norm clipping,
-//! and empirical observation normalisation.
+//! state-independent learned log std) and empirical observation
+//! normalisation.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -160,8 +160,13 @@ impl Mlp {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         let n = self.layers.len();
+        // The bias enters as `ones(batch, 1) x bias(1, out)`, not as a
+        // broadcast add: its gradient is then one small matmul instead of
+        // candle's sum over the batch axis, which took 14% of a BC step.
+        let ones = Tensor::ones((x.dim(0)?, 1), DType::F32, x.device())?;
         for (i, (w, b)) in self.layers.iter().enumerate() {
-            h = h.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
+            let bias = ones.matmul(&b.as_tensor().unsqueeze(0)?)?;
+            h = (h.matmul(w.as_tensor())? + bias)?;
             if i + 1 < n {
                 h = match self.activation {
                     Activation::Relu => h.relu()?,
@@ -239,131 +244,6 @@ impl GaussianPolicy {
     /// The current standard deviations.
     pub fn std(&self) -> Result<Vec<f32>> {
         Ok(self.log_std.as_tensor().exp()?.to_vec1()?)
-    }
-}
-
-/// Adam with decoupled weight decay (AdamW; plain Adam at decay 0) whose
-/// state can be saved, with global gradient-norm clipping.
-pub struct AdamW {
-    vars: Vec<Var>,
-    m: Vec<Var>,
-    v: Vec<Var>,
-    /// Learning rate.
-    pub lr: f64,
-    /// Decoupled weight decay.
-    pub weight_decay: f64,
-    /// First-moment decay.
-    pub beta1: f64,
-    /// Second-moment decay.
-    pub beta2: f64,
-    /// Denominator epsilon.
-    pub eps: f64,
-    /// Steps taken.
-    pub t: u64,
-}
-
-impl AdamW {
-    /// An optimiser of `vars` with PyTorch's betas and epsilon.
-    pub fn new(vars: Vec<Var>, lr: f64, weight_decay: f64) -> Result<Self> {
-        let mut m = Vec::new();
-        let mut v = Vec::new();
-        for var in &vars {
-            m.push(Var::zeros(var.shape(), DType::F32, var.device())?);
-            v.push(Var::zeros(var.shape(), DType::F32, var.device())?);
-        }
-        Ok(AdamW {
-            vars,
-            m,
-            v,
-            lr,
-            weight_decay,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            t: 0,
-        })
-    }
-
-    /// The global L2 norm of the gradients of the optimised parameters.
-    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
-        let mut total = 0f64;
-        for var in &self.vars {
-            if let Some(g) = grads.get(var.as_tensor()) {
-                total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
-            }
-        }
-        Ok(total.sqrt())
-    }
-
-    /// One step. With `max_grad_norm > 0` the gradients are first scaled by
-    /// `min(1, max_grad_norm / (norm + 1e-6))` (PyTorch's `clip_grad_norm_`).
-    /// Returns the gradient norm before clipping.
-    pub fn step(&mut self, grads: &GradStore, max_grad_norm: f64) -> Result<f64> {
-        let norm = self.grad_norm(grads)?;
-        if !norm.is_finite() {
-            return Err(TrainError::Diverged(format!("gradient norm is {norm}")));
-        }
-        let coef = if max_grad_norm > 0.0 {
-            (max_grad_norm / (norm + 1e-6)).min(1.0)
-        } else {
-            1.0
-        };
-        self.t += 1;
-        let t = self.t as i32;
-        let bc1 = 1.0 - self.beta1.powi(t);
-        let bc2 = 1.0 - self.beta2.powi(t);
-        for ((var, m), v) in self.vars.iter().zip(&self.m).zip(&self.v) {
-            let Some(g) = grads.get(var.as_tensor()) else {
-                continue;
-            };
-            let g = if coef < 1.0 {
-                g.affine(coef, 0.0)?
-            } else {
-                g.clone()
-            };
-            let nm = ((m.as_tensor() * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
-            let nv = ((v.as_tensor() * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
-            let denom = (nv.affine(1.0 / bc2, 0.0)?.sqrt()? + self.eps)?;
-            let upd = (nm.affine(1.0 / bc1, 0.0)? / denom)?;
-            let decayed = var
-                .as_tensor()
-                .affine(1.0 - self.lr * self.weight_decay, 0.0)?;
-            var.set(&(decayed - upd.affine(self.lr, 0.0)?)?)?;
-            m.set(&nm)?;
-            v.set(&nv)?;
-        }
-        Ok(norm)
-    }
-
-    /// Moments by parameter index, for checkpoints.
-    pub fn state_map(&self) -> HashMap<String, Tensor> {
-        let mut out = HashMap::new();
-        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
-            out.insert(format!("m.{i}"), m.as_detached_tensor());
-            out.insert(format!("v.{i}"), v.as_detached_tensor());
-        }
-        out
-    }
-
-    /// Restores moments written by [`AdamW::state_map`].
-    pub fn load_state(&mut self, map: &HashMap<String, Tensor>, t: u64, path: &Path) -> Result<()> {
-        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
-            for (key, var) in [(format!("m.{i}"), m), (format!("v.{i}"), v)] {
-                let src = map.get(&key).ok_or_else(|| TrainError::Checkpoint {
-                    path: path.to_path_buf(),
-                    detail: format!("optimiser state lacks {key}"),
-                })?;
-                if src.dims() != var.dims() {
-                    return Err(TrainError::Checkpoint {
-                        path: path.to_path_buf(),
-                        detail: format!("optimiser state {key} has the wrong shape"),
-                    });
-                }
-                var.set(&src.to_device(var.device())?)?;
-            }
-        }
-        self.t = t;
-        Ok(())
     }
 }
 
@@ -519,20 +399,6 @@ mod tests {
         let h = f64::from(pol.entropy().unwrap().to_scalar::<f32>().unwrap());
         let eh = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln() + s.ln());
         assert!((h - eh).abs() < 1e-5);
-    }
-
-    #[test]
-    fn grad_clipping_bounds_the_step() {
-        let dev = Device::Cpu;
-        let mut store = ParamStore::new();
-        let w = store
-            .add("w", Tensor::new(&[3.0f32, 4.0], &dev).unwrap())
-            .unwrap();
-        let loss = w.as_tensor().sum_all().unwrap().affine(100.0, 0.0).unwrap();
-        let grads = loss.backward().unwrap();
-        let opt = AdamW::new(store.vars(), 0.1, 0.0).unwrap();
-        let n = opt.grad_norm(&grads).unwrap();
-        assert!((n - 100.0 * 2f64.sqrt()).abs() < 1e-3, "{n}");
     }
 
     #[test]

@@ -25,7 +25,8 @@ use super::config::PpoConfig;
 use super::demos::{DemoSet, DemoSource};
 use super::env::RlEnv;
 use super::log::{CsvLog, LogRow};
-use super::nn::{self, AdamW, ObsNorm};
+use super::nn::{self, ObsNorm};
+use super::optim::AdamW;
 use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
 use crate::sim::TaskSpec;
 
