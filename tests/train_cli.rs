@@ -220,6 +220,9 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         serde_json::from_str(&std::fs::read_to_string(table.join("table.json")).unwrap()).unwrap();
     assert_eq!(rows["rows"].as_array().map(Vec::len), Some(4));
     assert_eq!(rows["rows"][0]["eval"]["success"]["episodes"], 2);
+    // Episodes were recorded until exactly `demos` had succeeded.
+    assert_eq!(rows["demos"][0]["successes"], 3, "{}", rows["demos"]);
+    assert!(rows["demos"][0]["episodes"].as_u64().unwrap() >= 3);
     // The fixes started from BC's checkpoint, on BC's observation.
     let fixes: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(table.join("lift/bc-ppo-fixes.json")).unwrap(),

@@ -59,8 +59,13 @@ pub struct TableArgs {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TableConfig {
-    /// Virtual-operator episodes recorded per task.
+    /// Successful virtual-operator demonstrations per task (the thesis'
+    /// 100): episodes are recorded in rounds, each as many as are still
+    /// missing, until this many have succeeded.
     pub demos: usize,
+    /// The most episodes recorded per task in reaching `demos`; fewer
+    /// successes than `demos` by then is an error.
+    pub max_episodes: usize,
     /// Fraction of the successful episodes held out for validation.
     pub val_ratio: f64,
     /// DART noise levels of the demos: the episodes are recorded in equal
@@ -129,6 +134,8 @@ impl Default for TableConfig {
         };
         TableConfig {
             demos: 100,
+            // 100 demos took 140-150 episodes of the noise mix below.
+            max_episodes: 300,
             val_ratio: 0.2,
             // A third clean, a third at 0.005 rad and a third at 0.01 rad: BC
             // (MSE) on 80 clean lift demos peaked at 30-57% in one epoch; on
@@ -248,6 +255,12 @@ pub fn run(args: TableArgs) -> Result<()> {
         None => TableConfig::default(),
     };
     anyhow::ensure!(cfg.demos > 0, "demos must be at least 1");
+    anyhow::ensure!(
+        cfg.max_episodes >= cfg.demos,
+        "max_episodes ({}) must be at least demos ({})",
+        cfg.max_episodes,
+        cfg.demos
+    );
     anyhow::ensure!(cfg.eval_episodes > 0, "eval_episodes must be at least 1");
     refuse_to_overwrite(&args)?;
     std::fs::create_dir_all(&args.dir)
@@ -337,16 +350,8 @@ fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<D
         episodes = curation::info(&ds)?.episodes;
     } else {
         let t = Instant::now();
-        let reports = record_virtual_operator(
-            task,
-            cfg.demos,
-            args.seed,
-            &cfg.noise_levels,
-            &path,
-            "table",
-        )?;
+        episodes = record_until_successes(args.seed, cfg, task, &path)?;
         seconds = t.elapsed().as_secs_f64();
-        episodes = reports.iter().map(|(_, r)| r.episodes).sum();
     }
     let kept = curation::filter(
         &path,
@@ -374,6 +379,38 @@ fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<D
         valid: split.valid.len(),
         seconds,
     })
+}
+
+/// Records rounds of virtual-operator episodes into `path`, each round as
+/// many episodes (split over the noise levels) as successes are still
+/// missing, so the dataset ends with exactly `cfg.demos` successes; returns
+/// the episodes recorded.
+fn record_until_successes(
+    seed: u64,
+    cfg: &TableConfig,
+    task: TaskKind,
+    path: &Path,
+) -> Result<usize> {
+    let (mut episodes, mut successes) = (0, 0);
+    for round in 0u64.. {
+        if successes >= cfg.demos {
+            break;
+        }
+        let n = (cfg.demos - successes).min(cfg.max_episodes - episodes);
+        anyhow::ensure!(
+            n > 0,
+            "{task}: {successes} of {} demos successful after {episodes} episodes (max_episodes)",
+            cfg.demos
+        );
+        // A seed per round far from the others' (each session adds its part).
+        let round_seed = seed.wrapping_add(round.wrapping_mul(1_000_003));
+        let reports =
+            record_virtual_operator(task, n, round_seed, &cfg.noise_levels, path, "table")?;
+        episodes += reports.iter().map(|(_, r)| r.episodes).sum::<usize>();
+        successes += reports.iter().map(|(_, r)| r.successes).sum::<usize>();
+        tracing::info!(%task, round, episodes, successes, "recorded demos");
+    }
+    Ok(episodes)
 }
 
 /// Trains one method on the task's demos and scores its best checkpoint.
@@ -503,8 +540,8 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
     md.push('\n');
     for d in demos {
         md.push_str(&format!(
-            "- {}: {} virtual-operator episodes through the bridge (DART noise {:?} rad in equal parts), {} successful ({} train / {} valid), recorded in {:.0} s\n",
-            d.task, d.episodes, cfg.noise_levels, d.successes, d.train, d.valid, d.seconds
+            "- {}: {} successful demos ({} train / {} valid) from {} virtual-operator episodes through the bridge (DART noise {:?} rad, in equal parts per round), recorded in {:.0} s\n",
+            d.task, d.successes, d.train, d.valid, d.episodes, cfg.noise_levels, d.seconds
         ));
     }
     md.push_str(&format!(
