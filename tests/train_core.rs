@@ -2,7 +2,7 @@
 //! problem, BC-PPO = PPO at lambda_BC 0, checkpoints, evaluation,
 //! HDF5 demos, and clear errors on bad input.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
@@ -357,12 +357,9 @@ fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
     assert!(diff < 1e-6, "warm-started actor moved by {diff}");
 }
 
-#[test]
-fn a_warm_start_from_a_residual_bc_checkpoint_acts_as_bc_does() {
-    // BC's defaults: standardised actions relative to prev_action, folded
-    // into the checkpoint. BC-PPO trains that network unfolded and must
-    // start from, and save, the very policy BC saved.
-    let dir = tempfile::tempdir().unwrap();
+/// A small BC run on lift (BC's defaults: standardised actions relative to
+/// prev_action, folded into the checkpoint): its best checkpoint and demos.
+fn small_bc_checkpoint(dir: &Path) -> (PathBuf, DemoSet, TaskSpec, Vec<String>) {
     let spec = TaskSpec::new(TaskKind::Lift);
     let keys = dexbridge::train::bc_obs_keys();
     let set = from_expert(&spec, &keys, 2, 3).unwrap();
@@ -372,26 +369,25 @@ fn a_warm_start_from_a_residual_bc_checkpoint_acts_as_bc_does() {
         eval_every: 0,
         ..BcConfig::default()
     };
-    let mut bc = bc_run(bc_cfg, demos_of(set.clone()), &dir.path().join("bc"));
+    let mut bc = bc_run(bc_cfg, demos_of(set.clone()), &dir.join("bc"));
     bc.spec = spec.clone();
     train_bc(bc, &mut |_, _| {}).unwrap();
-    let ws = dir.path().join("bc/checkpoints/best.json");
-    let cfg = PpoConfig {
-        num_envs: 2,
-        steps_per_env: 4,
-        iterations: 1,
-        epochs: 1,
-        mini_batches: 1,
-        lr: 1e-12,
-        schedule: "fixed".into(),
-        obs_keys: keys.clone(),
-        warm_start: Some(ws.display().to_string()),
-        bc_coef: 0.5,
-        ..PpoConfig::bc_ppo()
-    };
-    let env = SimVecEnv::new(&spec, cfg.num_envs, &keys, 4, 1).unwrap();
+    (dir.join("bc/checkpoints/best.json"), set, spec, keys)
+}
+
+/// Runs BC-PPO from the warm start `ws` with `cfg` into `out` and returns
+/// the largest difference between its saved policy's actions and BC's on
+/// the first demo states.
+fn bc_ppo_drift_from_bc(
+    ws: &Path,
+    set: &DemoSet,
+    spec: &TaskSpec,
+    cfg: PpoConfig,
+    out: &Path,
+) -> f32 {
+    let keys = cfg.obs_keys.clone();
+    let env = SimVecEnv::new(spec, cfg.num_envs, &keys, 4, 1).unwrap();
     let action = ActionSpec::from_limits(env.limits());
-    let out = dir.path().join("bc-ppo");
     let s = train_ppo(
         PpoRun {
             cfg,
@@ -399,7 +395,7 @@ fn a_warm_start_from_a_residual_bc_checkpoint_acts_as_bc_does() {
             spec: Some(spec.clone()),
             action,
             demos: Some((set.clone(), DemoSource::default())),
-            out: out.clone(),
+            out: out.to_path_buf(),
             seed: 4,
             resume: false,
             device: Device::Cpu,
@@ -409,7 +405,7 @@ fn a_warm_start_from_a_residual_bc_checkpoint_acts_as_bc_does() {
     )
     .unwrap();
     assert!(s.mean_rewards[0].is_finite());
-    let bc_policy = Policy::load(&ws).unwrap();
+    let bc_policy = Policy::load(ws).unwrap();
     let ppo_policy = Policy::load(&out.join("checkpoints/last.json")).unwrap();
     assert_eq!(
         ppo_policy.meta.arch.actor_hidden,
@@ -418,14 +414,63 @@ fn a_warm_start_from_a_residual_bc_checkpoint_acts_as_bc_does() {
     let rows = set.obs[..20 * set.obs_dim].to_vec();
     let a = bc_policy.mean_actions(rows.clone()).unwrap();
     let b = ppo_policy.mean_actions(rows).unwrap();
-    let diff = a
-        .iter()
+    a.iter()
         .zip(&b)
         .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max);
+        .fold(0.0, f32::max)
+}
+
+/// BC-PPO settings for the warm-start tests: a tiny rollout, a fixed rate.
+fn warm_bc_ppo(ws: &Path, keys: &[String], lr: f64) -> PpoConfig {
+    PpoConfig {
+        num_envs: 2,
+        steps_per_env: 4,
+        iterations: 1,
+        epochs: 1,
+        mini_batches: 1,
+        lr,
+        schedule: "fixed".into(),
+        obs_keys: keys.to_vec(),
+        warm_start: Some(ws.display().to_string()),
+        bc_coef: 0.5,
+        ..PpoConfig::bc_ppo()
+    }
+}
+
+#[test]
+fn a_warm_start_from_a_residual_bc_checkpoint_acts_as_bc_does() {
+    // BC-PPO trains BC's network unfolded and must start from, and save,
+    // the very policy BC saved.
+    let dir = tempfile::tempdir().unwrap();
+    let (ws, set, spec, keys) = small_bc_checkpoint(dir.path());
+    let cfg = warm_bc_ppo(&ws, &keys, 1e-12);
+    let diff = bc_ppo_drift_from_bc(&ws, &set, &spec, cfg, &dir.path().join("bc-ppo"));
     assert!(
         diff < 1e-4,
         "BC-PPO's saved policy differs from BC's by {diff}"
+    );
+}
+
+#[test]
+fn the_kl_anchor_holds_bc_ppo_near_the_bc_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ws, set, spec, keys) = small_bc_checkpoint(dir.path());
+    let run = |anchor_coef: f64, name: &str| {
+        let cfg = PpoConfig {
+            iterations: 4,
+            epochs: 2,
+            bc_coef: 0.0,
+            anchor_coef,
+            ..warm_bc_ppo(&ws, &keys, 3e-3)
+        };
+        bc_ppo_drift_from_bc(&ws, &set, &spec, cfg, &dir.path().join(name))
+    };
+    let free = run(0.0, "free");
+    let anchored = run(10.0, "anchored");
+    assert!(free > 1e-3, "PPO alone moved the policy ({free})");
+    assert!(
+        anchored < 0.7 * free,
+        "anchored drift {anchored} against {free} without the anchor"
     );
 }
 

@@ -278,6 +278,11 @@ pub struct PpoConfig {
     /// actor then takes the checkpoint's hidden sizes and activation (which
     /// replace `actor_hidden` and `activation`, the critic's too).
     pub warm_start: Option<String>,
+    /// Weight of KL(pi_BC || pi) on the rollout's own states, pi_BC the warm
+    /// start's policy, frozen: it holds the policy near BC where the policy
+    /// goes, which the BC term (on the demos' states) does not (0 = off;
+    /// needs `warm_start`).
+    pub anchor_coef: f64,
     /// Filter key of the expert demos.
     pub train_key: String,
 }
@@ -316,6 +321,7 @@ impl Default for PpoConfig {
             bc_passes_per_iteration: None,
             bc_coef_decay: 1.0,
             warm_start: None,
+            anchor_coef: 0.0,
             train_key: "train".into(),
         }
     }
@@ -356,6 +362,9 @@ impl PpoConfig {
         }
         if self.bc_coef < 0.0 || !(self.bc_coef_decay > 0.0 && self.bc_coef_decay <= 1.0) {
             return bad("bc_coef must be >= 0 and bc_coef_decay in (0, 1]");
+        }
+        if self.anchor_coef < 0.0 || (self.anchor_coef > 0.0 && self.warm_start.is_none()) {
+            return bad("anchor_coef must be >= 0, and above 0 it needs a warm_start");
         }
         if self.obs_keys.is_empty() {
             return bad("obs_keys is empty");

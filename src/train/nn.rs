@@ -232,6 +232,30 @@ impl GaussianPolicy {
         Ok(per_dim.sum(1)?)
     }
 
+    /// KL(N(`other_mu`, exp(`other_log_std`)^2) || this policy at `mu`),
+    /// summed over the action dimensions and averaged over the batch: a
+    /// scalar, differentiable in this policy's mean and log std.
+    pub fn kl_from(
+        &self,
+        other_mu: &Tensor,
+        other_log_std: &Tensor,
+        mu: &Tensor,
+    ) -> Result<Tensor> {
+        let ls = self.log_std.as_tensor();
+        let inv_var = ls.affine(-2.0, 0.0)?.exp()?;
+        let other_var = other_log_std.affine(2.0, 0.0)?.exp()?;
+        let quad = (other_mu - mu)?
+            .sqr()?
+            .broadcast_add(&other_var)?
+            .broadcast_mul(&inv_var)?
+            .sum(1)?
+            .mean_all()?
+            .affine(0.5, 0.0)?;
+        let half_dims = 0.5 * ls.dim(0)? as f64;
+        let log_ratio = (ls - other_log_std)?.sum_all()?.affine(1.0, -half_dims)?;
+        Ok((quad + log_ratio)?)
+    }
+
     /// Entropy of the policy per sample (the same for every state), a scalar.
     pub fn entropy(&self) -> Result<Tensor> {
         Ok(self
@@ -399,6 +423,45 @@ mod tests {
         let h = f64::from(pol.entropy().unwrap().to_scalar::<f32>().unwrap());
         let eh = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln() + s.ln());
         assert!((h - eh).abs() < 1e-5);
+    }
+
+    #[test]
+    fn kl_from_matches_the_closed_form() {
+        let dev = Device::Cpu;
+        let mut store = ParamStore::new();
+        let mut r = rng(1);
+        let pol = GaussianPolicy::new(&mut store, 3, &[4], 2, Activation::Relu, 0.5, &mut r, &dev)
+            .unwrap();
+        let mu = Tensor::from_vec(vec![0.1f32, -0.2, 0.3, 0.0], (2, 2), &dev).unwrap();
+        let other = Tensor::from_vec(vec![0.4f32, -0.2, -0.7, 1.0], (2, 2), &dev).unwrap();
+        let other_ls = Tensor::from_vec(vec![0.2f32.ln(), 1.5f32.ln()], 2, &dev).unwrap();
+        let kl = |o: &Tensor, ols: &Tensor| -> f64 {
+            f64::from(
+                pol.kl_from(o, ols, &mu)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap(),
+            )
+        };
+        // KL(N(a, p^2) || N(m, q^2)) = ln(q / p) + (p^2 + (a - m)^2) / (2 q^2) - 1/2.
+        let q = 0.5f64;
+        let one =
+            |a: f64, m: f64, p: f64| (q / p).ln() + (p * p + (a - m).powi(2)) / (2.0 * q * q) - 0.5;
+        let expect = 0.5
+            * (one(0.4, 0.1, 0.2)
+                + one(-0.2, -0.2, 1.5)
+                + one(-0.7, 0.3, 0.2)
+                + one(1.0, 0.0, 1.5));
+        assert!(
+            (kl(&other, &other_ls) - expect).abs() < 1e-5,
+            "{} vs {expect}",
+            kl(&other, &other_ls)
+        );
+        let own_ls = pol.log_std.as_tensor().clone();
+        assert!(
+            kl(&mu, &own_ls).abs() < 1e-6,
+            "a policy is at KL 0 from itself"
+        );
     }
 
     #[test]

@@ -25,7 +25,7 @@ use super::config::PpoConfig;
 use super::demos::{DemoSet, DemoSource};
 use super::env::RlEnv;
 use super::log::{CsvLog, LogRow};
-use super::nn::{self, ObsNorm};
+use super::nn::{self, GaussianPolicy, ObsNorm};
 use super::optim::AdamW;
 use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
 use crate::sim::TaskSpec;
@@ -132,6 +132,8 @@ pub struct PpoLearner {
     /// or after a warm start the BC checkpoint's standardisation and
     /// residual base, so PPO's steps keep BC's scale.
     pub transform: ActionTransform,
+    /// The warm start's policy, frozen, for the KL anchor (`anchor_coef`).
+    pub anchor: Option<GaussianPolicy>,
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
@@ -168,6 +170,7 @@ impl PpoLearner {
             demos: None,
             update_norm: true,
             transform: ActionTransform::default(),
+            anchor: None,
         })
     }
 
@@ -247,6 +250,15 @@ impl PpoLearner {
         let mut st = UpdateStats::default();
         let mut count = 0usize;
         let clip = self.cfg.clip;
+        // The frozen anchor's means on every rollout state, once per update.
+        let anchor = match &self.anchor {
+            Some(p) if self.cfg.anchor_coef > 0.0 => {
+                let all = nn::matrix(r.obs.clone(), od, &dev)?;
+                let mu: Vec<f32> = p.forward_mean(&all)?.flatten_all()?.to_vec1()?;
+                Some((mu, p.log_std.as_tensor().detach()))
+            }
+            _ => None,
+        };
         for _ in 0..self.cfg.epochs {
             let mut perm: Vec<usize> = (0..n).collect();
             perm.shuffle(&mut self.rng);
@@ -316,6 +328,11 @@ impl PpoLearner {
                     let bc = self.model.policy.log_prob(&emu, &ea)?.mean_all()?.neg()?;
                     *st.bc.get_or_insert(0.0) += scalar(&bc)?;
                     loss = (loss + bc.affine(bc_coef, 0.0)?)?;
+                }
+                if let Some((anchor_mu, anchor_ls)) = &anchor {
+                    let amu = nn::matrix(pick(anchor_mu, ad), ad, &dev)?;
+                    let kl = self.model.policy.kl_from(&amu, anchor_ls, &mu)?;
+                    loss = (loss + kl.affine(self.cfg.anchor_coef, 0.0)?)?;
                 }
                 let total = scalar(&loss)?;
                 if !total.is_finite() {
@@ -467,6 +484,7 @@ pub fn train_ppo<E: RlEnv>(
             transform.from_env(&learner.norm, &d.obs, &mut d.actions);
         }
         learner.transform = transform;
+        learner.anchor = (cfg.anchor_coef > 0.0).then_some(bc_model.policy);
         tracing::info!("warm start from {ws} (exploration from BC's learned std)");
     }
     let mut meta = CheckpointMeta {
