@@ -175,11 +175,14 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("tiny.toml");
     let small = "iterations = 1\neval_every = 1\neval_episodes = 2\nnum_envs = 2\n";
+    // The fixes run at an absurd rate, unclipped, so it diverges in its
+    // first update, after scoring its warm start: the table must carry on.
+    let diverging = "lr = 1000.0\nmax_grad_norm = 0.0\n";
     std::fs::write(
         &cfg,
         format!(
             "demos = 3\neval_episodes = 2\n[bc]\nepochs = 1\neval_episodes = 2\nhidden = [32, 32]\n\
-             [bc_ppo_thesis]\n{small}[bc_ppo_fixes]\n{small}[ppo]\n{small}"
+             [bc_ppo_thesis]\n{small}[bc_ppo_fixes]\n{small}{diverging}[ppo]\n{small}"
         ),
     )
     .unwrap();
@@ -212,10 +215,12 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         "Pure PPO (dense)",
     ] {
         assert!(
-            md.contains(&format!("| lift | {method} |")),
+            md.contains(&format!("| lift | {method}")),
             "{method}:\n{md}"
         );
     }
+    assert!(md.contains("| lift | BC-PPO (fixes) (diverged) |"), "{md}");
+    assert!(md.contains("training diverged"), "{md}");
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(table.join("table.json")).unwrap()).unwrap();
     assert_eq!(rows["rows"].as_array().map(Vec::len), Some(4));

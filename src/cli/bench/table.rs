@@ -21,7 +21,7 @@ use dexbridge::train::checkpoint::Policy;
 use dexbridge::train::config::load_config_over;
 use dexbridge::train::eval::{evaluate_policy, EvalReport};
 use dexbridge::train::log::time_to_best;
-use dexbridge::train::{BcConfig, BcLoss, PpoConfig};
+use dexbridge::train::{BcConfig, BcLoss, PpoConfig, TrainError};
 use dexbridge_datasets::curation;
 use serde::{Deserialize, Serialize};
 
@@ -226,6 +226,9 @@ pub struct TableRow {
     pub total_s: f64,
     /// The checkpoint scored.
     pub checkpoint: PathBuf,
+    /// Why the run ended early, when it diverged (its best checkpoint
+    /// before that is the one scored).
+    pub stopped: Option<String>,
 }
 
 /// What the demonstrations of one task were.
@@ -473,7 +476,16 @@ fn train_and_score(
     }
     println!("{task} {}: dexbridge {}", method.label(), line.join(" "));
     let t = Instant::now();
-    run_command(&line)?;
+    // A method that diverges is a result, not a reason to lose the table:
+    // its best checkpoint so far is scored and the row says it stopped.
+    let stopped = match run_command(&line) {
+        Ok(()) => None,
+        Err(e) if diverged(&e) => {
+            tracing::warn!("{task} {}: {e:#}", method.label());
+            Some(format!("{e:#}"))
+        }
+        Err(e) => return Err(e),
+    };
     let total_s = t.elapsed().as_secs_f64();
     if crate::cli::train::interrupted() {
         bail!(
@@ -504,6 +516,17 @@ fn train_and_score(
         converge_s: best.map(|b| b.2),
         total_s,
         checkpoint,
+        stopped,
+    })
+}
+
+/// Whether a training run failed because its losses went non-finite.
+fn diverged(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        matches!(
+            c.downcast_ref::<TrainError>(),
+            Some(TrainError::Diverged(_))
+        )
     })
 }
 
@@ -517,9 +540,10 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
         let s = &r.eval.success;
         let f = &r.eval.failures;
         md.push_str(&format!(
-            "| {} | {} | {}/{} ({:.1}%, {:.0}-{:.0}%) | {} | {:.0} s | {} / {} / {} / {} | {} |\n",
+            "| {} | {}{} | {}/{} ({:.1}%, {:.0}-{:.0}%) | {} | {:.0} s | {} / {} / {} / {} | {} |\n",
             r.task,
             r.method.label(),
+            if r.stopped.is_some() { " (diverged)" } else { "" },
             s.successes,
             s.episodes,
             100.0 * s.rate,
@@ -538,6 +562,15 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
         ));
     }
     md.push('\n');
+    for r in rows {
+        if let Some(why) = &r.stopped {
+            md.push_str(&format!(
+                "- {} {} stopped early ({why}); its best checkpoint before that was scored\n",
+                r.task,
+                r.method.label()
+            ));
+        }
+    }
     for d in demos {
         md.push_str(&format!(
             "- {}: {} successful demos ({} train / {} valid) from {} virtual-operator episodes through the bridge (DART noise {:?} rad, in equal parts per round), recorded in {:.0} s\n",
