@@ -2,8 +2,8 @@
 //! each task it records demonstrations with the virtual operator through the
 //! teleop bridge, keeps the successes and splits them trajectory-wise, then
 //! trains pure BC (MLE), BC-PPO as the thesis ran it, BC-PPO with the fixes
-//! (warm start from the BC run, several passes over the demos per
-//! iteration, lambda_BC annealed) and, on lift, PPO on the dense reward. Each
+//! (warm start from the BC run, a small fixed rate, a KL anchor to the
+//! frozen BC policy) and, on lift, PPO on the dense reward. Each
 //! run's best checkpoint (chosen by the trainer's own success evaluations)
 //! is scored on fresh seeds; the time to that best evaluation and the run's
 //! total time are reported beside the thesis' figures.
@@ -111,18 +111,21 @@ impl Default for TableConfig {
             ..PpoConfig::bc_ppo()
         };
         // The fixes: BC's network as the start (trained on in BC's action
-        // space), a full pass over the demos every iteration, lambda_BC from
-        // 1 decaying by 1% per iteration, and a small fixed rate: at 1e-5 a
+        // space), a small fixed rate, and a KL anchor to the frozen BC policy
+        // on the rollout's states instead of the MLE term on the demos. On
+        // 54 pick-place demos the MLE term (lambda_BC 1 decaying 1% per
+        // iteration, a pass over the demos per iteration) took the policy
+        // from 33% to 10-20% within 30 iterations, with or without the
+        // anchor; the anchor alone (weight 1) held 26-46% over 60. At 1e-5 a
         // few iterations of 384 noisy transitions already cost half of BC's
-        // success, at 3e-6 it held (47-60% against BC's 57% on 80 lift demos).
+        // success on lift; 3e-6 held.
         let bc_ppo_fixes = PpoConfig {
             iterations: 60,
             eval_every: 5,
             lr: 3e-6,
             schedule: "fixed".into(),
-            bc_coef: 1.0,
-            bc_coef_decay: 0.99,
-            bc_passes_per_iteration: Some(1.0),
+            bc_coef: 0.0,
+            anchor_coef: 1.0,
             ..bc_ppo_thesis.clone()
         };
         let ppo = PpoConfig {
@@ -134,7 +137,7 @@ impl Default for TableConfig {
         };
         TableConfig {
             demos: 100,
-            // 100 demos took 140-150 episodes of the noise mix below.
+            // 100 lift demos took 132 episodes of the noise mix below.
             max_episodes: 300,
             val_ratio: 0.2,
             // A third clean, a third at 0.005 rad and a third at 0.01 rad: BC
