@@ -173,22 +173,16 @@ fn tensor_update(var: &Var, m: &Var, v: &Var, g: &Tensor, s: StepScalars) -> Res
 /// weights, and no allocation.
 fn fused_update(var: &Var, m: &Var, v: &Var, g: &Tensor, s: StepScalars) -> Result<()> {
     let g = g.contiguous()?;
-    m.as_tensor().inplace_op2(
-        &g,
-        &Moment {
-            decay: s.beta1 as f32,
-            scale: s.coef as f32,
-            square: false,
-        },
-    )?;
-    v.as_tensor().inplace_op2(
-        &g,
-        &Moment {
-            decay: s.beta2 as f32,
-            scale: s.coef as f32,
-            square: true,
-        },
-    )?;
+    for (moment, decay, square) in [(m, s.beta1, false), (v, s.beta2, true)] {
+        moment.as_tensor().inplace_op2(
+            &g,
+            &Moment {
+                decay: decay as f32,
+                scale: s.coef as f32,
+                square,
+            },
+        )?;
+    }
     var.as_tensor().inplace_op3(
         m.as_tensor(),
         v.as_tensor(),
