@@ -177,8 +177,8 @@ fn eval_is_deterministic_for_a_seed() {
     let p = Policy::load(dir.path()).unwrap();
     let mut spec = TaskSpec::new(TaskKind::Lift);
     spec.max_steps = 120;
-    let a = evaluate_policy(&p, &spec, 3, 9, 1).unwrap();
-    let b = evaluate_policy(&p, &spec, 3, 9, 2).unwrap();
+    let a = evaluate_policy(&p, &spec, 3, 9, 1, None).unwrap();
+    let b = evaluate_policy(&p, &spec, 3, 9, 2, None).unwrap();
     assert_eq!(a.success, b.success);
     assert_eq!(a.failures, b.failures);
     for (x, y) in a.episodes.iter().zip(&b.episodes) {
@@ -189,6 +189,26 @@ fn eval_is_deterministic_for_a_seed() {
     }
     assert_eq!(a.success.episodes, 3);
     assert!(a.mean_length > 0.0 && a.mean_length <= 120.0);
+    // Recorded, the same rollouts land in a new dataset, failures tagged;
+    // an existing file is refused.
+    let out = dir.path().join("rollouts.h5");
+    let c = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out)).unwrap();
+    assert_eq!(c.failures, a.failures);
+    let ds = dexbridge_datasets::Dataset::open(&out).unwrap();
+    let info = dexbridge_datasets::curation::info(&ds).unwrap();
+    assert_eq!(info.episodes, 3);
+    let steps: usize = a.episodes.iter().map(|e| e.steps).sum();
+    assert_eq!(info.steps, steps as u64);
+    let failed = a.episodes.iter().filter(|e| !e.success).count();
+    let tagged: usize = info
+        .tags
+        .iter()
+        .filter(|(t, _)| t.starts_with("failure:"))
+        .map(|(_, n)| *n)
+        .sum();
+    assert_eq!(tagged, failed, "{:?}", info.tags);
+    let again = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out)).unwrap_err();
+    assert!(again.to_string().contains("already exists"), "{again}");
 }
 
 fn toy_cfg() -> PpoConfig {
@@ -621,7 +641,7 @@ fn bad_input_gives_clear_errors() {
     };
     checkpoint::save(dir.path(), "odd", &model, &meta, None).unwrap();
     let p = Policy::load(&dir.path().join("odd.json")).unwrap();
-    let e = evaluate_policy(&p, &TaskSpec::new(TaskKind::Lift), 1, 0, 1).unwrap_err();
+    let e = evaluate_policy(&p, &TaskSpec::new(TaskKind::Lift), 1, 0, 1, None).unwrap_err();
     assert!(
         e.to_string().contains("expects 10 observation values"),
         "{e}"

@@ -1,6 +1,7 @@
-//! `dexbridge eval CHECKPOINT --task T --episodes N --seed S [--json]`:
-//! success rate with its 95% Wilson interval, mean episode length and the
-//! failure modes of a trained policy in the simulator.
+//! `dexbridge eval CHECKPOINT --task T --episodes N --seed S [--json]
+//! [--out ROLLOUTS.h5]`: success rate with its 95% Wilson interval, mean
+//! episode length and the failure modes of a trained policy in the
+//! simulator; optionally its rollouts recorded for `dataset info/tui`.
 
 use std::path::PathBuf;
 
@@ -29,6 +30,10 @@ pub struct EvalArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Record the rollouts into this new dataset (source `policy`, failed
+    /// episodes tagged `failure:MODE`); an existing file is refused.
+    #[arg(long, value_name = "ROLLOUTS.h5")]
+    pub out: Option<PathBuf>,
 }
 
 /// Runs `dexbridge eval`.
@@ -39,8 +44,15 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let spec = TaskSpec::new(args.task);
     let spinner = super::progress_bar(0, "episodes", args.json);
     spinner.set_message(format!("evaluating {} episodes", args.episodes));
-    let rep = evaluate_policy(&policy, &spec, args.episodes, args.seed, args.threads)
-        .with_context(|| format!("evaluating on {}", args.task))?;
+    let rep = evaluate_policy(
+        &policy,
+        &spec,
+        args.episodes,
+        args.seed,
+        args.threads,
+        args.out.as_deref(),
+    )
+    .with_context(|| format!("evaluating on {}", args.task))?;
     spinner.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
@@ -59,6 +71,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             "failures: never grasped {} (never touched {}), dropped in transport {}, not released {}, timed out {}, diverged {}",
             f.never_grasped, f.never_touched, f.dropped_in_transport, f.not_released, f.timed_out, f.diverged
         );
+        if let Some(out) = &args.out {
+            println!(
+                "rollouts in {} (inspect with: dexbridge dataset tui {})",
+                out.display(),
+                out.display()
+            );
+        }
     }
     Ok(())
 }

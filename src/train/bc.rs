@@ -387,6 +387,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                 cfg.eval_episodes,
                 seed ^ 0x5eed,
                 cfg.threads,
+                None,
                 |r| env_actions(&model, &norm, &transform, r),
             )?;
             row.eval_success = Some(rep.success.rate);

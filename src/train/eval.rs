@@ -1,7 +1,11 @@
 //! Evaluation in the simulator: N seeded episodes of a deterministic policy
 //! stepped together (one batched forward pass per step), the success rate
 //! with its 95% Wilson interval, the mean episode length and the failure
-//! modes (never grasped, dropped in transport, not released, timed out).
+//! modes (never grasped, dropped in transport, not released, timed out);
+//! optionally every rollout recorded into a new dataset, tagged with its
+//! failure mode, for inspection beside the demos.
+
+use std::path::Path;
 
 use serde::Serialize;
 
@@ -9,7 +13,9 @@ use super::demos::denormalise_action;
 use super::{Result, TrainError};
 use crate::expert::episode_seed;
 use crate::metrics::SuccessRate;
+use crate::record::{env_args, EpisodeCollector};
 use crate::sim::{Env, Observation, TaskKind, TaskSpec, VecEnv, URDF};
+use dexbridge_datasets::Source;
 
 /// Why an episode failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -25,6 +31,19 @@ pub enum FailureMode {
     TimedOut,
     /// The physics diverged under the policy's commands.
     Diverged,
+}
+
+impl FailureMode {
+    /// The snake_case name (as in JSON reports and rollout tags).
+    pub fn name(self) -> &'static str {
+        match self {
+            FailureMode::NeverGrasped => "never_grasped",
+            FailureMode::DroppedInTransport => "dropped_in_transport",
+            FailureMode::NotReleased => "not_released",
+            FailureMode::TimedOut => "timed_out",
+            FailureMode::Diverged => "diverged",
+        }
+    }
 }
 
 /// One evaluated episode.
@@ -95,13 +114,16 @@ fn classify(kind: TaskKind, p: &crate::sim::task::Progress) -> FailureMode {
 /// Evaluates a policy given as `act`: raw flattened observations (row-major,
 /// keys `obs_keys`) to normalised actions, which are mapped by the joint
 /// limits. Episode `i` uses seed `episode_seed(seed, i)`; the result only
-/// depends on `seed` (not on `threads`).
+/// depends on `seed` (not on `threads`). With `record`, the rollouts are
+/// written into that new dataset (source `policy`, tagged
+/// `failure:MODE` when they failed), in episode order.
 pub fn evaluate(
     spec: &TaskSpec,
     obs_keys: &[String],
     episodes: usize,
     seed: u64,
     threads: usize,
+    record: Option<&Path>,
     mut act: impl FnMut(Vec<f32>) -> Result<Vec<f32>>,
 ) -> Result<EvalReport> {
     if episodes == 0 {
@@ -122,6 +144,18 @@ pub fn evaluate(
     let mut max_h = vec![f32::MIN; episodes];
     let mut touched = vec![false; episodes];
     let mut steps = vec![0usize; episodes];
+    // Created before the first step, so a taken path fails fast.
+    let mut recorder = match record {
+        Some(path) => Some(dexbridge_datasets::Recorder::create(
+            path,
+            env_args(&venv.envs()[0]),
+        )?),
+        None => None,
+    };
+    let mut collectors: Vec<Option<EpisodeCollector>> = (0..episodes)
+        .map(|_| recorder.is_some().then(EpisodeCollector::new))
+        .collect();
+    let mut recorded = vec![None; episodes];
     loop {
         let active: Vec<usize> = (0..episodes).filter(|&i| results[i].is_none()).collect();
         if active.is_empty() {
@@ -144,23 +178,28 @@ pub fn evaluate(
         for (k, &i) in active.iter().enumerate() {
             actions[i] = Some(denormalise_action(&a[k * ad..(k + 1) * ad], &limits));
         }
+        let recording = recorder.is_some();
         let out = venv.map(|i, env| {
             actions[i].as_ref().map(|a| {
+                let state = recording.then(|| env.state());
                 let r = env.step(a);
                 let touch = env
                     .cube_contacts()
                     .iter()
                     .any(|n| !matches!(n.as_str(), "scene" | "cube" | "box" | "floor"));
-                (r, touch)
+                (r, touch, state)
             })
         });
         for (i, o) in out.into_iter().enumerate() {
-            let Some((r, touch)) = o else { continue };
+            let Some((r, touch, state)) = o else { continue };
             touched[i] |= touch;
             steps[i] += 1;
             match r {
                 Ok(step) => {
                     max_h[i] = max_h[i].max(step.info.cube_height);
+                    if let (Some(c), Some(state)) = (collectors[i].as_mut(), &state) {
+                        c.push(&obs[i], state, &step);
+                    }
                     if step.done {
                         let p = step.info.progress;
                         results[i] = Some(EpisodeResult {
@@ -186,7 +225,21 @@ pub fn evaluate(
                 }
                 Err(e) => return Err(e.into()),
             }
+            let Some(res) = &results[i] else { continue };
+            if let Some(mut c) = collectors[i].take() {
+                if let Some(f) = res.failure {
+                    c.tag(format!("failure:{}", f.name()));
+                }
+                // A rollout that diverged on its first step has nothing to keep.
+                if !c.is_empty() {
+                    recorded[i] = Some(c.finish(res.success, Source::Policy, res.seed, ""));
+                }
+            }
         }
+    }
+    if let Some(rec) = recorder.as_mut() {
+        let eps: Vec<_> = recorded.into_iter().flatten().collect();
+        rec.append_batch(&eps)?;
     }
     let episodes: Vec<EpisodeResult> = results.into_iter().flatten().collect();
     let mut f = FailureCounts::default();
@@ -222,6 +275,7 @@ pub fn evaluate_policy(
     episodes: usize,
     seed: u64,
     threads: usize,
+    record: Option<&Path>,
 ) -> Result<EvalReport> {
     let mut probe = Env::new(spec.clone(), URDF)?;
     let o = probe.reset(0)?;
@@ -232,6 +286,7 @@ pub fn evaluate_policy(
         episodes,
         seed,
         threads,
+        record,
         |rows| policy.mean_actions(rows),
     )
 }

@@ -66,13 +66,13 @@ pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     /// A tensor operation failed.
-    #[error("tensor operation: {0}")]
+    #[error(transparent)]
     Tensor(#[from] candle_core::Error),
     /// The simulator refused something.
-    #[error("simulator: {0}")]
+    #[error(transparent)]
     Sim(#[from] crate::sim::SimError),
     /// The dataset could not be read.
-    #[error("dataset: {0}")]
+    #[error(transparent)]
     Dataset(#[from] dexbridge_datasets::DatasetError),
     /// A file could not be read or written.
     #[error("{path}: {source}")]

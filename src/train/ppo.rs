@@ -550,6 +550,7 @@ pub fn train_ppo<E: RlEnv>(
             cfg.eval_episodes,
             seed ^ 0x5eed,
             cfg.threads,
+            None,
             |rows| learner.mean_env_actions(rows),
         )?;
         Ok(rep.success.rate)

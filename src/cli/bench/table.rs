@@ -509,6 +509,7 @@ fn train_and_score(
         cfg.eval_episodes,
         cfg.eval_seed,
         0,
+        None,
     )
     .with_context(|| format!("evaluating {}", checkpoint.display()))?;
     Ok(TableRow {
