@@ -260,3 +260,34 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         config
     );
 }
+
+#[test]
+fn demo_records_once_and_reuses_its_datasets() {
+    // A second demo in the same folder must not append the same seeded
+    // episodes again (BC would train on duplicates).
+    let dir = tempfile::tempdir().unwrap();
+    let demo = || {
+        let out = bin()
+            .args(["demo", "--episodes", "3", "--bc-epochs", "0", "--dir"])
+            .arg(dir.path())
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let first = demo();
+    assert!(first.contains("at noise 0.01"), "{first}");
+    let episodes = |task: &str| {
+        let ds = dexbridge_datasets::Dataset::open(dir.path().join(task)).unwrap();
+        dexbridge_datasets::curation::info(&ds).unwrap().episodes
+    };
+    assert_eq!(episodes("lift.h5"), 3);
+    let second = demo();
+    assert!(second.contains("reused"), "{second}");
+    assert_eq!(episodes("lift.h5"), 3);
+    assert_eq!(episodes("pick-place.h5"), 3);
+}

@@ -40,7 +40,8 @@ const FINAL_EVAL_EPISODES: &str = "30";
 /// `dexbridge demo` arguments.
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
-    /// Folder for the datasets (created; existing datasets there are appended to).
+    /// Folder for the datasets (created; a dataset already there is reused
+    /// as it is, not recorded again: the same seed would only duplicate it).
     #[arg(long, default_value = "build/demo")]
     pub dir: PathBuf,
     /// Episodes per task. Default 90 (about 65 lift demos kept of the
@@ -69,8 +70,23 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     for task in [TaskKind::Lift, TaskKind::PickPlace] {
         let out = args.dir.join(format!("{}.h5", task.name()));
         let started = std::time::Instant::now();
-        let parts =
-            record_virtual_operator(task, args.episodes, args.seed, &NOISE_LEVELS, &out, "demo")?;
+        let recorded = if out.exists() {
+            format!("reused (remove {} to record afresh)", out.display())
+        } else {
+            let parts = record_virtual_operator(
+                task,
+                args.episodes,
+                args.seed,
+                &NOISE_LEVELS,
+                &out,
+                "demo",
+            )?;
+            let by_level: Vec<String> = parts
+                .iter()
+                .map(|(sigma, r)| format!("{}/{} at noise {sigma}", r.successes, r.episodes))
+                .collect();
+            format!("success {}", by_level.join(", "))
+        };
         let seconds = started.elapsed().as_secs_f64();
         let filter = curation::FilterSpec {
             success_only: true,
@@ -82,15 +98,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .with_context(|| format!("splitting {}", out.display()))?;
         let ds = Dataset::open(&out).with_context(|| format!("reading back {}", out.display()))?;
         let info = curation::info(&ds)?;
-        let by_level: Vec<String> = parts
-            .iter()
-            .map(|(sigma, r)| format!("{}/{} at noise {sigma}", r.successes, r.episodes))
-            .collect();
         println!(
-            "  {:<10} success {} ({:.1} s)  dataset {} ({} episodes, {} steps; \
+            "  {:<10} {} ({:.1} s)  dataset {} ({} episodes, {} steps; \
              mask/success {}, train {} / valid {})",
             task.name(),
-            by_level.join(", "),
+            recorded,
             seconds,
             out.display(),
             info.episodes,
