@@ -41,6 +41,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     let policy = Policy::load(&args.checkpoint)
         .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
+    if policy.meta.task != args.task.name() {
+        tracing::warn!(
+            "{} was trained on {}, evaluating it on {}",
+            args.checkpoint.display(),
+            policy.meta.task,
+            args.task
+        );
+    }
     let spec = TaskSpec::new(args.task);
     let spinner = super::progress_bar(0, "episodes", args.json);
     spinner.set_message(format!("evaluating {} episodes", args.episodes));
