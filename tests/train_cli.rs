@@ -8,7 +8,7 @@ use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::demos::write_expert_dataset;
 
 mod common;
-use common::bin;
+use common::{bin, fails, ok};
 
 fn dataset(dir: &Path) -> std::path::PathBuf {
     let p = dir.join("demos.h5");
@@ -187,26 +187,11 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
     )
     .unwrap();
     let table = dir.path().join("table");
-    let args = |extra: &[&str]| {
-        let mut a = vec![
-            "bench".to_string(),
-            "table".into(),
-            "--tasks".into(),
-            "lift".into(),
-            "--dir".into(),
-            table.display().to_string(),
-            "--config".into(),
-            cfg.display().to_string(),
-        ];
-        a.extend(extra.iter().map(|s| s.to_string()));
-        a
-    };
-    let out = bin().args(args(&["--json"])).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (table_s, cfg_s) = (table.display().to_string(), cfg.display().to_string());
+    let base = [
+        "bench", "table", "--tasks", "lift", "--dir", &table_s, "--config", &cfg_s,
+    ];
+    ok(&[&base[..], &["--json"]].concat());
     let md = std::fs::read_to_string(table.join("table.md")).unwrap();
     for method in [
         "Pure BC",
@@ -240,12 +225,10 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
     // A second table in the same folder refuses rather than overwrite.
     let before = std::fs::metadata(table.join("lift.h5")).unwrap().len();
     let config = std::fs::read_to_string(table.join("table-config.json")).unwrap();
-    let again = bin().args(args(&[])).output().unwrap();
-    assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("--reuse-demos"));
-    let again = bin().args(args(&["--reuse-demos"])).output().unwrap();
-    assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("exists from an earlier table"));
+    assert!(fails(&base).contains("--reuse-demos"));
+    assert!(
+        fails(&[&base[..], &["--reuse-demos"]].concat()).contains("exists from an earlier table")
+    );
     assert_eq!(
         std::fs::metadata(table.join("lift.h5")).unwrap().len(),
         before
@@ -266,18 +249,17 @@ fn demo_records_once_and_reuses_its_datasets() {
     // A second demo in the same folder must not append the same seeded
     // episodes again (BC would train on duplicates).
     let dir = tempfile::tempdir().unwrap();
+    let dir_s = dir.path().display().to_string();
     let demo = || {
-        let out = bin()
-            .args(["demo", "--episodes", "3", "--bc-epochs", "0", "--dir"])
-            .arg(dir.path())
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).into_owned()
+        ok(&[
+            "demo",
+            "--episodes",
+            "3",
+            "--bc-epochs",
+            "0",
+            "--dir",
+            &dir_s,
+        ])
     };
     let first = demo();
     assert!(first.contains("at noise 0.01"), "{first}");
