@@ -108,11 +108,8 @@ pub fn env_actions(
     transform: &ActionTransform,
     rows: Vec<f32>,
 ) -> Result<Vec<f32>> {
-    let raw = (!transform.is_identity()).then(|| rows.clone());
-    let mut a = mean_actions(model, norm, rows)?;
-    if let Some(raw) = raw {
-        transform.to_env(norm, &raw, &mut a);
-    }
+    let mut a = mean_actions(model, norm, rows.clone())?;
+    transform.to_env(norm, &rows, &mut a);
     Ok(a)
 }
 
@@ -263,12 +260,10 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     };
     let fold = |model: &ActorCritic, norm: &ObsNorm| transform.fold(model, norm);
     let save = |name: &str,
-                model: &ActorCritic,
+                folded: &ActorCritic,
                 meta: &CheckpointMeta,
                 opt: Option<&AdamW>|
-     -> Result<PathBuf> {
-        checkpoint::save(&ck_dir, name, &fold(model, &meta.obs_norm)?, meta, opt)
-    };
+     -> Result<PathBuf> { checkpoint::save(&ck_dir, name, folded, meta, opt) };
     // Observation noise spares the residual base's columns.
     let mut clean_columns = vec![false; obs_dim];
     if let Some(b) = &base {
@@ -315,6 +310,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     let mut last_loss = f64::NAN;
     let mut last_valid = None;
     let mut interrupted = false;
+    let mut last_saved = None;
     let mut samples = 0usize;
     let mut epoch = start_epoch;
     while epoch < cfg.epochs {
@@ -378,6 +374,9 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         meta.progress.optimizer_steps = opt.t;
         meta.progress.lr = opt.lr;
         meta.progress.success = None;
+        // The epoch's policy in checkpoint form, folded once for every file
+        // it is saved to.
+        let saved = fold(&model, &meta.obs_norm)?;
         let evaluate_now =
             cfg.eval_every > 0 && (epoch % cfg.eval_every == 0 || epoch == cfg.epochs);
         if evaluate_now && !interrupted {
@@ -397,7 +396,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
             if best.is_none_or(|b| key.0 > b.0 || (key.0 == b.0 && key.1 > b.1)) {
                 best = Some(key);
                 meta.progress.best_success = Some(key.0);
-                save("best", &model, &meta, None)?;
+                save("best", &saved, &meta, None)?;
                 tracing::info!(epoch, success = key.0, "new best BC checkpoint");
             }
         } else if cfg.eval_every == 0 {
@@ -405,22 +404,27 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
             let l = last_valid.unwrap_or(train_loss);
             if l < best_valid {
                 best_valid = l;
-                save("best", &model, &meta, None)?;
+                save("best", &saved, &meta, None)?;
             }
         }
         if cfg.save_every > 0 && epoch % cfg.save_every == 0 {
-            save(&format!("epoch_{epoch:05}"), &model, &meta, None)?;
+            save(&format!("epoch_{epoch:05}"), &saved, &meta, None)?;
         }
-        save("last", &model, &meta, Some(&opt))?;
+        last_saved = Some(save("last", &saved, &meta, Some(&opt))?);
         log.write(&row)?;
         progress(&row, cfg.epochs);
         if interrupted {
             break;
         }
     }
-    let last = save("last", &model, &meta, Some(&opt))?;
+    // Every epoch saved `last`; a run that finished none (already complete,
+    // or stopped before its first) saves the state it holds.
+    let last = match last_saved {
+        Some(p) => p,
+        None => save("last", &fold(&model, &meta.obs_norm)?, &meta, Some(&opt))?,
+    };
     if !ck_dir.join("best.json").is_file() {
-        save("best", &model, &meta, None)?;
+        save("best", &fold(&model, &meta.obs_norm)?, &meta, None)?;
     }
     if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
         tracing::warn!("could not draw curves: {e}");

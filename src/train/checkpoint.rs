@@ -468,11 +468,6 @@ pub struct ActionTransform {
 }
 
 impl ActionTransform {
-    /// Whether the transform is the identity.
-    pub fn is_identity(&self) -> bool {
-        self.action_norm.is_none() && self.base.is_none()
-    }
-
     /// Policy-space action rows to environment actions, in place, given
     /// the raw observation rows they were chosen for.
     pub fn to_env(&self, norm: &ObsNorm, raw_obs: &[f32], actions: &mut [f32]) {

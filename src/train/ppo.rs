@@ -543,6 +543,10 @@ pub fn train_ppo<E: RlEnv>(
     }
     let mut log = CsvLog::open(&out.join("log.csv"), resume && start > 0)?;
     let t0 = std::time::Instant::now();
+    // `last` with the optimiser state, for `--resume`.
+    let save_last = |model: &ActorCritic, meta: &CheckpointMeta, opt: &AdamW| {
+        checkpoint::save(&ck_dir, "last", model, meta, Some(opt))
+    };
     let success_of = |spec: &TaskSpec, learner: &PpoLearner| -> Result<f64> {
         let rep = eval::evaluate(
             spec,
@@ -598,13 +602,9 @@ pub fn train_ppo<E: RlEnv>(
         let sigma = learner.model.policy.std()?;
         for _ in 0..cfg.steps_per_env {
             let (o, a, lp, mu, v) = learner.act(&obs)?;
-            let b = if learner.transform.is_identity() {
-                env.step(&a)?
-            } else {
-                let mut env_a = a.clone();
-                learner.transform.to_env(&learner.norm, &obs, &mut env_a);
-                env.step(&env_a)?
-            };
+            let mut env_a = a.clone();
+            learner.transform.to_env(&learner.norm, &obs, &mut env_a);
+            let b = env.step(&env_a)?;
             for e in 0..nenv {
                 let mut rew = b.rewards[e];
                 ep_ret[e] += f64::from(rew);
@@ -675,6 +675,9 @@ pub fn train_ppo<E: RlEnv>(
         meta.progress.lr = learner.opt.lr;
         meta.progress.bc_coef = learner.demos.is_some().then_some(bc_coef);
         meta.progress.success = None;
+        // The iteration's policy in checkpoint form, folded once for every
+        // file it is saved to.
+        let saved = learner.saved_model()?;
         if let Some(spec) = spec
             .as_ref()
             .filter(|_| cfg.eval_every > 0 && (it % cfg.eval_every == 0 || it == cfg.iterations))
@@ -685,25 +688,13 @@ pub fn train_ppo<E: RlEnv>(
             if best.is_none_or(|b| rate > b.0) {
                 best = Some((rate, it));
                 meta.progress.best_success = Some(rate);
-                checkpoint::save(&ck_dir, "best", &learner.saved_model()?, &meta, None)?;
+                checkpoint::save(&ck_dir, "best", &saved, &meta, None)?;
             }
         }
         if cfg.save_every > 0 && it % cfg.save_every == 0 {
-            checkpoint::save(
-                &ck_dir,
-                &format!("iter_{it:05}"),
-                &learner.saved_model()?,
-                &meta,
-                None,
-            )?;
+            checkpoint::save(&ck_dir, &format!("iter_{it:05}"), &saved, &meta, None)?;
         }
-        summary.last_checkpoint = checkpoint::save(
-            &ck_dir,
-            "last",
-            &learner.saved_model()?,
-            &meta,
-            Some(&learner.opt),
-        )?;
+        summary.last_checkpoint = save_last(&saved, &meta, &learner.opt)?;
         summary.iterations = it;
         log.write(&row)?;
         progress(&row, cfg.iterations);
@@ -711,13 +702,7 @@ pub fn train_ppo<E: RlEnv>(
     // Every iteration saved `last`; a run that did none (already complete,
     // or stopped before its first) saves the state it holds.
     if summary.iterations == start {
-        summary.last_checkpoint = checkpoint::save(
-            &ck_dir,
-            "last",
-            &learner.saved_model()?,
-            &meta,
-            Some(&learner.opt),
-        )?;
+        summary.last_checkpoint = save_last(&learner.saved_model()?, &meta, &learner.opt)?;
     }
     summary.best_success = best;
     summary.steps_per_s = steps_this_run as f64 / t0.elapsed().as_secs_f64().max(1e-9);
