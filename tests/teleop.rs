@@ -669,6 +669,7 @@ fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
         mcap: None,
         rt_priority: 0,
         action_noise: Default::default(),
+        hold: Default::default(),
     };
     let control = SessionControl::default();
     // Asked before the session starts: taken on the first live frame after
@@ -732,9 +733,14 @@ fn dart_noise_executes_perturbed_targets_and_records_the_clean_command() {
         let steps = demo.num_samples as usize;
         drop(ds);
         dexbridge_datasets::curation::filter(&out, "all", &Default::default()).expect("filter");
-        let demos =
-            dexbridge::train::demos::load_hdf5(&out, &dexbridge::train::bc_obs_keys(), "all", "")
-                .expect("demos");
+        let demos = dexbridge::train::demos::load_hdf5(
+            &out,
+            &dexbridge::train::bc_obs_keys(),
+            "all",
+            "",
+            0.0,
+        )
+        .expect("demos");
         assert_eq!(demos.train.len(), steps - held);
     }
     assert!(
@@ -747,4 +753,70 @@ fn dart_noise_executes_perturbed_targets_and_records_the_clean_command() {
         "noisy session: label and executed differ by only {}",
         gaps[1]
     );
+}
+
+#[test]
+fn the_first_order_hold_removes_the_tick_that_repeats_between_90_hz_frames() {
+    // While the arm moves, a zero-order hold repeats the command on one
+    // 100 Hz tick in ten; the first-order hold extrapolates that tick.
+    let mut repeats = Vec::new();
+    for hold in ["zero", "linear"] {
+        let (_d, out) = tmp("h.h5");
+        let s = session(&format!("hold-{hold}"));
+        json(&[
+            "teleop",
+            "--task",
+            "lift",
+            "--episodes",
+            "1",
+            "--seed",
+            "3",
+            "--fast",
+            "--command-hold",
+            hold,
+            "--session",
+            &s,
+            "--json",
+            "--out",
+            out.to_str().expect("path"),
+        ]);
+        let ds = Dataset::open(&out).expect("dataset");
+        let demo = &ds.demos()[0];
+        let (dim, a) = read(&ds, &demo.name, "actions_raw");
+        let rows: Vec<&[f32]> = a.chunks(dim).collect();
+        let moved = |t: usize| rows[t][..6].iter().zip(rows[t - 1]).any(|(x, y)| x != y);
+        // Ticks inside motion (both neighbours moved) on which nothing moved.
+        let (mut inside, mut repeated) = (0, 0);
+        for t in 2..rows.len() - 1 {
+            if moved(t - 1) && moved(t + 1) {
+                inside += 1;
+                repeated += usize::from(!moved(t));
+            }
+        }
+        assert!(inside > 100, "{hold}: only {inside} moving ticks");
+        repeats.push(repeated as f64 / inside as f64);
+        if hold == "linear" {
+            // The operator's hand moves continuously, so in fast motion a
+            // tick's increment is close to its neighbours' (no 10 ms jumps).
+            let inc = |t: usize| {
+                rows[t][..6]
+                    .iter()
+                    .zip(rows[t - 1])
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0f32, f32::max)
+            };
+            let mut fast = 0;
+            for t in 2..rows.len() - 1 {
+                let around = 0.5 * (inc(t - 1) + inc(t + 1));
+                if inc(t - 1) > 2e-3 && inc(t + 1) > 2e-3 {
+                    fast += 1;
+                    let r = inc(t) / around;
+                    assert!((0.5..1.5).contains(&r), "tick {t}: {} vs {around}", inc(t));
+                }
+            }
+            assert!(fast > 50, "only {fast} fast ticks");
+        }
+    }
+    assert!(repeats[0] > 0.05, "zero-order hold repeats: {repeats:?}");
+    assert!(repeats[1] < 0.005, "first-order hold repeats: {repeats:?}");
 }

@@ -10,6 +10,7 @@
 //! [`mcap_log`]; the monotonic clock in [`clock`].
 
 pub mod clock;
+pub mod hold;
 pub mod kinematics;
 pub mod latency;
 pub mod mcap_log;

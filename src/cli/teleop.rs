@@ -11,7 +11,10 @@ use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::teleop::session::{run_session, SessionReport};
 use dexbridge::teleop::stages;
-use dexbridge::teleop::{OperatorConfig, SessionConfig, SessionControl, SourceSpec};
+use dexbridge::teleop::{
+    OperatorConfig, SessionConfig, SessionControl, SourceSpec, DEFAULT_TREMOR_M,
+};
+use dexbridge_bridge::hold::HoldMode;
 use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
 use dexbridge_bridge::safety::SafetyConfig;
 use dexbridge_bridge::shm::ShmNode;
@@ -36,6 +39,18 @@ pub enum FingersArg {
     /// Fingertip-vector optimisation.
     Optim,
 }
+
+/// How the control ticks sample the command stream (see [`HoldMode`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum HoldArg {
+    /// Extrapolate the two newest commands to the tick.
+    Linear,
+    /// Hold the newest command.
+    Zero,
+}
+
+/// The virtual operator's default tremor amplitude (mm).
+pub const DEFAULT_TREMOR_MM: f64 = 1000.0 * DEFAULT_TREMOR_M;
 
 /// Flags every process of a session shares.
 #[derive(Debug, Clone, clap::Args)]
@@ -72,9 +87,15 @@ pub struct SessionArgs {
     /// Virtual operator: probability per episode of one tracking dropout.
     #[arg(long, default_value_t = 0.0)]
     pub dropouts: f64,
-    /// Virtual operator: tremor amplitude in millimetres.
-    #[arg(long, default_value_t = 1.5)]
+    /// Virtual operator: tremor amplitude in millimetres (0 makes every
+    /// still moment look like frozen tracking, so the robot holds then).
+    #[arg(long, default_value_t = DEFAULT_TREMOR_MM)]
     pub tremor_mm: f64,
+    /// How the 100 Hz control ticks sample the tracking-rate commands:
+    /// `linear` extrapolates the two newest to the tick (at most one frame
+    /// ahead), `zero` holds the newest (a tick in ten repeats at 90 Hz).
+    #[arg(long, value_enum, default_value = "linear")]
+    pub command_hold: HoldArg,
     /// Run the source, retarget and sim loops at this SCHED_FIFO priority
     /// (1-99; needs root or CAP_SYS_NICE); 0 keeps normal scheduling.
     #[arg(long, default_value_t = 0)]
@@ -104,7 +125,8 @@ impl SessionArgs {
             fingers: FingersArg::Linear,
             retarget_map: None,
             dropouts: 0.0,
-            tremor_mm: 1.5,
+            tremor_mm: DEFAULT_TREMOR_MM,
+            command_hold: HoldArg::Linear,
             rt_priority: 0,
             session,
             noise: NoiseArgs::default(),
@@ -222,6 +244,13 @@ pub fn session_config(
     if !(a.tremor_mm >= 0.0 && a.tremor_mm <= 20.0) {
         bail!("--tremor-mm must be within 0..20 (got {})", a.tremor_mm);
     }
+    if a.tremor_mm == 0.0 && matches!(source, SourceSpec::Synthetic) {
+        tracing::warn!(
+            "--tremor-mm 0: the virtual operator's hand is bit-identical while it holds still, \
+             which the validator flags as frozen tracking after {} s, so the robot holds then",
+            SafetyConfig::default().max_age_s
+        );
+    }
     if !(0..=99).contains(&a.rt_priority) {
         bail!(
             "--rt-priority must be 0 (off) or 1..99 (got {})",
@@ -265,6 +294,10 @@ pub fn session_config(
         mcap,
         rt_priority: a.rt_priority,
         action_noise: a.noise.noise()?,
+        hold: match a.command_hold {
+            HoldArg::Linear => HoldMode::Linear,
+            HoldArg::Zero => HoldMode::Zero,
+        },
     })
 }
 

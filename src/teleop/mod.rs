@@ -25,7 +25,8 @@ use dexbridge_bridge::tracking::{Side, ValidatorConfig};
 
 use crate::expert::ActionNoise;
 use crate::sim::TaskSpec;
-pub use operator::{OperatorConfig, VirtualOperator};
+use dexbridge_bridge::hold::HoldMode;
+pub use operator::{OperatorConfig, VirtualOperator, DEFAULT_TREMOR_M};
 
 /// Requests to a running session, shared by its stage threads (and set
 /// from a signal handler or the terminal).
@@ -139,4 +140,6 @@ pub struct SessionConfig {
     /// DART noise the simulator adds to the joint targets it executes; the
     /// clean command is what the step messages (and so the dataset) carry.
     pub action_noise: ActionNoise,
+    /// How the simulator's control ticks sample the command stream.
+    pub hold: HoldMode,
 }

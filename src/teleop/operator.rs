@@ -39,6 +39,14 @@ pub const RETURN_S: f64 = 0.15;
 /// [`RETURN_S`] and this it holds still for the bridge's calibration.
 pub const START_S: f64 = 0.35;
 
+/// Default tremor amplitude per axis (m): 0.2 mm at 8-11 Hz, an RMS of
+/// 0.14 mm, within the 15-250 um RMS measured at hand-held instrument tips.
+/// Larger amplitudes make the hand's velocity swing by a large fraction of
+/// the motion itself (1.5 mm: +-0.09 m/s against 0.2-0.3 m/s), which the
+/// recorded actions then carry as noise: the table's pick-and-place BC
+/// evaluated 0-13% per epoch on demos at 1.5 mm, 0-60% at 0.2 mm.
+pub const DEFAULT_TREMOR_M: f64 = 0.0002;
+
 /// Settings of the virtual operator.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OperatorConfig {
@@ -59,7 +67,7 @@ impl Default for OperatorConfig {
         OperatorConfig {
             side: Side::Right,
             rate_hz: 90.0,
-            tremor_m: 0.0015,
+            tremor_m: DEFAULT_TREMOR_M,
             dropout_probability: 0.0,
             seed: 0,
         }
@@ -73,7 +81,11 @@ struct Performance {
     calibration: Calibration,
     /// Wrist pose (Z-up) when the episode was reset, to return from.
     from: Isometry3<f64>,
+    /// Expert steps planned so far.
     steps: usize,
+    /// The expert's targets of step `steps - 1` and `steps`: the hand moves
+    /// between them, continuously in time, not in 10 ms jumps.
+    previous: [f32; ACTION_DIM],
     targets: [f32; ACTION_DIM],
     tremor_phase: [f64; 3],
     dropout: Option<(f64, f64)>,
@@ -193,6 +205,7 @@ impl VirtualOperator {
             },
             from: self.wrist,
             steps: 0,
+            previous: targets,
             targets,
             tremor_phase,
             dropout,
@@ -206,6 +219,7 @@ impl VirtualOperator {
     fn hand_at(&mut self, t: f64) -> Option<(Isometry3<f64>, HandAngles, bool)> {
         let p = self.performance.as_mut()?;
         let since = t - p.reset_s;
+        let mut targets = p.targets;
         let wrist = if since < RETURN_S {
             // Bring the hand back to its rest pose, smoothly.
             let s = (since / RETURN_S).clamp(0.0, 1.0);
@@ -213,14 +227,18 @@ impl VirtualOperator {
             let to = p.calibration.operator;
             p.from.try_lerp_slerp(&to, e, 1e-9).unwrap_or(to)
         } else {
-            let due = ((since - START_S - p.waited_s) / CONTROL_DT as f64)
-                .floor()
-                .max(0.0) as usize;
-            while p.steps < due {
+            // The plan's time in control steps: between steps k and k + 1.
+            let tau = ((since - START_S - p.waited_s) / CONTROL_DT as f64).max(0.0);
+            let k = tau.floor();
+            while p.steps < k as usize + 1 {
+                p.previous = p.targets;
                 p.targets = p.expert.act();
                 p.steps += 1;
             }
-            let arm: [f64; ARM_DOF] = std::array::from_fn(|i| p.targets[i] as f64);
+            let frac = (tau - k) as f32;
+            targets =
+                std::array::from_fn(|i| p.previous[i] + (p.targets[i] - p.previous[i]) * frac);
+            let arm: [f64; ARM_DOF] = std::array::from_fn(|i| targets[i] as f64);
             p.calibration.operator_for(&ur5::fk(&arm))
         };
         let amp = self.config.tremor_m;
@@ -234,7 +252,6 @@ impl VirtualOperator {
         let frozen = p
             .dropout
             .is_some_and(|(at, len)| since >= at && since < at + len);
-        let targets = p.targets;
         let wrist = Isometry3::from_parts(
             Translation3::from(wrist.translation.vector + tremor),
             wrist.rotation,

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use dexbridge_bridge::clock::{now_ns, sleep_until_ns};
+use dexbridge_bridge::hold::{self, TimedTargets};
 use dexbridge_bridge::kinematics::RobotModel;
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::mcap_log::{McapLog, SceneSpec};
@@ -51,6 +52,19 @@ pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
 pub const LOCKSTEP_TIMEOUT: Duration = Duration::from_secs(10);
 
 const DT: f64 = CONTROL_DT as f64;
+
+/// Whether a command's hand was tracked (neither frozen nor lost).
+fn live(c: &CommandMsg) -> bool {
+    c.flags & (CMD_HAND_STALE | CMD_HAND_LOST) == 0
+}
+
+/// A command's targets at its frame's capture time.
+fn timed(c: &CommandMsg) -> TimedTargets {
+    TimedTargets {
+        targets: c.targets,
+        time_s: c.frame.capture_time_s,
+    }
+}
 
 fn seconds(ns: u64) -> f64 {
     ns as f64 * 1e-9
@@ -435,6 +449,8 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
     let mut sim_time = 0.0f64;
     let mut deadline = now_ns() + period_ns;
     let mut latest: Option<CommandMsg> = None;
+    // The command before `latest` in its episode, live: the first-order hold's other point.
+    let mut previous: Option<TimedTargets> = None;
     let mut newest: Option<CommandMsg> = None;
     // Lock-step: the newest step message the source acknowledged with a tick.
     let mut acked = 0u64;
@@ -507,6 +523,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                     } else if c.flags & CMD_TICK == 0 {
                         newest = Some(c);
                         if c.episode == ep && c.flags & CMD_CALIBRATED != 0 {
+                            previous = latest.filter(|p| live(p)).map(|p| timed(&p));
                             latest = Some(c);
                         }
                     }
@@ -525,14 +542,20 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                 }
             }
             let now_s = session_time(sim_time);
-            let view = latest
-                .as_ref()
-                .filter(|c| c.episode == ep)
-                .map(|c| CommandView {
-                    targets: &c.targets,
-                    age_s: now_s - c.frame.session_time_s,
-                    stale: c.flags & (CMD_HAND_STALE | CMD_HAND_LOST) != 0,
-                });
+            let held = latest.as_ref().filter(|c| c.episode == ep).map(|c| {
+                let age_s = now_s - c.frame.session_time_s;
+                let prev = previous.as_ref().filter(|_| live(c));
+                (
+                    hold::sample(cfg.hold, prev, &timed(c), age_s),
+                    age_s,
+                    !live(c),
+                )
+            });
+            let view = held.as_ref().map(|(targets, age_s, stale)| CommandView {
+                targets,
+                age_s: *age_s,
+                stale: *stale,
+            });
             let action = gate.step(view, CONTROL_DT);
             let state = env.state();
             // With DART noise the label is the clean command as the
@@ -610,6 +633,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
             }
         }
         latest = None;
+        previous = None;
         newest = None;
         if source_ended {
             // A finished recording: the episode it was in ran to its end
