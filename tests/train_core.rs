@@ -559,7 +559,7 @@ fn hdf5_demos_honour_the_split_and_bad_input_is_named() {
     let mut spec = TaskSpec::new(TaskKind::Lift);
     spec.max_steps = 60;
     write_expert_dataset(&path, &spec, 4, 2, 0.25).unwrap();
-    let d = load_hdf5(&path, &default_obs_keys(), "train", "valid").unwrap();
+    let d = load_hdf5(&path, &default_obs_keys(), "train", "valid", 0.0).unwrap();
     assert_eq!(d.train.episodes.len(), 3);
     assert_eq!(d.valid.episodes.len(), 1);
     assert!(d
@@ -578,10 +578,58 @@ fn hdf5_demos_honour_the_split_and_bad_input_is_named() {
     assert_eq!(d.train.obs_row(0), mem.obs_row(off));
     assert_eq!(d.train.action_row(0), mem.action_row(off));
 
-    let e = load_hdf5(&path, &default_obs_keys(), "no_such_key", "").unwrap_err();
+    let e = load_hdf5(&path, &default_obs_keys(), "no_such_key", "", 0.0).unwrap_err();
     assert!(e.to_string().contains("no_such_key"), "{e}");
-    let e = load_hdf5(&path, &["joint_torques".to_string()], "train", "").unwrap_err();
+    let e = load_hdf5(&path, &["joint_torques".to_string()], "train", "", 0.0).unwrap_err();
     assert!(e.to_string().contains("joint_torques"), "{e}");
+}
+
+#[test]
+fn idle_steps_are_left_out_of_the_demos_when_asked() {
+    // The expert holds its targets still while the hand closes on the cube
+    // and starts every leg slowly: those steps move no joint by 1 mrad.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("demos.h5");
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = 250;
+    write_expert_dataset(&path, &spec, 4, 2, 0.25).unwrap();
+    let ds = dexbridge_datasets::Dataset::open(&path).unwrap();
+    let limits = ds.env_args().env_kwargs.action_layout.clone();
+    let (mut moving, mut steps) = (0, 0);
+    let episodes = ds.mask("train").unwrap().len();
+    for name in ds.mask("train").unwrap() {
+        let a = ds.read_key(name, "actions").unwrap();
+        steps += a.rows();
+        moving += 1
+            + (1..a.rows())
+                .filter(|&i| {
+                    (0..a.cols).any(|j| {
+                        let half = 0.5 * (limits.upper[j] - limits.lower[j]);
+                        (a.row(i)[j] - a.row(i - 1)[j]).abs() * half >= 1e-3
+                    })
+                })
+                .count();
+    }
+    drop(ds);
+    let load = |idle| load_hdf5(&path, &default_obs_keys(), "train", "", idle).unwrap();
+    let all = load(0.0);
+    assert_eq!(all.train.len(), steps);
+    let kept = load(1e-3);
+    assert_eq!(kept.train.len(), moving);
+    assert!(
+        moving * 20 < steps * 19,
+        "idle steps: {moving} of {steps} moved"
+    );
+    assert!(moving * 2 > steps, "most steps move: {moving} of {steps}");
+    // Only each episode's first step survives a threshold nothing reaches.
+    assert_eq!(load(10.0).train.len(), episodes);
+    let mut cfg = BcConfig::default();
+    cfg.idle_below = f32::NAN;
+    assert!(cfg
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("idle_below"));
 }
 
 #[test]

@@ -255,8 +255,14 @@ fn run_bc(a: BcArgs) -> anyhow::Result<()> {
     }
     cfg.validate()?;
     let demos = match (&a.dataset, a.expert_episodes) {
-        (Some(d), _) => load_hdf5(d, &cfg.obs_keys, &cfg.train_key, &cfg.valid_key)
-            .with_context(|| format!("loading demos from {}", d.display()))?,
+        (Some(d), _) => load_hdf5(
+            d,
+            &cfg.obs_keys,
+            &cfg.train_key,
+            &cfg.valid_key,
+            cfg.idle_below,
+        )
+        .with_context(|| format!("loading demos from {}", d.display()))?,
         (None, Some(n)) => expert_demos(c.task, &cfg.obs_keys, n, c.seed)?,
         (None, None) => anyhow::bail!("give --dataset or --expert-episodes"),
     };
@@ -409,7 +415,7 @@ fn run_bc_ppo(a: BcPpoArgs) -> anyhow::Result<()> {
     }
     let task = a.ppo.common.task;
     let mut demos = match (&a.dataset, a.expert_episodes) {
-        (Some(d), _) => load_hdf5(d, &cfg.obs_keys, &cfg.train_key, "")
+        (Some(d), _) => load_hdf5(d, &cfg.obs_keys, &cfg.train_key, "", 0.0)
             .with_context(|| format!("loading demos from {}", d.display()))?,
         (None, Some(n)) => expert_demos(task, &cfg.obs_keys, n, a.ppo.common.seed)?,
         (None, None) => anyhow::bail!("give --dataset or --expert-episodes"),

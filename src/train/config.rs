@@ -151,6 +151,16 @@ pub struct BcConfig {
     /// states a little off the demos with the demos' actions. The residual
     /// base's columns stay clean, since the targets are relative to them.
     pub obs_noise: f64,
+    /// Leave out demo steps on which no joint target moved by this much
+    /// (rad) since the step before (0 keeps every step). Default 1e-3
+    /// (0.1 rad/s): where a demonstrator pauses (the virtual operator
+    /// hesitates before the grasp and holds still after calibrating) the
+    /// paused steps teach that stopping there is right, and a policy without
+    /// memory then never starts again. On 101 pick-and-place demos BC
+    /// stopped short of the cube in 9 of 10 rollouts and scored 3/30;
+    /// without the 13% of steps under 1 mrad, 20/30 (under 2 mrad: 8/30);
+    /// lift 21/30 -> 27/30.
+    pub idle_below: f32,
     /// Filter key of the training demos.
     pub train_key: String,
     /// Filter key of the validation demos (empty = no validation).
@@ -182,6 +192,7 @@ impl Default for BcConfig {
             standardize_actions: true,
             residual: Residual::PrevAction,
             obs_noise: 0.0,
+            idle_below: 1e-3,
             train_key: "train".into(),
             valid_key: "valid".into(),
             threads: 0,
@@ -203,6 +214,7 @@ impl BcConfig {
             eval_episodes: 10,
             obs_keys: super::default_obs_keys(),
             residual: Residual::Absolute,
+            idle_below: 0.0,
             ..BcConfig::default()
         }
     }
@@ -394,6 +406,9 @@ impl BcConfig {
         }
         if !(self.obs_noise.is_finite() && self.obs_noise >= 0.0) {
             return bad("obs_noise must be finite and >= 0");
+        }
+        if !(self.idle_below.is_finite() && self.idle_below >= 0.0) {
+            return bad("idle_below must be finite and >= 0 (rad)");
         }
         if self.train_key.is_empty() {
             return bad("train_key is empty");

@@ -161,15 +161,26 @@ pub const HELD_FLAG: &str = "safety_hold";
 /// none) from an HDF5 dataset, concatenating `obs/<key>` for `obs_keys` and
 /// reading the normalised `actions`. Steps flagged [`HELD_FLAG`] are left
 /// out: there the robot held still whatever the operator did, and the
-/// identical held states would teach a policy to wait at the start.
+/// identical held states would teach a policy to wait at the start. So
+/// are idle steps, where no joint target moved by `idle_below` (rad) or more
+/// since the step before (0 keeps them): see [`super::BcConfig::idle_below`].
 pub fn load_hdf5(
     path: &Path,
     obs_keys: &[String],
     train_key: &str,
     valid_key: &str,
+    idle_below: f32,
 ) -> Result<Demos> {
     let ds = Dataset::open(path)?;
     let act_dim = ds.env_args().env_kwargs.action_layout.len();
+    let layout = &ds.env_args().env_kwargs.action_layout;
+    // Radians per normalised unit of each joint.
+    let half_range: Vec<f32> = layout
+        .lower
+        .iter()
+        .zip(&layout.upper)
+        .map(|(l, u)| 0.5 * (u - l))
+        .collect();
     let read = |key: &str| -> Result<DemoSet> {
         let names = ds.mask(key)?.to_vec();
         let mut set: Option<DemoSet> = None;
@@ -200,8 +211,17 @@ pub fn load_hdf5(
                     held.len()
                 )));
             }
+            let idle = |i: usize| {
+                i > 0
+                    && actions
+                        .row(i)
+                        .iter()
+                        .zip(actions.row(i - 1))
+                        .zip(&half_range)
+                        .all(|((a, b), h)| (a - b).abs() * h < idle_below)
+            };
             let keep: Vec<usize> = (0..t)
-                .filter(|&i| held.get(i).is_none_or(|&h| h == 0))
+                .filter(|&i| held.get(i).is_none_or(|&h| h == 0) && !idle(i))
                 .collect();
             let obs_dim: usize = cols.iter().map(|m| m.cols).sum();
             let mut obs = Vec::with_capacity(keep.len() * obs_dim);
@@ -255,7 +275,6 @@ pub fn load_hdf5(
         train_episodes: train.episodes.len(),
         valid_episodes: valid.episodes.len(),
     };
-    let layout = &ds.env_args().env_kwargs.action_layout;
     let action_limits = Some(
         layout
             .lower
