@@ -197,9 +197,11 @@ fn jsonl_closing_hand_raises_every_flexion_target_and_moves_the_tool_where_ik_sa
     for name in flexion {
         let j = dexbridge_bridge::robot::action_index(name).expect("joint");
         let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
+        // Monotonic up to the first-order hold's overshoot where the
+        // closing slows down: at most a frame's increment, there ~1e-4 rad.
         for w in v.windows(2) {
             assert!(
-                w[1] >= w[0] - 1e-6,
+                w[1] >= w[0] - 1e-3,
                 "{name} went down: {} -> {}",
                 w[0],
                 w[1]

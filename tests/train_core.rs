@@ -623,8 +623,10 @@ fn idle_steps_are_left_out_of_the_demos_when_asked() {
     assert!(moving * 2 > steps, "most steps move: {moving} of {steps}");
     // Only each episode's first step survives a threshold nothing reaches.
     assert_eq!(load(10.0).train.len(), episodes);
-    let mut cfg = BcConfig::default();
-    cfg.idle_below = f32::NAN;
+    let cfg = BcConfig {
+        idle_below: f32::NAN,
+        ..BcConfig::default()
+    };
     assert!(cfg
         .validate()
         .unwrap_err()

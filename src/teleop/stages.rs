@@ -523,7 +523,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                     } else if c.flags & CMD_TICK == 0 {
                         newest = Some(c);
                         if c.episode == ep && c.flags & CMD_CALIBRATED != 0 {
-                            previous = latest.filter(|p| live(p)).map(|p| timed(&p));
+                            previous = latest.filter(live).map(|p| timed(&p));
                             latest = Some(c);
                         }
                     }
