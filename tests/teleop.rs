@@ -683,31 +683,38 @@ fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
     assert_eq!(r.successes, 2);
 }
 
+/// Records one lift episode of the virtual operator (`--fast`) with `flags`.
+fn record_one_lift(tag: &str, seed: &str, flags: &[&str]) -> (tempfile::TempDir, PathBuf) {
+    let (d, out) = tmp("one.h5");
+    let s = session(tag);
+    let path = out.to_str().expect("path");
+    let mut args = vec![
+        "teleop",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--seed",
+        seed,
+        "--fast",
+        "--session",
+        &s,
+        "--json",
+        "--out",
+        path,
+    ];
+    args.extend_from_slice(flags);
+    json(&args);
+    (d, out)
+}
+
 #[test]
 fn dart_noise_executes_perturbed_targets_and_records_the_clean_command() {
     // Without noise the recorded target is the one executed (the next
     // observation's prev_action); with it they differ, the episode is tagged.
     let mut gaps = Vec::new();
     for noise in ["0", "0.02"] {
-        let (_d, out) = tmp("n.h5");
-        let s = session(&format!("dart-{noise}"));
-        json(&[
-            "teleop",
-            "--task",
-            "lift",
-            "--episodes",
-            "1",
-            "--seed",
-            "5",
-            "--fast",
-            "--action-noise",
-            noise,
-            "--session",
-            &s,
-            "--json",
-            "--out",
-            out.to_str().expect("path"),
-        ]);
+        let (_d, out) = record_one_lift(&format!("dart-{noise}"), "5", &["--action-noise", noise]);
         let ds = Dataset::open(&out).expect("dataset");
         let demo = &ds.demos()[0];
         let (_, label) = read(&ds, &demo.name, "actions_raw");
@@ -763,25 +770,7 @@ fn the_first_order_hold_removes_the_tick_that_repeats_between_90_hz_frames() {
     // 100 Hz tick in ten; the first-order hold extrapolates that tick.
     let mut repeats = Vec::new();
     for hold in ["zero", "linear"] {
-        let (_d, out) = tmp("h.h5");
-        let s = session(&format!("hold-{hold}"));
-        json(&[
-            "teleop",
-            "--task",
-            "lift",
-            "--episodes",
-            "1",
-            "--seed",
-            "3",
-            "--fast",
-            "--command-hold",
-            hold,
-            "--session",
-            &s,
-            "--json",
-            "--out",
-            out.to_str().expect("path"),
-        ]);
+        let (_d, out) = record_one_lift(&format!("hold-{hold}"), "3", &["--command-hold", hold]);
         let ds = Dataset::open(&out).expect("dataset");
         let demo = &ds.demos()[0];
         let (dim, a) = read(&ds, &demo.name, "actions_raw");
