@@ -75,7 +75,8 @@ impl LrSchedule {
 /// 20/30 on pick-and-place (100 clean + 100 at noise 0.005 + 100 at 0.01),
 /// 30 episodes at seed 123,
 /// with the checkpoint chosen by the trainer's own evaluation: MSE on
-/// `prev_action` residuals with the 58-value observation, lr 1e-3 decayed
+/// `prev_action` residuals with the 58-value observation (now 61, see
+/// [`super::BC_OBS_KEYS`]), lr 1e-3 decayed
 /// by a cosine, and a 30-episode success evaluation after every epoch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

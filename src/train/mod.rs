@@ -41,17 +41,20 @@ pub fn default_obs_keys() -> Vec<String> {
     DEFAULT_OBS_KEYS.iter().map(|s| s.to_string()).collect()
 }
 
-/// BC's default observation (58 values): the thesis' keys plus joint
-/// velocities, the end-effector pose and the previous commanded target,
-/// which the `prev_action` residual needs and without which 300 DART lift
-/// demos did not reach 90% success.
-pub const BC_OBS_KEYS: [&str; 6] = [
+/// BC's default observation (61 values): the thesis' keys plus joint
+/// velocities, the end-effector pose, the previous commanded target, which
+/// the `prev_action` residual needs and without which 300 DART lift demos
+/// did not reach 90% success, and the cube in the end-effector's frame,
+/// with which pick-and-place BC went from 4/30 to 20/30 and from 20/30 to
+/// 27/30 on two 100-demo draws.
+pub const BC_OBS_KEYS: [&str; 7] = [
     "arm_joint_pos",
     "arm_joint_vel",
     "hand_joint_pos",
     "eef_pose",
     "object_pos",
     "prev_action",
+    "object_in_eef",
 ];
 
 /// BC's default observation keys as owned strings.
