@@ -632,6 +632,15 @@ fn idle_steps_are_left_out_of_the_demos_when_asked() {
         .unwrap_err()
         .to_string()
         .contains("idle_below"));
+    let cfg = BcConfig {
+        ema_decay: 1.0,
+        ..BcConfig::default()
+    };
+    assert!(cfg
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("ema_decay"));
 }
 
 #[test]

@@ -303,6 +303,12 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         tracing::info!(epoch = start_epoch, "resuming BC");
     }
     meta.obs_norm = norm.clone();
+    // The weights' moving average, which is then what is evaluated and saved.
+    let ema = if cfg.ema_decay > 0.0 {
+        Some(model.duplicate()?)
+    } else {
+        None
+    };
     let initial_train_loss = valid_loss(&model, &cfg, &demos.train, &norm)?.unwrap_or(f64::NAN);
     let mut log = CsvLog::open(&out.join("log.csv"), resume && start_epoch > 0)?;
     let t0 = std::time::Instant::now();
@@ -346,6 +352,9 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
             }
             let grads = loss.backward()?;
             gsum += opt.step(&grads, cfg.max_grad_norm)?;
+            if let Some(e) = &ema {
+                e.average_towards(&model, cfg.ema_decay)?;
+            }
             nb += 1;
             sum += l * chunk.len() as f64;
             n += chunk.len();
@@ -358,12 +367,13 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         let train_loss = sum / n.max(1) as f64;
         first_loss.get_or_insert(train_loss);
         last_loss = train_loss;
-        last_valid = valid_loss(&model, &cfg, &demos.valid, &norm)?;
+        let policy = ema.as_ref().unwrap_or(&model);
+        last_valid = valid_loss(policy, &cfg, &demos.valid, &norm)?;
         let mut row = LogRow {
             iteration: epoch,
             train_loss: Some(train_loss),
             valid_loss: last_valid,
-            entropy: Some(f64::from(model.policy.entropy()?.to_scalar::<f32>()?)),
+            entropy: Some(f64::from(policy.policy.entropy()?.to_scalar::<f32>()?)),
             lr: Some(opt.lr),
             grad_norm: Some(gsum / nb.max(1) as f64),
             steps_per_s: Some(n as f64 / te.elapsed().as_secs_f64().max(1e-9)),
@@ -376,7 +386,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         meta.progress.success = None;
         // The epoch's policy in checkpoint form, folded once for every file
         // it is saved to.
-        let saved = fold(&model, &meta.obs_norm)?;
+        let saved = fold(policy, &meta.obs_norm)?;
         let evaluate_now =
             cfg.eval_every > 0 && (epoch % cfg.eval_every == 0 || epoch == cfg.epochs);
         if evaluate_now && !interrupted {
@@ -387,7 +397,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                 seed ^ 0x5eed,
                 cfg.threads,
                 None,
-                |r| env_actions(&model, &norm, &transform, r),
+                |r| env_actions(policy, &norm, &transform, r),
             )?;
             row.eval_success = Some(rep.success.rate);
             row.success = Some(rep.success.rate);

@@ -111,6 +111,11 @@ pub struct BcConfig {
     pub epochs: usize,
     /// Gradient-norm clip (0 disables).
     pub max_grad_norm: f64,
+    /// Decay of an exponential moving average of the weights, updated after
+    /// every optimiser step; the average is what is evaluated and saved
+    /// (0 = the weights themselves). A resumed run restarts the average from
+    /// the saved weights.
+    pub ema_decay: f64,
     /// Evaluate success in the simulator every this many epochs (0 = never).
     /// Default 1: the validation loss does not predict closed-loop success
     /// (it kept falling while lift success fell from 93% to 17%), and the
@@ -184,6 +189,7 @@ impl Default for BcConfig {
             valid_batch_size: 512,
             epochs: 10,
             max_grad_norm: 0.0,
+            ema_decay: 0.0,
             eval_every: 1,
             eval_episodes: 30,
             save_every: 0,
@@ -407,6 +413,9 @@ impl BcConfig {
         }
         if !(self.obs_noise.is_finite() && self.obs_noise >= 0.0) {
             return bad("obs_noise must be finite and >= 0");
+        }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return bad("ema_decay must be in [0, 1)");
         }
         if !(self.idle_below.is_finite() && self.idle_below >= 0.0) {
             return bad("idle_below must be finite and >= 0 (rad)");
