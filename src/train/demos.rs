@@ -174,13 +174,14 @@ pub fn load_hdf5(
     let ds = Dataset::open(path)?;
     let act_dim = ds.env_args().env_kwargs.action_layout.len();
     let layout = &ds.env_args().env_kwargs.action_layout;
-    // Radians per normalised unit of each joint.
-    let half_range: Vec<f32> = layout
+    let limits: Vec<[f32; 2]> = layout
         .lower
         .iter()
         .zip(&layout.upper)
-        .map(|(l, u)| 0.5 * (u - l))
+        .map(|(l, u)| [*l, *u])
         .collect();
+    // Radians per normalised unit of each joint.
+    let half_range: Vec<f32> = limits.iter().map(|[l, u]| 0.5 * (u - l)).collect();
     let read = |key: &str| -> Result<DemoSet> {
         let names = ds.mask(key)?.to_vec();
         let mut set: Option<DemoSet> = None;
@@ -275,19 +276,11 @@ pub fn load_hdf5(
         train_episodes: train.episodes.len(),
         valid_episodes: valid.episodes.len(),
     };
-    let action_limits = Some(
-        layout
-            .lower
-            .iter()
-            .zip(&layout.upper)
-            .map(|(l, u)| [*l, *u])
-            .collect(),
-    );
     Ok(Demos {
         train,
         valid,
         source,
-        action_limits,
+        action_limits: Some(limits),
     })
 }
 
