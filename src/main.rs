@@ -23,6 +23,23 @@ fn keep_freed_memory_for_reuse() {
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
 fn keep_freed_memory_for_reuse() {}
 
+/// An error and its causes joined by ": ", leaving out a cause whose text
+/// the message before it already ends with (errors that print their source
+/// themselves).
+fn one_line(err: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if !line.ends_with(&text) {
+            if !line.is_empty() {
+                line.push_str(": ");
+            }
+            line.push_str(&text);
+        }
+    }
+    line
+}
+
 fn main() -> std::process::ExitCode {
     keep_freed_memory_for_reuse();
     let args = cli::Cli::parse();
@@ -31,7 +48,7 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(err) => {
             // One line, with its chain of causes, and a non-zero exit.
-            eprintln!("error: {err:#}");
+            eprintln!("error: {}", one_line(&err));
             std::process::ExitCode::FAILURE
         }
     }

@@ -158,6 +158,22 @@ fn bad_input_is_a_one_line_error() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("epochz"));
 
+    // A missing file: its path and the OS's reason, once, on one line.
+    let out = bin()
+        .args(["train", "bc", "--task", "lift", "--dataset"])
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("r"))
+        .arg("--config")
+        .arg(dir.path().join("nowhere.json"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("nowhere.json"), "{err}");
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+
     let out = bin()
         .arg("eval")
         .arg(dir.path().join("missing.safetensors"))
