@@ -8,8 +8,8 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::bc::{mean_actions, train_bc, BcRun};
-use dexbridge::train::checkpoint::{self, ActionSpec, ActorCritic, Arch, Policy};
+use dexbridge::train::bc::{env_actions, mean_actions, train_bc, BcRun};
+use dexbridge::train::checkpoint::{self, ActionSpec, ActionTransform, ActorCritic, Arch, Policy};
 use dexbridge::train::demos::{
     from_expert, load_hdf5, write_expert_dataset, DemoSet, DemoSource, Demos,
 };
@@ -162,6 +162,49 @@ fn default_bc_trains_prev_action_residuals_with_a_decaying_rate() {
     );
     let p = Policy::load(dir.path()).unwrap();
     assert_eq!(p.meta.algorithm, "bc-mse");
+}
+
+#[test]
+fn a_chunking_bc_checkpoint_predicts_next_actions_and_acts_one_step_at_a_time() {
+    // Chunk targets: each step's action and the next, the episode's last
+    // repeated past its end.
+    let mut set = DemoSet::new(1, 1);
+    set.push_episode("a", &[0.0; 3], &[1.0, 2.0, 3.0]).unwrap();
+    set.push_episode("b", &[0.0; 2], &[4.0, 5.0]).unwrap();
+    let c = set.chunked(2);
+    assert_eq!((c.len(), c.act_dim), (5, 2));
+    assert_eq!(
+        c.actions,
+        vec![1.0, 2.0, 2.0, 3.0, 3.0, 3.0, 4.0, 5.0, 5.0, 5.0]
+    );
+    assert_eq!(c.obs, set.obs);
+
+    let dir = tempfile::tempdir().unwrap();
+    let (ws, demos, _, _) = small_bc_checkpoint(dir.path());
+    let p = Policy::load(&ws).unwrap();
+    assert_eq!(p.meta.chunk, 3);
+    assert_eq!(p.meta.arch.act_dim, 3 * demos.act_dim);
+    // The checkpoint (standardisation and the residual base of every
+    // chunked action folded in) acts as the model it was trained as.
+    let limits = p.meta.action.limits();
+    let transform = ActionTransform::of_checkpoint(&p.meta, &limits).unwrap();
+    let unfolded = transform.unfold(&p.model, &p.meta.obs_norm).unwrap();
+    let rows = demos.obs[..10 * demos.obs_dim].to_vec();
+    let trained = env_actions(&unfolded, &p.meta.obs_norm, &transform, rows.clone()).unwrap();
+    let folded = p.mean_actions(rows).unwrap();
+    assert_eq!(trained.len(), 10 * 3 * demos.act_dim);
+    let diff = trained
+        .iter()
+        .zip(&folded)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(diff < 1e-4, "folded chunks differ by {diff}");
+    // Evaluated, it takes one (ensembled) action per step.
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = 30;
+    let r = evaluate_policy(&p, &spec, 2, 5, 1, None).unwrap();
+    assert_eq!(r.success.episodes, 2);
+    assert!(r.episodes.iter().all(|e| e.steps == 30), "{:?}", r.episodes);
 }
 
 #[test]
@@ -339,6 +382,7 @@ fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
         seed: 0,
         progress: Default::default(),
         action_norm: None,
+        chunk: 1,
     };
     let ws = checkpoint::save(&dir.path().join("bc"), "best", &bc, &meta, None).unwrap();
     let mut cfg = toy_cfg();
@@ -378,7 +422,8 @@ fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
 }
 
 /// A small BC run on lift (BC's defaults: standardised actions relative to
-/// prev_action, folded into the checkpoint): its best checkpoint and demos.
+/// prev_action in chunks of 3, folded into the checkpoint): its best
+/// checkpoint and demos.
 fn small_bc_checkpoint(dir: &Path) -> (PathBuf, DemoSet, TaskSpec, Vec<String>) {
     let spec = TaskSpec::new(TaskKind::Lift);
     let keys = dexbridge::train::bc_obs_keys();
@@ -387,6 +432,7 @@ fn small_bc_checkpoint(dir: &Path) -> (PathBuf, DemoSet, TaskSpec, Vec<String>) 
         hidden: vec![32, 32],
         epochs: 2,
         eval_every: 0,
+        chunk: 3,
         ..BcConfig::default()
     };
     let mut bc = bc_run(bc_cfg, demos_of(set.clone()), &dir.join("bc"));
@@ -431,9 +477,16 @@ fn bc_ppo_drift_from_bc(
         ppo_policy.meta.arch.actor_hidden,
         bc_policy.meta.arch.actor_hidden
     );
+    // BC-PPO keeps BC's action chunks.
+    assert_eq!(ppo_policy.meta.chunk, bc_policy.meta.chunk);
+    assert_eq!(
+        ppo_policy.meta.arch.act_dim,
+        set.act_dim * bc_policy.meta.chunk
+    );
     let rows = set.obs[..20 * set.obs_dim].to_vec();
     let a = bc_policy.mean_actions(rows.clone()).unwrap();
     let b = ppo_policy.mean_actions(rows).unwrap();
+    assert_eq!(a.len(), b.len());
     a.iter()
         .zip(&b)
         .map(|(x, y)| (x - y).abs())
@@ -481,13 +534,16 @@ fn the_kl_anchor_holds_bc_ppo_near_the_bc_policy() {
             epochs: 2,
             bc_coef: 0.0,
             anchor_coef,
-            ..warm_bc_ppo(&ws, &keys, 3e-3)
+            ..warm_bc_ppo(&ws, &keys, 1e-2)
         };
         bc_ppo_drift_from_bc(&ws, &set, &spec, cfg, &dir.path().join(name))
     };
     let free = run(0.0, "free");
     let anchored = run(10.0, "anchored");
-    assert!(free > 1e-3, "PPO alone moved the policy ({free})");
+    assert!(
+        free > 1e-3,
+        "PPO alone moved the policy ({free}, anchored {anchored})"
+    );
     assert!(
         anchored < 0.7 * free,
         "anchored drift {anchored} against {free} without the anchor"
@@ -697,6 +753,7 @@ fn bad_input_gives_clear_errors() {
         seed: 0,
         progress: Default::default(),
         action_norm: None,
+        chunk: 1,
     };
     checkpoint::save(dir.path(), "odd", &model, &meta, None).unwrap();
     let p = Policy::load(&dir.path().join("odd.json")).unwrap();

@@ -88,6 +88,10 @@ pub struct BcArgs {
     /// Episodes per success evaluation.
     #[arg(long)]
     eval_episodes: Option<usize>,
+    /// Actions predicted per step (action chunking with temporal
+    /// ensembling; 1 = one action per step).
+    #[arg(long)]
+    chunk: Option<usize>,
 }
 
 /// `dexbridge train ppo`.
@@ -249,6 +253,9 @@ fn run_bc(a: BcArgs) -> anyhow::Result<()> {
     }
     if let Some(v) = a.eval_episodes {
         cfg.eval_episodes = v;
+    }
+    if let Some(v) = a.chunk {
+        cfg.chunk = v;
     }
     if let Some(v) = c.threads {
         cfg.threads = v;

@@ -173,6 +173,13 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
             limits.len()
         )));
     }
+    // Action chunking: each step's target is its own action and the next
+    // `chunk - 1` of its demo.
+    let chunk = cfg.chunk;
+    if chunk > 1 {
+        demos.train = demos.train.chunked(chunk);
+        demos.valid = demos.valid.chunked(chunk);
+    }
     let ck_dir = out.join("checkpoints");
     std::fs::create_dir_all(&ck_dir).map_err(super::io_err(&ck_dir))?;
     // On resume the standardisation of the run being continued is reused.
@@ -192,10 +199,10 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     };
     // Residual targets: the normalised action minus its base, from the
     // observation the policy sees at that step.
-    let base = ResidualBase::new(cfg.residual, &cfg.obs_keys, &limits)?;
+    let base = ResidualBase::new(cfg.residual, &cfg.obs_keys, &limits)?.map(|b| b.repeat(chunk));
     if let Some(b) = &base {
         for set in [&mut demos.train, &mut demos.valid] {
-            if !set.is_empty() && set.obs_dim == obs_dim && set.act_dim == limits.len() {
+            if !set.is_empty() && set.obs_dim == obs_dim && set.act_dim == b.obs_index.len() {
                 b.apply(&norm, &set.obs, &mut set.actions, -1.0);
             }
         }
@@ -214,7 +221,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
     }
     let arch = Arch {
         obs_dim,
-        act_dim: limits.len(),
+        act_dim: limits.len() * chunk,
         actor_hidden: cfg.hidden.clone(),
         critic_hidden: vec![],
         activation: cfg.activation,
@@ -251,6 +258,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
             ..Default::default()
         },
         action_norm: act_norm.clone(),
+        chunk,
     };
     // Checkpoints hold the policy in absolute [-1, 1] action units
     // (standardisation and residual base folded in).
@@ -390,6 +398,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         let evaluate_now =
             cfg.eval_every > 0 && (epoch % cfg.eval_every == 0 || epoch == cfg.epochs);
         if evaluate_now && !interrupted {
+            let mut ensemble = eval::ChunkEnsemble::new(chunk, limits.len(), cfg.eval_episodes);
             let rep = eval::evaluate(
                 &spec,
                 &cfg.obs_keys,
@@ -397,7 +406,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                 seed ^ 0x5eed,
                 cfg.threads,
                 None,
-                |r| env_actions(policy, &norm, &transform, r),
+                |active, r| ensemble.step(active, &env_actions(policy, &norm, &transform, r)?),
             )?;
             row.eval_success = Some(rep.success.rate);
             row.success = Some(rep.success.rate);

@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::config::{Activation, Residual};
-use super::demos::{denormalise_action, DemoSource};
+use super::demos::DemoSource;
 use super::nn::{self, GaussianPolicy, Mlp, ObsNorm, ParamStore};
 use super::optim::AdamW;
 use super::{io_err, Result, TrainError};
@@ -327,6 +327,35 @@ impl ResidualBase {
         }))
     }
 
+    /// The base of `k` consecutive action rows side by side (action
+    /// chunking): every row relative to the same observed positions.
+    pub fn repeat(&self, k: usize) -> ResidualBase {
+        ResidualBase {
+            obs_index: self.obs_index.repeat(k),
+            scale: self.scale.repeat(k),
+            offset: self.offset.repeat(k),
+        }
+    }
+
+    /// The distinct observation columns the base reads (in order of first
+    /// use) and, per action component, the position of its column there:
+    /// the components of an action chunk share their columns' carriers.
+    fn columns(&self) -> (Vec<usize>, Vec<usize>) {
+        let mut cols: Vec<usize> = Vec::new();
+        let slot = self
+            .obs_index
+            .iter()
+            .map(|j| match cols.iter().position(|c| c == j) {
+                Some(q) => q,
+                None => {
+                    cols.push(*j);
+                    cols.len() - 1
+                }
+            })
+            .collect();
+        (cols, slot)
+    }
+
     /// The raw joint position of column `j` as an affine function `a x + c`
     /// of its normalised (and clipped) value `x`, as the network sees it.
     fn denorm(norm: &ObsNorm, j: usize) -> (f32, f32) {
@@ -361,18 +390,16 @@ impl ResidualBase {
 }
 
 /// The hidden sizes of a policy with `base` folded in: two carrier units
-/// per action component in every hidden layer.
+/// per observation column the base reads, in every hidden layer.
 pub fn residual_hidden(hidden: &[usize], base: &ResidualBase) -> Vec<usize> {
-    hidden
-        .iter()
-        .map(|h| h + 2 * base.obs_index.len())
-        .collect()
+    let m = base.columns().0.len();
+    hidden.iter().map(|h| h + 2 * m).collect()
 }
 
 /// A copy of `model` whose policy adds `base` (computed from its normalised
 /// input under `norm`) to its mean action, as a plain ReLU MLP: each hidden
-/// layer gains units carrying `relu(x_j)` and `relu(-x_j)` of the base's
-/// observation columns (exact, since `x = relu(x) - relu(-x)` and those
+/// layer gains units carrying `relu(x_j)` and `relu(-x_j)` of each of the
+/// base's observation columns (exact, since `x = relu(x) - relu(-x)` and those
 /// units stay non-negative), and the output layer adds them with the
 /// base's slope. `unfold` undoes it on a folded model (dropping those units).
 pub fn fold_residual(
@@ -388,6 +415,8 @@ pub fn fold_residual(
     }
     let dev = &model.device;
     let k = base.obs_index.len();
+    let (cols, slot) = base.columns();
+    let m = cols.len();
     let layers = model.arch.actor_hidden.len() + 1;
     let map = model.store.to_map();
     let get = |name: &str| -> Result<Tensor> {
@@ -415,15 +444,31 @@ pub fn fold_residual(
         let mut b = get(&bn)?.to_vec1::<f32>()?;
         let (fi, fo) = (w.len(), w.first().map_or(0, Vec::len));
         let last = l + 1 == layers;
-        // Rows: inputs, columns: outputs; carriers are the last 2k of a hidden width.
+        // Rows: inputs, columns: outputs; carriers are the last 2m of a hidden width.
         let (ri, ro) = match (unfold, l == 0, last) {
-            (false, true, _) => (fi, if last { fo } else { fo + 2 * k }),
-            (false, false, false) => (fi + 2 * k, fo + 2 * k),
-            (false, false, true) => (fi + 2 * k, fo),
-            (true, true, _) => (fi, if last { fo } else { fo - 2 * k }),
-            (true, false, false) => (fi - 2 * k, fo - 2 * k),
-            (true, false, true) => (fi - 2 * k, fo),
+            (false, true, _) => (fi, if last { fo } else { fo + 2 * m }),
+            (false, false, false) => (fi + 2 * m, fo + 2 * m),
+            (false, false, true) => (fi + 2 * m, fo),
+            (true, true, _) => (fi, if last { fo } else { fo - 2 * m }),
+            (true, false, false) => (fi - 2 * m, fo - 2 * m),
+            (true, false, true) => (fi - 2 * m, fo),
         };
+        // A folded first layer feeds each carrier pair +-1 from its column:
+        // anything else is not the fold this sidecar describes.
+        if unfold && l == 0 && !last {
+            let intact = fo >= 2 * m
+                && cols.iter().enumerate().all(|(q, &j)| {
+                    w.get(j)
+                        .is_some_and(|row| row[fo - 2 * m + q] == 1.0 && row[fo - m + q] == -1.0)
+                });
+            if !intact {
+                return Err(TrainError::Dimension(
+                    "the checkpoint's weights do not carry the residual base its sidecar \
+                     names (written by another version?)"
+                        .into(),
+                ));
+            }
+        }
         let mut w2 = vec![0f32; ri * ro];
         let (ci, co) = (ri.min(fi), ro.min(fo));
         for (r, row) in w.iter().enumerate().take(ci) {
@@ -431,23 +476,28 @@ pub fn fold_residual(
         }
         if !unfold {
             let (hin, hout) = (fi, fo); // first carrier row / column
-            for p in 0..k {
-                let j = base.obs_index[p];
-                match (l == 0, last) {
-                    (true, true) => {
-                        w2[j * ro + p] += gain[p];
+            match (l == 0, last) {
+                (true, true) => {
+                    for p in 0..k {
+                        w2[base.obs_index[p] * ro + p] += gain[p];
                     }
-                    (true, false) => {
-                        w2[j * ro + hout + p] = 1.0;
-                        w2[j * ro + hout + k + p] = -1.0;
+                }
+                (true, false) => {
+                    for (q, &j) in cols.iter().enumerate() {
+                        w2[j * ro + hout + q] = 1.0;
+                        w2[j * ro + hout + m + q] = -1.0;
                     }
-                    (false, false) => {
-                        w2[(hin + p) * ro + hout + p] = 1.0;
-                        w2[(hin + k + p) * ro + hout + k + p] = 1.0;
+                }
+                (false, false) => {
+                    for q in 0..m {
+                        w2[(hin + q) * ro + hout + q] = 1.0;
+                        w2[(hin + m + q) * ro + hout + m + q] = 1.0;
                     }
-                    (false, true) => {
-                        w2[(hin + p) * ro + p] = gain[p];
-                        w2[(hin + k + p) * ro + p] = -gain[p];
+                }
+                (false, true) => {
+                    for p in 0..k {
+                        w2[(hin + slot[p]) * ro + p] += gain[p];
+                        w2[(hin + m + slot[p]) * ro + p] -= gain[p];
                     }
                 }
             }
@@ -549,7 +599,8 @@ impl ActionTransform {
         };
         Ok(ActionTransform {
             action_norm: meta.action_norm.clone(),
-            base: ResidualBase::new(residual, &meta.obs_keys, limits)?,
+            base: ResidualBase::new(residual, &meta.obs_keys, limits)?
+                .map(|b| b.repeat(meta.chunk.max(1))),
         })
     }
 }
@@ -603,6 +654,16 @@ pub struct CheckpointMeta {
     /// BC's action standardisation (already folded into the weights).
     #[serde(default)]
     pub action_norm: Option<ActionNorm>,
+    /// Actions per prediction (action chunking, see
+    /// [`super::BcConfig::chunk`]): the network outputs this many
+    /// consecutive actions of the `action` layout, blended by temporal
+    /// ensembling where it is deployed.
+    #[serde(default = "one_action")]
+    pub chunk: usize,
+}
+
+fn one_action() -> usize {
+    1
 }
 
 /// Paths of a checkpoint called `name` in `dir`.
@@ -756,16 +817,18 @@ impl Policy {
                 self.meta.obs_keys.join(" + ")
             )));
         }
-        if act_dim != self.meta.arch.act_dim {
+        let chunk = self.meta.chunk.max(1);
+        if act_dim * chunk != self.meta.arch.act_dim {
             return Err(TrainError::Dimension(format!(
-                "the checkpoint outputs {} action values, the task takes {act_dim}",
+                "the checkpoint outputs {} action values in chunks of {chunk}, the task takes {act_dim} per step",
                 self.meta.arch.act_dim
             )));
         }
         Ok(())
     }
 
-    /// Normalised mean actions of raw flattened observations (row-major).
+    /// Normalised mean action chunks (`chunk` actions per row, see
+    /// [`CheckpointMeta::chunk`]) of raw flattened observations (row-major).
     pub fn mean_actions(&self, mut obs_rows: Vec<f32>) -> Result<Vec<f32>> {
         self.meta.obs_norm.apply(&mut obs_rows);
         let x = nn::matrix(obs_rows, self.meta.arch.obs_dim, &self.model.device)?;
@@ -773,18 +836,11 @@ impl Policy {
         Ok(mu.flatten_all()?.to_vec1()?)
     }
 
-    /// Joint targets (rad) for a batch of observations.
-    pub fn act(&self, obs: &[&Observation]) -> Result<Vec<Vec<f32>>> {
-        let mut rows = Vec::new();
-        for o in obs {
-            rows.extend(o.flat(&self.meta.obs_keys)?);
-        }
-        let mu = self.mean_actions(rows)?;
-        let limits = self.meta.action.limits();
-        Ok(mu
-            .chunks(self.meta.arch.act_dim)
-            .map(|a| denormalise_action(a, &limits))
-            .collect())
+    /// The temporal ensemble that turns this policy's chunks into one
+    /// action per step, for `episodes` episodes run side by side.
+    pub fn ensemble(&self, episodes: usize) -> super::eval::ChunkEnsemble {
+        let chunk = self.meta.chunk.max(1);
+        super::eval::ChunkEnsemble::new(chunk, self.meta.arch.act_dim / chunk, episodes)
     }
 }
 

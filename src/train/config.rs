@@ -78,6 +78,8 @@ impl LrSchedule {
 /// `prev_action` residuals with the 58-value observation (now 61, see
 /// [`super::BC_OBS_KEYS`]), lr 1e-3 decayed
 /// by a cosine, and a 30-episode success evaluation after every epoch.
+/// Action chunks of 20 with temporal ensembling ([`BcConfig::chunk`]) then
+/// took the session-5 table's 100-demo BC to 30/30 on both tasks.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BcConfig {
@@ -167,6 +169,19 @@ pub struct BcConfig {
     /// without the 13% of steps under 1 mrad, 20/30 (under 2 mrad: 8/30);
     /// lift 21/30 -> 27/30.
     pub idle_below: f32,
+    /// Actions predicted per step (action chunking): the network predicts
+    /// the targets of this step and the `chunk - 1` after it (each relative
+    /// to this step's residual base), and the deployed policy averages, for
+    /// each step, every prediction made for it over the last `chunk` steps
+    /// (temporal ensembling). 1 = one action per step. Default 20 (0.2 s):
+    /// on the session-5 table's 100 demos per task, with every other
+    /// setting unchanged, the per-epoch evaluations went from 0-67%
+    /// (pick-and-place) and 0-90% (lift) to 70-100% and 77-100%, and the
+    /// best checkpoints from 20/30 and 24/30 to 30/30 and 30/30 (chunk 10:
+    /// 28/30 and 30/30; chunk 5 swung 0-100% between epochs). The
+    /// ensemble is what does it: the chunk-10 policies acting on their
+    /// newest chunk's first action alone scored 11/30 and 14/30.
+    pub chunk: usize,
     /// Filter key of the training demos.
     pub train_key: String,
     /// Filter key of the validation demos (empty = no validation).
@@ -200,6 +215,7 @@ impl Default for BcConfig {
             residual: Residual::PrevAction,
             obs_noise: 0.0,
             idle_below: 1e-3,
+            chunk: 20,
             train_key: "train".into(),
             valid_key: "valid".into(),
             threads: 0,
@@ -222,6 +238,7 @@ impl BcConfig {
             obs_keys: super::default_obs_keys(),
             residual: Residual::Absolute,
             idle_below: 0.0,
+            chunk: 1,
             ..BcConfig::default()
         }
     }
@@ -416,6 +433,9 @@ impl BcConfig {
         }
         if !(0.0..1.0).contains(&self.ema_decay) {
             return bad("ema_decay must be in [0, 1)");
+        }
+        if self.chunk == 0 {
+            return bad("chunk must be at least 1 (actions per prediction)");
         }
         if !(self.idle_below.is_finite() && self.idle_below >= 0.0) {
             return bad("idle_below must be finite and >= 0 (rad)");

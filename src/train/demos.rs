@@ -79,6 +79,29 @@ impl DemoSet {
         &self.actions[i * self.act_dim..(i + 1) * self.act_dim]
     }
 
+    /// The same steps with each action row widened to `k` rows: its own
+    /// and the next `k - 1` of its episode (the episode's last action
+    /// repeated past its end), the targets of action chunking.
+    pub fn chunked(&self, k: usize) -> DemoSet {
+        let ad = self.act_dim;
+        let mut out = DemoSet {
+            actions: Vec::with_capacity(self.actions.len() * k),
+            act_dim: ad * k,
+            ..self.clone()
+        };
+        let mut start = 0;
+        for &t in &self.episode_len {
+            for i in 0..t {
+                for j in 0..k {
+                    out.actions
+                        .extend_from_slice(self.action_row(start + (i + j).min(t - 1)));
+                }
+            }
+            start += t;
+        }
+        out
+    }
+
     /// Gathers rows `idx` into (observations, actions).
     pub fn gather(&self, idx: &[usize]) -> (Vec<f32>, Vec<f32>) {
         let mut o = Vec::with_capacity(idx.len() * self.obs_dim);

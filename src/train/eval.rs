@@ -111,9 +111,10 @@ fn classify(kind: TaskKind, p: &crate::sim::task::Progress) -> FailureMode {
     }
 }
 
-/// Evaluates a policy given as `act`: raw flattened observations (row-major,
-/// keys `obs_keys`) to normalised actions, which are mapped by the joint
-/// limits. Episode `i` uses seed `episode_seed(seed, i)`; the result only
+/// Evaluates a policy given as `act`: the indices of the episodes still
+/// running and their raw flattened observations (row-major, keys
+/// `obs_keys`, in that order) to normalised actions, which are mapped by
+/// the joint limits. Episode `i` uses seed `episode_seed(seed, i)`; the result only
 /// depends on `seed` (not on `threads`). With `record`, the rollouts are
 /// written into that new dataset (source `policy`, tagged
 /// `failure:MODE` when they failed), in episode order.
@@ -124,7 +125,7 @@ pub fn evaluate(
     seed: u64,
     threads: usize,
     record: Option<&Path>,
-    mut act: impl FnMut(Vec<f32>) -> Result<Vec<f32>>,
+    mut act: impl FnMut(&[usize], Vec<f32>) -> Result<Vec<f32>>,
 ) -> Result<EvalReport> {
     if episodes == 0 {
         return Err(TrainError::Config(
@@ -165,7 +166,7 @@ pub fn evaluate(
         for &i in &active {
             rows.extend(obs[i].flat(obs_keys)?);
         }
-        let a = act(rows)?;
+        let a = act(&active, rows)?;
         let ad = limits.len();
         if a.len() != active.len() * ad {
             return Err(TrainError::Dimension(format!(
@@ -268,6 +269,67 @@ pub fn evaluate(
     })
 }
 
+/// Temporal ensembling of action chunks (one per episode): each step's
+/// action is the mean of every prediction made for that step by the last
+/// `k` chunks of its episode, a chunk being `k` consecutive actions
+/// `act_dim` wide predicted from one observation. With `k` 1 it passes the
+/// actions through.
+#[derive(Debug, Clone)]
+pub struct ChunkEnsemble {
+    k: usize,
+    act_dim: usize,
+    /// Per episode, its newest chunks first.
+    history: Vec<std::collections::VecDeque<Vec<f32>>>,
+}
+
+impl ChunkEnsemble {
+    /// An ensemble of chunks `k` actions long for `episodes` episodes.
+    pub fn new(k: usize, act_dim: usize, episodes: usize) -> Self {
+        ChunkEnsemble {
+            k: k.max(1),
+            act_dim,
+            history: vec![Default::default(); episodes],
+        }
+    }
+
+    /// Forgets episode `i`'s chunks (it restarts).
+    pub fn reset(&mut self, i: usize) {
+        if let Some(h) = self.history.get_mut(i) {
+            h.clear();
+        }
+    }
+
+    /// The actions of episodes `active` (rows `act_dim` wide) from their
+    /// newest chunks (rows `k * act_dim` wide, in the same order).
+    pub fn step(&mut self, active: &[usize], chunks: &[f32]) -> Result<Vec<f32>> {
+        let (k, ad) = (self.k, self.act_dim);
+        if chunks.len() != active.len() * k * ad {
+            return Err(TrainError::Dimension(format!(
+                "the policy gave {} values for {} chunks of {k} x {ad}",
+                chunks.len(),
+                active.len()
+            )));
+        }
+        let mut out = Vec::with_capacity(active.len() * ad);
+        for (c, &i) in chunks.chunks_exact(k * ad).zip(active) {
+            let h = self.history.get_mut(i).ok_or_else(|| {
+                TrainError::Dimension(format!("episode {i} is not in the ensemble"))
+            })?;
+            h.push_front(c.to_vec());
+            h.truncate(k);
+            let n = h.len() as f32;
+            out.extend((0..ad).map(|d| {
+                h.iter()
+                    .enumerate()
+                    .map(|(age, p)| p[age * ad + d])
+                    .sum::<f32>()
+                    / n
+            }));
+        }
+        Ok(out)
+    }
+}
+
 /// Evaluates a checkpoint's policy on a task (dimensions checked first).
 pub fn evaluate_policy(
     policy: &super::checkpoint::Policy,
@@ -280,6 +342,7 @@ pub fn evaluate_policy(
     let mut probe = Env::new(spec.clone(), URDF)?;
     let o = probe.reset(0)?;
     policy.check_dims(&o, probe.action_limits().len())?;
+    let mut ensemble = policy.ensemble(episodes);
     evaluate(
         spec,
         &policy.meta.obs_keys,
@@ -287,6 +350,48 @@ pub fn evaluate_policy(
         seed,
         threads,
         record,
-        |rows| policy.mean_actions(rows),
+        |active, rows| ensemble.step(active, &policy.mean_actions(rows)?),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ChunkEnsemble;
+
+    #[test]
+    fn the_ensemble_averages_every_prediction_made_for_the_step() {
+        // Chunks of 3 actions, 1 value wide, for episodes 0 and 1.
+        let mut e = ChunkEnsemble::new(3, 1, 2);
+        // Step 0: both episodes predict; only their own first actions count.
+        assert_eq!(
+            e.step(&[0, 1], &[1.0, 2.0, 3.0, 10.0, 20.0, 30.0]).unwrap(),
+            vec![1.0, 10.0]
+        );
+        // Step 1, episode 1 only: its new first action and the old chunk's second.
+        assert_eq!(
+            e.step(&[1], &[40.0, 50.0, 60.0]).unwrap(),
+            vec![(40.0 + 20.0) / 2.0]
+        );
+        // Step 2: three predictions for the step; the oldest chunk's third.
+        let a = e.step(&[1], &[70.0, 80.0, 90.0]).unwrap();
+        assert_eq!(a, vec![(70.0 + 50.0 + 30.0) / 3.0]);
+        // Step 3: the first chunk has run out; the last three remain.
+        let a = e.step(&[1], &[0.0, 0.0, 0.0]).unwrap();
+        assert_eq!(a, vec![(0.0 + 80.0 + 60.0) / 3.0]);
+        // Episode 0 kept its own history.
+        assert_eq!(
+            e.step(&[0], &[5.0, 5.0, 5.0]).unwrap(),
+            vec![(5.0 + 2.0) / 2.0]
+        );
+    }
+
+    #[test]
+    fn chunks_of_one_pass_through_and_a_wrong_width_is_an_error() {
+        let mut e = ChunkEnsemble::new(1, 2, 1);
+        assert_eq!(e.step(&[0], &[0.5, -0.5]).unwrap(), vec![0.5, -0.5]);
+        assert_eq!(e.step(&[0], &[0.1, 0.2]).unwrap(), vec![0.1, 0.2]);
+        let err = e.step(&[0], &[0.1, 0.2, 0.3]).unwrap_err().to_string();
+        assert!(err.contains("3 values for 1 chunks of 1 x 2"), "{err}");
+        assert!(ChunkEnsemble::new(1, 1, 1).step(&[4], &[0.0]).is_err());
+    }
 }

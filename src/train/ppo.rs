@@ -134,6 +134,10 @@ pub struct PpoLearner {
     pub transform: ActionTransform,
     /// The warm start's policy, frozen, for the KL anchor (`anchor_coef`).
     pub anchor: Option<GaussianPolicy>,
+    /// Actions per prediction: a warm start from a chunking BC policy keeps
+    /// its chunks (the policy's action is the whole chunk, and the
+    /// environments execute their temporal ensemble, as deployment does).
+    pub chunk: usize,
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
@@ -171,6 +175,7 @@ impl PpoLearner {
             update_norm: true,
             transform: ActionTransform::default(),
             anchor: None,
+            chunk: 1,
         })
     }
 
@@ -426,14 +431,15 @@ pub fn train_ppo<E: RlEnv>(
     let nenv = env.num_envs();
     // A warm start's actor is the BC network as it was trained (its
     // standardisation and residual base unfolded from the checkpoint), with
-    // its shape and activation.
+    // its shape, activation and chunks.
     let warm = match &cfg.warm_start {
         Some(ws) => {
             let (m, bc_model) = checkpoint::load(Path::new(ws), &device)?;
-            if m.arch.obs_dim != od || m.arch.act_dim != ad {
+            let chunk = m.chunk.max(1);
+            if m.arch.obs_dim != od || m.arch.act_dim != ad * chunk {
                 return Err(TrainError::Dimension(format!(
-                    "warm start {ws}: its actor maps {} observation values to {} actions, \
-                     the environment has {od} and {ad}",
+                    "warm start {ws}: its actor maps {} observation values to {} actions \
+                     (chunks of {chunk}), the environment has {od} and {ad}",
                     m.arch.obs_dim, m.arch.act_dim
                 )));
             }
@@ -445,7 +451,9 @@ pub fn train_ppo<E: RlEnv>(
         }
         None => None,
     };
-    let mut learner = PpoLearner::new(&cfg, od, ad, seed, &device)?;
+    let chunk = warm.as_ref().map_or(1, |w| w.1.chunk.max(1));
+    let mut learner = PpoLearner::new(&cfg, od, ad * chunk, seed, &device)?;
+    learner.chunk = chunk;
     let mut source = None;
     if let Some((set, src)) = demos {
         if set.is_empty() {
@@ -479,8 +487,12 @@ pub fn train_ppo<E: RlEnv>(
             learner.norm.enabled = cfg.normalize_obs;
             learner.update_norm = false;
         }
-        // BC-PPO's expert pairs in the policy's action space.
+        // BC-PPO's expert pairs in the policy's action space (chunked as
+        // BC's were).
         if let Some(d) = learner.demos.as_mut() {
+            if chunk > 1 {
+                *d = d.chunked(chunk);
+            }
             transform.from_env(&learner.norm, &d.obs, &mut d.actions);
         }
         learner.transform = transform;
@@ -507,6 +519,7 @@ pub fn train_ppo<E: RlEnv>(
             ..Default::default()
         },
         action_norm: None,
+        chunk,
     };
     let mut start = 0usize;
     let mut env_steps = 0u64;
@@ -548,6 +561,7 @@ pub fn train_ppo<E: RlEnv>(
         checkpoint::save(&ck_dir, "last", model, meta, Some(opt))
     };
     let success_of = |spec: &TaskSpec, learner: &PpoLearner| -> Result<f64> {
+        let mut ensemble = eval::ChunkEnsemble::new(chunk, ad, cfg.eval_episodes);
         let rep = eval::evaluate(
             spec,
             &cfg.obs_keys,
@@ -555,7 +569,7 @@ pub fn train_ppo<E: RlEnv>(
             seed ^ 0x5eed,
             cfg.threads,
             None,
-            |rows| learner.mean_env_actions(rows),
+            |active, rows| ensemble.step(active, &learner.mean_env_actions(rows)?),
         )?;
         Ok(rep.success.rate)
     };
@@ -579,6 +593,8 @@ pub fn train_ppo<E: RlEnv>(
     }
     let mut obs = env.reset()?;
     let mut ep_ret = vec![0f64; nenv];
+    let all_envs: Vec<usize> = (0..nenv).collect();
+    let mut ensemble = eval::ChunkEnsemble::new(chunk, ad, nenv);
     let mut summary = PpoSummary {
         iterations: start,
         mean_rewards: vec![],
@@ -604,7 +620,7 @@ pub fn train_ppo<E: RlEnv>(
             let (o, a, lp, mu, v) = learner.act(&obs)?;
             let mut env_a = a.clone();
             learner.transform.to_env(&learner.norm, &obs, &mut env_a);
-            let b = env.step(&env_a)?;
+            let b = env.step(&ensemble.step(&all_envs, &env_a)?)?;
             for e in 0..nenv {
                 let mut rew = b.rewards[e];
                 ep_ret[e] += f64::from(rew);
@@ -614,6 +630,7 @@ pub fn train_ppo<E: RlEnv>(
                 r.rewards.push(rew);
                 r.dones.push(b.dones[e]);
                 if b.dones[e] {
+                    ensemble.reset(e);
                     finished.push(ep_ret[e]);
                     succ += usize::from(b.successes[e]);
                     ep_ret[e] = 0.0;
