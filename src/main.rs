@@ -23,6 +23,19 @@ fn keep_freed_memory_for_reuse() {
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
 fn keep_freed_memory_for_reuse() {}
 
+/// candle runs element-wise ops on a pool of spinning workers behind one
+/// lock; BC instead computes each batch in blocks side by side on the rayon
+/// pool (`grad_shards`), whose element-wise calls that lock would
+/// serialise: 2 blocks took a BC step from 10.7 to 7.2 ms with the pool
+/// off and to 16.6 ms with it on (one block: the same with or without).
+/// An explicit `CANDLE_NUM_THREADS` is kept.
+fn leave_candle_elementwise_to_the_caller() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // Before any other thread exists.
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 /// An error and its causes joined by ": ", leaving out a cause whose text
 /// the message before it already ends with (errors that print their source
 /// themselves).
@@ -42,6 +55,7 @@ fn one_line(err: &anyhow::Error) -> String {
 
 fn main() -> std::process::ExitCode {
     keep_freed_memory_for_reuse();
+    leave_candle_elementwise_to_the_caller();
     let args = cli::Cli::parse();
     cli::init_tracing(args.verbose);
     match cli::run(args) {

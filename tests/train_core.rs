@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::bc::{env_actions, mean_actions, train_bc, BcRun};
+use dexbridge::train::bc::{env_actions, loss_and_grads, mean_actions, train_bc, BcRun};
 use dexbridge::train::checkpoint::{self, ActionSpec, ActionTransform, ActorCritic, Arch, Policy};
 use dexbridge::train::demos::{
     from_expert, load_hdf5, write_expert_dataset, DemoSet, DemoSource, Demos,
@@ -85,6 +85,48 @@ fn mse_bc_drives_the_training_loss_down_tenfold() {
     let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
     assert_eq!(log.lines().count(), 41, "header + one row per epoch");
     assert!(dir.path().join("curves.png").metadata().unwrap().len() > 1000);
+}
+
+#[test]
+fn gradients_computed_in_blocks_equal_the_whole_batch_gradient() {
+    let dev = Device::Cpu;
+    let arch = Arch {
+        obs_dim: 5,
+        act_dim: 3,
+        actor_hidden: vec![16, 16],
+        critic_hidden: vec![],
+        activation: Activation::Relu,
+        init_std: 0.7,
+    };
+    let model = ActorCritic::new(&arch, 3, &dev).unwrap();
+    let mut rng = dexbridge::train::nn::rng(5);
+    let o =
+        dexbridge::train::nn::matrix(dexbridge::train::nn::randn(&mut rng, 50), 5, &dev).unwrap();
+    let a =
+        dexbridge::train::nn::matrix(dexbridge::train::nn::randn(&mut rng, 30), 3, &dev).unwrap();
+    for loss in [BcLoss::Mse, BcLoss::Mle] {
+        let (l1, g1) = loss_and_grads(&model, loss, &o, &a, 1).unwrap();
+        // 10 rows in blocks of 4, 4 and 2.
+        let (l3, g3) = loss_and_grads(&model, loss, &o, &a, 3).unwrap();
+        assert!(
+            (l1 - l3).abs() < 1e-5 * l1.abs().max(1.0),
+            "{loss:?}: {l1} vs {l3}"
+        );
+        for var in model.store.vars() {
+            let (x, y) = match (g1.get(var.as_tensor()), g3.get(var.as_tensor())) {
+                (Some(x), Some(y)) => (x.flatten_all().unwrap(), y.flatten_all().unwrap()),
+                (None, None) => continue, // not in this loss (MSE: the log std)
+                _ => panic!("{loss:?}: a gradient is missing on one side"),
+            };
+            let (x, y): (Vec<f32>, Vec<f32>) = (x.to_vec1().unwrap(), y.to_vec1().unwrap());
+            let d = x
+                .iter()
+                .zip(&y)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0, f32::max);
+            assert!(d < 1e-5, "{loss:?}: gradients differ by {d}");
+        }
+    }
 }
 
 #[test]

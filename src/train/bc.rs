@@ -8,8 +8,10 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::checkpoint::{
@@ -76,6 +78,60 @@ pub fn bc_loss(model: &ActorCritic, loss: BcLoss, obs: Tensor, actions: &Tensor)
         BcLoss::Mse => (mu - actions)?.sqr()?.mean_all()?,
         BcLoss::Mle => model.policy.log_prob(&mu, actions)?.mean_all()?.neg()?,
     })
+}
+
+/// The mean `loss` of a batch and its gradients, computed in `shards`
+/// blocks of rows side by side on the thread pool: each block's loss is
+/// weighted by its share of the rows, so the summed gradients are the
+/// batch's (up to the order of the float sums, which depends on `shards`
+/// alone, not on the machine's threads). candle runs each block's
+/// element-wise work and gradient bookkeeping on one thread; side by side
+/// the blocks use every core for it, not only for the matrix products.
+pub fn loss_and_grads(
+    model: &ActorCritic,
+    loss: BcLoss,
+    obs: &Tensor,
+    actions: &Tensor,
+    shards: usize,
+) -> Result<(f64, GradStore)> {
+    let n = obs.dim(0)?;
+    let rows = n.div_ceil(shards.clamp(1, n.max(1)));
+    let blocks: Vec<(usize, usize)> = (0..n)
+        .step_by(rows.max(1))
+        .map(|lo| (lo, rows.min(n - lo)))
+        .collect();
+    let parts = blocks
+        .par_iter()
+        .map(|&(lo, len)| -> Result<(f64, GradStore)> {
+            let o = obs.narrow(0, lo, len)?;
+            let a = actions.narrow(0, lo, len)?;
+            let l = bc_loss(model, loss, o, &a)?.affine(len as f64 / n as f64, 0.0)?;
+            Ok((f64::from(l.to_scalar::<f32>()?), l.backward()?))
+        })
+        .collect::<Vec<_>>();
+    let mut total = 0.0;
+    let mut sum: Option<GradStore> = None;
+    for part in parts {
+        let (l, g) = part?;
+        total += l;
+        match sum.as_mut() {
+            None => sum = Some(g),
+            Some(acc) => {
+                for var in model.store.vars() {
+                    let t = var.as_tensor();
+                    if let Some(b) = g.get(t) {
+                        let s = match acc.get(t) {
+                            Some(a) => (a + b)?,
+                            None => b.clone(),
+                        };
+                        acc.insert(t, s);
+                    }
+                }
+            }
+        }
+    }
+    let grads = sum.ok_or_else(|| TrainError::Empty("an empty batch has no gradient".into()))?;
+    Ok((total, grads))
 }
 
 /// A batch of demo rows as tensors, observations normalised.
@@ -351,14 +407,12 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
                     .collect();
                 o = (o + nn::matrix(noise, obs_dim, &device)?)?;
             }
-            let loss = bc_loss(&model, cfg.loss, o, &a)?;
-            let l = f64::from(loss.to_scalar::<f32>()?);
+            let (l, grads) = loss_and_grads(&model, cfg.loss, &o, &a, cfg.grad_shards)?;
             if !l.is_finite() {
                 return Err(TrainError::Diverged(format!(
                     "BC loss is {l} at epoch {epoch}"
                 )));
             }
-            let grads = loss.backward()?;
             gsum += opt.step(&grads, cfg.max_grad_norm)?;
             if let Some(e) = &ema {
                 e.average_towards(&model, cfg.ema_decay)?;

@@ -24,6 +24,9 @@ pub struct BenchTrainArgs {
     pub warmup: usize,
     /// Batch size.
     pub batch: usize,
+    /// candle is measured once per entry, computing each batch's gradient
+    /// in that many blocks side by side ([`super::bc::loss_and_grads`]).
+    pub shards: Vec<usize>,
     /// Threads for both candle (`RAYON_NUM_THREADS` is read by candle at
     /// start-up, so this only labels the candle figure) and PyTorch.
     pub threads: usize,
@@ -39,6 +42,7 @@ impl Default for BenchTrainArgs {
             steps: 200,
             warmup: 20,
             batch: 512,
+            shards: vec![1, super::BcConfig::default().grad_shards],
             threads: 2,
             python: None,
             script: PathBuf::from("bench/torch_bc.py"),
@@ -59,6 +63,9 @@ pub struct TrainThroughput {
     pub samples_per_s: f64,
     /// Mean milliseconds per optimiser step.
     pub ms_per_step: f64,
+    /// candle: blocks each batch's gradient was computed in.
+    #[serde(default)]
+    pub shards: Option<usize>,
 }
 
 /// The result of [`bench_train`].
@@ -73,7 +80,12 @@ pub struct BenchTrainReport {
 }
 
 /// Times the candle BC step (MLE, AdamW) on random data.
-pub fn candle_bc_throughput(steps: usize, warmup: usize, batch: usize) -> Result<TrainThroughput> {
+pub fn candle_bc_throughput(
+    steps: usize,
+    warmup: usize,
+    batch: usize,
+    shards: usize,
+) -> Result<TrainThroughput> {
     let dev = Device::Cpu;
     let arch = Arch {
         obs_dim: 24,
@@ -89,8 +101,7 @@ pub fn candle_bc_throughput(steps: usize, warmup: usize, batch: usize) -> Result
     let obs = nn::matrix(nn::randn(&mut rng, batch * 24), 24, &dev)?;
     let act = nn::matrix(nn::randn(&mut rng, batch * 21), 21, &dev)?.clamp(-1.0, 1.0)?;
     let one = |opt: &mut AdamW| -> Result<()> {
-        let loss = super::bc::bc_loss(&model, super::BcLoss::Mle, obs.clone(), &act)?;
-        let g = loss.backward()?;
+        let (_, g) = super::bc::loss_and_grads(&model, super::BcLoss::Mle, &obs, &act, shards)?;
         opt.step(&g, 0.0)?;
         Ok(())
     };
@@ -108,13 +119,19 @@ pub fn candle_bc_throughput(steps: usize, warmup: usize, batch: usize) -> Result
         threads: candle_core::utils::get_num_threads(),
         samples_per_s: (steps.max(1) * batch) as f64 / s,
         ms_per_step: 1e3 * s / steps.max(1) as f64,
+        shards: Some(shards),
     })
 }
 
 /// Measures candle, then (if a Python is given) PyTorch via the script,
 /// which prints one JSON object like [`TrainThroughput`].
 pub fn bench_train(args: &BenchTrainArgs) -> Result<BenchTrainReport> {
-    let mut results = vec![candle_bc_throughput(args.steps, args.warmup, args.batch)?];
+    let mut shards = args.shards.clone();
+    shards.dedup();
+    let mut results = shards
+        .iter()
+        .map(|&k| candle_bc_throughput(args.steps, args.warmup, args.batch, k))
+        .collect::<Result<Vec<_>>>()?;
     let mut pytorch_error = None;
     if let Some(py) = &args.python {
         let out = Command::new(py)
@@ -163,8 +180,8 @@ mod tests {
 
     #[test]
     fn candle_throughput_is_measured() {
-        let t = candle_bc_throughput(2, 1, 64).unwrap();
-        assert_eq!(t.framework, "candle");
+        let t = candle_bc_throughput(2, 1, 64, 2).unwrap();
+        assert_eq!((t.framework.as_str(), t.shards), ("candle", Some(2)));
         assert!(t.samples_per_s > 0.0 && t.ms_per_step > 0.0);
     }
 

@@ -113,6 +113,10 @@ pub struct BcConfig {
     pub epochs: usize,
     /// Gradient-norm clip (0 disables).
     pub max_grad_norm: f64,
+    /// Blocks of rows each mini-batch's gradient is computed in, side by
+    /// side on the thread pool (see [`super::bc::loss_and_grads`]); the
+    /// result depends on this number, not on the machine's cores.
+    pub grad_shards: usize,
     /// Decay of an exponential moving average of the weights, updated after
     /// every optimiser step; the average is what is evaluated and saved
     /// (0 = the weights themselves). A resumed run restarts the average from
@@ -204,6 +208,7 @@ impl Default for BcConfig {
             valid_batch_size: 512,
             epochs: 10,
             max_grad_norm: 0.0,
+            grad_shards: 2,
             ema_decay: 0.0,
             eval_every: 1,
             eval_episodes: 30,
@@ -433,6 +438,9 @@ impl BcConfig {
         }
         if !(0.0..1.0).contains(&self.ema_decay) {
             return bad("ema_decay must be in [0, 1)");
+        }
+        if self.grad_shards == 0 {
+            return bad("grad_shards must be at least 1");
         }
         if self.chunk == 0 {
             return bad("chunk must be at least 1 (actions per prediction)");

@@ -21,6 +21,10 @@ pub struct TrainBenchArgs {
     /// Batch size.
     #[arg(long, default_value_t = 512)]
     pub batch: usize,
+    /// candle is measured once per value: each batch's gradient computed
+    /// in that many blocks side by side (BcConfig grad_shards).
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 2])]
+    pub shards: Vec<usize>,
     /// Threads for PyTorch (candle uses its rayon pool: set RAYON_NUM_THREADS).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
@@ -48,6 +52,7 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
         threads: args.threads,
         python,
         script,
+        shards: args.shards,
     })?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -55,16 +60,23 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
     }
     println!("dexbridge bench train: {}", report.setup);
     for r in &report.results {
+        let shards = r
+            .shards
+            .map(|k| format!(", {k} shards"))
+            .unwrap_or_default();
         println!(
-            "  {:<8} {:<10} {} threads: {:>8.0} samples/s ({:.2} ms/step)",
+            "  {:<8} {:<15} {} threads{shards}: {:>8.0} samples/s ({:.2} ms/step)",
             r.framework, r.version, r.threads, r.samples_per_s, r.ms_per_step
         );
     }
-    if let [candle, torch] = report.results.as_slice() {
-        println!(
-            "  candle / PyTorch = {:.2}",
-            candle.samples_per_s / torch.samples_per_s
-        );
+    if let Some(torch) = report.results.iter().find(|r| r.framework == "pytorch") {
+        for c in report.results.iter().filter(|r| r.framework == "candle") {
+            println!(
+                "  candle ({} shards) / PyTorch = {:.2}",
+                c.shards.unwrap_or(1),
+                c.samples_per_s / torch.samples_per_s
+            );
+        }
     }
     if let Some(e) = &report.pytorch_error {
         println!("  PyTorch did not run: {e}");
