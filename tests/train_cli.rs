@@ -144,32 +144,26 @@ fn bad_input_is_a_one_line_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("experts_only"), "{err}");
 
+    // `train bc` on the dataset with a config file: its stderr.
+    let with_config = |cfg: &Path| {
+        let out = bin()
+            .args(["train", "bc", "--task", "lift", "--dataset"])
+            .arg(&data)
+            .arg("--out")
+            .arg(dir.path().join("r"))
+            .arg("--config")
+            .arg(cfg)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
     let bad_cfg = dir.path().join("bad.json");
     std::fs::write(&bad_cfg, "{\"epochz\": 3}").unwrap();
-    let out = bin()
-        .args(["train", "bc", "--task", "lift", "--dataset"])
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.path().join("r"))
-        .arg("--config")
-        .arg(&bad_cfg)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("epochz"));
+    assert!(with_config(&bad_cfg).contains("epochz"));
 
     // A missing file: its path and the OS's reason, once, on one line.
-    let out = bin()
-        .args(["train", "bc", "--task", "lift", "--dataset"])
-        .arg(&data)
-        .arg("--out")
-        .arg(dir.path().join("r"))
-        .arg("--config")
-        .arg(dir.path().join("nowhere.json"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = with_config(&dir.path().join("nowhere.json"));
     assert!(err.contains("nowhere.json"), "{err}");
     assert_eq!(err.matches("No such file").count(), 1, "{err}");
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");

@@ -5,9 +5,10 @@
 //! success labels (a third of them with DART noise of 0.005 rad and a third
 //! with 0.01 rad injected into the executed targets), filtered to the
 //! successes and split trajectory-wise, then a brief BC run
-//! on the lift demos (the `train bc` defaults: MSE on `prev_action`
-//! residuals, cosine-decayed lr, the best of the epochs' 10-episode
-//! success evaluations kept) evaluated by success rate in the simulator,
+//! on the lift demos (the `train bc` defaults: MSE on chunks of 20
+//! `prev_action` residuals executed as their temporal ensemble,
+//! cosine-decayed lr, the best of the epochs' 10-episode success
+//! evaluations kept) evaluated by success rate in the simulator,
 //! with a summary of where everything landed.
 //!
 //! The training and evaluation steps run the very `train bc` and `eval`
@@ -119,7 +120,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let epochs = args.bc_epochs.to_string();
         let seed = args.seed.to_string();
         println!(
-            "training BC (MSE, prev_action residual, cosine lr) on {data_s} for {epochs} epochs \
+            "training BC (MSE, chunks of 20 prev_action residuals, cosine lr) on {data_s} for {epochs} epochs \
              into {run_s}"
         );
         super::run_command(&[
