@@ -6,7 +6,7 @@
 //! targets (radians), clamped to the joint limits and rate-limited to the
 //! joint velocity limit before they reach the motors.
 
-use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF, HAND_DOF};
+use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF, ARM_JOINTS, HAND_DOF, HAND_JOINTS};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
@@ -21,6 +21,33 @@ use super::SimError;
 
 /// Joint velocity limit applied to every commanded target (rad/s).
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
+/// A commanded joint moving faster than this (rad/s) ends the episode as
+/// diverged. Teleop, the expert and BC rollouts stay under 6 rad/s (the
+/// targets move at most [`VELOCITY_LIMIT`], the UR5 is rated at about
+/// pi rad/s); under PPO's first random actions the hand and wrist joints
+/// wound up through 100 rad/s to 1e35 rad/s within 50 steps while every
+/// observed value stayed finite, and the velocity penalty of lift's dense
+/// reward then overflowed to -inf.
+pub const MAX_JOINT_SPEED: f32 = 50.0;
+
+/// [`SimError::Diverged`] if a commanded joint's velocity (rad/s) is not
+/// finite or above [`MAX_JOINT_SPEED`].
+fn check_joint_speeds(qd: &[f32], step: usize) -> Result<(), SimError> {
+    match qd
+        .iter()
+        .position(|v| !v.is_finite() || v.abs() > MAX_JOINT_SPEED)
+    {
+        Some(j) => Err(SimError::Diverged {
+            step,
+            what: format!(
+                "joint {} moves at {} rad/s (bound {MAX_JOINT_SPEED})",
+                ARM_JOINTS.iter().chain(&HAND_JOINTS).nth(j).unwrap_or(&"?"),
+                qd[j]
+            ),
+        }),
+        None => Ok(()),
+    }
+}
 /// Physics substeps (solver iterations) per 10 ms control step.
 pub const SOLVER_ITERATIONS: usize = 2;
 /// Speculative contact margin (m).
@@ -231,6 +258,7 @@ impl Env {
         let speed = cube_body.linvel().length();
         let progress = self.tracker.update(&self.spec, cube, speed);
         let (_, qd) = self.robot.joint_state(&self.world);
+        check_joint_speeds(&qd, self.steps)?;
         let r = reward(
             self.spec.reward,
             &RewardInputs {
@@ -251,7 +279,7 @@ impl Env {
         if let Some(i) = obs.flat_all().iter().position(|v| !v.is_finite()) {
             return Err(SimError::Diverged {
                 step: self.steps,
-                index: i,
+                what: format!("observation value {i} is not finite"),
             });
         }
         Ok(Step {
@@ -500,4 +528,22 @@ fn build_world(
         .colliders
         .insert_with_parent(collider, cube_body, &mut world.bodies);
     Ok((world, robot, cube_body))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_joint_past_the_speed_bound_or_not_finite_is_divergence() {
+        let mut qd = [1.0f32; ACTION_DIM];
+        assert!(check_joint_speeds(&qd, 3).is_ok());
+        qd[ARM_DOF + 1] = -MAX_JOINT_SPEED * 2.0;
+        let e = check_joint_speeds(&qd, 3).unwrap_err().to_string();
+        assert!(e.contains("step 3") && e.contains(HAND_JOINTS[1]), "{e}");
+        qd[ARM_DOF + 1] = f32::NAN;
+        assert!(check_joint_speeds(&qd, 3).is_err());
+        qd[ARM_DOF + 1] = MAX_JOINT_SPEED;
+        assert!(check_joint_speeds(&qd, 3).is_ok());
+    }
 }

@@ -7,7 +7,9 @@ mod robot;
 pub mod task;
 mod vec_env;
 
-pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
+pub use env::{
+    Env, Observation, Step, StepInfo, MAX_JOINT_SPEED, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT,
+};
 pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ};
 pub use vec_env::{par_episodes, VecEnv};
 
@@ -34,13 +36,14 @@ pub enum SimError {
     /// `step` after the episode ended.
     #[error("the episode is over: call reset before stepping again")]
     EpisodeOver,
-    /// The physics produced non-finite values.
-    #[error("physics diverged at step {step} (observation value {index} is not finite)")]
+    /// The physics left the physical: non-finite values, or joints moving
+    /// faster than [`MAX_JOINT_SPEED`].
+    #[error("physics diverged at step {step}: {what}")]
     Diverged {
         /// Step of the episode.
         step: usize,
-        /// Index in the flattened observation.
-        index: usize,
+        /// What was out of bounds.
+        what: String,
     },
     /// An observation key that does not exist.
     #[error("unknown observation key {0:?} (known: arm_joint_pos, arm_joint_vel, hand_joint_pos, eef_pose, object_pos, prev_action, object_in_eef)")]
