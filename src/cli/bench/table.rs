@@ -537,14 +537,14 @@ fn diverged(e: &anyhow::Error) -> bool {
 /// The table in Markdown, with the thesis' figures beside ours.
 fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s: f64) -> String {
     let mut md = String::from(
-        "| task | method | success (95% CI) | time to best | total time | failures (never grasped / dropped / not released / timed out) | thesis (success, conv., total) |\n\
+        "| task | method | success (95% CI) | time to best | total time | failures (never grasped / dropped / not released / timed out / diverged) | thesis (success, conv., total) |\n\
          |---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let s = &r.eval.success;
         let f = &r.eval.failures;
         md.push_str(&format!(
-            "| {} | {}{} | {}/{} ({:.1}%, {:.0}-{:.0}%) | {} | {:.0} s | {} / {} / {} / {} | {} |\n",
+            "| {} | {}{} | {}/{} ({:.1}%, {:.0}-{:.0}%) | {} | {:.0} s | {} / {} / {} / {} / {} | {} |\n",
             r.task,
             r.method.label(),
             if r.stopped.is_some() { " (diverged)" } else { "" },
@@ -562,6 +562,7 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
             f.dropped_in_transport,
             f.not_released,
             f.timed_out,
+            f.diverged,
             r.method.thesis(r.task),
         ));
     }
