@@ -36,6 +36,25 @@ fn leave_candle_elementwise_to_the_caller() {
     }
 }
 
+/// Rust ignores SIGPIPE, so `dexbridge dataset info X | head -1` panicked
+/// printing into the closed pipe; commands that talk only to files and
+/// the terminal get the Unix default back (the process ends quietly when
+/// its reader goes away). Commands with peers keep ignoring it: for them a
+/// closed socket is an error to handle.
+#[cfg(unix)]
+fn end_quietly_on_a_closed_pipe(command: &cli::Command) {
+    if !command.talks_to_peers() {
+        // SAFETY: sets the disposition of one signal before any other
+        // thread exists.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
+}
+
+#[cfg(not(unix))]
+fn end_quietly_on_a_closed_pipe(_: &cli::Command) {}
+
 /// An error and its causes joined by ": ", leaving out a cause whose text
 /// the message before it already ends with (errors that print their source
 /// themselves).
@@ -57,6 +76,7 @@ fn main() -> std::process::ExitCode {
     keep_freed_memory_for_reuse();
     leave_candle_elementwise_to_the_caller();
     let args = cli::Cli::parse();
+    end_quietly_on_a_closed_pipe(&args.command);
     cli::init_tracing(args.verbose);
     match cli::run(args) {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,6 +1,7 @@
 //! Drives `dexbridge train` and `dexbridge eval` end to end: BC on an HDF5
 //! dataset with a TOML config, evaluation as JSON, resume, and clear
-//! one-line errors on bad input.
+//! one-line errors on bad input; and a closed output pipe ending a command
+//! quietly.
 
 use std::path::Path;
 
@@ -282,4 +283,22 @@ fn demo_records_once_and_reuses_its_datasets() {
     assert!(second.contains("reused"), "{second}");
     assert_eq!(episodes("lift.h5"), 3);
     assert_eq!(episodes("pick-place.h5"), 3);
+}
+
+#[test]
+fn a_reader_that_goes_away_ends_the_output_quietly() {
+    use std::process::Stdio;
+    // `dexbridge expert ... | head -0`: the pipe is closed before the
+    // summary is printed (println! used to panic on the broken pipe).
+    let mut child = bin()
+        .args(["expert", "--task", "lift", "--episodes", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_ne!(out.status.code(), Some(101), "{err}");
 }

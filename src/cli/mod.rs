@@ -52,6 +52,18 @@ pub enum Command {
     Bench(bench::BenchCommand),
 }
 
+impl Command {
+    /// Whether the command talks to other processes (iceoryx2, zenoh, a
+    /// Unix-socket peer), where a peer that goes away must be an error to
+    /// handle, not a signal that kills the process.
+    pub fn talks_to_peers(&self) -> bool {
+        matches!(
+            self,
+            Command::Demo(_) | Command::Teleop(_) | Command::Node(_) | Command::Bench(_)
+        )
+    }
+}
+
 /// Sets up `tracing` on stderr at the level asked for.
 pub fn init_tracing(verbose: u8) {
     let default = match verbose {

@@ -356,7 +356,22 @@ pub fn evaluate_policy(
 
 #[cfg(test)]
 mod tests {
-    use super::ChunkEnsemble;
+    use super::{ChunkEnsemble, FailureMode};
+
+    #[test]
+    fn failure_names_are_their_json_names() {
+        use FailureMode::*;
+        for f in [
+            NeverGrasped,
+            DroppedInTransport,
+            NotReleased,
+            TimedOut,
+            Diverged,
+        ] {
+            let json = serde_json::to_string(&f).unwrap();
+            assert_eq!(json, format!("\"{}\"", f.name()));
+        }
+    }
 
     #[test]
     fn the_ensemble_averages_every_prediction_made_for_the_step() {
