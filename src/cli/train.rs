@@ -388,12 +388,16 @@ fn run_ppo_common(
     } else {
         let last_ret = summary.mean_returns.iter().rev().find_map(|r| *r);
         println!(
-            "PPO: {} iterations, {:.0} env steps/s{}{}; last checkpoint {}{}",
+            "PPO: {} iterations, {:.0} env steps/s{}{}{}; last checkpoint {}{}",
             summary.iterations,
             summary.steps_per_s,
             last_ret
                 .map(|r| format!(", last mean return {r:.2}"))
                 .unwrap_or_default(),
+            match summary.diverged_episodes {
+                0 => String::new(),
+                n => format!(", {n} episodes ended with the physics diverged"),
+            },
             summary
                 .best_success
                 .map(|(s, i)| format!(", best success {:.0}% at iteration {i}", 100.0 * s))

@@ -25,6 +25,18 @@ pub struct StepBatch {
     pub timeouts: Vec<bool>,
     /// Episode ended in success.
     pub successes: Vec<bool>,
+    /// Episode ended because the physics diverged (a failure).
+    pub diverged: Vec<bool>,
+}
+
+/// One environment's step inside [`SimVecEnv::step`].
+struct OneStep {
+    obs: Vec<f32>,
+    reward: f32,
+    done: bool,
+    timeout: bool,
+    success: bool,
+    diverged: bool,
 }
 
 /// N auto-resetting environments.
@@ -128,37 +140,44 @@ impl RlEnv for SimVecEnv {
             .map(|i| self.seed_of(i, self.episode_count[i] + 1))
             .collect();
         let keys = &self.obs_keys;
-        let out = self.venv.map(
-            |i, env| -> Result<(Vec<f32>, f32, bool, bool, bool), SimError> {
-                let (reward, done, timeout, success, obs) = match env.step(&raw[i]) {
-                    Ok(s) => (
-                        s.reward,
-                        s.done,
-                        s.info.timed_out,
-                        s.info.progress.success,
-                        Some(s.obs),
-                    ),
-                    // A diverged episode ends as a failure.
-                    Err(SimError::Diverged { .. }) => (0.0, true, false, false, None),
-                    Err(e) => return Err(e),
-                };
-                let obs = if done {
-                    env.reset(next_seeds[i])?
-                } else {
-                    obs.unwrap_or_else(|| env.observe())
-                };
-                Ok((obs.flat(keys)?, reward, done, timeout, success))
-            },
-        );
+        let out = self.venv.map(|i, env| -> Result<OneStep, SimError> {
+            let (reward, done, timeout, success, obs) = match env.step(&raw[i]) {
+                Ok(s) => (
+                    s.reward,
+                    s.done,
+                    s.info.timed_out,
+                    s.info.progress.success,
+                    Some(s.obs),
+                ),
+                // A diverged episode ends as a failure.
+                Err(SimError::Diverged { .. }) => (0.0, true, false, false, None),
+                Err(e) => return Err(e),
+            };
+            let diverged = obs.is_none();
+            let obs = if done {
+                env.reset(next_seeds[i])?
+            } else {
+                obs.unwrap_or_else(|| env.observe())
+            };
+            Ok(OneStep {
+                obs: obs.flat(keys)?,
+                reward,
+                done,
+                timeout,
+                success,
+                diverged,
+            })
+        });
         let mut b = StepBatch::default();
         for (i, o) in out.into_iter().enumerate() {
-            let (obs, r, d, t, s) = o?;
-            b.obs.extend(obs);
-            b.rewards.push(r);
-            b.dones.push(d);
-            b.timeouts.push(t);
-            b.successes.push(s);
-            if d {
+            let o = o?;
+            b.obs.extend(o.obs);
+            b.rewards.push(o.reward);
+            b.dones.push(o.done);
+            b.timeouts.push(o.timeout);
+            b.successes.push(o.success);
+            b.diverged.push(o.diverged);
+            if o.done {
                 self.episode_count[i] += 1;
             }
         }
@@ -226,6 +245,7 @@ impl RlEnv for ToyEnv {
             b.dones.push(done);
             b.timeouts.push(done);
             b.successes.push(done && err.abs() < 0.1);
+            b.diverged.push(false);
             if done {
                 self.targets[i] = self.rng.random_range(-0.8..0.8);
                 self.t[i] = 0;

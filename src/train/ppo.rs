@@ -407,6 +407,8 @@ pub struct PpoSummary {
     pub interrupted: bool,
     /// Environment steps per second (collection and update together).
     pub steps_per_s: f64,
+    /// Episodes of this invocation that ended because the physics diverged.
+    pub diverged_episodes: u64,
 }
 
 /// Runs PPO (or BC-PPO when `cfg.bc_coef > 0` and demos are given).
@@ -603,6 +605,7 @@ pub fn train_ppo<E: RlEnv>(
         last_checkpoint: PathBuf::new(),
         interrupted: false,
         steps_per_s: 0.0,
+        diverged_episodes: 0,
     };
     let mut steps_this_run = 0u64;
     let gamma = cfg.gamma as f32;
@@ -631,6 +634,8 @@ pub fn train_ppo<E: RlEnv>(
                 r.dones.push(b.dones[e]);
                 if b.dones[e] {
                     ensemble.reset(e);
+                    summary.diverged_episodes +=
+                        u64::from(b.diverged.get(e).copied().unwrap_or(false));
                     finished.push(ep_ret[e]);
                     succ += usize::from(b.successes[e]);
                     ep_ret[e] = 0.0;
