@@ -6,7 +6,7 @@
 //! targets (radians), clamped to the joint limits and rate-limited to the
 //! joint velocity limit before they reach the motors.
 
-use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF, ARM_JOINTS, HAND_DOF, HAND_JOINTS};
+use dexbridge_bridge::robot::{action_joints, ACTION_DIM, ARM_DOF, HAND_DOF};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
@@ -41,7 +41,7 @@ fn check_joint_speeds(qd: &[f32], step: usize) -> Result<(), SimError> {
             step,
             what: format!(
                 "joint {} moves at {} rad/s (bound {MAX_JOINT_SPEED})",
-                ARM_JOINTS.iter().chain(&HAND_JOINTS).nth(j).unwrap_or(&"?"),
+                action_joints().nth(j).unwrap_or("?"),
                 qd[j]
             ),
         }),
@@ -533,6 +533,7 @@ fn build_world(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dexbridge_bridge::robot::HAND_JOINTS;
 
     #[test]
     fn a_joint_past_the_speed_bound_or_not_finite_is_divergence() {

@@ -600,7 +600,7 @@ impl ActionTransform {
         Ok(ActionTransform {
             action_norm: meta.action_norm.clone(),
             base: ResidualBase::new(residual, &meta.obs_keys, limits)?
-                .map(|b| b.repeat(meta.chunk.max(1))),
+                .map(|b| b.repeat(meta.chunk)),
         })
     }
 }
@@ -745,10 +745,14 @@ pub fn resolve(path: &Path) -> Result<(PathBuf, String)> {
 pub fn load_meta(dir: &Path, name: &str) -> Result<CheckpointMeta> {
     let (_, j, _) = checkpoint_paths(dir, name);
     let text = std::fs::read_to_string(&j).map_err(io_err(&j))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
-        path: j,
-        detail: e.to_string(),
-    })
+    let mut meta: CheckpointMeta =
+        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+            path: j,
+            detail: e.to_string(),
+        })?;
+    // A chunk of 0 means one action per step, as an absent one does.
+    meta.chunk = meta.chunk.max(1);
+    Ok(meta)
 }
 
 /// Loads a checkpoint: its sidecar and the model with its weights.
@@ -817,7 +821,7 @@ impl Policy {
                 self.meta.obs_keys.join(" + ")
             )));
         }
-        let chunk = self.meta.chunk.max(1);
+        let chunk = self.meta.chunk;
         if act_dim * chunk != self.meta.arch.act_dim {
             return Err(TrainError::Dimension(format!(
                 "the checkpoint outputs {} action values in chunks of {chunk}, the task takes {act_dim} per step",
@@ -839,7 +843,7 @@ impl Policy {
     /// The temporal ensemble that turns this policy's chunks into one
     /// action per step, for `episodes` episodes run side by side.
     pub fn ensemble(&self, episodes: usize) -> super::eval::ChunkEnsemble {
-        let chunk = self.meta.chunk.max(1);
+        let chunk = self.meta.chunk;
         super::eval::ChunkEnsemble::new(chunk, self.meta.arch.act_dim / chunk, episodes)
     }
 }

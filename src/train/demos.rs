@@ -195,8 +195,8 @@ pub fn load_hdf5(
     idle_below: f32,
 ) -> Result<Demos> {
     let ds = Dataset::open(path)?;
-    let act_dim = ds.env_args().env_kwargs.action_layout.len();
     let layout = &ds.env_args().env_kwargs.action_layout;
+    let act_dim = layout.len();
     let limits: Vec<[f32; 2]> = layout
         .lower
         .iter()

@@ -134,10 +134,6 @@ pub struct PpoLearner {
     pub transform: ActionTransform,
     /// The warm start's policy, frozen, for the KL anchor (`anchor_coef`).
     pub anchor: Option<GaussianPolicy>,
-    /// Actions per prediction: a warm start from a chunking BC policy keeps
-    /// its chunks (the policy's action is the whole chunk, and the
-    /// environments execute their temporal ensemble, as deployment does).
-    pub chunk: usize,
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
@@ -175,7 +171,6 @@ impl PpoLearner {
             update_norm: true,
             transform: ActionTransform::default(),
             anchor: None,
-            chunk: 1,
         })
     }
 
@@ -437,7 +432,7 @@ pub fn train_ppo<E: RlEnv>(
     let warm = match &cfg.warm_start {
         Some(ws) => {
             let (m, bc_model) = checkpoint::load(Path::new(ws), &device)?;
-            let chunk = m.chunk.max(1);
+            let chunk = m.chunk;
             if m.arch.obs_dim != od || m.arch.act_dim != ad * chunk {
                 return Err(TrainError::Dimension(format!(
                     "warm start {ws}: its actor maps {} observation values to {} actions \
@@ -453,9 +448,11 @@ pub fn train_ppo<E: RlEnv>(
         }
         None => None,
     };
-    let chunk = warm.as_ref().map_or(1, |w| w.1.chunk.max(1));
+    // Actions per prediction: a warm start from a chunking BC policy keeps
+    // its chunks (the policy's action is the whole chunk, and the
+    // environments execute their temporal ensemble, as deployment does).
+    let chunk = warm.as_ref().map_or(1, |w| w.1.chunk);
     let mut learner = PpoLearner::new(&cfg, od, ad * chunk, seed, &device)?;
-    learner.chunk = chunk;
     let mut source = None;
     if let Some((set, src)) = demos {
         if set.is_empty() {
@@ -634,8 +631,7 @@ pub fn train_ppo<E: RlEnv>(
                 r.dones.push(b.dones[e]);
                 if b.dones[e] {
                     ensemble.reset(e);
-                    summary.diverged_episodes +=
-                        u64::from(b.diverged.get(e).copied().unwrap_or(false));
+                    summary.diverged_episodes += u64::from(b.diverged[e]);
                     finished.push(ep_ret[e]);
                     succ += usize::from(b.successes[e]);
                     ep_ret[e] = 0.0;
