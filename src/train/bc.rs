@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -21,7 +21,7 @@ use super::checkpoint::{
 use super::config::{BcConfig, BcLoss};
 use super::demos::{DemoSet, Demos};
 use super::log::{CsvLog, LogRow};
-use super::nn::{self, ObsNorm};
+use super::nn::{self, GaussianPolicy, ObsNorm};
 use super::optim::AdamW;
 use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
 use crate::sim::{Env, TaskSpec, URDF};
@@ -71,12 +71,16 @@ pub struct BcSummary {
     pub samples_per_s: f64,
 }
 
-/// Mean loss of `model` on rows `idx` of `set` (observations already normalised).
-pub fn bc_loss(model: &ActorCritic, loss: BcLoss, obs: Tensor, actions: &Tensor) -> Result<Tensor> {
-    let mu = model.policy.forward_mean(&obs)?;
+/// The mean `loss` of the policy's means `mu` against the demo `actions`.
+pub fn bc_loss(
+    policy: &GaussianPolicy,
+    loss: BcLoss,
+    mu: &Tensor,
+    actions: &Tensor,
+) -> Result<Tensor> {
     Ok(match loss {
         BcLoss::Mse => (mu - actions)?.sqr()?.mean_all()?,
-        BcLoss::Mle => model.policy.log_prob(&mu, actions)?.mean_all()?.neg()?,
+        BcLoss::Mle => policy.log_prob(mu, actions)?.mean_all()?.neg()?,
     })
 }
 
@@ -84,9 +88,9 @@ pub fn bc_loss(model: &ActorCritic, loss: BcLoss, obs: Tensor, actions: &Tensor)
 /// blocks of rows side by side on the thread pool: each block's loss is
 /// weighted by its share of the rows, so the summed gradients are the
 /// batch's (up to the order of the float sums, which depends on `shards`
-/// alone, not on the machine's threads). candle runs each block's
-/// element-wise work and gradient bookkeeping on one thread; side by side
-/// the blocks use every core for it, not only for the matrix products.
+/// alone, not on the machine's threads). Within a block, autograd
+/// differentiates the loss with respect to the network's output and
+/// [`nn::Mlp::backward`] takes it through the layers.
 pub fn loss_and_grads(
     model: &ActorCritic,
     loss: BcLoss,
@@ -100,31 +104,34 @@ pub fn loss_and_grads(
         .step_by(rows.max(1))
         .map(|lo| (lo, rows.min(n - lo)))
         .collect();
+    let policy = &model.policy;
     let parts = blocks
         .par_iter()
         .map(|&(lo, len)| -> Result<(f64, GradStore)> {
-            let o = obs.narrow(0, lo, len)?;
+            let tape = policy.mean.forward_tape(&obs.narrow(0, lo, len)?)?;
+            let mu = Var::from_tensor(tape.output())?;
             let a = actions.narrow(0, lo, len)?;
-            let l = bc_loss(model, loss, o, &a)?.affine(len as f64 / n as f64, 0.0)?;
-            Ok((f64::from(l.to_scalar::<f32>()?), l.backward()?))
+            let l =
+                bc_loss(policy, loss, mu.as_tensor(), &a)?.affine(len as f64 / n as f64, 0.0)?;
+            let mut grads = l.backward()?;
+            let g_mu = grads.remove(mu.as_tensor()).ok_or_else(|| {
+                TrainError::Config("the BC loss does not depend on the policy".into())
+            })?;
+            policy.mean.backward(&tape, &g_mu, &mut grads)?;
+            Ok((f64::from(l.to_scalar::<f32>()?), grads))
         })
         .collect::<Vec<_>>();
     let mut total = 0.0;
     let mut sum: Option<GradStore> = None;
     for part in parts {
-        let (l, g) = part?;
+        let (l, mut g) = part?;
         total += l;
         match sum.as_mut() {
             None => sum = Some(g),
             Some(acc) => {
                 for var in model.store.vars() {
-                    let t = var.as_tensor();
-                    if let Some(b) = g.get(t) {
-                        let s = match acc.get(t) {
-                            Some(a) => (a + b)?,
-                            None => b.clone(),
-                        };
-                        acc.insert(t, s);
+                    if let Some(b) = g.remove(var.as_tensor()) {
+                        nn::accumulate(acc, &var, b)?;
                     }
                 }
             }
@@ -189,7 +196,8 @@ fn valid_loss(
     let mut total = 0.0;
     for chunk in idx.chunks(cfg.valid_batch_size) {
         let (o, a) = batch(set, chunk, norm, &model.device)?;
-        let l = f64::from(bc_loss(model, cfg.loss, o, &a)?.to_scalar::<f32>()?);
+        let mu = model.policy.forward_mean(&o)?;
+        let l = f64::from(bc_loss(&model.policy, cfg.loss, &mu, &a)?.to_scalar::<f32>()?);
         total += l * chunk.len() as f64;
     }
     Ok(Some(total / set.len() as f64))

@@ -6,13 +6,16 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::config::Activation;
 use super::{Result, TrainError};
+
+mod dense;
+pub(crate) use dense::{f32s, f32s_mut};
 
 /// ln(2 pi) / 2.
 pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
@@ -156,27 +159,86 @@ impl Mlp {
         self.layers.last().map(|(w, _)| w.dims()[1]).unwrap_or(0)
     }
 
-    /// Forward pass of a `(batch, in)` tensor.
+    /// Forward pass of a `(batch, in)` tensor. It builds no autograd
+    /// graph: training differentiates through [`Mlp::forward_tape`] and
+    /// [`Mlp::backward`].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        let n = self.layers.len();
-        // The bias enters as `ones(batch, 1) x bias(1, out)`, not as a
-        // broadcast add: its gradient is then one small matmul instead of
-        // candle's sum over the batch axis, which took 14% of a BC step.
-        let ones = Tensor::ones((x.dim(0)?, 1), DType::F32, x.device())?;
-        for (i, (w, b)) in self.layers.iter().enumerate() {
-            let bias = ones.matmul(&b.as_tensor().unsqueeze(0)?)?;
-            h = (h.matmul(w.as_tensor())? + bias)?;
-            if i + 1 < n {
-                h = match self.activation {
-                    Activation::Relu => h.relu()?,
-                    Activation::Elu => h.elu(1.0)?,
-                    Activation::Tanh => h.tanh()?,
-                };
-            }
+        let mut h = x.detach();
+        for i in 0..self.layers.len() {
+            h = self.layer(i, &h)?;
         }
         Ok(h)
     }
+
+    /// The forward pass with every layer's output kept for [`Mlp::backward`].
+    pub fn forward_tape(&self, x: &Tensor) -> Result<Tape> {
+        let mut outs = vec![x.detach()];
+        for i in 0..self.layers.len() {
+            let h = self.layer(i, &outs[i])?;
+            outs.push(h);
+        }
+        Ok(Tape { outs })
+    }
+
+    /// Adds to `grads` the gradients of a loss with respect to this
+    /// network's weights, given `grad`, its gradient with respect to the
+    /// output recorded in `tape` (`(batch, out)`). Gradients already in
+    /// `grads` for the same weights (another pass of the same network) are
+    /// summed with these.
+    pub fn backward(&self, tape: &Tape, grad: &Tensor, grads: &mut GradStore) -> Result<()> {
+        let n = self.layers.len();
+        if tape.outs.len() != n + 1 {
+            return Err(TrainError::Dimension(format!(
+                "a tape of {} layers for a network of {n}",
+                tape.outs.len() - 1
+            )));
+        }
+        let mut g = grad.detach().contiguous()?;
+        for (i, (w, b)) in self.layers.iter().enumerate().rev() {
+            if i + 1 < n {
+                g = dense::act_grad(g, &tape.outs[i + 1], self.activation)?;
+            }
+            let input = &tape.outs[i];
+            accumulate(grads, w, input.t()?.matmul(&g)?)?;
+            accumulate(grads, b, dense::col_sums(&g)?)?;
+            if i > 0 {
+                g = g.matmul(&w.as_tensor().detach().t()?)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Layer `i` applied to `h`, outside any autograd graph.
+    fn layer(&self, i: usize, h: &Tensor) -> Result<Tensor> {
+        let (w, b) = &self.layers[i];
+        let act = (i + 1 < self.layers.len()).then_some(self.activation);
+        let z = h.matmul(&w.as_tensor().detach())?;
+        dense::bias_act(z, &b.as_tensor().detach(), act)
+    }
+}
+
+/// What a forward pass of an [`Mlp`] keeps for its backward pass: the
+/// input and every layer's output.
+pub struct Tape {
+    outs: Vec<Tensor>,
+}
+
+impl Tape {
+    /// The network's output.
+    pub fn output(&self) -> &Tensor {
+        &self.outs[self.outs.len() - 1]
+    }
+}
+
+/// Adds `g` to the gradient of `var` in `grads` (sets it when absent).
+pub fn accumulate(grads: &mut GradStore, var: &Var, g: Tensor) -> Result<()> {
+    let t = var.as_tensor();
+    let sum = match grads.get(t) {
+        Some(old) => (old + g)?,
+        None => g,
+    };
+    grads.insert(t, sum);
+    Ok(())
 }
 
 /// A diagonal Gaussian policy: `N(mean(s), exp(log_std)^2)`.
@@ -401,6 +463,75 @@ pub fn matrix(data: Vec<f32>, cols: usize, device: &Device) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The layers in candle's differentiable tensor ops: the reference the
+    /// analytic backward pass is checked against.
+    fn autograd_forward(mlp: &Mlp, x: &Tensor) -> Tensor {
+        let mut h = x.clone();
+        for (i, (w, b)) in mlp.layers.iter().enumerate() {
+            h = h
+                .matmul(w.as_tensor())
+                .unwrap()
+                .broadcast_add(b.as_tensor())
+                .unwrap();
+            if i + 1 < mlp.layers.len() {
+                h = match mlp.activation {
+                    Activation::Relu => h.relu().unwrap(),
+                    Activation::Elu => h.elu(1.0).unwrap(),
+                    Activation::Tanh => h.tanh().unwrap(),
+                };
+            }
+        }
+        h
+    }
+
+    #[test]
+    fn the_analytic_backward_pass_equals_autograd() {
+        let dev = Device::Cpu;
+        for act in [Activation::Relu, Activation::Elu, Activation::Tanh] {
+            let mut store = ParamStore::new();
+            let mut r = rng(7);
+            let mlp = Mlp::new(&mut store, "m", 5, &[16, 8], 3, act, &mut r, &dev).unwrap();
+            let x = matrix(randn(&mut r, 11 * 5), 5, &dev).unwrap();
+            let upstream = matrix(randn(&mut r, 11 * 3), 3, &dev).unwrap();
+
+            let reference = autograd_forward(&mlp, &x);
+            let want = (&reference * &upstream)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+
+            let tape = mlp.forward_tape(&x).unwrap();
+            let out: Vec<f32> = tape.output().flatten_all().unwrap().to_vec1().unwrap();
+            let ref_out: Vec<f32> = reference.flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(out, ref_out, "{act:?}: forward passes differ");
+            let mut got = GradStore::default();
+            mlp.backward(&tape, &upstream, &mut got).unwrap();
+            // A second pass of the same network adds to the first.
+            let mut twice = GradStore::default();
+            mlp.backward(&tape, &upstream, &mut twice).unwrap();
+            mlp.backward(&tape, &upstream, &mut twice).unwrap();
+            for (name, var) in store.entries() {
+                let t = var.as_tensor();
+                let flat = |g: &GradStore| -> Vec<f32> {
+                    g.get(t).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+                };
+                let (w, g, g2) = (flat(&want), flat(&got), flat(&twice));
+                for ((a, b), c) in w.iter().zip(&g).zip(&g2) {
+                    assert!(
+                        (a - b).abs() <= 1e-5 * a.abs().max(1.0),
+                        "{act:?} {name}: {a} vs {b}"
+                    );
+                    assert!(
+                        (2.0 * b - c).abs() <= 1e-5 * c.abs().max(1.0),
+                        "{act:?} {name}: sum"
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn log_prob_matches_the_closed_form() {

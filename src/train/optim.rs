@@ -7,9 +7,11 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{
-    backprop::GradStore, CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Tensor, Var,
+    backprop::GradStore, CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Storage, Tensor, Var,
 };
+use rayon::prelude::*;
 
+use super::nn::{f32s, f32s_mut};
 use super::{Result, TrainError};
 
 /// Adam with decoupled weight decay (AdamW; plain Adam at decay 0) whose
@@ -74,7 +76,7 @@ impl AdamW {
         let mut total = 0f64;
         for var in &self.vars {
             if let Some(g) = grads.get(var.as_tensor()) {
-                total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+                total += sum_of_squares(g)?;
             }
         }
         Ok(total.sqrt())
@@ -212,20 +214,34 @@ struct WeightUpdate {
     eps: f32,
 }
 
-/// The contiguous f32 values of a CPU storage.
-fn f32s<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(d), Some((a, b))) => Ok(&d[a..b]),
-        _ => candle_core::bail!("AdamW expects contiguous f32 tensors"),
-    }
-}
+/// Elements per block of the parallel element-wise passes.
+const BLOCK: usize = 1 << 14;
 
-/// The contiguous f32 values of a CPU storage, writable.
-fn f32s_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> candle_core::Result<&'a mut [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(d), Some((a, b))) => Ok(&mut d[a..b]),
-        _ => candle_core::bail!("AdamW expects contiguous f32 tensors"),
+/// The sum of the squares of a tensor's values. On the CPU the blocks are
+/// summed on the thread pool and their sums added in order, so the result
+/// does not depend on the number of threads.
+fn sum_of_squares(g: &Tensor) -> Result<f64> {
+    let (storage, layout) = g.storage_and_layout();
+    if let Storage::Cpu(cpu) = &*storage {
+        if let Ok(values) = f32s(cpu, layout) {
+            let blocks: Vec<f64> = values
+                .par_chunks(BLOCK)
+                .map(|c| {
+                    let mut lanes = [0f32; 16];
+                    let mut rows = c.chunks_exact(16);
+                    for row in &mut rows {
+                        for (acc, &x) in lanes.iter_mut().zip(row) {
+                            *acc += x * x;
+                        }
+                    }
+                    let tail: f32 = rows.remainder().iter().map(|x| x * x).sum();
+                    f64::from(lanes.iter().sum::<f32>() + tail)
+                })
+                .collect();
+            return Ok(blocks.iter().sum());
+        }
     }
+    Ok(f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?))
 }
 
 impl InplaceOp2 for Moment {
@@ -242,11 +258,15 @@ impl InplaceOp2 for Moment {
     ) -> candle_core::Result<()> {
         let (d, g) = (f32s_mut(dst, dst_l)?, f32s(g, g_l)?);
         let keep = 1.0 - self.decay;
-        for (d, &g) in d.iter_mut().zip(g) {
-            let g = g * self.scale;
-            let x = if self.square { g * g } else { g };
-            *d = self.decay * *d + keep * x;
-        }
+        d.par_chunks_mut(BLOCK)
+            .zip(g.par_chunks(BLOCK))
+            .for_each(|(d, g)| {
+                for (d, &g) in d.iter_mut().zip(g) {
+                    let g = g * self.scale;
+                    let x = if self.square { g * g } else { g };
+                    *d = self.decay * *d + keep * x;
+                }
+            });
         Ok(())
     }
 }
@@ -266,9 +286,13 @@ impl InplaceOp3 for WeightUpdate {
         v_l: &Layout,
     ) -> candle_core::Result<()> {
         let (w, m, v) = (f32s_mut(dst, dst_l)?, f32s(m, m_l)?, f32s(v, v_l)?);
-        for ((w, &m), &v) in w.iter_mut().zip(m).zip(v) {
-            *w = self.decay * *w - self.lr_bc1 * m / ((v * self.inv_bc2).sqrt() + self.eps);
-        }
+        w.par_chunks_mut(BLOCK)
+            .zip(m.par_chunks(BLOCK).zip(v.par_chunks(BLOCK)))
+            .for_each(|(w, (m, v))| {
+                for ((w, &m), &v) in w.iter_mut().zip(m).zip(v) {
+                    *w = self.decay * *w - self.lr_bc1 * m / ((v * self.inv_bc2).sqrt() + self.eps);
+                }
+            });
         Ok(())
     }
 }

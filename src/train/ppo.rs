@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -280,9 +280,21 @@ impl PpoLearner {
                 let old_mu = pick(&r.mu, ad);
                 let old_sigma = pick(&r.sigma, ad);
 
-                let mu = self.model.policy.forward_mean(&obs)?;
+                // Autograd differentiates the loss with respect to the
+                // networks' outputs (leaves); the networks' own backward
+                // passes take those gradients through their layers.
+                let actor = &self.model.policy.mean;
+                let critic =
+                    self.model.critic.as_ref().ok_or_else(|| {
+                        TrainError::Config("PPO needs a model with a critic".into())
+                    })?;
+                let actor_tape = actor.forward_tape(&obs)?;
+                let critic_tape = critic.forward_tape(&obs)?;
+                let mu_leaf = Var::from_tensor(actor_tape.output())?;
+                let value_leaf = Var::from_tensor(critic_tape.output())?;
+                let mu = mu_leaf.as_tensor().clone();
                 let logp = self.model.policy.log_prob(&mu, &act)?;
-                let value = self.model.value(&obs)?;
+                let value = value_leaf.as_tensor().squeeze(1)?;
                 let entropy = self.model.policy.entropy()?;
 
                 // KL(old || new) of diagonal Gaussians, averaged over the mini-batch.
@@ -318,14 +330,22 @@ impl PpoLearner {
                 };
                 let mut loss = ((&surrogate + value_loss.affine(self.cfg.value_coef, 0.0)?)?
                     - entropy.affine(self.cfg.entropy_coef, 0.0)?)?;
+                let mut expert = None;
                 if let Some(d) = &self.demos {
                     let b = self.bc_batch();
                     let eidx: Vec<usize> = (0..b)
                         .map(|_| self.bc_rng.random_range(0..d.len()))
                         .collect();
                     let (eo, ea) = super::bc::batch(d, &eidx, &self.norm, &dev)?;
-                    let emu = self.model.policy.forward_mean(&eo)?;
-                    let bc = self.model.policy.log_prob(&emu, &ea)?.mean_all()?.neg()?;
+                    let tape = actor.forward_tape(&eo)?;
+                    let leaf = Var::from_tensor(tape.output())?;
+                    let bc = self
+                        .model
+                        .policy
+                        .log_prob(leaf.as_tensor(), &ea)?
+                        .mean_all()?
+                        .neg()?;
+                    expert = Some((tape, leaf));
                     *st.bc.get_or_insert(0.0) += scalar(&bc)?;
                     loss = (loss + bc.affine(bc_coef, 0.0)?)?;
                 }
@@ -338,7 +358,17 @@ impl PpoLearner {
                 if !total.is_finite() {
                     return Err(TrainError::Diverged(format!("PPO loss is {total}")));
                 }
-                let grads = loss.backward()?;
+                let mut grads = loss.backward()?;
+                let passes = [
+                    (actor, &actor_tape, &mu_leaf),
+                    (critic, &critic_tape, &value_leaf),
+                ];
+                let expert_pass = expert.as_ref().map(|(t, l)| (actor, t, l));
+                for (net, tape, leaf) in passes.into_iter().chain(expert_pass) {
+                    if let Some(g) = grads.remove(leaf.as_tensor()) {
+                        net.backward(tape, &g, &mut grads)?;
+                    }
+                }
                 st.grad_norm += self.opt.step(&grads, self.cfg.max_grad_norm)?;
                 st.surrogate += scalar(&surrogate)?;
                 st.value += scalar(&value_loss)?;
