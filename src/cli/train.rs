@@ -388,9 +388,12 @@ fn run_ppo_common(
     } else {
         let last_ret = summary.mean_returns.iter().rev().find_map(|r| *r);
         println!(
-            "PPO: {} iterations, {:.0} env steps/s{}{}{}; last checkpoint {}{}",
+            "PPO: {} iterations, {:.0} env steps/s (rollouts {:.0}, updates {:.0} samples/s){}{}{}; \
+             last checkpoint {}{}",
             summary.iterations,
             summary.steps_per_s,
+            summary.rollout_steps_per_s,
+            summary.update_samples_per_s,
             last_ret
                 .map(|r| format!(", last mean return {r:.2}"))
                 .unwrap_or_default(),

@@ -1,7 +1,8 @@
 //! Benchmarks of the trainers: BC training throughput of candle against
 //! PyTorch on the same network (24-512-512-21 ReLU, MLE loss, AdamW, batch
-//! 512), measured in the same run (`bench/torch_bc.py`). The results table
-//! is `dexbridge bench table`.
+//! 512), measured in the same run (`bench/torch_bc.py`), and PPO's rollout
+//! and update throughput on the simulator. The results table is
+//! `dexbridge bench table`.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -9,11 +10,14 @@ use std::process::Command;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{ActorCritic, Arch};
-use super::config::Activation;
+use super::checkpoint::{ActionSpec, ActorCritic, Arch};
+use super::config::{Activation, PpoConfig};
+use super::env::SimVecEnv;
 use super::nn;
 use super::optim::AdamW;
+use super::ppo::{train_ppo, PpoRun};
 use super::Result;
+use crate::sim::{TaskKind, TaskSpec};
 
 /// Arguments of [`bench_train`].
 #[derive(Debug, Clone)]
@@ -34,6 +38,8 @@ pub struct BenchTrainArgs {
     pub python: Option<PathBuf>,
     /// The PyTorch script (default `bench/torch_bc.py`).
     pub script: PathBuf,
+    /// PPO iterations timed on the simulator (0 skips PPO).
+    pub ppo_iterations: usize,
 }
 
 impl Default for BenchTrainArgs {
@@ -46,6 +52,7 @@ impl Default for BenchTrainArgs {
             threads: 2,
             python: None,
             script: PathBuf::from("bench/torch_bc.py"),
+            ppo_iterations: 3,
         }
     }
 }
@@ -68,6 +75,21 @@ pub struct TrainThroughput {
     pub shards: Option<usize>,
 }
 
+/// PPO's throughput on the simulator, from [`ppo_throughput`].
+#[derive(Debug, Clone, Serialize)]
+pub struct PpoThroughput {
+    /// Task, networks and batch, in words.
+    pub setup: String,
+    /// Iterations timed.
+    pub iterations: usize,
+    /// Environment steps per second of the rollouts alone.
+    pub rollout_steps_per_s: f64,
+    /// Samples per second of the updates alone (every epoch counted).
+    pub update_samples_per_s: f64,
+    /// Environment steps per second, rollouts and updates together.
+    pub steps_per_s: f64,
+}
+
 /// The result of [`bench_train`].
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchTrainReport {
@@ -77,6 +99,56 @@ pub struct BenchTrainReport {
     pub results: Vec<TrainThroughput>,
     /// Why PyTorch did not run, if it did not.
     pub pytorch_error: Option<String>,
+    /// PPO on the simulator, when timed.
+    pub ppo: Option<PpoThroughput>,
+}
+
+/// Times `iterations` of the thesis' PPO (its defaults: lift with the dense
+/// reward, 16 environments x 24 steps, 256-128-64 ELU actor and critic,
+/// 5 epochs x 4 mini-batches) on `threads` simulator threads (0: all
+/// cores), without evaluations; the run folder is temporary.
+pub fn ppo_throughput(iterations: usize, threads: usize) -> Result<PpoThroughput> {
+    let cfg = PpoConfig {
+        iterations: iterations.max(1),
+        eval_every: 0,
+        threads,
+        ..PpoConfig::default()
+    };
+    let spec = TaskSpec::new(TaskKind::Lift);
+    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 0, cfg.threads)?;
+    let action = ActionSpec::from_limits(env.limits());
+    let out = tempfile::tempdir().map_err(super::io_err(std::env::temp_dir()))?;
+    let setup = format!(
+        "PPO, lift, {} envs x {} steps, actor and critic {:?} {:?}, {} epochs x {} mini-batches",
+        cfg.num_envs,
+        cfg.steps_per_env,
+        cfg.actor_hidden,
+        cfg.activation,
+        cfg.epochs,
+        cfg.mini_batches
+    );
+    let s = train_ppo(
+        PpoRun {
+            cfg,
+            env,
+            spec: None,
+            action,
+            demos: None,
+            out: out.path().to_path_buf(),
+            seed: 0,
+            resume: false,
+            device: Device::Cpu,
+            stop: None,
+        },
+        &mut |_, _| {},
+    )?;
+    Ok(PpoThroughput {
+        setup,
+        iterations: s.iterations,
+        rollout_steps_per_s: s.rollout_steps_per_s,
+        update_samples_per_s: s.update_samples_per_s,
+        steps_per_s: s.steps_per_s,
+    })
 }
 
 /// Times the candle BC step (MLE, AdamW) on random data.
@@ -164,6 +236,9 @@ pub fn bench_train(args: &BenchTrainArgs) -> Result<BenchTrainReport> {
             );
         }
     }
+    let ppo = (args.ppo_iterations > 0)
+        .then(|| ppo_throughput(args.ppo_iterations, 0))
+        .transpose()?;
     Ok(BenchTrainReport {
         setup: format!(
             "BC step, MLE loss, 24-512-512-21 ReLU, AdamW, batch {}",
@@ -171,6 +246,7 @@ pub fn bench_train(args: &BenchTrainArgs) -> Result<BenchTrainReport> {
         ),
         results,
         pytorch_error,
+        ppo,
     })
 }
 
@@ -183,6 +259,15 @@ mod tests {
         let t = candle_bc_throughput(2, 1, 64, 2).unwrap();
         assert_eq!((t.framework.as_str(), t.shards), ("candle", Some(2)));
         assert!(t.samples_per_s > 0.0 && t.ms_per_step > 0.0);
+    }
+
+    #[test]
+    fn ppo_throughput_is_measured_on_the_simulator() {
+        let t = ppo_throughput(1, 2).unwrap();
+        assert_eq!(t.iterations, 1);
+        assert!(t.rollout_steps_per_s > 0.0 && t.update_samples_per_s > 0.0);
+        // Rollouts and updates each take part of the iteration.
+        assert!(t.steps_per_s < t.rollout_steps_per_s, "{t:?}");
     }
 
     /// `DEXBRIDGE_BENCH_PYTHON=build/venv-bench/bin/python cargo test --lib

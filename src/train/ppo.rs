@@ -432,6 +432,12 @@ pub struct PpoSummary {
     pub interrupted: bool,
     /// Environment steps per second (collection and update together).
     pub steps_per_s: f64,
+    /// Environment steps per second of the rollouts alone (acting, the
+    /// simulator, values and GAE).
+    pub rollout_steps_per_s: f64,
+    /// Samples per second of the updates alone (every epoch's pass over
+    /// the rollout counted, BC-PPO's expert pairs not).
+    pub update_samples_per_s: f64,
     /// Episodes of this invocation that ended because the physics diverged.
     pub diverged_episodes: u64,
 }
@@ -632,9 +638,12 @@ pub fn train_ppo<E: RlEnv>(
         last_checkpoint: PathBuf::new(),
         interrupted: false,
         steps_per_s: 0.0,
+        rollout_steps_per_s: 0.0,
+        update_samples_per_s: 0.0,
         diverged_episodes: 0,
     };
     let mut steps_this_run = 0u64;
+    let (mut rollout_s, mut update_s) = (0f64, 0f64);
     let gamma = cfg.gamma as f32;
     for it in start + 1..=cfg.iterations {
         if stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed)) {
@@ -686,8 +695,11 @@ pub fn train_ppo<E: RlEnv>(
             .map(|&a| ((f64::from(a) - m) / sd) as f32)
             .collect();
         r.returns = ret;
+        rollout_s += ti.elapsed().as_secs_f64();
+        let tu = std::time::Instant::now();
         let bc_coef = cfg.bc_coef * cfg.bc_coef_decay.powi(it as i32 - 1);
         let st = learner.update(&r, bc_coef)?;
+        update_s += tu.elapsed().as_secs_f64();
         let n_steps = (nenv * cfg.steps_per_env) as u64;
         env_steps += n_steps;
         steps_this_run += n_steps;
@@ -754,6 +766,8 @@ pub fn train_ppo<E: RlEnv>(
     }
     summary.best_success = best;
     summary.steps_per_s = steps_this_run as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+    summary.rollout_steps_per_s = steps_this_run as f64 / rollout_s.max(1e-9);
+    summary.update_samples_per_s = (steps_this_run * cfg.epochs as u64) as f64 / update_s.max(1e-9);
     if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
         tracing::warn!("could not draw curves: {e}");
     }

@@ -34,6 +34,9 @@ pub struct TrainBenchArgs {
     /// Measure candle only.
     #[arg(long)]
     pub skip_pytorch: bool,
+    /// PPO iterations timed on the simulator (the thesis' lift PPO; 0 skips it).
+    #[arg(long, default_value_t = 3)]
+    pub ppo_iterations: usize,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -53,6 +56,7 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
         python,
         script,
         shards: args.shards,
+        ppo_iterations: args.ppo_iterations,
     })?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -80,6 +84,13 @@ pub fn run(args: TrainBenchArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = &report.pytorch_error {
         println!("  PyTorch did not run: {e}");
+    }
+    if let Some(p) = &report.ppo {
+        println!("{} ({} iterations):", p.setup, p.iterations);
+        println!(
+            "  rollouts {:.0} env steps/s, updates {:.0} samples/s, together {:.0} env steps/s",
+            p.rollout_steps_per_s, p.update_samples_per_s, p.steps_per_s
+        );
     }
     Ok(())
 }
