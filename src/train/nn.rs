@@ -1,7 +1,11 @@
 //! Neural-network pieces on candle: a named parameter store with seeded
-//! initialisation, MLPs, the Gaussian policy (mean network and a
+//! initialisation, MLPs with their own backward pass (a forward pass that
+//! keeps each layer's output, and the gradients through the layers from the
+//! gradient at the output), the Gaussian policy (mean network and a
 //! state-independent learned log std) and empirical observation
-//! normalisation.
+//! normalisation. Training differentiates a loss with autograd only with
+//! respect to the networks' outputs, and takes it from there with
+//! [`Mlp::backward`].
 
 use std::collections::HashMap;
 use std::path::Path;

@@ -17,6 +17,11 @@ pub fn bias_act(z: Tensor, b: &Tensor, act: Option<Activation>) -> Result<Tensor
         z.inplace_op2(&b.contiguous()?, &BiasAct(act))?;
         return Ok(z);
     }
+    bias_act_ops(&z, b, act)
+}
+
+/// [`bias_act`] in tensor ops (any device).
+fn bias_act_ops(z: &Tensor, b: &Tensor, act: Option<Activation>) -> Result<Tensor> {
     let z = z.broadcast_add(b)?;
     Ok(match act {
         None => z,
@@ -33,6 +38,11 @@ pub fn act_grad(g: Tensor, h: &Tensor, act: Activation) -> Result<Tensor> {
         g.inplace_op2(&h.contiguous()?, &ActGrad(act))?;
         return Ok(g);
     }
+    act_grad_ops(&g, h, act)
+}
+
+/// [`act_grad`] in tensor ops (any device).
+fn act_grad_ops(g: &Tensor, h: &Tensor, act: Activation) -> Result<Tensor> {
     let d = match act {
         Activation::Relu => h.gt(0.0)?.to_dtype(h.dtype())?,
         Activation::Elu => {
@@ -49,6 +59,11 @@ pub fn col_sums(g: &Tensor) -> Result<Tensor> {
     if g.device().is_cpu() {
         return Ok(g.contiguous()?.apply_op1_no_bwd(&ColSums)?);
     }
+    col_sums_ops(g)
+}
+
+/// [`col_sums`] in tensor ops (any device).
+fn col_sums_ops(g: &Tensor) -> Result<Tensor> {
     Ok(g.sum(0)?)
 }
 
@@ -205,8 +220,13 @@ mod tests {
         Tensor::from_vec(v.to_vec(), (v.len() / cols, cols), &Device::Cpu).unwrap()
     }
 
+    fn values(t: Result<Tensor>) -> Vec<f32> {
+        t.unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// The CPU kernels against the tensor-op versions other devices run.
     #[test]
-    fn kernels_match_candles_tensor_ops() {
+    fn kernels_match_their_tensor_op_versions() {
         let z = [-1.5f32, -0.2, 0.0, 0.3, 2.0, -3.0];
         let b = Tensor::new(&[0.1f32, -0.4, 0.25], &Device::Cpu).unwrap();
         for act in [
@@ -215,25 +235,12 @@ mod tests {
             Some(Activation::Elu),
             Some(Activation::Tanh),
         ] {
-            let fused: Vec<f32> = bias_act(m(&z, 3), &b, act)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let sum = m(&z, 3).broadcast_add(&b).unwrap();
-            let want = match act {
-                None => sum,
-                Some(Activation::Relu) => sum.relu().unwrap(),
-                Some(Activation::Elu) => sum.elu(1.0).unwrap(),
-                Some(Activation::Tanh) => sum.tanh().unwrap(),
-            };
-            let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
-            assert_eq!(fused, want, "{act:?}");
+            let want = values(bias_act_ops(&m(&z, 3), &b, act));
+            assert_eq!(values(bias_act(m(&z, 3), &b, act)), want, "{act:?}");
         }
         let g = m(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 3);
-        let sums: Vec<f32> = col_sums(&g).unwrap().to_vec1().unwrap();
-        assert_eq!(sums, vec![5.0, 7.0, 9.0]);
+        assert_eq!(values(col_sums(&g)), vec![5.0, 7.0, 9.0]);
+        assert_eq!(values(col_sums_ops(&g)), vec![5.0, 7.0, 9.0]);
         // Derivatives at outputs 0.5 (input > 0) and -0.5 / 0 (input <= 0).
         let h = m(&[0.5, -0.5, 0.0], 3);
         for (act, want) in [
@@ -241,13 +248,13 @@ mod tests {
             (Activation::Elu, [1.0, 0.5, 1.0]),
             (Activation::Tanh, [0.75, 0.75, 1.0]),
         ] {
-            let d: Vec<f32> = act_grad(m(&[1.0, 1.0, 1.0], 3), &h, act)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            assert_eq!(d, want, "{act:?}");
+            let ones = || m(&[1.0, 1.0, 1.0], 3);
+            assert_eq!(values(act_grad(ones(), &h, act)), want, "{act:?}");
+            assert_eq!(
+                values(act_grad_ops(&ones(), &h, act)),
+                want,
+                "{act:?} (ops)"
+            );
         }
     }
 }
