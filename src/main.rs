@@ -39,8 +39,10 @@ fn leave_candle_elementwise_to_the_caller() {
 /// Rust ignores SIGPIPE, so `dexbridge dataset info X | head -1` panicked
 /// printing into the closed pipe; commands that talk only to files and
 /// the terminal get the Unix default back (the process ends quietly when
-/// its reader goes away). Commands with peers keep ignoring it: for them a
-/// closed socket is an error to handle.
+/// its reader goes away). Commands with peers keep ignoring it (for them a
+/// closed socket is an error to handle); their one panic printing into a
+/// closed standard output ends the process quietly instead, with the
+/// status a shell reports for SIGPIPE (141).
 #[cfg(unix)]
 fn end_quietly_on_a_closed_pipe(command: &cli::Command) {
     if !command.talks_to_peers() {
@@ -49,7 +51,22 @@ fn end_quietly_on_a_closed_pipe(command: &cli::Command) {
         unsafe {
             libc::signal(libc::SIGPIPE, libc::SIG_DFL);
         }
+        return;
     }
+    let closed_pipe = format!("(os error {})", libc::EPIPE);
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let payload = info.payload();
+        let message = payload
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| payload.downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if message.starts_with("failed printing to stdout") && message.ends_with(&closed_pipe) {
+            std::process::exit(128 + libc::SIGPIPE);
+        }
+        default_hook(info);
+    }));
 }
 
 #[cfg(not(unix))]

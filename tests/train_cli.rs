@@ -288,17 +288,40 @@ fn demo_records_once_and_reuses_its_datasets() {
 #[test]
 fn a_reader_that_goes_away_ends_the_output_quietly() {
     use std::process::Stdio;
-    // `dexbridge expert ... | head -0`: the pipe is closed before the
-    // summary is printed (println! used to panic on the broken pipe).
-    let mut child = bin()
-        .args(["expert", "--task", "lift", "--episodes", "1"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    drop(child.stdout.take());
-    let out = child.wait_with_output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!err.contains("panicked"), "{err}");
-    assert_ne!(out.status.code(), Some(101), "{err}");
+    // `dexbridge COMMAND | head -0`: the pipe is closed before anything is
+    // printed (println! used to panic on the broken pipe). `expert` has no
+    // peers (SIGPIPE ends it); `bench` has (it keeps ignoring SIGPIPE).
+    let commands: [&[&str]; 2] = [
+        &["expert", "--task", "lift", "--episodes", "1"],
+        &[
+            "bench",
+            "train",
+            "--steps",
+            "1",
+            "--warmup",
+            "0",
+            "--shards",
+            "1",
+            "--skip-pytorch",
+            "--ppo-iterations",
+            "0",
+        ],
+    ];
+    for args in commands {
+        let mut child = bin()
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert_ne!(out.status.code(), Some(101), "{args:?}: {err}");
+        assert!(
+            !out.status.success(),
+            "{args:?}: the output never reached its reader"
+        );
+    }
 }
