@@ -647,17 +647,14 @@ fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
     assert!(ds.has_key(demo, "tracking"));
 }
 
-#[test]
-fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
+/// An in-process `--fast` lift session of the virtual operator.
+fn lift_session(name: &str, episodes: usize) -> dexbridge::teleop::SessionConfig {
     use dexbridge::sim::{TaskKind, TaskSpec};
-    use dexbridge::teleop::{
-        session::run_session, OperatorConfig, SessionConfig, SessionControl, SourceSpec,
-    };
-    use std::sync::atomic::Ordering;
-    let cfg = SessionConfig {
-        session: session("recal"),
+    use dexbridge::teleop::{OperatorConfig, SessionConfig, SourceSpec};
+    SessionConfig {
+        session: session(name),
         spec: TaskSpec::new(TaskKind::Lift),
-        episodes: 2,
+        episodes,
         seed: 1,
         fast: true,
         source: SourceSpec::Synthetic,
@@ -672,7 +669,14 @@ fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
         rt_priority: 0,
         action_noise: Default::default(),
         hold: Default::default(),
-    };
+    }
+}
+
+#[test]
+fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
+    use dexbridge::teleop::{session::run_session, SessionControl};
+    use std::sync::atomic::Ordering;
+    let cfg = lift_session("recal", 2);
     let control = SessionControl::default();
     // Asked before the session starts: taken on the first live frame after
     // the first calibration, then never again.
@@ -681,6 +685,37 @@ fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
     assert_eq!(r.calibrations, 3, "2 episodes + 1 re-calibration");
     assert!(!control.recalibrate.load(Ordering::Relaxed));
     assert_eq!(r.successes, 2);
+}
+
+#[test]
+fn an_episode_whose_physics_diverges_is_recorded_as_a_failure_and_the_session_goes_on() {
+    use dexbridge::teleop::{session::run_session, SessionControl};
+    let (_d, out) = tmp("diverged.h5");
+    let mut cfg = lift_session("diverged", 2);
+    // Any joint moving faster than 1 mrad/s counts as diverged: the first
+    // motion of each episode ends it.
+    cfg.spec.max_joint_speed = 1e-3;
+    cfg.out = Some(out.clone());
+    let r = run_session(&cfg, &SessionControl::default()).expect("session");
+    assert_eq!(
+        (r.episodes, r.successes, r.diverged),
+        (2, 0, 2),
+        "{}",
+        r.text()
+    );
+    assert!(r.ended_early.is_none(), "{:?}", r.ended_early);
+    assert!(r.text().contains("physics diverged in 2 episodes"));
+    let ds = Dataset::open(&out).expect("dataset");
+    assert_eq!(ds.demos().len(), 2);
+    for d in ds.demos() {
+        assert!(!d.meta.success);
+        assert!(
+            d.meta.tags.iter().any(|t| t == "failure:diverged"),
+            "{:?}",
+            d.meta.tags
+        );
+        assert!(d.num_samples >= 1);
+    }
 }
 
 /// Records one lift episode of the virtual operator (`--fast`) with `flags`.

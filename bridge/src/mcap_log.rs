@@ -41,9 +41,9 @@ use serde_json::{json, Value};
 use crate::clock::now_ns;
 use crate::robot::{action_joints, ACTION_DIM};
 use crate::shm::payload::{
-    CommandMsg, FrameMsg, StepMsg, CMD_CALIBRATED, CMD_HAND_LOST, CMD_HAND_STALE, STEP_DONE,
-    STEP_END, STEP_HOLD, STEP_OVERRUN, STEP_RECOVERING, STEP_RESET, STEP_STEP, STEP_SUCCESS,
-    STEP_TIMED_OUT,
+    CommandMsg, FrameMsg, StepMsg, CMD_CALIBRATED, CMD_HAND_LOST, CMD_HAND_STALE, STEP_DIVERGED,
+    STEP_DONE, STEP_END, STEP_HOLD, STEP_OVERRUN, STEP_RECOVERING, STEP_RESET, STEP_STEP,
+    STEP_SUCCESS, STEP_TIMED_OUT,
 };
 use crate::tracking::frame::{FOREARM_JOINT_NAMES, JOINT_NAMES};
 use crate::tracking::{json as frame_json, Side, TrackingFrame};
@@ -458,13 +458,14 @@ const CMD_FLAGS: [(u32, &str); 3] = [
     (CMD_HAND_LOST, "hand_lost"),
 ];
 
-const STEP_FLAGS: [(u32, &str); 6] = [
+const STEP_FLAGS: [(u32, &str); 7] = [
     (STEP_HOLD, "hold"),
     (STEP_RECOVERING, "recovering"),
     (STEP_DONE, "done"),
     (STEP_SUCCESS, "success"),
     (STEP_TIMED_OUT, "timed_out"),
     (STEP_OVERRUN, "overrun"),
+    (STEP_DIVERGED, "diverged"),
 ];
 
 /// The names of the set bits of `bits` in `table`, then `bit_N` for unknown ones.

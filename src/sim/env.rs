@@ -21,8 +21,8 @@ use super::SimError;
 
 /// Joint velocity limit applied to every commanded target (rad/s).
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
-/// A commanded joint moving faster than this (rad/s) ends the episode as
-/// diverged. Teleop, the expert and BC rollouts stay under 6 rad/s (the
+/// The default of [`super::TaskSpec::max_joint_speed`]: a commanded joint
+/// moving faster than this (rad/s) ends the episode as diverged. Teleop, the expert and BC rollouts stay under 6 rad/s (the
 /// targets move at most [`VELOCITY_LIMIT`], the UR5 is rated at about
 /// pi rad/s); under PPO's first random actions the hand and wrist joints
 /// wound up through 100 rad/s to 1e35 rad/s within 50 steps while every
@@ -31,16 +31,13 @@ pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
 pub const MAX_JOINT_SPEED: f32 = 50.0;
 
 /// [`SimError::Diverged`] if a commanded joint's velocity (rad/s) is not
-/// finite or above [`MAX_JOINT_SPEED`].
-fn check_joint_speeds(qd: &[f32], step: usize) -> Result<(), SimError> {
-    match qd
-        .iter()
-        .position(|v| !v.is_finite() || v.abs() > MAX_JOINT_SPEED)
-    {
+/// finite or above `bound`.
+fn check_joint_speeds(qd: &[f32], step: usize, bound: f32) -> Result<(), SimError> {
+    match qd.iter().position(|v| !v.is_finite() || v.abs() > bound) {
         Some(j) => Err(SimError::Diverged {
             step,
             what: format!(
-                "joint {} moves at {} rad/s (bound {MAX_JOINT_SPEED})",
+                "joint {} moves at {} rad/s (bound {bound})",
                 action_joints().nth(j).unwrap_or("?"),
                 qd[j]
             ),
@@ -258,7 +255,7 @@ impl Env {
         let speed = cube_body.linvel().length();
         let progress = self.tracker.update(&self.spec, cube, speed);
         let (_, qd) = self.robot.joint_state(&self.world);
-        check_joint_speeds(&qd, self.steps)?;
+        check_joint_speeds(&qd, self.steps, self.spec.max_joint_speed)?;
         let r = reward(
             self.spec.reward,
             &RewardInputs {
@@ -538,13 +535,15 @@ mod tests {
     #[test]
     fn a_joint_past_the_speed_bound_or_not_finite_is_divergence() {
         let mut qd = [1.0f32; ACTION_DIM];
-        assert!(check_joint_speeds(&qd, 3).is_ok());
+        assert!(check_joint_speeds(&qd, 3, MAX_JOINT_SPEED).is_ok());
         qd[ARM_DOF + 1] = -MAX_JOINT_SPEED * 2.0;
-        let e = check_joint_speeds(&qd, 3).unwrap_err().to_string();
+        let e = check_joint_speeds(&qd, 3, MAX_JOINT_SPEED)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("step 3") && e.contains(HAND_JOINTS[1]), "{e}");
         qd[ARM_DOF + 1] = f32::NAN;
-        assert!(check_joint_speeds(&qd, 3).is_err());
+        assert!(check_joint_speeds(&qd, 3, MAX_JOINT_SPEED).is_err());
         qd[ARM_DOF + 1] = MAX_JOINT_SPEED;
-        assert!(check_joint_speeds(&qd, 3).is_ok());
+        assert!(check_joint_speeds(&qd, 3, MAX_JOINT_SPEED).is_ok());
     }
 }

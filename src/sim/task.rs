@@ -87,6 +87,14 @@ pub struct TaskSpec {
     pub target_xy: [[f32; 2]; 2],
     /// Joint configuration at the start of every episode (rad).
     pub home: [f32; ACTION_DIM],
+    /// A commanded joint moving faster than this (rad/s) ends the episode
+    /// as diverged ([`super::MAX_JOINT_SPEED`] unless set).
+    #[serde(default = "default_max_joint_speed")]
+    pub max_joint_speed: f32,
+}
+
+fn default_max_joint_speed() -> f32 {
+    super::MAX_JOINT_SPEED
 }
 
 impl TaskSpec {
@@ -103,6 +111,7 @@ impl TaskSpec {
                 hold_steps: 50,
                 target_xy: [[0.0; 2]; 2],
                 home: [0.0; ACTION_DIM],
+                max_joint_speed: super::MAX_JOINT_SPEED,
             },
             TaskKind::PickPlace => TaskSpec {
                 kind,
@@ -114,6 +123,7 @@ impl TaskSpec {
                 hold_steps: 10,
                 target_xy: [[0.525, 0.775], [-0.325, -0.075]],
                 home: [0.0; ACTION_DIM],
+                max_joint_speed: super::MAX_JOINT_SPEED,
             },
         };
         // The home pose is reachable by construction (checked in tests); a

@@ -32,6 +32,9 @@ pub struct SessionReport {
     pub successes: usize,
     /// successes / episodes.
     pub success_rate: f64,
+    /// Episodes that ended because the physics diverged (recorded as
+    /// failures tagged `failure:diverged`).
+    pub diverged: usize,
     /// 95% Wilson interval of the success rate.
     pub success_ci95: [f64; 2],
     /// Frames accepted by the validator.
@@ -95,6 +98,7 @@ impl SessionReport {
             episodes: recorder.episodes.len(),
             successes,
             success_rate: rate.rate,
+            diverged: recorder.episodes.iter().filter(|e| e.diverged).count(),
             success_ci95: [rate.ci_low, rate.ci_high],
             frames_accepted: source.frames.accepted,
             frames_dropped: dropped,
@@ -146,6 +150,12 @@ wrist jump {}, duplicate {}, out of order {}), {} with a frozen hand\n",
             "steps: {} ({} held, {} recovering, {} overruns); IK misses {}\n",
             self.steps, self.hold_steps, self.recovering_steps, self.overruns, self.ik_failures
         ));
+        if self.diverged > 0 {
+            s.push_str(&format!(
+                "physics diverged in {} episodes (recorded as failures, tagged failure:diverged)\n",
+                self.diverged
+            ));
+        }
         if let Some(why) = &self.ended_early {
             s.push_str(&format!("ended early: {why}\n"));
         }

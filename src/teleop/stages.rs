@@ -30,7 +30,8 @@ use super::{SessionConfig, SessionControl, SourceSpec, VirtualOperator};
 use crate::expert::{episode_seed, step_with_noise, NoiseProcess};
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::task::{BOX_SIDE, CUBE_SIDE};
-use crate::sim::{Env, Observation, TaskKind, CONTROL_DT, URDF};
+use crate::sim::{Env, Observation, SimError, TaskKind, CONTROL_DT, URDF};
+use crate::train::eval::FailureMode;
 use dexbridge_datasets::{Recorder, Source};
 
 /// The retargeter calibrates on the first frame at least this long after an
@@ -560,7 +561,36 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
             let state = env.state();
             // With DART noise the label is the clean command as the
             // simulator would have applied it from this state.
-            let (step, label) = step_with_noise(&mut env, action, noise.as_mut())?;
+            let (step, label) = match step_with_noise(&mut env, action, noise.as_mut()) {
+                Ok(done) => done,
+                Err(SimError::Diverged { step, what }) => {
+                    // The episode ends here as a failure; the session goes on.
+                    tracing::warn!("episode {ep}: physics diverged at step {step}: {what}");
+                    let mut msg = StepMsg {
+                        episode: ep,
+                        episode_seed: seed,
+                        step: step as u64,
+                        kind: STEP_STEP,
+                        flags: STEP_DONE | STEP_DIVERGED,
+                        deadline_ns: deadline,
+                        applied_ns: now_ns(),
+                        sim_time_s: sim_time,
+                        session_time_s: session_time(sim_time),
+                        action,
+                        command: newest.unwrap_or(CommandMsg::EMPTY),
+                        ..StepMsg::EMPTY
+                    };
+                    fill(&mut msg, &obs_flat, &obs_flat, &state);
+                    seq += 1;
+                    msg.seq = seq;
+                    msg.published_ns = now_ns();
+                    steps.send(msg)?;
+                    deadline += period_ns;
+                    report.episodes += 1;
+                    break;
+                }
+                Err(e) => return Err(e).context("stepping the simulator"),
+            };
             let applied_ns = now_ns();
             sim_time += DT;
             report.steps += 1;
@@ -680,6 +710,8 @@ pub struct EpisodeSummary {
     pub seed: u64,
     /// Solved.
     pub success: bool,
+    /// Ended because the physics diverged (tagged `failure:diverged`).
+    pub diverged: bool,
     /// Steps.
     pub steps: u64,
     /// Steps held.
@@ -809,8 +841,15 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
                         ],
                     );
                     if s.flags & STEP_DONE != 0 {
-                        let Some(r) = current.take() else { continue };
+                        let Some(mut r) = current.take() else {
+                            continue;
+                        };
                         let success = s.flags & STEP_SUCCESS != 0;
+                        let diverged = s.flags & STEP_DIVERGED != 0;
+                        if diverged {
+                            r.steps
+                                .tag(format!("failure:{}", FailureMode::Diverged.name()));
+                        }
                         let steps_n = r.steps.len() as u64;
                         let ep = r.steps.finish(success, Source::Teleop, r.seed, &operator);
                         let demo = match dataset.as_mut() {
@@ -820,13 +859,18 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
                         tracing::info!(
                             "episode {}: {} in {steps_n} steps ({} held)",
                             r.episode,
-                            if success { "success" } else { "failure" },
+                            match (success, diverged) {
+                                (true, _) => "success",
+                                (false, true) => "failure (physics diverged)",
+                                (false, false) => "failure",
+                            },
                             r.holds
                         );
                         report.episodes.push(EpisodeSummary {
                             episode: r.episode,
                             seed: r.seed,
                             success,
+                            diverged,
                             steps: steps_n,
                             hold_steps: r.holds,
                             demo,

@@ -207,6 +207,9 @@ pub const STEP_SUCCESS: u32 = 8;
 pub const STEP_TIMED_OUT: u32 = 16;
 /// Step flag: the step missed its deadline by more than a period.
 pub const STEP_OVERRUN: u32 = 32;
+/// Step flag: the physics diverged on this step, which ends the episode
+/// (with [`STEP_DONE`]) as a failure; its observation is the step's start.
+pub const STEP_DIVERGED: u32 = 64;
 
 /// One simulator step (or an episode reset), with everything the recorder needs.
 #[repr(C)]
