@@ -447,6 +447,14 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
 
     let period_ns = (DT * 1e9) as u64;
     let mut seq = 0u64;
+    // Numbers, stamps and sends a step message; returns it as sent.
+    let publish = |seq: &mut u64, mut msg: StepMsg| -> Result<StepMsg> {
+        *seq += 1;
+        msg.seq = *seq;
+        msg.published_ns = now_ns();
+        steps.send(msg)?;
+        Ok(msg)
+    };
     let mut sim_time = 0.0f64;
     let mut deadline = now_ns() + period_ns;
     let mut latest: Option<CommandMsg> = None;
@@ -482,10 +490,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
             ..StepMsg::EMPTY
         };
         fill(&mut reset, &flat, &flat, &state);
-        seq += 1;
-        reset.seq = seq;
-        reset.published_ns = now_ns();
-        steps.send(reset)?;
+        publish(&mut seq, reset)?;
         deadline = deadline.max(now_ns());
         let mut obs_flat = flat;
 
@@ -581,10 +586,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                         ..StepMsg::EMPTY
                     };
                     fill(&mut msg, &obs_flat, &obs_flat, &state);
-                    seq += 1;
-                    msg.seq = seq;
-                    msg.published_ns = now_ns();
-                    steps.send(msg)?;
+                    publish(&mut seq, msg)?;
                     deadline += period_ns;
                     report.episodes += 1;
                     break;
@@ -635,10 +637,7 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
                 ..StepMsg::EMPTY
             };
             fill(&mut msg, &obs_flat, &next_flat, &state);
-            seq += 1;
-            msg.seq = seq;
-            msg.published_ns = now_ns();
-            steps.send(msg)?;
+            let msg = publish(&mut seq, msg)?;
             if let Some(c) = &latest {
                 report.latency.record_between(
                     "command_published_to_applied",
@@ -675,13 +674,13 @@ pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimRepor
     if report.ended_early.as_deref() == Some("interrupted") {
         report.discarded_episode = true;
     }
-    seq += 1;
-    steps.send(StepMsg {
-        seq,
-        kind: STEP_END,
-        published_ns: now_ns(),
-        ..StepMsg::EMPTY
-    })?;
+    publish(
+        &mut seq,
+        StepMsg {
+            kind: STEP_END,
+            ..StepMsg::EMPTY
+        },
+    )?;
     Ok(report)
 }
 
