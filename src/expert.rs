@@ -268,6 +268,8 @@ pub struct EpisodeOutcome {
     pub steps: usize,
     /// Highest cube height above rest (m).
     pub max_cube_height: f32,
+    /// Ended early because the physics diverged (a failure).
+    pub diverged: bool,
 }
 
 /// Seed of episode `i` of a run started with `seed` (distinct, reproducible).
@@ -446,7 +448,23 @@ pub fn run_episode_with(
     loop {
         let a = expert.act();
         let state = env.state();
-        let (step, label) = step_with_noise(env, a, process.as_mut())?;
+        let (step, label) = match step_with_noise(env, a, process.as_mut()) {
+            Ok(done) => done,
+            Err(SimError::Diverged { step, what }) => {
+                // The episode ends as a failure before the broken step.
+                tracing::warn!(
+                    "expert episode (seed {seed}): physics diverged at step {step}: {what}"
+                );
+                return Ok(EpisodeOutcome {
+                    seed,
+                    success: false,
+                    steps: step.saturating_sub(1),
+                    max_cube_height: max_h,
+                    diverged: true,
+                });
+            }
+            Err(e) => return Err(e),
+        };
         max_h = max_h.max(step.info.cube_height);
         on_step(&obs, &state, &step, &label);
         if step.done {
@@ -455,6 +473,7 @@ pub fn run_episode_with(
                 success: step.info.progress.success,
                 steps: step.info.step,
                 max_cube_height: max_h,
+                diverged: false,
             });
         }
         obs = step.obs;

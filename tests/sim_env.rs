@@ -1,7 +1,8 @@
 //! The simulator's contract: a cube at rest stays put, episodes are
 //! deterministic, bad actions are clamped or refused, many environments step
-//! in parallel, the scripted expert really grasps, and its noise-injected
-//! episodes execute noisy actions while labelling them with clean ones.
+//! in parallel, the scripted expert really grasps, its noise-injected
+//! episodes execute noisy actions while labelling them with clean ones, and
+//! an episode whose physics diverges ends as a failure.
 
 use dexbridge::expert::{episode_seed, run_episode, run_episode_with, ActionNoise};
 use dexbridge::sim::{par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, URDF};
@@ -247,4 +248,21 @@ fn noise_injected_expert_executes_noise_and_labels_with_the_clean_action() {
         "the arm noise was executed (max gap {arm_gap})"
     );
     assert!(noise.tag().contains("arm=0.01"), "{}", noise.tag());
+}
+
+#[test]
+fn an_expert_episode_whose_physics_diverges_ends_as_a_failure() {
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    // Any joint faster than 1 mrad/s counts as diverged: the expert's first
+    // motion ends the episode.
+    spec.max_joint_speed = 1e-3;
+    let mut e = Env::new(spec, URDF).unwrap();
+    let mut seen = 0;
+    let out = run_episode(&mut e, 3, |_, _, _| seen += 1).unwrap();
+    assert!(out.diverged && !out.success, "{out:?}");
+    assert_eq!(out.steps, seen, "the steps before the diverged one");
+    // Under the default bound the same episode succeeds.
+    let mut e = env(TaskKind::Lift);
+    let out = run_episode(&mut e, 3, |_, _, _| {}).unwrap();
+    assert!(!out.diverged && out.success, "{out:?}");
 }

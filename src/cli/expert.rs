@@ -9,6 +9,7 @@ use dexbridge::expert::{episode_seed, run_episode_with, ActionNoise, EpisodeOutc
 use dexbridge::metrics::SuccessRate;
 use dexbridge::record::{env_args, EpisodeCollector};
 use dexbridge::sim::{par_episodes, Env, TaskKind, TaskSpec, URDF};
+use dexbridge::train::eval::FailureMode;
 use dexbridge_datasets::{Recorder, Source};
 use serde::Serialize;
 
@@ -113,9 +114,19 @@ pub fn run(args: ExpertArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         let rate = SuccessRate::new(summary.successes, summary.episodes);
+        let diverged = summary.outcomes.iter().filter(|o| o.diverged).count();
         println!(
-            "expert on {}: success {} in {:.1} s (mean {:.0} steps)",
-            args.task, rate, summary.seconds, summary.mean_steps
+            "expert on {}: success {} in {:.1} s (mean {:.0} steps){}",
+            args.task,
+            rate,
+            summary.seconds,
+            summary.mean_steps,
+            match diverged {
+                0 => String::new(),
+                n => format!(
+                    "; the physics diverged in {n} episodes (failures, tagged failure:diverged)"
+                ),
+            }
         );
         if let Some(path) = &args.out {
             println!("recorded into {}", path.display());
@@ -166,11 +177,16 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
                 if !noise.is_zero() {
                     collector.tag(noise.tag());
                 }
+                if out.diverged {
+                    collector.tag(FailureMode::Diverged.tag());
+                }
                 let ok = done.fetch_add(usize::from(out.success), Ordering::Relaxed)
                     + usize::from(out.success);
                 bar.inc(1);
                 bar.set_message(format!("{ok} successes"));
-                let ep = record.then(|| collector.finish(out.success, Source::Synthetic, seed, ""));
+                // An episode that diverged on its first step has nothing to record.
+                let ep = (record && !collector.is_empty())
+                    .then(|| collector.finish(out.success, Source::Synthetic, seed, ""));
                 Ok::<_, anyhow::Error>((out, ep))
             })?;
         for (out, ep) in results {

@@ -22,12 +22,13 @@ use super::SimError;
 /// Joint velocity limit applied to every commanded target (rad/s).
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
 /// The default of [`super::TaskSpec::max_joint_speed`]: a commanded joint
-/// moving faster than this (rad/s) ends the episode as diverged. Teleop, the expert and BC rollouts stay under 6 rad/s (the
-/// targets move at most [`VELOCITY_LIMIT`], the UR5 is rated at about
-/// pi rad/s); under PPO's first random actions the hand and wrist joints
-/// wound up through 100 rad/s to 1e35 rad/s within 50 steps while every
-/// observed value stayed finite, and the velocity penalty of lift's dense
-/// reward then overflowed to -inf.
+/// moving faster than this (rad/s) ends the episode as diverged. The clean
+/// scripted expert stays under 4 rad/s on lift and 11 rad/s on
+/// pick-and-place; with 0.01 rad of DART noise its wrist joints reach 8-34
+/// rad/s (30 episodes each). Under PPO's first random actions the hand and
+/// wrist joints wound up through 100 rad/s to 1e35 rad/s within 50 steps
+/// while every observed value stayed finite, and the velocity penalty of
+/// lift's dense reward then overflowed to -inf.
 pub const MAX_JOINT_SPEED: f32 = 50.0;
 
 /// [`SimError::Diverged`] if a commanded joint's velocity (rad/s) is not

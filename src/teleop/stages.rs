@@ -846,8 +846,7 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
                         let success = s.flags & STEP_SUCCESS != 0;
                         let diverged = s.flags & STEP_DIVERGED != 0;
                         if diverged {
-                            r.steps
-                                .tag(format!("failure:{}", FailureMode::Diverged.name()));
+                            r.steps.tag(FailureMode::Diverged.tag());
                         }
                         let steps_n = r.steps.len() as u64;
                         let ep = r.steps.finish(success, Source::Teleop, r.seed, &operator);

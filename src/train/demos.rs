@@ -341,17 +341,23 @@ pub fn from_expert(
         let mut obs = Vec::new();
         let mut acts = Vec::new();
         let mut err = None;
-        crate::expert::run_episode(&mut env, s, |o: &Observation, _state: &[f32], step| match o
-            .flat(obs_keys)
-        {
-            Ok(v) => {
-                obs.extend(v);
-                acts.extend(normalise_action(&step.applied, &limits));
-            }
-            Err(e) => err = Some(e),
-        })?;
+        let out = crate::expert::run_episode(
+            &mut env,
+            s,
+            |o: &Observation, _state: &[f32], step| match o.flat(obs_keys) {
+                Ok(v) => {
+                    obs.extend(v);
+                    acts.extend(normalise_action(&step.applied, &limits));
+                }
+                Err(e) => err = Some(e),
+            },
+        )?;
         if let Some(e) = err {
             return Err(e.into());
+        }
+        if out.diverged {
+            tracing::warn!("expert episode {i} left out of the demos: its physics diverged");
+            continue;
         }
         set.push_episode(&format!("demo_{i}"), &obs, &acts)?;
     }
@@ -380,7 +386,12 @@ pub fn write_expert_dataset(
         let out = crate::expert::run_episode(&mut env, s, |obs, state, step| {
             collector.push(obs, state, step)
         })?;
-        rec.append(&collector.finish(out.success, Source::Synthetic, s, ""))?;
+        if out.diverged {
+            collector.tag(super::eval::FailureMode::Diverged.tag());
+        }
+        if !collector.is_empty() {
+            rec.append(&collector.finish(out.success, Source::Synthetic, s, ""))?;
+        }
     }
     drop(rec);
     dexbridge_datasets::curation::split(path, val_ratio, seed, None)?;

@@ -44,6 +44,11 @@ impl FailureMode {
             FailureMode::Diverged => "diverged",
         }
     }
+
+    /// The dataset tag of an episode that failed this way: `failure:NAME`.
+    pub fn tag(self) -> String {
+        format!("failure:{}", self.name())
+    }
 }
 
 /// One evaluated episode.
@@ -229,7 +234,7 @@ pub fn evaluate(
             let Some(res) = &results[i] else { continue };
             if let Some(mut c) = collectors[i].take() {
                 if let Some(f) = res.failure {
-                    c.tag(format!("failure:{}", f.name()));
+                    c.tag(f.tag());
                 }
                 // A rollout that diverged on its first step has nothing to keep.
                 if !c.is_empty() {
