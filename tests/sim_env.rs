@@ -5,7 +5,9 @@
 //! an episode whose physics diverges ends as a failure.
 
 use dexbridge::expert::{episode_seed, run_episode, run_episode_with, ActionNoise};
-use dexbridge::sim::{par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, URDF};
+use dexbridge::sim::{
+    par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, SERVO_SPEED_LIMIT, URDF,
+};
 
 fn env(kind: TaskKind) -> Env {
     Env::new(TaskSpec::new(kind), URDF).expect("the embedded URDF builds a scene")
@@ -265,4 +267,36 @@ fn an_expert_episode_whose_physics_diverges_ends_as_a_failure() {
     let mut e = env(TaskKind::Lift);
     let out = run_episode(&mut e, 3, |_, _, _| {}).unwrap();
     assert!(!out.diverged && out.success, "{out:?}");
+}
+
+#[test]
+fn bang_bang_targets_keep_every_joint_within_the_servo_speed_limit() {
+    // Each step every target jumps to a random end of its range (rate-limited
+    // to pi rad/s): the arm's wrist joints used to reach 15-45 rad/s.
+    let mut e = env(TaskKind::Lift);
+    let limits = *e.action_limits();
+    let mut bits = 0x2545_f491_4f6c_dd1du64;
+    let mut fastest = 0f32;
+    for seed in 0..2 {
+        e.reset(seed).unwrap();
+        for _ in 0..200 {
+            let a: Vec<f32> = limits
+                .iter()
+                .map(|l| {
+                    bits ^= bits << 13;
+                    bits ^= bits >> 7;
+                    bits ^= bits << 17;
+                    l[(bits & 1) as usize]
+                })
+                .collect();
+            let s = e.step(&a).expect("no divergence under bang-bang targets");
+            let v = s.obs.key("arm_joint_vel").unwrap();
+            fastest = v.iter().fold(fastest, |m, x| m.max(x.abs()));
+            if s.done {
+                break;
+            }
+        }
+    }
+    assert!(fastest <= SERVO_SPEED_LIMIT + 1e-4, "{fastest} rad/s");
+    assert!(fastest > 1.0, "the arm moved ({fastest} rad/s)");
 }

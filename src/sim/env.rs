@@ -22,13 +22,13 @@ use super::SimError;
 /// Joint velocity limit applied to every commanded target (rad/s).
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
 /// The default of [`super::TaskSpec::max_joint_speed`]: a commanded joint
-/// moving faster than this (rad/s) ends the episode as diverged. The clean
-/// scripted expert stays under 4 rad/s on lift and 11 rad/s on
-/// pick-and-place; with 0.01 rad of DART noise its wrist joints reach 8-34
-/// rad/s (30 episodes each). Under PPO's first random actions the hand and
-/// wrist joints wound up through 100 rad/s to 1e35 rad/s within 50 steps
-/// while every observed value stayed finite, and the velocity penalty of
-/// lift's dense reward then overflowed to -inf.
+/// moving faster than this (rad/s) ends the episode as diverged. Every step
+/// saturates the joints at [`super::SERVO_SPEED_LIMIT`] (2 pi rad/s), so in
+/// practice this catches non-finite velocities. Before the saturation, the
+/// DART-noise expert's wrist joints reached 8-34 rad/s, and under PPO's
+/// first random actions the hand and wrist joints wound up through 100 rad/s
+/// to 1e35 rad/s within 50 steps while every observed value stayed finite
+/// (the velocity penalty of lift's dense reward then overflowed to -inf).
 pub const MAX_JOINT_SPEED: f32 = 50.0;
 
 /// [`SimError::Diverged`] if a commanded joint's velocity (rad/s) is not
@@ -248,6 +248,7 @@ impl Env {
         }
         self.robot.set_targets(&mut self.world, &applied, &rate);
         self.world.step();
+        self.robot.saturate_speeds(&mut self.world);
         self.steps += 1;
         self.curriculum_step += 1;
 

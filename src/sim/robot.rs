@@ -49,6 +49,13 @@ const WRIST_GAINS: Gains = Gains {
     model: MotorModel::ForceBased,
 };
 
+/// Rated speed of the robot's servos (rad/s): the UR5's wrist joints are
+/// rated 360 deg/s (its larger joints 180 deg/s, which the rate-limited
+/// targets already respect). Without a speed limit the motors drove wrist
+/// joints to 15-34 rad/s under jittering targets (DART noise, random
+/// exploration), and the physics wound up from there.
+pub const SERVO_SPEED_LIMIT: f32 = 2.0 * std::f32::consts::PI;
+
 /// Armature of every hand joint (kg m^2).
 const HAND_ARMATURE: f32 = 2e-4;
 
@@ -311,6 +318,17 @@ impl RobotHandles {
                     .unwrap_or((0.0, 0.0));
                 data.set_motor(JointAxis::AngX, q[i], qd[i], k, d);
             }
+        }
+    }
+
+    /// Saturates every joint of the robot at [`SERVO_SPEED_LIMIT`], as
+    /// its servos do.
+    pub fn saturate_speeds(&self, world: &mut PhysicsWorld) {
+        let Some(mb) = world.multibody_joints.get_multibody_mut(self.multibody) else {
+            return;
+        };
+        for v in mb.generalized_velocity_mut().iter_mut() {
+            *v = v.clamp(-SERVO_SPEED_LIMIT, SERVO_SPEED_LIMIT);
         }
     }
 
