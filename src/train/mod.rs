@@ -11,11 +11,12 @@
 //! - [`checkpoint`]: safetensors weights with a JSON sidecar, and the
 //!   inference-only [`checkpoint::Policy`];
 //! - [`bc`], [`ppo`] (which also runs BC-PPO): the training loops;
-//! - [`env`]: the vectorised environment trait PPO steps (the simulator or a
+//! - [`env`](mod@env): the vectorised environment trait PPO steps (the simulator or a
 //!   toy problem);
 //! - [`eval`]: success rate, episode length and failure modes in the simulator;
 //! - [`log`]: the CSV log of iterations and its PNG plots;
-//! - [`bench`]: the training-throughput benchmark against PyTorch.
+//! - [`bench`](mod@bench): BC training throughput against PyTorch, and PPO rollout and
+//!   update throughput.
 
 pub mod bc;
 pub mod bench;
