@@ -4,8 +4,9 @@
 //! and plots.
 //!
 //! Layout of this module:
-//! - [`nn`]: parameter store, MLPs, the Gaussian policy, Adam(W) with
-//!   gradient-norm clipping, observation normalisation;
+//! - [`nn`]: parameter store, MLPs with their own backward pass, the
+//!   Gaussian policy, observation normalisation;
+//! - [`optim`]: AdamW with gradient-norm clipping, in place on the CPU;
 //! - [`demos`]: expert state-action pairs from HDF5 datasets (`mask/train`,
 //!   `mask/valid`) or from the scripted expert in memory;
 //! - [`checkpoint`]: safetensors weights with a JSON sidecar, and the
