@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -109,15 +109,14 @@ pub fn loss_and_grads(
         .par_iter()
         .map(|&(lo, len)| -> Result<(f64, GradStore)> {
             let tape = policy.mean.forward_tape(&obs.narrow(0, lo, len)?)?;
-            let mu = Var::from_tensor(tape.output())?;
             let a = actions.narrow(0, lo, len)?;
-            let l =
-                bc_loss(policy, loss, mu.as_tensor(), &a)?.affine(len as f64 / n as f64, 0.0)?;
+            let l = bc_loss(policy, loss, tape.output(), &a)?.affine(len as f64 / n as f64, 0.0)?;
             let mut grads = l.backward()?;
-            let g_mu = grads.remove(mu.as_tensor()).ok_or_else(|| {
-                TrainError::Config("the BC loss does not depend on the policy".into())
-            })?;
-            policy.mean.backward(&tape, &g_mu, &mut grads)?;
+            if !policy.mean.backward(&tape, &mut grads)? {
+                return Err(TrainError::Config(
+                    "the BC loss does not depend on the policy".into(),
+                ));
+            }
             Ok((f64::from(l.to_scalar::<f32>()?), grads))
         })
         .collect::<Vec<_>>();

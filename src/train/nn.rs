@@ -174,42 +174,52 @@ impl Mlp {
         Ok(h)
     }
 
-    /// The forward pass with every layer's output kept for [`Mlp::backward`].
+    /// The forward pass with every layer's input kept for [`Mlp::backward`];
+    /// the output is an autograd leaf, so a loss built on
+    /// [`Tape::output`] back-propagates to it and stops there.
     pub fn forward_tape(&self, x: &Tensor) -> Result<Tape> {
-        let mut outs = vec![x.detach()];
+        let mut inputs = vec![x.detach()];
         for i in 0..self.layers.len() {
-            let h = self.layer(i, &outs[i])?;
-            outs.push(h);
+            let h = self.layer(i, &inputs[i])?;
+            inputs.push(h);
         }
-        Ok(Tape { outs })
+        let out = inputs.pop().unwrap_or_else(|| x.detach());
+        Ok(Tape {
+            output: Var::from_tensor(&out)?,
+            inputs,
+        })
     }
 
-    /// Adds to `grads` the gradients of a loss with respect to this
-    /// network's weights, given `grad`, its gradient with respect to the
-    /// output recorded in `tape` (`(batch, out)`). Gradients already in
-    /// `grads` for the same weights (another pass of the same network) are
-    /// summed with these.
-    pub fn backward(&self, tape: &Tape, grad: &Tensor, grads: &mut GradStore) -> Result<()> {
+    /// Takes the gradient at `tape`'s output out of `grads` (where the
+    /// backward pass of a loss built on [`Tape::output`] left it) through
+    /// the layers, adding the gradients of the weights to `grads`; those
+    /// already there for the same weights (another pass of the same
+    /// network) are summed with these. Returns false, changing nothing,
+    /// when the loss did not depend on the output.
+    pub fn backward(&self, tape: &Tape, grads: &mut GradStore) -> Result<bool> {
         let n = self.layers.len();
-        if tape.outs.len() != n + 1 {
+        if tape.inputs.len() != n {
             return Err(TrainError::Dimension(format!(
                 "a tape of {} layers for a network of {n}",
-                tape.outs.len() - 1
+                tape.inputs.len()
             )));
         }
+        let Some(grad) = grads.remove(tape.output.as_tensor()) else {
+            return Ok(false);
+        };
         let mut g = grad.detach().contiguous()?;
         for (i, (w, b)) in self.layers.iter().enumerate().rev() {
             if i + 1 < n {
-                g = dense::act_grad(g, &tape.outs[i + 1], self.activation)?;
+                g = dense::act_grad(g, &tape.inputs[i + 1], self.activation)?;
             }
-            let input = &tape.outs[i];
+            let input = &tape.inputs[i];
             accumulate(grads, w, input.t()?.matmul(&g)?)?;
             accumulate(grads, b, dense::col_sums(&g)?)?;
             if i > 0 {
                 g = g.matmul(&w.as_tensor().detach().t()?)?;
             }
         }
-        Ok(())
+        Ok(true)
     }
 
     /// Layer `i` applied to `h`, outside any autograd graph.
@@ -221,16 +231,17 @@ impl Mlp {
     }
 }
 
-/// What a forward pass of an [`Mlp`] keeps for its backward pass: the
-/// input and every layer's output.
+/// What a forward pass of an [`Mlp`] keeps for its backward pass: every
+/// layer's input, and the output as an autograd leaf.
 pub struct Tape {
-    outs: Vec<Tensor>,
+    inputs: Vec<Tensor>,
+    output: Var,
 }
 
 impl Tape {
-    /// The network's output.
+    /// The network's output (an autograd leaf).
     pub fn output(&self) -> &Tensor {
-        &self.outs[self.outs.len() - 1]
+        self.output.as_tensor()
     }
 }
 
@@ -511,12 +522,21 @@ mod tests {
             let out: Vec<f32> = tape.output().flatten_all().unwrap().to_vec1().unwrap();
             let ref_out: Vec<f32> = reference.flatten_all().unwrap().to_vec1().unwrap();
             assert_eq!(out, ref_out, "{act:?}: forward passes differ");
+            // The gradient at the output, where a loss's backward pass leaves it.
+            let backward = |grads: &mut GradStore| {
+                grads.insert(tape.output(), upstream.clone());
+                assert!(mlp.backward(&tape, grads).unwrap());
+                assert!(
+                    grads.get(tape.output()).is_none(),
+                    "the output's gradient is taken"
+                );
+            };
             let mut got = GradStore::default();
-            mlp.backward(&tape, &upstream, &mut got).unwrap();
+            backward(&mut got);
             // A second pass of the same network adds to the first.
             let mut twice = GradStore::default();
-            mlp.backward(&tape, &upstream, &mut twice).unwrap();
-            mlp.backward(&tape, &upstream, &mut twice).unwrap();
+            backward(&mut twice);
+            backward(&mut twice);
             for (name, var) in store.entries() {
                 let t = var.as_tensor();
                 let flat = |g: &GradStore| -> Vec<f32> {

@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -290,11 +290,9 @@ impl PpoLearner {
                     })?;
                 let actor_tape = actor.forward_tape(&obs)?;
                 let critic_tape = critic.forward_tape(&obs)?;
-                let mu_leaf = Var::from_tensor(actor_tape.output())?;
-                let value_leaf = Var::from_tensor(critic_tape.output())?;
-                let mu = mu_leaf.as_tensor().clone();
-                let logp = self.model.policy.log_prob(&mu, &act)?;
-                let value = value_leaf.as_tensor().squeeze(1)?;
+                let mu = actor_tape.output();
+                let logp = self.model.policy.log_prob(mu, &act)?;
+                let value = critic_tape.output().squeeze(1)?;
                 let entropy = self.model.policy.entropy()?;
 
                 // KL(old || new) of diagonal Gaussians, averaged over the mini-batch.
@@ -338,20 +336,19 @@ impl PpoLearner {
                         .collect();
                     let (eo, ea) = super::bc::batch(d, &eidx, &self.norm, &dev)?;
                     let tape = actor.forward_tape(&eo)?;
-                    let leaf = Var::from_tensor(tape.output())?;
                     let bc = self
                         .model
                         .policy
-                        .log_prob(leaf.as_tensor(), &ea)?
+                        .log_prob(tape.output(), &ea)?
                         .mean_all()?
                         .neg()?;
-                    expert = Some((tape, leaf));
+                    expert = Some(tape);
                     *st.bc.get_or_insert(0.0) += scalar(&bc)?;
                     loss = (loss + bc.affine(bc_coef, 0.0)?)?;
                 }
                 if let Some((anchor_mu, anchor_ls)) = &anchor {
                     let amu = nn::matrix(pick(anchor_mu, ad), ad, &dev)?;
-                    let kl = self.model.policy.kl_from(&amu, anchor_ls, &mu)?;
+                    let kl = self.model.policy.kl_from(&amu, anchor_ls, mu)?;
                     loss = (loss + kl.affine(self.cfg.anchor_coef, 0.0)?)?;
                 }
                 let total = scalar(&loss)?;
@@ -359,15 +356,10 @@ impl PpoLearner {
                     return Err(TrainError::Diverged(format!("PPO loss is {total}")));
                 }
                 let mut grads = loss.backward()?;
-                let passes = [
-                    (actor, &actor_tape, &mu_leaf),
-                    (critic, &critic_tape, &value_leaf),
-                ];
-                let expert_pass = expert.as_ref().map(|(t, l)| (actor, t, l));
-                for (net, tape, leaf) in passes.into_iter().chain(expert_pass) {
-                    if let Some(g) = grads.remove(leaf.as_tensor()) {
-                        net.backward(tape, &g, &mut grads)?;
-                    }
+                let passes = [(actor, &actor_tape), (critic, &critic_tape)];
+                let expert_pass = expert.as_ref().map(|t| (actor, t));
+                for (net, tape) in passes.into_iter().chain(expert_pass) {
+                    net.backward(tape, &mut grads)?;
                 }
                 st.grad_norm += self.opt.step(&grads, self.cfg.max_grad_norm)?;
                 st.surrogate += scalar(&surrogate)?;
