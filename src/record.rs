@@ -152,8 +152,18 @@ impl EpisodeCollector {
         self.buf.is_empty()
     }
 
-    /// The finished episode.
-    pub fn finish(mut self, success: bool, source: Source, seed: u64, operator: &str) -> Episode {
+    /// The finished episode; `None` when no step was collected (an episode
+    /// that diverged on its first step), which leaves nothing to record.
+    pub fn finish(
+        mut self,
+        success: bool,
+        source: Source,
+        seed: u64,
+        operator: &str,
+    ) -> Option<Episode> {
+        if self.is_empty() {
+            return None;
+        }
         let meta = EpisodeMeta {
             success,
             source,
@@ -163,7 +173,7 @@ impl EpisodeCollector {
             duration_s: self.started.elapsed().as_secs_f64(),
             tags: std::mem::take(&mut self.tags),
         };
-        self.buf.finish(meta)
+        Some(self.buf.finish(meta))
     }
 }
 

@@ -184,9 +184,9 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
                     + usize::from(out.success);
                 bar.inc(1);
                 bar.set_message(format!("{ok} successes"));
-                // An episode that diverged on its first step has nothing to record.
-                let ep = (record && !collector.is_empty())
-                    .then(|| collector.finish(out.success, Source::Synthetic, seed, ""));
+                let ep = record
+                    .then(|| collector.finish(out.success, Source::Synthetic, seed, ""))
+                    .flatten();
                 Ok::<_, anyhow::Error>((out, ep))
             })?;
         for (out, ep) in results {

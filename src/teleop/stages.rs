@@ -850,9 +850,11 @@ wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-loca
                         }
                         let steps_n = r.steps.len() as u64;
                         let ep = r.steps.finish(success, Source::Teleop, r.seed, &operator);
-                        let demo = match dataset.as_mut() {
-                            Some(d) => Some(d.append(&ep).context("recording an episode")?),
-                            None => None,
+                        let demo = match (dataset.as_mut(), ep) {
+                            (Some(d), Some(ep)) => {
+                                Some(d.append(&ep).context("recording an episode")?)
+                            }
+                            _ => None,
                         };
                         tracing::info!(
                             "episode {}: {} in {steps_n} steps ({} held)",

@@ -389,8 +389,8 @@ pub fn write_expert_dataset(
         if out.diverged {
             collector.tag(super::eval::FailureMode::Diverged.tag());
         }
-        if !collector.is_empty() {
-            rec.append(&collector.finish(out.success, Source::Synthetic, s, ""))?;
+        if let Some(ep) = collector.finish(out.success, Source::Synthetic, s, "") {
+            rec.append(&ep)?;
         }
     }
     drop(rec);

@@ -236,10 +236,7 @@ pub fn evaluate(
                 if let Some(f) = res.failure {
                     c.tag(f.tag());
                 }
-                // A rollout that diverged on its first step has nothing to keep.
-                if !c.is_empty() {
-                    recorded[i] = Some(c.finish(res.success, Source::Policy, res.seed, ""));
-                }
+                recorded[i] = c.finish(res.success, Source::Policy, res.seed, "");
             }
         }
     }
