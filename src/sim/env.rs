@@ -21,14 +21,13 @@ use super::SimError;
 
 /// Joint velocity limit applied to every commanded target (rad/s).
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
-/// The default of [`super::TaskSpec::max_joint_speed`]: a commanded joint
-/// moving faster than this (rad/s) ends the episode as diverged. Every step
-/// saturates the joints at [`super::SERVO_SPEED_LIMIT`] (2 pi rad/s), so in
-/// practice this catches non-finite velocities. Before the saturation, the
-/// DART-noise expert's wrist joints reached 8-34 rad/s, and under PPO's
-/// first random actions the hand and wrist joints wound up through 100 rad/s
-/// to 1e35 rad/s within 50 steps while every observed value stayed finite
-/// (the velocity penalty of lift's dense reward then overflowed to -inf).
+/// The default of [`super::TaskSpec::max_joint_speed`] (rad/s, 50): a
+/// commanded joint moving faster than this ends the episode as diverged.
+/// Every step saturates the joints at [`super::SERVO_SPEED_LIMIT`]
+/// (2 pi rad/s), so in practice this catches non-finite velocities; it is
+/// there because wound-up joint velocities can grow without bound while
+/// every observed value stays finite, until a reward term overflows (see
+/// docs/notes/joint-speeds.md).
 pub const MAX_JOINT_SPEED: f32 = 50.0;
 
 /// [`SimError::Diverged`] if a commanded joint's velocity (rad/s) is not
@@ -46,7 +45,10 @@ fn check_joint_speeds(qd: &[f32], step: usize, bound: f32) -> Result<(), SimErro
         None => Ok(()),
     }
 }
-/// Physics substeps (solver iterations) per 10 ms control step.
+/// Physics substeps (solver iterations) per 10 ms control step, 2: each
+/// substep rebuilds rapier's dense multibody mass matrix, and 2 is nearly
+/// twice as fast as 4 with the scripted expert still succeeding (see
+/// docs/notes/sim-rapier-settings.md).
 pub const SOLVER_ITERATIONS: usize = 2;
 /// Speculative contact margin (m).
 pub const PREDICTION_DISTANCE: f32 = 0.005;

@@ -49,11 +49,12 @@ const WRIST_GAINS: Gains = Gains {
     model: MotorModel::ForceBased,
 };
 
-/// Rated speed of the robot's servos (rad/s): the UR5's wrist joints are
-/// rated 360 deg/s (its larger joints 180 deg/s, which the rate-limited
-/// targets already respect). Without a speed limit the motors drove wrist
-/// joints to 15-34 rad/s under jittering targets (DART noise, random
-/// exploration), and the physics wound up from there.
+/// Rated speed of the robot's servos (rad/s), 2 pi: every joint's velocity
+/// saturates at it after each step. It is the UR5 wrist's rated 360 deg/s
+/// (its larger joints are rated 180 deg/s, which the rate-limited targets
+/// already respect); without it, jittering targets (DART noise, random
+/// exploration) drive the motors far past any real servo and the physics
+/// winds up (see docs/notes/joint-speeds.md).
 pub const SERVO_SPEED_LIMIT: f32 = 2.0 * std::f32::consts::PI;
 
 /// Armature of every hand joint (kg m^2).

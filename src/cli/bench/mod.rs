@@ -1,4 +1,4 @@
-//! `dexbridge bench`: the measurements behind the `BENCHMARKS*.md` figures.
+//! `dexbridge bench`: the measurements behind the figures in BENCHMARKS.md.
 //!
 //! Each benchmark is one subcommand with its own module: `latency` (the
 //! teleop pipeline against a Unix socket), `sim` (simulator throughput
