@@ -6,29 +6,19 @@
 //! for this) and the proof that the physics can grasp. Every episode varies
 //! speed, approach path, grasp aperture and pauses from its own seed.
 
-use dexbridge_bridge::kinematics::{ur5, KinematicsError};
+use dexbridge_bridge::kinematics::ur5;
 use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::sim::home::{tool_pose_for_grasp, GRASP_IN_TOOL0, HAND_OPEN};
 use crate::sim::{Env, Observation, SimError, TaskKind, TaskSpec};
-
-/// The grasp centre in the tool0 frame: midway between the open thumb and
-/// finger pads, 3.5 cm beyond the finger knuckles.
-pub const GRASP_IN_TOOL0: [f64; 3] = [0.0, -0.05225, 0.175];
 
 /// Height of the grasp centre above the cube's centre when grasping: it keeps
 /// the lowest finger and the palm clear of the box top (m).
 pub const GRASP_LIFT: f64 = 0.016;
-
-/// Where the grasp centre starts relative to the cube: 12 cm behind it
-/// (towards the robot) and 9 cm up, 15 cm away.
-pub const START_OFFSET: [f64; 3] = [-0.12, 0.0, 0.09];
-
-/// Hand joint targets (the 15 hand entries of an action) of the open hand.
-pub const HAND_OPEN: [f32; 15] = [0.0; 15];
 
 /// Hand joint targets of the closed grasp: thumb flexed towards the fingers,
 /// finger MCPs and PIPs flexed towards the thumb.
@@ -40,43 +30,6 @@ pub const HAND_CLOSED: [f32; 15] = [
     0.35, 0.15, // ring
     0.35, 0.15, // little
 ];
-
-/// Orientation of tool0 for the side grasp: fingers pointing away from the
-/// robot (tool0 z = world x), thumb on the cube's -y side, finger row
-/// vertical (tool0 x = world -z, y = world y).
-pub fn grasp_rotation() -> UnitQuaternion<f64> {
-    let m = Matrix3::from_columns(&[
-        Vector3::new(0.0, 0.0, -1.0),
-        Vector3::new(0.0, 1.0, 0.0),
-        Vector3::new(1.0, 0.0, 0.0),
-    ]);
-    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
-}
-
-/// tool0 pose that puts the grasp centre at `g` (world) with the top-down orientation.
-pub fn tool_pose_for_grasp(g: Vector3<f64>) -> Isometry3<f64> {
-    let r = grasp_rotation();
-    let offset = r * Vector3::from(GRASP_IN_TOOL0);
-    Isometry3::from_parts(Translation3::from(g - offset), r)
-}
-
-/// A nominal elbow-up, wrist-down configuration the IK starts near.
-const NOMINAL: [f64; 6] = [-0.3, -2.0, 2.0, 0.0, 1.3, -1.57];
-
-/// Joint configuration with the grasp centre at [`START_OFFSET`] from a cube
-/// at the centre of the task's first box, and the hand open.
-pub fn home_configuration(spec: &TaskSpec) -> Result<[f32; ACTION_DIM], KinematicsError> {
-    let c = spec.boxes[0];
-    let g = Vector3::new(c[0] as f64, c[1] as f64, spec.rest_height() as f64)
-        + Vector3::from(START_OFFSET);
-    let q = ur5::ik_nearest(&tool_pose_for_grasp(g), &NOMINAL)?;
-    let mut out = [0.0; ACTION_DIM];
-    for (o, v) in out.iter_mut().zip(q) {
-        *o = v as f32;
-    }
-    out[ARM_DOF..].copy_from_slice(&HAND_OPEN);
-    Ok(out)
-}
 
 /// One leg of the plan: move the grasp centre to `to` while blending the hand
 /// from its previous closure to `closure` (0 open, 1 closed).

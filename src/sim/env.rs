@@ -21,14 +21,6 @@ use super::SimError;
 
 /// Joint velocity limit applied to every commanded target (rad/s).
 pub const VELOCITY_LIMIT: f32 = std::f32::consts::PI;
-/// The default of [`super::TaskSpec::max_joint_speed`] (rad/s, 50): a
-/// commanded joint moving faster than this ends the episode as diverged.
-/// Every step saturates the joints at [`super::SERVO_SPEED_LIMIT`]
-/// (2 pi rad/s), so in practice this catches non-finite velocities; it is
-/// there because wound-up joint velocities can grow without bound while
-/// every observed value stays finite, until a reward term overflows (see
-/// docs/notes/joint-speeds.md).
-pub const MAX_JOINT_SPEED: f32 = 50.0;
 
 /// [`SimError::Diverged`] if a commanded joint's velocity (rad/s) is not
 /// finite or above `bound`.
@@ -534,6 +526,7 @@ fn build_world(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::MAX_JOINT_SPEED;
     use dexbridge_bridge::robot::HAND_JOINTS;
 
     #[test]

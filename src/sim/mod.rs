@@ -3,15 +3,14 @@
 //! teleop, the expert and the trainers drive.
 
 mod env;
+pub mod home;
 mod robot;
 pub mod task;
 mod vec_env;
 
-pub use env::{
-    Env, Observation, Step, StepInfo, MAX_JOINT_SPEED, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT,
-};
+pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
 pub use robot::SERVO_SPEED_LIMIT;
-pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ};
+pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ, MAX_JOINT_SPEED};
 pub use vec_env::{par_episodes, VecEnv};
 
 /// The robot description shipped in the binary.

@@ -20,6 +20,15 @@ pub const CONTROL_DT: f32 = 0.01;
 /// Control rate (Hz).
 pub const CONTROL_RATE_HZ: f64 = 100.0;
 
+/// The default of [`TaskSpec::max_joint_speed`] (rad/s, 50): a
+/// commanded joint moving faster than this ends the episode as diverged.
+/// Every step saturates the joints at [`super::SERVO_SPEED_LIMIT`]
+/// (2 pi rad/s), so in practice this catches non-finite velocities; it is
+/// there because wound-up joint velocities can grow without bound while
+/// every observed value stays finite, until a reward term overflows (see
+/// docs/notes/joint-speeds.md).
+pub const MAX_JOINT_SPEED: f32 = 50.0;
+
 /// Which task an environment runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -88,13 +97,13 @@ pub struct TaskSpec {
     /// Joint configuration at the start of every episode (rad).
     pub home: [f32; ACTION_DIM],
     /// A commanded joint moving faster than this (rad/s) ends the episode
-    /// as diverged ([`super::MAX_JOINT_SPEED`] unless set).
+    /// as diverged ([`MAX_JOINT_SPEED`] unless set).
     #[serde(default = "default_max_joint_speed")]
     pub max_joint_speed: f32,
 }
 
 fn default_max_joint_speed() -> f32 {
-    super::MAX_JOINT_SPEED
+    MAX_JOINT_SPEED
 }
 
 impl TaskSpec {
@@ -111,7 +120,7 @@ impl TaskSpec {
                 hold_steps: 50,
                 target_xy: [[0.0; 2]; 2],
                 home: [0.0; ACTION_DIM],
-                max_joint_speed: super::MAX_JOINT_SPEED,
+                max_joint_speed: MAX_JOINT_SPEED,
             },
             TaskKind::PickPlace => TaskSpec {
                 kind,
@@ -123,12 +132,14 @@ impl TaskSpec {
                 hold_steps: 10,
                 target_xy: [[0.525, 0.775], [-0.325, -0.075]],
                 home: [0.0; ACTION_DIM],
-                max_joint_speed: super::MAX_JOINT_SPEED,
+                max_joint_speed: MAX_JOINT_SPEED,
             },
         };
         // The home pose is reachable by construction (checked in tests); a
         // failed IK would leave the all-zero configuration.
-        if let Ok(home) = crate::expert::home_configuration(&spec) {
+        let c = spec.boxes[0];
+        let cube = [c[0] as f64, c[1] as f64, spec.rest_height() as f64];
+        if let Ok(home) = super::home::home_configuration(cube) {
             spec.home = home;
         }
         spec
