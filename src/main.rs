@@ -5,11 +5,11 @@ mod cli;
 
 use clap::Parser;
 
-/// glibc hands freed blocks of 128 KiB and more straight back to the kernel,
-/// so every fresh tensor of a training step (a 512 x 512 activation is 1 MiB)
-/// page-faults in newly zeroed memory: that was two thirds of a BC step.
-/// Keep blocks up to 32 MiB (glibc's ceiling) in the heap and trim it only
-/// past 256 MiB free; the pipeline's own buffers are small and long-lived.
+/// Keeps freed blocks up to 32 MiB (glibc's ceiling) in the heap and trims
+/// it only past 256 MiB free: by default glibc returns blocks of 128 KiB and
+/// more to the kernel, so every fresh tensor of a training step page-faults
+/// in newly zeroed memory (see docs/notes/bc-step-profiles.md). The
+/// pipeline's own buffers are small and long-lived.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn keep_freed_memory_for_reuse() {
     // SAFETY: mallopt only sets allocator parameters; it runs before any
@@ -23,12 +23,10 @@ fn keep_freed_memory_for_reuse() {
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
 fn keep_freed_memory_for_reuse() {}
 
-/// candle runs element-wise ops on a pool of spinning workers behind one
-/// lock; BC instead computes each batch in blocks side by side on the rayon
-/// pool (`grad_shards`), whose element-wise calls that lock would
-/// serialise: 2 blocks took a BC step from 10.7 to 7.2 ms with the pool
-/// off and to 16.6 ms with it on (one block: the same with or without).
-/// An explicit `CANDLE_NUM_THREADS` is kept.
+/// Sets `CANDLE_NUM_THREADS=1` unless the user set it: BC computes each
+/// batch in blocks side by side on the rayon pool (`grad_shards`), and
+/// candle's own pool of element-wise workers, behind one lock, would
+/// serialise them (see docs/notes/bc-step-profiles.md).
 fn leave_candle_elementwise_to_the_caller() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // Before any other thread exists.
