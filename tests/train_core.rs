@@ -8,13 +8,16 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::train::action::ActionSpec;
 use dexbridge::train::bc::{env_actions, loss_and_grads, mean_actions, train_bc, BcRun};
-use dexbridge::train::checkpoint::{self, ActionSpec, ActionTransform, ActorCritic, Arch, Policy};
+use dexbridge::train::checkpoint;
 use dexbridge::train::demos::{
     from_expert, load_hdf5, write_expert_dataset, DemoSet, DemoSource, Demos,
 };
 use dexbridge::train::env::{SimVecEnv, ToyEnv};
 use dexbridge::train::eval::evaluate_policy;
+use dexbridge::train::model::{ActorCritic, Arch};
+use dexbridge::train::policy::Policy;
 use dexbridge::train::ppo::{train_ppo, PpoRun};
 use dexbridge::train::{default_obs_keys, Activation, BcConfig, BcLoss, PpoConfig, TrainError};
 
@@ -229,7 +232,7 @@ fn a_chunking_bc_checkpoint_predicts_next_actions_and_acts_one_step_at_a_time() 
     // The checkpoint (standardisation and the residual base of every
     // chunked action folded in) acts as the model it was trained as.
     let limits = p.meta.action.limits();
-    let transform = ActionTransform::of_checkpoint(&p.meta, &limits).unwrap();
+    let transform = p.meta.action_transform(&limits).unwrap();
     let unfolded = transform.unfold(&p.model, &p.meta.obs_norm).unwrap();
     let rows = demos.obs[..10 * demos.obs_dim].to_vec();
     let trained = env_actions(&unfolded, &p.meta.obs_norm, &transform, rows.clone()).unwrap();
@@ -812,7 +815,7 @@ fn bad_input_gives_clear_errors() {
 
 #[test]
 fn folding_the_action_standardisation_is_exact_and_invertible() {
-    use dexbridge::train::checkpoint::{fold_action_norm, ActionNorm};
+    use dexbridge::train::action::{fold_action_norm, ActionNorm};
     let arch = Arch {
         obs_dim: 3,
         act_dim: 2,

@@ -7,8 +7,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::checkpoint::Policy;
 use dexbridge::train::eval::evaluate_policy;
+use dexbridge::train::policy::Policy;
 
 /// `dexbridge eval` arguments.
 #[derive(Debug, clap::Args)]

@@ -8,8 +8,7 @@ use anyhow::Context;
 use dexbridge::expert::{episode_seed, run_episode_with, ActionNoise, EpisodeOutcome};
 use dexbridge::metrics::SuccessRate;
 use dexbridge::record::{env_args, EpisodeCollector};
-use dexbridge::sim::{par_episodes, Env, TaskKind, TaskSpec, URDF};
-use dexbridge::train::eval::FailureMode;
+use dexbridge::sim::{par_episodes, Env, FailureMode, TaskKind, TaskSpec, URDF};
 use dexbridge_datasets::{Recorder, Source};
 use serde::Serialize;
 

@@ -9,8 +9,8 @@ use std::sync::{Arc, OnceLock};
 
 use anyhow::Context;
 use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::train::action::ActionSpec;
 use dexbridge::train::bc::{train_bc, BcRun};
-use dexbridge::train::checkpoint::ActionSpec;
 use dexbridge::train::config::{load_config, load_config_over};
 use dexbridge::train::demos::{from_expert, load_hdf5, DemoSet, DemoSource, Demos};
 use dexbridge::train::env::SimVecEnv;

@@ -3,6 +3,7 @@
 //! teleop, the expert and the trainers drive.
 
 mod env;
+pub mod failure;
 mod robot;
 pub mod task;
 mod vec_env;
@@ -10,6 +11,7 @@ mod vec_env;
 pub use env::{
     Env, Observation, Step, StepInfo, MAX_JOINT_SPEED, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT,
 };
+pub use failure::FailureMode;
 pub use robot::SERVO_SPEED_LIMIT;
 pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ};
 pub use vec_env::{par_episodes, VecEnv};

@@ -1,9 +1,9 @@
 //! Behavioural cloning (section 3.3.5): a Gaussian MLP policy fitted to
 //! expert pairs with the MSE or MLE loss and AdamW; one epoch is a full
 //! shuffled pass over the training demos; the validation loss is measured
-//! on the trajectory-wise validation split; every `eval_every` epochs the
-//! deterministic policy is evaluated in the simulator and the checkpoint
-//! with the best success rate is kept as `best`.
+//! on the trajectory-wise validation split. [`BcTrainer`] is one epoch at a
+//! time; [`super::run`] evaluates it every `eval_every` epochs in the
+//! simulator and keeps the checkpoint with the best success rate as `best`.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -14,16 +14,16 @@ use rand::seq::SliceRandom;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::checkpoint::{
-    self, residual_hidden, ActionNorm, ActionSpec, ActionTransform, ActorCritic, Arch,
-    CheckpointMeta, ResidualBase, TrainProgress,
-};
+use super::action::{residual_hidden, ActionNorm, ActionSpec, ActionTransform, ResidualBase};
+use super::checkpoint::{self, CheckpointMeta, TrainProgress, CODE_VERSION};
 use super::config::{BcConfig, BcLoss};
 use super::demos::{DemoSet, Demos};
-use super::log::{CsvLog, LogRow};
+use super::error::{Result, TrainError};
+use super::log::{LogRow, Progress};
+use super::model::{ActorCritic, Arch};
 use super::nn::{self, GaussianPolicy, ObsNorm};
 use super::optim::AdamW;
-use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
+use super::run::{self, Evaluation, RunSettings, StopFlag, Trainer};
 use crate::sim::{Env, TaskSpec, URDF};
 
 /// Everything a BC run needs.
@@ -202,8 +202,159 @@ fn valid_loss(
     Ok(Some(total / set.len() as f64))
 }
 
+/// BC as a [`Trainer`]: the policy in BC's action space (standardised,
+/// relative to the residual base), its optimiser and the demos with their
+/// targets transformed the same way.
+pub struct BcTrainer {
+    cfg: BcConfig,
+    demos: Demos,
+    model: ActorCritic,
+    opt: AdamW,
+    /// The weights' moving average (`ema_decay > 0`), evaluated and saved
+    /// in place of the weights.
+    ema: Option<ActorCritic>,
+    norm: ObsNorm,
+    transform: ActionTransform,
+    /// Observation columns the noise spares (the residual base's).
+    clean_columns: Vec<bool>,
+    obs_dim: usize,
+    seed: u64,
+    device: Device,
+    stop: Option<StopFlag>,
+    initial_train_loss: f64,
+    first_loss: Option<f64>,
+    last_loss: f64,
+    last_valid: Option<f64>,
+    samples: usize,
+}
+
+impl BcTrainer {
+    /// The model the sidecar's evaluations and checkpoints describe.
+    fn policy(&self) -> &ActorCritic {
+        self.ema.as_ref().unwrap_or(&self.model)
+    }
+}
+
+impl Trainer for BcTrainer {
+    fn restore(
+        &mut self,
+        meta: &CheckpointMeta,
+        model: &ActorCritic,
+        dir: &Path,
+        name: &str,
+    ) -> Result<()> {
+        self.model = self.transform.unfold(model, &meta.obs_norm)?;
+        self.opt = AdamW::new(self.model.store.vars(), self.cfg.lr, self.cfg.weight_decay)?;
+        checkpoint::load_optimizer(
+            dir,
+            name,
+            &mut self.opt,
+            meta.progress.optimizer_steps,
+            &self.device,
+        )?;
+        self.norm = meta.obs_norm.clone();
+        Ok(())
+    }
+
+    fn start(&mut self) -> Result<()> {
+        // The average starts from the weights the run starts from.
+        if self.cfg.ema_decay > 0.0 {
+            self.ema = Some(self.model.duplicate()?);
+        }
+        self.initial_train_loss =
+            valid_loss(&self.model, &self.cfg, &self.demos.train, &self.norm)?.unwrap_or(f64::NAN);
+        Ok(())
+    }
+
+    fn step(&mut self, epoch: usize) -> Result<Option<run::Step>> {
+        let cfg = &self.cfg;
+        self.opt.lr = cfg.lr_schedule.at(cfg.lr, cfg.lr_final, epoch, cfg.epochs);
+        let te = std::time::Instant::now();
+        let mut idx: Vec<usize> = (0..self.demos.train.len()).collect();
+        idx.shuffle(&mut nn::rng(
+            self.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
+        ));
+        let mut noise_rng = nn::rng(self.seed.wrapping_mul(7_919).wrapping_add(epoch as u64));
+        let obs_dim = self.obs_dim;
+        let mut interrupted = false;
+        let (mut sum, mut n, mut gsum, mut nb) = (0.0, 0usize, 0.0, 0usize);
+        for chunk in idx.chunks(cfg.batch_size) {
+            if self
+                .stop
+                .as_ref()
+                .is_some_and(|s| s.load(Ordering::Relaxed))
+            {
+                interrupted = true;
+                break;
+            }
+            let (mut o, a) = batch(&self.demos.train, chunk, &self.norm, &self.device)?;
+            if cfg.obs_noise > 0.0 {
+                let noise: Vec<f32> = nn::randn(&mut noise_rng, chunk.len() * obs_dim)
+                    .into_iter()
+                    .zip(self.clean_columns.iter().cycle())
+                    .map(|(e, &clean)| if clean { 0.0 } else { cfg.obs_noise as f32 * e })
+                    .collect();
+                o = (o + nn::matrix(noise, obs_dim, &self.device)?)?;
+            }
+            let (l, grads) = loss_and_grads(&self.model, cfg.loss, &o, &a, cfg.grad_shards)?;
+            if !l.is_finite() {
+                return Err(TrainError::Diverged(format!(
+                    "BC loss is {l} at epoch {epoch}"
+                )));
+            }
+            gsum += self.opt.step(&grads, cfg.max_grad_norm)?;
+            if let Some(e) = &self.ema {
+                e.average_towards(&self.model, cfg.ema_decay)?;
+            }
+            nb += 1;
+            sum += l * chunk.len() as f64;
+            n += chunk.len();
+        }
+        self.samples += n;
+        if interrupted && n == 0 {
+            return Ok(None);
+        }
+        let train_loss = sum / n.max(1) as f64;
+        self.first_loss.get_or_insert(train_loss);
+        self.last_loss = train_loss;
+        let policy = self.policy();
+        let valid = valid_loss(policy, cfg, &self.demos.valid, &self.norm)?;
+        let row = LogRow {
+            train_loss: Some(train_loss),
+            valid_loss: valid,
+            entropy: Some(f64::from(policy.policy.entropy()?.to_scalar::<f32>()?)),
+            lr: Some(self.opt.lr),
+            grad_norm: Some(gsum / nb.max(1) as f64),
+            steps_per_s: Some(n as f64 / te.elapsed().as_secs_f64().max(1e-9)),
+            ..Default::default()
+        };
+        self.last_valid = valid;
+        Ok(Some(run::Step {
+            row,
+            loss: Some(valid.unwrap_or(train_loss)),
+            interrupted,
+        }))
+    }
+
+    fn saved_model(&self) -> Result<ActorCritic> {
+        self.transform.fold(self.policy(), &self.norm)
+    }
+
+    fn eval_actions(&self, rows: Vec<f32>) -> Result<Vec<f32>> {
+        env_actions(self.policy(), &self.norm, &self.transform, rows)
+    }
+
+    fn optimizer(&self) -> &AdamW {
+        &self.opt
+    }
+
+    fn eval_is_success(&self) -> bool {
+        true
+    }
+}
+
 /// Runs behavioural cloning; see the module docs.
-pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSummary> {
+pub fn train_bc(run: BcRun, progress: Progress<'_>) -> Result<BcSummary> {
     let BcRun {
         cfg,
         spec,
@@ -243,15 +394,9 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         demos.train = demos.train.chunked(chunk);
         demos.valid = demos.valid.chunked(chunk);
     }
-    let ck_dir = out.join("checkpoints");
-    std::fs::create_dir_all(&ck_dir).map_err(super::io_err(&ck_dir))?;
     // On resume the standardisation of the run being continued is reused.
-    let resume_meta = if resume && ck_dir.join("last.json").is_file() {
-        Some(checkpoint::load_meta(&ck_dir, "last")?)
-    } else {
-        None
-    };
-    let mut norm = match &resume_meta {
+    let resume_meta = run::resume_meta(&out, resume)?;
+    let norm = match &resume_meta {
         Some(m) => m.obs_norm.clone(),
         None => {
             let mut n = ObsNorm::new(obs_dim, cfg.normalize_obs);
@@ -298,8 +443,8 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         },
         None => arch.clone(),
     };
-    let mut model = ActorCritic::new(&arch, seed, &device)?;
-    let mut opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
+    let model = ActorCritic::new(&arch, seed, &device)?;
+    let opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
     let algorithm = match cfg.loss {
         BcLoss::Mse => "bc-mse",
         BcLoss::Mle => "bc-mle",
@@ -310,7 +455,7 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         created_unix: 0,
         task: spec.kind.name().into(),
         obs_keys: cfg.obs_keys.clone(),
-        arch: saved_arch.clone(),
+        arch: saved_arch,
         obs_norm: norm.clone(),
         action: ActionSpec::from_limits(&limits),
         dataset: Some(demos.source.clone()),
@@ -323,18 +468,6 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
         action_norm: act_norm.clone(),
         chunk,
     };
-    // Checkpoints hold the policy in absolute [-1, 1] action units
-    // (standardisation and residual base folded in).
-    let transform = ActionTransform {
-        action_norm: act_norm.clone(),
-        base: base.clone(),
-    };
-    let fold = |model: &ActorCritic, norm: &ObsNorm| transform.fold(model, norm);
-    let save = |name: &str,
-                folded: &ActorCritic,
-                meta: &CheckpointMeta,
-                opt: Option<&AdamW>|
-     -> Result<PathBuf> { checkpoint::save(&ck_dir, name, folded, meta, opt) };
     // Observation noise spares the residual base's columns.
     let mut clean_columns = vec![false; obs_dim];
     if let Some(b) = &base {
@@ -342,188 +475,67 @@ pub fn train_bc(run: BcRun, progress: super::log::Progress<'_>) -> Result<BcSumm
             clean_columns[j] = true;
         }
     }
-    let mut start_epoch = 0;
-    let mut best: Option<(f64, f64, usize)> = None; // (success, -valid loss, epoch)
-    let mut best_valid = f64::INFINITY;
-    if resume && ck_dir.join("last.json").is_file() {
-        let (m, loaded) = checkpoint::load(&ck_dir.join("last.json"), &device)?;
-        if m.arch != saved_arch || m.algorithm != algorithm {
-            return Err(TrainError::Checkpoint {
-                path: ck_dir.join("last.json"),
-                detail: format!(
-                    "cannot resume: it is a {} run with other shapes or loss",
-                    m.algorithm
-                ),
-            });
-        }
-        model = transform.unfold(&loaded, &m.obs_norm)?;
-        opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
-        checkpoint::load_optimizer(
-            &ck_dir,
-            "last",
-            &mut opt,
-            m.progress.optimizer_steps,
-            &device,
-        )?;
-        norm = m.obs_norm.clone();
-        start_epoch = m.progress.completed;
-        if let Some(s) = m.progress.best_success {
-            best = Some((s, f64::NEG_INFINITY, start_epoch));
-        }
-        meta.progress = m.progress.clone();
-        tracing::info!(epoch = start_epoch, "resuming BC");
-    }
-    meta.obs_norm = norm.clone();
-    // The weights' moving average, which is then what is evaluated and saved.
-    let ema = if cfg.ema_decay > 0.0 {
-        Some(model.duplicate()?)
-    } else {
-        None
+    let settings = RunSettings {
+        out: out.clone(),
+        steps: cfg.epochs,
+        eval_every: cfg.eval_every,
+        save_every: cfg.save_every,
+        numbered: "epoch",
+        resume,
+        device: device.clone(),
+        stop: stop.clone(),
+        evaluation: Some(Evaluation {
+            spec,
+            obs_keys: cfg.obs_keys.clone(),
+            episodes: cfg.eval_episodes,
+            seed,
+            threads: cfg.threads,
+            chunk,
+            act_dim: limits.len(),
+        }),
     };
-    let initial_train_loss = valid_loss(&model, &cfg, &demos.train, &norm)?.unwrap_or(f64::NAN);
-    let mut log = CsvLog::open(&out.join("log.csv"), resume && start_epoch > 0)?;
-    let t0 = std::time::Instant::now();
-    let mut first_loss = None;
-    let mut last_loss = f64::NAN;
-    let mut last_valid = None;
-    let mut interrupted = false;
-    let mut last_saved = None;
-    let mut samples = 0usize;
-    let mut epoch = start_epoch;
-    while epoch < cfg.epochs {
-        epoch += 1;
-        opt.lr = cfg.lr_schedule.at(cfg.lr, cfg.lr_final, epoch, cfg.epochs);
-        let te = std::time::Instant::now();
-        let mut idx: Vec<usize> = (0..demos.train.len()).collect();
-        idx.shuffle(&mut nn::rng(
-            seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
-        ));
-        let mut noise_rng = nn::rng(seed.wrapping_mul(7_919).wrapping_add(epoch as u64));
-        let (mut sum, mut n, mut gsum, mut nb) = (0.0, 0usize, 0.0, 0usize);
-        for chunk in idx.chunks(cfg.batch_size) {
-            if stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed)) {
-                interrupted = true;
-                break;
-            }
-            let (mut o, a) = batch(&demos.train, chunk, &norm, &device)?;
-            if cfg.obs_noise > 0.0 {
-                let noise: Vec<f32> = nn::randn(&mut noise_rng, chunk.len() * obs_dim)
-                    .into_iter()
-                    .zip(clean_columns.iter().cycle())
-                    .map(|(e, &clean)| if clean { 0.0 } else { cfg.obs_noise as f32 * e })
-                    .collect();
-                o = (o + nn::matrix(noise, obs_dim, &device)?)?;
-            }
-            let (l, grads) = loss_and_grads(&model, cfg.loss, &o, &a, cfg.grad_shards)?;
-            if !l.is_finite() {
-                return Err(TrainError::Diverged(format!(
-                    "BC loss is {l} at epoch {epoch}"
-                )));
-            }
-            gsum += opt.step(&grads, cfg.max_grad_norm)?;
-            if let Some(e) = &ema {
-                e.average_towards(&model, cfg.ema_decay)?;
-            }
-            nb += 1;
-            sum += l * chunk.len() as f64;
-            n += chunk.len();
-        }
-        samples += n;
-        if interrupted && n == 0 {
-            epoch -= 1;
-            break;
-        }
-        let train_loss = sum / n.max(1) as f64;
-        first_loss.get_or_insert(train_loss);
-        last_loss = train_loss;
-        let policy = ema.as_ref().unwrap_or(&model);
-        last_valid = valid_loss(policy, &cfg, &demos.valid, &norm)?;
-        let mut row = LogRow {
-            iteration: epoch,
-            train_loss: Some(train_loss),
-            valid_loss: last_valid,
-            entropy: Some(f64::from(policy.policy.entropy()?.to_scalar::<f32>()?)),
-            lr: Some(opt.lr),
-            grad_norm: Some(gsum / nb.max(1) as f64),
-            steps_per_s: Some(n as f64 / te.elapsed().as_secs_f64().max(1e-9)),
-            seconds: t0.elapsed().as_secs_f64(),
-            ..Default::default()
-        };
-        meta.progress.completed = epoch;
-        meta.progress.optimizer_steps = opt.t;
-        meta.progress.lr = opt.lr;
-        meta.progress.success = None;
-        // The epoch's policy in checkpoint form, folded once for every file
-        // it is saved to.
-        let saved = fold(policy, &meta.obs_norm)?;
-        let evaluate_now =
-            cfg.eval_every > 0 && (epoch % cfg.eval_every == 0 || epoch == cfg.epochs);
-        if evaluate_now && !interrupted {
-            let mut ensemble = eval::ChunkEnsemble::new(chunk, limits.len(), cfg.eval_episodes);
-            let rep = eval::evaluate(
-                &spec,
-                &cfg.obs_keys,
-                cfg.eval_episodes,
-                seed ^ 0x5eed,
-                cfg.threads,
-                None,
-                |active, r| ensemble.step(active, &env_actions(policy, &norm, &transform, r)?),
-            )?;
-            row.eval_success = Some(rep.success.rate);
-            row.success = Some(rep.success.rate);
-            meta.progress.success = Some(rep.success.rate);
-            let key = (rep.success.rate, -last_valid.unwrap_or(train_loss), epoch);
-            if best.is_none_or(|b| key.0 > b.0 || (key.0 == b.0 && key.1 > b.1)) {
-                best = Some(key);
-                meta.progress.best_success = Some(key.0);
-                save("best", &saved, &meta, None)?;
-                tracing::info!(epoch, success = key.0, "new best BC checkpoint");
-            }
-        } else if cfg.eval_every == 0 {
-            // No simulator evaluation: the best checkpoint is the lowest validation (else training) loss.
-            let l = last_valid.unwrap_or(train_loss);
-            if l < best_valid {
-                best_valid = l;
-                save("best", &saved, &meta, None)?;
-            }
-        }
-        if cfg.save_every > 0 && epoch % cfg.save_every == 0 {
-            save(&format!("epoch_{epoch:05}"), &saved, &meta, None)?;
-        }
-        last_saved = Some(save("last", &saved, &meta, Some(&opt))?);
-        log.write(&row)?;
-        progress(&row, cfg.epochs);
-        if interrupted {
-            break;
-        }
-    }
-    // Every epoch saved `last`; a run that finished none (already complete,
-    // or stopped before its first) saves the state it holds.
-    let last = match last_saved {
-        Some(p) => p,
-        None => save("last", &fold(&model, &meta.obs_norm)?, &meta, Some(&opt))?,
+    // Checkpoints hold the policy in absolute [-1, 1] action units
+    // (standardisation and residual base folded in).
+    let mut trainer = BcTrainer {
+        cfg,
+        demos,
+        model,
+        opt,
+        ema: None,
+        norm,
+        transform: ActionTransform {
+            action_norm: act_norm,
+            base,
+        },
+        clean_columns,
+        obs_dim,
+        seed,
+        device,
+        stop,
+        initial_train_loss: f64::NAN,
+        first_loss: None,
+        last_loss: f64::NAN,
+        last_valid: None,
+        samples: 0,
     };
+    let outcome = run::run(&mut trainer, &mut meta, settings, progress)?;
+    // A run that never saved a `best` (stopped before its first
+    // evaluation) keeps its final weights as `best`.
+    let ck_dir = run::checkpoint_dir(&out);
     if !ck_dir.join("best.json").is_file() {
-        save("best", &fold(&model, &meta.obs_norm)?, &meta, None)?;
-    }
-    if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
-        tracing::warn!("could not draw curves: {e}");
+        let folded = trainer.transform.fold(&trainer.model, &meta.obs_norm)?;
+        checkpoint::save(&ck_dir, "best", &folded, &meta, None)?;
     }
     Ok(BcSummary {
-        epochs: epoch,
-        initial_train_loss,
-        first_train_loss: first_loss.unwrap_or(f64::NAN),
-        final_train_loss: last_loss,
-        final_valid_loss: last_valid,
-        best_success: best.map(|b| (b.0, b.2)),
+        epochs: outcome.completed,
+        initial_train_loss: trainer.initial_train_loss,
+        first_train_loss: trainer.first_loss.unwrap_or(f64::NAN),
+        final_train_loss: trainer.last_loss,
+        final_valid_loss: trainer.last_valid,
+        best_success: outcome.best,
         best_checkpoint: ck_dir.join("best.safetensors"),
-        last_checkpoint: last,
-        interrupted,
-        samples_per_s: samples as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+        last_checkpoint: outcome.last_checkpoint,
+        interrupted: outcome.interrupted,
+        samples_per_s: trainer.samples as f64 / outcome.seconds.max(1e-9),
     })
-}
-
-/// Run folder helper: `out/checkpoints`.
-pub fn checkpoint_dir(out: &Path) -> PathBuf {
-    out.join("checkpoints")
 }

@@ -10,13 +10,15 @@ use std::process::Command;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{ActionSpec, ActorCritic, Arch};
-use super::config::{Activation, PpoConfig};
+use super::action::ActionSpec;
+use super::bc::loss_and_grads;
+use super::config::{BcConfig, BcLoss, PpoConfig};
 use super::env::SimVecEnv;
-use super::nn;
+use super::error::{io_err, Result};
+use super::model::{ActorCritic, Arch};
+use super::nn::{self, Activation};
 use super::optim::AdamW;
 use super::ppo::{train_ppo, PpoRun};
-use super::Result;
 use crate::sim::{TaskKind, TaskSpec};
 
 /// Arguments of [`bench_train`].
@@ -29,7 +31,7 @@ pub struct BenchTrainArgs {
     /// Batch size.
     pub batch: usize,
     /// candle is measured once per entry, computing each batch's gradient
-    /// in that many blocks side by side ([`super::bc::loss_and_grads`]).
+    /// in that many blocks side by side ([`loss_and_grads`]).
     pub shards: Vec<usize>,
     /// Threads for both candle (`RAYON_NUM_THREADS` is read by candle at
     /// start-up, so this only labels the candle figure) and PyTorch.
@@ -48,7 +50,7 @@ impl Default for BenchTrainArgs {
             steps: 200,
             warmup: 20,
             batch: 512,
-            shards: vec![1, super::BcConfig::default().grad_shards],
+            shards: vec![1, BcConfig::default().grad_shards],
             threads: 2,
             python: None,
             script: PathBuf::from("bench/torch_bc.py"),
@@ -117,7 +119,7 @@ pub fn ppo_throughput(iterations: usize, threads: usize) -> Result<PpoThroughput
     let spec = TaskSpec::new(TaskKind::Lift);
     let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 0, cfg.threads)?;
     let action = ActionSpec::from_limits(env.limits());
-    let out = tempfile::tempdir().map_err(super::io_err(std::env::temp_dir()))?;
+    let out = tempfile::tempdir().map_err(io_err(std::env::temp_dir()))?;
     let setup = format!(
         "PPO, lift, {} envs x {} steps, actor and critic {:?} {:?}, {} epochs x {} mini-batches",
         cfg.num_envs,
@@ -173,7 +175,7 @@ pub fn candle_bc_throughput(
     let obs = nn::matrix(nn::randn(&mut rng, batch * 24), 24, &dev)?;
     let act = nn::matrix(nn::randn(&mut rng, batch * 21), 21, &dev)?.clamp(-1.0, 1.0)?;
     let one = |opt: &mut AdamW| -> Result<()> {
-        let (_, g) = super::bc::loss_and_grads(&model, super::BcLoss::Mle, &obs, &act, shards)?;
+        let (_, g) = loss_and_grads(&model, BcLoss::Mle, &obs, &act, shards)?;
         opt.step(&g, 0.0)?;
         Ok(())
     };
@@ -213,7 +215,7 @@ pub fn bench_train(args: &BenchTrainArgs) -> Result<BenchTrainReport> {
             .args(["--batch", &args.batch.to_string()])
             .args(["--threads", &args.threads.to_string()])
             .output()
-            .map_err(super::io_err(py))?;
+            .map_err(io_err(py))?;
         if out.status.success() {
             let text = String::from_utf8_lossy(&out.stdout);
             match text

@@ -1,23 +1,39 @@
 //! Hyper-parameters of the trainers, with the thesis' defaults (sections
 //! 3.2.4, 3.3.5, 3.4.4), read from TOML or JSON files where every field is
-//! optional.
+//! optional, and the default observation keys.
 
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::{io_err, Result, TrainError};
+use super::error::{io_err, Result, TrainError};
+use super::nn::{Activation, STD_EPS};
 
-/// Hidden-layer activation of an MLP.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Activation {
-    /// max(0, x).
-    Relu,
-    /// Exponential linear unit with alpha 1.
-    Elu,
-    /// Hyperbolic tangent.
-    Tanh,
+/// The thesis' 24-dimensional observation: arm joints, hand joints, cube position.
+pub const DEFAULT_OBS_KEYS: [&str; 3] = ["arm_joint_pos", "hand_joint_pos", "object_pos"];
+
+/// The default observation keys as owned strings.
+pub fn default_obs_keys() -> Vec<String> {
+    DEFAULT_OBS_KEYS.iter().map(|s| s.to_string()).collect()
+}
+
+/// BC's default observation (61 values): the thesis' keys plus joint
+/// velocities, the end-effector pose, the previous commanded target (which
+/// the `prev_action` residual needs) and the cube in the end-effector's
+/// frame, which raised pick-and-place success (see BENCHMARKS.md, Trainers).
+pub const BC_OBS_KEYS: [&str; 7] = [
+    "arm_joint_pos",
+    "arm_joint_vel",
+    "hand_joint_pos",
+    "eef_pose",
+    "object_pos",
+    "prev_action",
+    "object_in_eef",
+];
+
+/// BC's default observation keys as owned strings.
+pub fn bc_obs_keys() -> Vec<String> {
+    BC_OBS_KEYS.iter().map(|s| s.to_string()).collect()
 }
 
 /// Behavioural-cloning loss.
@@ -70,127 +86,106 @@ impl LrSchedule {
 }
 
 /// Behavioural cloning settings (section 3.3.5). The defaults are not the
-/// thesis' ([`BcConfig::thesis`]): they are the settings that took BC to
-/// 28/30 on lift (300 DART-noised expert demos; 29/30 with 15 epochs) and
-/// 20/30 on pick-and-place (100 clean + 100 at noise 0.005 + 100 at 0.01),
-/// 30 episodes at seed 123,
-/// with the checkpoint chosen by the trainer's own evaluation: MSE on
-/// `prev_action` residuals with the 58-value observation (now 61, see
-/// [`super::BC_OBS_KEYS`]), lr 1e-3 decayed
-/// by a cosine, and a 30-episode success evaluation after every epoch.
-/// Action chunks of 20 with temporal ensembling ([`BcConfig::chunk`]) then
-/// took the session-5 table's 100-demo BC to 30/30 on both tasks.
+/// thesis' ([`BcConfig::thesis`]) but the measured best: MSE on
+/// `prev_action` residuals of the 61-value observation ([`BC_OBS_KEYS`]),
+/// lr 1e-3 decayed by a cosine, action chunks of 20 with temporal
+/// ensembling, and a 30-episode success evaluation after every epoch that
+/// picks `best` (see BENCHMARKS.md, Trainers).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BcConfig {
     /// Loss. Default `mse`: the deterministic evaluation uses only the
-    /// mean, which MSE fits directly; the settings below were tuned with it.
+    /// mean, which MSE fits directly.
     pub loss: BcLoss,
-    /// Hidden layer sizes of the policy.
+    /// Hidden layer sizes of the policy. Default 512, 512.
     pub hidden: Vec<usize>,
-    /// Hidden activation.
+    /// Hidden activation. Default `relu`, which the residual fold needs.
     pub activation: Activation,
-    /// AdamW (initial) learning rate. Default 1e-3, with which the
-    /// residual policy reached 83-93% lift success within 1-5 epochs.
+    /// AdamW (initial) learning rate. Default 1e-3, the fastest rate that
+    /// trained the residual policy stably (see BENCHMARKS.md, Trainers).
     pub lr: f64,
-    /// Learning-rate schedule over the epochs. Default `cosine`, with which
-    /// the figures above were measured. It does not by itself steady
-    /// closed-loop success: over 15 lift epochs it went 83 90 83 57 93 17
-    /// 30 57 67 40 30 37 60 70 70% while the rate fell to 1e-5 (at a
-    /// constant 1e-3: 100% at epoch 5, 0% at 10), hence `eval_every` 1.
+    /// Learning-rate schedule over the epochs. Default `cosine` (from `lr`
+    /// to `lr_final`); it does not steady closed-loop success by itself,
+    /// hence `eval_every` 1.
     pub lr_schedule: LrSchedule,
-    /// Learning rate of the last epoch under a decaying schedule.
+    /// Learning rate of the last epoch under a decaying schedule. Default 1e-5.
     pub lr_final: f64,
-    /// AdamW weight decay (decoupled).
+    /// AdamW weight decay (decoupled). Default 1e-4.
     pub weight_decay: f64,
-    /// Training mini-batch size.
+    /// Training mini-batch size (pairs). Default 512.
     pub batch_size: usize,
-    /// Validation batch size.
+    /// Validation batch size (pairs). Default 512.
     pub valid_batch_size: usize,
     /// Epochs (full passes over the training demos). Default 10: the best
-    /// epochs came early (lift 5 of 15, pick-and-place 6 of 10) and later
-    /// ones were no better.
+    /// epochs came early and later ones were no better (see BENCHMARKS.md,
+    /// Trainers).
     pub epochs: usize,
-    /// Gradient-norm clip (0 disables).
+    /// Gradient-norm clip (0 disables). Default 0.
     pub max_grad_norm: f64,
     /// Blocks of rows each mini-batch's gradient is computed in, side by
-    /// side on the thread pool (see [`super::bc::loss_and_grads`]); the
-    /// result depends on this number, not on the machine's cores.
+    /// side on the thread pool (see `bc::loss_and_grads`). Default
+    /// 2; the result depends on this number, not on the machine's cores.
     pub grad_shards: usize,
     /// Decay of an exponential moving average of the weights, updated after
-    /// every optimiser step; the average is what is evaluated and saved
-    /// (0 = the weights themselves). A resumed run restarts the average from
-    /// the saved weights.
+    /// every optimiser step; the average is what is evaluated and saved.
+    /// Default 0 (the weights themselves). A resumed run restarts the
+    /// average from the saved weights.
     pub ema_decay: f64,
-    /// Evaluate success in the simulator every this many epochs (0 = never).
-    /// Default 1: the validation loss does not predict closed-loop success
-    /// (it kept falling while lift success fell from 93% to 17%), and the
-    /// one good pick-and-place epoch (77%, between 0% and 0%) is only found
-    /// by evaluating every epoch; evaluating every other epoch chose a
-    /// checkpoint that reached 14/30.
+    /// Evaluate success in the simulator every this many epochs (0 = never;
+    /// `best` is then the lowest validation loss). Default 1: the
+    /// validation loss does not predict closed-loop success, which swings
+    /// between neighbouring epochs (see BENCHMARKS.md, Trainers).
     pub eval_every: usize,
     /// Episodes per success evaluation (seeds other than the reported
     /// evaluation's). Default 30, the size of the reported evaluation.
     pub eval_episodes: usize,
     /// Save a numbered checkpoint every this many epochs (0 = only best/last).
+    /// Default 0.
     pub save_every: usize,
     /// Observation keys (concatenated in this order). Default
-    /// [`super::BC_OBS_KEYS`].
+    /// [`BC_OBS_KEYS`].
     pub obs_keys: Vec<String>,
-    /// Normalise observations by the training demos' mean and std.
+    /// Normalise observations by the training demos' mean and std. Default on.
     pub normalize_obs: bool,
-    /// Added to each observation std before dividing (in the observation's
-    /// units: rad, rad/s, m, quaternion). On a hundred demos the wrist joints
-    /// and the tool orientation vary by only 0.002-0.004; 0.1 instead of the
-    /// default 0.01 did not change lift success (27-33% at the best epoch).
+    /// Added to each observation std before dividing, in the observation's
+    /// units (rad, rad/s, m, quaternion). Default [`STD_EPS`] (0.01), so a
+    /// joint that barely varies in the demos does not dominate the input.
     pub obs_std_eps: f64,
     /// Train on actions standardised by the training demos' per-joint mean
-    /// and std (folded back into the saved weights). Joint targets
-    /// normalised by ±2 pi limits move by ~0.005 per step, below what an
-    /// unstandardised regression resolves.
+    /// and std (folded back into the saved weights). Default on: joint
+    /// targets normalised by ±2 pi limits move by ~0.005 per step, below
+    /// what an unstandardised regression resolves.
     pub standardize_actions: bool,
     /// Residual parameterisation: the network predicts the joint target
     /// relative to an observed joint position (`joint_pos`) or to the
     /// previous target (`prev_action`), and the checkpoint carries that
     /// skip connection in its (ReLU) weights, so `eval` and the action
-    /// layout do not change. Default `prev_action`, with which the figures
-    /// above were measured (on 88 clean lift demos neither residual had
-    /// beaten `absolute`, 0-3/30 against 1-4/30; `absolute` was not rerun
-    /// on the DART demos). Needs `prev_action` among the observation keys.
+    /// layout do not change. Default `prev_action` (needs `prev_action`
+    /// among the observation keys), with which the defaults were measured.
     pub residual: Residual,
     /// Standard deviation of Gaussian noise added to the normalised
-    /// training observations, each batch afresh (0 = none): the policy sees
-    /// states a little off the demos with the demos' actions. The residual
-    /// base's columns stay clean, since the targets are relative to them.
+    /// training observations, each batch afresh (0 = none, the default):
+    /// the policy sees states a little off the demos with the demos'
+    /// actions. The residual base's columns stay clean, since the targets
+    /// are relative to them.
     pub obs_noise: f64,
     /// Leave out demo steps on which no joint target moved by this much
     /// (rad) since the step before (0 keeps every step). Default 1e-3
-    /// (0.1 rad/s): where a demonstrator pauses (the virtual operator
-    /// hesitates before the grasp and holds still after calibrating) the
-    /// paused steps teach that stopping there is right, and a policy without
-    /// memory then never starts again. On 101 pick-and-place demos BC
-    /// stopped short of the cube in 9 of 10 rollouts and scored 3/30;
-    /// without the 13% of steps under 1 mrad, 20/30 (under 2 mrad: 8/30);
-    /// lift 21/30 -> 27/30.
+    /// (0.1 rad/s): a demonstrator's pauses teach a policy without memory
+    /// to stop there for good (see BENCHMARKS.md, Trainers).
     pub idle_below: f32,
     /// Actions predicted per step (action chunking): the network predicts
     /// the targets of this step and the `chunk - 1` after it (each relative
     /// to this step's residual base), and the deployed policy averages, for
     /// each step, every prediction made for it over the last `chunk` steps
-    /// (temporal ensembling). 1 = one action per step. Default 20 (0.2 s):
-    /// on the session-5 table's 100 demos per task, with every other
-    /// setting unchanged, the per-epoch evaluations went from 0-67%
-    /// (pick-and-place) and 0-90% (lift) to 70-100% and 77-100%, and the
-    /// best checkpoints from 20/30 and 24/30 to 30/30 and 30/30 (chunk 10:
-    /// 28/30 and 30/30; chunk 5 swung 0-100% between epochs). The
-    /// ensemble is what does it: the chunk-10 policies acting on their
-    /// newest chunk's first action alone scored 11/30 and 14/30.
+    /// (temporal ensembling). 1 = one action per step. Default 20 (0.2 s),
+    /// which steadied the per-epoch success (see BENCHMARKS.md, Trainers).
     pub chunk: usize,
-    /// Filter key of the training demos.
+    /// Filter key of the training demos. Default `train`.
     pub train_key: String,
-    /// Filter key of the validation demos (empty = no validation).
+    /// Filter key of the validation demos (empty = no validation). Default `valid`.
     pub valid_key: String,
-    /// Threads of the parallel success evaluation (0 = one per core).
+    /// Threads of the parallel success evaluation (0 = one per core, the default).
     pub threads: usize,
 }
 
@@ -213,9 +208,9 @@ impl Default for BcConfig {
             eval_every: 1,
             eval_episodes: 30,
             save_every: 0,
-            obs_keys: super::bc_obs_keys(),
+            obs_keys: bc_obs_keys(),
             normalize_obs: true,
-            obs_std_eps: super::nn::STD_EPS,
+            obs_std_eps: STD_EPS,
             standardize_actions: true,
             residual: Residual::PrevAction,
             obs_noise: 0.0,
@@ -240,7 +235,7 @@ impl BcConfig {
             epochs: 200,
             eval_every: 20,
             eval_episodes: 10,
-            obs_keys: super::default_obs_keys(),
+            obs_keys: default_obs_keys(),
             residual: Residual::Absolute,
             idle_below: 0.0,
             chunk: 1,
@@ -254,77 +249,84 @@ impl BcConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
-    /// Parallel environments.
+    /// Parallel environments. Default 16.
     pub num_envs: usize,
-    /// Environment steps per environment per iteration.
+    /// Environment steps per environment per iteration. Default 24 (RSL-RL).
     pub steps_per_env: usize,
-    /// Iterations.
+    /// Iterations (rollout + update). Default 100.
     pub iterations: usize,
-    /// Actor hidden sizes.
+    /// Actor hidden sizes. Default 256, 128, 64 (RSL-RL).
     pub actor_hidden: Vec<usize>,
-    /// Critic hidden sizes.
+    /// Critic hidden sizes. Default 256, 128, 64 (RSL-RL).
     pub critic_hidden: Vec<usize>,
-    /// Hidden activation of both networks.
+    /// Hidden activation of both networks. Default `elu` (RSL-RL).
     pub activation: Activation,
-    /// Initial action standard deviation.
+    /// Initial action standard deviation (normalised action units). Default 1.
     pub init_std: f64,
-    /// Discount.
+    /// Discount per control step. Default 0.98.
     pub gamma: f64,
-    /// GAE lambda.
+    /// GAE lambda. Default 0.95.
     pub lam: f64,
-    /// Surrogate and value clip.
+    /// Surrogate and value clip. Default 0.2.
     pub clip: f64,
-    /// Clip the value loss as RSL-RL does.
+    /// Clip the value loss as RSL-RL does. Default on.
     pub clipped_value_loss: bool,
-    /// Value-loss coefficient c1.
+    /// Value-loss coefficient c1. Default 1.
     pub value_coef: f64,
-    /// Entropy coefficient c2.
+    /// Entropy coefficient c2. Default 0.006.
     pub entropy_coef: f64,
-    /// Initial learning rate.
+    /// Initial learning rate. Default 1e-4.
     pub lr: f64,
-    /// `adaptive` (KL-driven) or `fixed`.
+    /// `adaptive` (KL-driven, the default) or `fixed`.
     pub schedule: String,
-    /// Target KL of the adaptive schedule.
+    /// Target KL of the adaptive schedule. Default 0.01.
     pub desired_kl: f64,
-    /// Learning epochs per iteration.
+    /// Learning epochs per iteration. Default 5.
     pub epochs: usize,
-    /// Mini-batches per epoch.
+    /// Mini-batches per epoch. Default 4.
     pub mini_batches: usize,
-    /// Gradient-norm clip.
+    /// Gradient-norm clip. Default 1.
     pub max_grad_norm: f64,
-    /// Adam weight decay (decoupled; the thesis uses 1e-4 for BC-PPO).
+    /// Adam weight decay (decoupled). Default 0; the thesis uses 1e-4 for
+    /// BC-PPO ([`PpoConfig::bc_ppo`]).
     pub weight_decay: f64,
     /// Normalise observations with running statistics of the rollouts.
+    /// Default on.
     pub normalize_obs: bool,
-    /// Observation keys.
+    /// Observation keys. Default [`DEFAULT_OBS_KEYS`], the thesis' 24 values.
     pub obs_keys: Vec<String>,
-    /// Simulator threads (0 = one per core).
+    /// Simulator threads (0 = one per core, the default).
     pub threads: usize,
-    /// Save a numbered checkpoint every this many iterations (0 = only last/best).
+    /// Save a numbered checkpoint every this many iterations (0 = only
+    /// last/best). Default 50.
     pub save_every: usize,
-    /// Evaluate success (deterministic policy) every this many iterations (0 = never).
+    /// Evaluate success (deterministic policy) every this many iterations
+    /// (0 = never, the default: a plain PPO run has no `best`).
     pub eval_every: usize,
-    /// Episodes per success evaluation.
+    /// Episodes per success evaluation. Default 10.
     pub eval_episodes: usize,
-    /// BC weight lambda_BC (0 = plain PPO).
+    /// BC weight lambda_BC (0 = plain PPO, the default).
     pub bc_coef: f64,
-    /// Expert pairs per mini-batch update.
+    /// Expert pairs per mini-batch update. Default 512.
     pub bc_batch_size: usize,
     /// Expert sampling schedule: if set, passes over the demos per iteration
     /// (overrides `bc_batch_size`, spread over the iteration's updates).
+    /// Default unset.
     pub bc_passes_per_iteration: Option<f64>,
-    /// DAPG-style geometric decay of lambda_BC per iteration (1 = constant).
+    /// DAPG-style geometric decay of lambda_BC per iteration (1 = constant,
+    /// the default).
     pub bc_coef_decay: f64,
     /// Warm start: a BC checkpoint whose actor initialises the policy; the
     /// actor then takes the checkpoint's hidden sizes and activation (which
-    /// replace `actor_hidden` and `activation`, the critic's too).
+    /// replace `actor_hidden` and `activation`, the critic's too). Default
+    /// unset.
     pub warm_start: Option<String>,
     /// Weight of KL(pi_BC || pi) on the rollout's own states, pi_BC the warm
     /// start's policy, frozen: it holds the policy near BC where the policy
-    /// goes, which the BC term (on the demos' states) does not (0 = off;
-    /// needs `warm_start`).
+    /// goes, which the BC term (on the demos' states) does not (0 = off, the
+    /// default; needs `warm_start`).
     pub anchor_coef: f64,
-    /// Filter key of the expert demos.
+    /// Filter key of the expert demos. Default `train`.
     pub train_key: String,
 }
 
@@ -352,7 +354,7 @@ impl Default for PpoConfig {
             max_grad_norm: 1.0,
             weight_decay: 0.0,
             normalize_obs: true,
-            obs_keys: super::default_obs_keys(),
+            obs_keys: default_obs_keys(),
             threads: 0,
             save_every: 50,
             eval_every: 0,

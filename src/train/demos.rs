@@ -9,7 +9,7 @@ use std::path::Path;
 use dexbridge_datasets::Dataset;
 use serde::{Deserialize, Serialize};
 
-use super::{Result, TrainError};
+use super::error::{Result, TrainError};
 use crate::sim::{Env, Observation, TaskSpec, URDF};
 
 /// Flattened demonstrations: `len()` rows of `obs_dim` observations and
@@ -186,7 +186,7 @@ pub const HELD_FLAG: &str = "safety_hold";
 /// out: there the robot held still whatever the operator did, and the
 /// identical held states would teach a policy to wait at the start. So
 /// are idle steps, where no joint target moved by `idle_below` (rad) or more
-/// since the step before (0 keeps them): see [`super::BcConfig::idle_below`].
+/// since the step before (0 keeps them): see [`super::config::BcConfig::idle_below`].
 pub fn load_hdf5(
     path: &Path,
     obs_keys: &[String],
@@ -387,7 +387,7 @@ pub fn write_expert_dataset(
             collector.push(obs, state, step)
         })?;
         if out.diverged {
-            collector.tag(super::eval::FailureMode::Diverged.tag());
+            collector.tag(crate::sim::FailureMode::Diverged.tag());
         }
         if let Some(ep) = collector.finish(out.success, Source::Synthetic, s, "") {
             rec.append(&ep)?;

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::demos::denormalise_action;
-use super::Result;
+use super::error::Result;
 use crate::expert::episode_seed;
 use crate::sim::{Env, SimError, TaskSpec, VecEnv, URDF};
 

@@ -10,46 +10,17 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::demos::denormalise_action;
-use super::{Result, TrainError};
+use super::error::{Result, TrainError};
+use super::policy::Policy;
 use crate::expert::episode_seed;
 use crate::metrics::SuccessRate;
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::{Env, Observation, TaskKind, TaskSpec, VecEnv, URDF};
 use dexbridge_datasets::Source;
 
-/// Why an episode failed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FailureMode {
-    /// The cube was never lifted above the threshold.
-    NeverGrasped,
-    /// Lifted, then dropped (or knocked off) before the goal.
-    DroppedInTransport,
-    /// Pick-and-place: carried into the target area but not set down there.
-    NotReleased,
-    /// Lifted and not dropped, but the time ran out (e.g. not held long enough).
-    TimedOut,
-    /// The physics diverged under the policy's commands.
-    Diverged,
-}
-
-impl FailureMode {
-    /// The snake_case name (as in JSON reports and rollout tags).
-    pub fn name(self) -> &'static str {
-        match self {
-            FailureMode::NeverGrasped => "never_grasped",
-            FailureMode::DroppedInTransport => "dropped_in_transport",
-            FailureMode::NotReleased => "not_released",
-            FailureMode::TimedOut => "timed_out",
-            FailureMode::Diverged => "diverged",
-        }
-    }
-
-    /// The dataset tag of an episode that failed this way: `failure:NAME`.
-    pub fn tag(self) -> String {
-        format!("failure:{}", self.name())
-    }
-}
+/// Re-exported from [`crate::sim`], where tasks define it, for callers
+/// that still import it from here.
+pub use crate::sim::FailureMode;
 
 /// One evaluated episode.
 #[derive(Debug, Clone, Serialize)]
@@ -102,18 +73,6 @@ pub struct EvalReport {
     pub episodes: Vec<EpisodeResult>,
     /// Wall time (s).
     pub seconds: f64,
-}
-
-fn classify(kind: TaskKind, p: &crate::sim::task::Progress) -> FailureMode {
-    if !p.ever_lifted {
-        FailureMode::NeverGrasped
-    } else if kind == TaskKind::PickPlace && p.reached_target {
-        FailureMode::NotReleased
-    } else if p.dropped || p.fell {
-        FailureMode::DroppedInTransport
-    } else {
-        FailureMode::TimedOut
-    }
 }
 
 /// Evaluates a policy given as `act`: the indices of the episodes still
@@ -212,7 +171,7 @@ pub fn evaluate(
                             seed: seeds[i],
                             success: p.success,
                             steps: step.info.step,
-                            failure: (!p.success).then(|| classify(spec.kind, &p)),
+                            failure: (!p.success).then(|| FailureMode::classify(spec.kind, &p)),
                             max_cube_height: max_h[i],
                             touched: touched[i],
                         });
@@ -271,70 +230,9 @@ pub fn evaluate(
     })
 }
 
-/// Temporal ensembling of action chunks (one per episode): each step's
-/// action is the mean of every prediction made for that step by the last
-/// `k` chunks of its episode, a chunk being `k` consecutive actions
-/// `act_dim` wide predicted from one observation. With `k` 1 it passes the
-/// actions through.
-#[derive(Debug, Clone)]
-pub struct ChunkEnsemble {
-    k: usize,
-    act_dim: usize,
-    /// Per episode, its newest chunks first.
-    history: Vec<std::collections::VecDeque<Vec<f32>>>,
-}
-
-impl ChunkEnsemble {
-    /// An ensemble of chunks `k` actions long for `episodes` episodes.
-    pub fn new(k: usize, act_dim: usize, episodes: usize) -> Self {
-        ChunkEnsemble {
-            k: k.max(1),
-            act_dim,
-            history: vec![Default::default(); episodes],
-        }
-    }
-
-    /// Forgets episode `i`'s chunks (it restarts).
-    pub fn reset(&mut self, i: usize) {
-        if let Some(h) = self.history.get_mut(i) {
-            h.clear();
-        }
-    }
-
-    /// The actions of episodes `active` (rows `act_dim` wide) from their
-    /// newest chunks (rows `k * act_dim` wide, in the same order).
-    pub fn step(&mut self, active: &[usize], chunks: &[f32]) -> Result<Vec<f32>> {
-        let (k, ad) = (self.k, self.act_dim);
-        if chunks.len() != active.len() * k * ad {
-            return Err(TrainError::Dimension(format!(
-                "the policy gave {} values for {} chunks of {k} x {ad}",
-                chunks.len(),
-                active.len()
-            )));
-        }
-        let mut out = Vec::with_capacity(active.len() * ad);
-        for (c, &i) in chunks.chunks_exact(k * ad).zip(active) {
-            let h = self.history.get_mut(i).ok_or_else(|| {
-                TrainError::Dimension(format!("episode {i} is not in the ensemble"))
-            })?;
-            h.push_front(c.to_vec());
-            h.truncate(k);
-            let n = h.len() as f32;
-            out.extend((0..ad).map(|d| {
-                h.iter()
-                    .enumerate()
-                    .map(|(age, p)| p[age * ad + d])
-                    .sum::<f32>()
-                    / n
-            }));
-        }
-        Ok(out)
-    }
-}
-
 /// Evaluates a checkpoint's policy on a task (dimensions checked first).
 pub fn evaluate_policy(
-    policy: &super::checkpoint::Policy,
+    policy: &Policy,
     spec: &TaskSpec,
     episodes: usize,
     seed: u64,
@@ -354,61 +252,4 @@ pub fn evaluate_policy(
         record,
         |active, rows| ensemble.step(active, &policy.mean_actions(rows)?),
     )
-}
-
-#[cfg(test)]
-mod tests {
-    use super::{ChunkEnsemble, FailureMode};
-
-    #[test]
-    fn failure_names_are_their_json_names() {
-        use FailureMode::*;
-        for f in [
-            NeverGrasped,
-            DroppedInTransport,
-            NotReleased,
-            TimedOut,
-            Diverged,
-        ] {
-            let json = serde_json::to_string(&f).unwrap();
-            assert_eq!(json, format!("\"{}\"", f.name()));
-        }
-    }
-
-    #[test]
-    fn the_ensemble_averages_every_prediction_made_for_the_step() {
-        // Chunks of 3 actions, 1 value wide, for episodes 0 and 1.
-        let mut e = ChunkEnsemble::new(3, 1, 2);
-        // Step 0: both episodes predict; only their own first actions count.
-        assert_eq!(
-            e.step(&[0, 1], &[1.0, 2.0, 3.0, 10.0, 20.0, 30.0]).unwrap(),
-            vec![1.0, 10.0]
-        );
-        // Step 1, episode 1 only: its new first action and the old chunk's second.
-        assert_eq!(
-            e.step(&[1], &[40.0, 50.0, 60.0]).unwrap(),
-            vec![(40.0 + 20.0) / 2.0]
-        );
-        // Step 2: three predictions for the step; the oldest chunk's third.
-        let a = e.step(&[1], &[70.0, 80.0, 90.0]).unwrap();
-        assert_eq!(a, vec![(70.0 + 50.0 + 30.0) / 3.0]);
-        // Step 3: the first chunk has run out; the last three remain.
-        let a = e.step(&[1], &[0.0, 0.0, 0.0]).unwrap();
-        assert_eq!(a, vec![(0.0 + 80.0 + 60.0) / 3.0]);
-        // Episode 0 kept its own history.
-        assert_eq!(
-            e.step(&[0], &[5.0, 5.0, 5.0]).unwrap(),
-            vec![(5.0 + 2.0) / 2.0]
-        );
-    }
-
-    #[test]
-    fn chunks_of_one_pass_through_and_a_wrong_width_is_an_error() {
-        let mut e = ChunkEnsemble::new(1, 2, 1);
-        assert_eq!(e.step(&[0], &[0.5, -0.5]).unwrap(), vec![0.5, -0.5]);
-        assert_eq!(e.step(&[0], &[0.1, 0.2]).unwrap(), vec![0.1, 0.2]);
-        let err = e.step(&[0], &[0.1, 0.2, 0.3]).unwrap_err().to_string();
-        assert!(err.contains("3 values for 1 chunks of 1 x 2"), "{err}");
-        assert!(ChunkEnsemble::new(1, 1, 1).step(&[4], &[0.0]).is_err());
-    }
 }

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::{io_err, Result, TrainError};
+use super::error::{io_err, Result, TrainError};
 
 /// One row of the log; absent values are written empty.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]

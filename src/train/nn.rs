@@ -2,10 +2,10 @@
 //! initialisation, MLPs with their own backward pass (a forward pass that
 //! keeps each layer's output, and the gradients through the layers from the
 //! gradient at the output), the Gaussian policy (mean network and a
-//! state-independent learned log std) and empirical observation
-//! normalisation. Training differentiates a loss with autograd only with
-//! respect to the networks' outputs, and takes it from there with
-//! [`Mlp::backward`].
+//! state-independent learned log std), empirical observation
+//! normalisation and the compute device by name. Training differentiates a
+//! loss with autograd only with respect to the networks' outputs, and takes
+//! it from there with [`Mlp::backward`].
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -15,11 +15,31 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::config::Activation;
-use super::{Result, TrainError};
+use super::error::{Result, TrainError};
 
 mod dense;
+pub use dense::Activation;
 pub(crate) use dense::{f32s, f32s_mut};
+
+/// The compute device from its name: `cpu`, or `cuda` / `cuda:N` (needs the
+/// `cuda` cargo feature).
+pub fn device_from_name(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        n if n == "cuda" || n.starts_with("cuda:") => {
+            let ord = n
+                .strip_prefix("cuda:")
+                .map(|s| s.parse::<usize>())
+                .transpose()
+                .map_err(|_| TrainError::Config(format!("bad device {n:?}")))?
+                .unwrap_or(0);
+            Ok(Device::new_cuda(ord)?)
+        }
+        other => Err(TrainError::Config(format!(
+            "unknown device {other:?} (use cpu, cuda or cuda:N)"
+        ))),
+    }
+}
 
 /// ln(2 pi) / 2.
 pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
@@ -371,9 +391,11 @@ pub struct ObsNorm {
     pub count: f64,
     /// Whether normalisation is applied at all.
     pub enabled: bool,
-    /// Clip of the normalised values.
+    /// Clip of the normalised values (±, in standard deviations). Default
+    /// 10, so one outlier cannot saturate the first layer.
     pub clip: f64,
     /// Added to each standard deviation (in the observation's own units).
+    /// Default [`STD_EPS`].
     #[serde(default = "default_std_eps")]
     pub std_eps: f64,
 }

@@ -11,8 +11,8 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
+use super::error::{Result, TrainError};
 use super::nn::{f32s, f32s_mut};
-use super::{Result, TrainError};
 
 /// Adam with decoupled weight decay (AdamW; plain Adam at decay 0) whose
 /// state can be saved, with global gradient-norm clipping.

@@ -7,10 +7,10 @@
 //! and demos, every update adds `lambda_BC x` the MLE BC loss on
 //! `bc_batch_size` expert pairs (BC-PPO), optionally with a sampling
 //! schedule, a geometric decay of lambda_BC and a warm start from a BC
-//! checkpoint.
+//! checkpoint. [`PpoTrainer`] is one iteration at a time; [`super::run`]
+//! drives it.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
 
 use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
@@ -18,16 +18,19 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::checkpoint::{
-    self, ActionSpec, ActionTransform, ActorCritic, Arch, CheckpointMeta, TrainProgress,
-};
+use super::action::{ActionSpec, ActionTransform};
+use super::bc;
+use super::checkpoint::{self, CheckpointMeta, TrainProgress, CODE_VERSION};
 use super::config::PpoConfig;
 use super::demos::{DemoSet, DemoSource};
 use super::env::RlEnv;
-use super::log::{CsvLog, LogRow};
+use super::error::{Result, TrainError};
+use super::log::{LogRow, Progress};
+use super::model::{ActorCritic, Arch};
 use super::nn::{self, GaussianPolicy, ObsNorm};
 use super::optim::AdamW;
-use super::{eval, Result, StopFlag, TrainError, CODE_VERSION};
+use super::policy::ChunkEnsemble;
+use super::run::{self, Evaluation, RunSettings, StopFlag, Trainer};
 use crate::sim::TaskSpec;
 
 /// Generalised advantage estimation over a rollout stored step-major
@@ -214,7 +217,7 @@ impl PpoLearner {
 
     /// Mean environment actions (deterministic policy) for raw observation rows.
     pub fn mean_env_actions(&self, rows: Vec<f32>) -> Result<Vec<f32>> {
-        super::bc::env_actions(&self.model, &self.norm, &self.transform, rows)
+        bc::env_actions(&self.model, &self.norm, &self.transform, rows)
     }
 
     /// Values of raw observations (normaliser not updated).
@@ -334,7 +337,7 @@ impl PpoLearner {
                     let eidx: Vec<usize> = (0..b)
                         .map(|_| self.bc_rng.random_range(0..d.len()))
                         .collect();
-                    let (eo, ea) = super::bc::batch(d, &eidx, &self.norm, &dev)?;
+                    let (eo, ea) = bc::batch(d, &eidx, &self.norm, &dev)?;
                     let tape = actor.forward_tape(&eo)?;
                     let bc = self
                         .model
@@ -434,14 +437,183 @@ pub struct PpoSummary {
     pub diverged_episodes: u64,
 }
 
+/// PPO and BC-PPO as a [`Trainer`]: the learner, the environments it
+/// rolls out in and the counters of this invocation.
+pub struct PpoTrainer<E: RlEnv> {
+    learner: PpoLearner,
+    env: E,
+    /// The warm start's checkpoint, scored before the first iteration.
+    warm_start: bool,
+    seed: u64,
+    /// Raw observations of the environments (after the first reset).
+    obs: Option<Vec<f32>>,
+    /// Return of each environment's running episode.
+    ep_ret: Vec<f64>,
+    /// The temporal ensemble the environments execute.
+    ensemble: ChunkEnsemble,
+    env_steps: u64,
+    /// lambda_BC of the last iteration.
+    bc_coef: f64,
+    mean_rewards: Vec<f64>,
+    mean_returns: Vec<Option<f64>>,
+    diverged_episodes: u64,
+    steps_this_run: u64,
+    rollout_s: f64,
+    update_s: f64,
+}
+
+impl<E: RlEnv> Trainer for PpoTrainer<E> {
+    fn restore(
+        &mut self,
+        meta: &CheckpointMeta,
+        model: &ActorCritic,
+        dir: &Path,
+        name: &str,
+    ) -> Result<()> {
+        let l = &mut self.learner;
+        l.model = l.transform.unfold(model, &meta.obs_norm)?;
+        l.opt = AdamW::new(l.model.store.vars(), meta.progress.lr, l.cfg.weight_decay)?;
+        let device = l.model.device.clone();
+        checkpoint::load_optimizer(
+            dir,
+            name,
+            &mut l.opt,
+            meta.progress.optimizer_steps,
+            &device,
+        )?;
+        l.norm = meta.obs_norm.clone();
+        let start = meta.progress.completed;
+        self.env_steps = meta.progress.env_steps;
+        // Fresh random streams for the continued run.
+        let seed = self.seed;
+        l.rng = nn::rng(seed.wrapping_add(1).wrapping_add(start as u64 * 7919));
+        l.bc_rng = nn::rng(seed.wrapping_add(2).wrapping_add(start as u64 * 7919));
+        Ok(())
+    }
+
+    fn evaluate_at_start(&self) -> bool {
+        self.warm_start
+    }
+
+    fn step(&mut self, it: usize) -> Result<Option<run::Step>> {
+        let cfg = self.learner.cfg.clone();
+        let nenv = self.env.num_envs();
+        let gamma = cfg.gamma as f32;
+        let mut obs = match self.obs.take() {
+            Some(o) => o,
+            None => self.env.reset()?,
+        };
+        let all_envs: Vec<usize> = (0..nenv).collect();
+        let ti = std::time::Instant::now();
+        let mut r = Rollout::default();
+        let mut finished: Vec<f64> = vec![];
+        let mut succ = 0usize;
+        let learner = &mut self.learner;
+        let sigma = learner.model.policy.std()?;
+        for _ in 0..cfg.steps_per_env {
+            let (o, a, lp, mu, v) = learner.act(&obs)?;
+            let mut env_a = a.clone();
+            learner.transform.to_env(&learner.norm, &obs, &mut env_a);
+            let b = self.env.step(&self.ensemble.step(&all_envs, &env_a)?)?;
+            for e in 0..nenv {
+                let mut rew = b.rewards[e];
+                self.ep_ret[e] += f64::from(rew);
+                if b.timeouts[e] {
+                    rew += gamma * v[e];
+                }
+                r.rewards.push(rew);
+                r.dones.push(b.dones[e]);
+                if b.dones[e] {
+                    self.ensemble.reset(e);
+                    self.diverged_episodes += u64::from(b.diverged[e]);
+                    finished.push(self.ep_ret[e]);
+                    succ += usize::from(b.successes[e]);
+                    self.ep_ret[e] = 0.0;
+                }
+                r.sigma.extend_from_slice(&sigma);
+            }
+            r.obs.extend(o);
+            r.actions.extend(a);
+            r.logp.extend(lp);
+            r.mu.extend(mu);
+            r.values.extend(v);
+            obs = b.obs;
+        }
+        let last_v = learner.values(&obs)?;
+        self.obs = Some(obs);
+        let (ret, adv) = gae(&r.rewards, &r.values, &r.dones, &last_v, cfg.gamma, cfg.lam);
+        let m = adv.iter().map(|&a| f64::from(a)).sum::<f64>() / adv.len() as f64;
+        let var = adv.iter().map(|&a| (f64::from(a) - m).powi(2)).sum::<f64>()
+            / (adv.len().max(2) - 1) as f64;
+        let sd = var.sqrt() + 1e-8;
+        r.advantages = adv
+            .iter()
+            .map(|&a| ((f64::from(a) - m) / sd) as f32)
+            .collect();
+        r.returns = ret;
+        self.rollout_s += ti.elapsed().as_secs_f64();
+        let tu = std::time::Instant::now();
+        let bc_coef = cfg.bc_coef * cfg.bc_coef_decay.powi(it as i32 - 1);
+        let st = learner.update(&r, bc_coef)?;
+        self.update_s += tu.elapsed().as_secs_f64();
+        self.bc_coef = bc_coef;
+        let n_steps = (nenv * cfg.steps_per_env) as u64;
+        self.env_steps += n_steps;
+        self.steps_this_run += n_steps;
+        let mean_reward =
+            r.rewards.iter().map(|&x| f64::from(x)).sum::<f64>() / r.rewards.len() as f64;
+        let mean_return =
+            (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
+        self.mean_rewards.push(mean_reward);
+        self.mean_returns.push(mean_return);
+        let row = LogRow {
+            env_steps: Some(self.env_steps),
+            train_loss: Some(st.total),
+            surrogate_loss: Some(st.surrogate),
+            value_loss: Some(st.value),
+            entropy: Some(st.entropy),
+            bc_loss: st.bc,
+            bc_coef: learner.demos.is_some().then_some(bc_coef),
+            kl: Some(st.kl),
+            lr: Some(st.lr),
+            mean_reward: Some(mean_reward),
+            mean_return,
+            success: (!finished.is_empty()).then(|| succ as f64 / finished.len() as f64),
+            grad_norm: Some(st.grad_norm),
+            steps_per_s: Some(n_steps as f64 / ti.elapsed().as_secs_f64().max(1e-9)),
+            ..Default::default()
+        };
+        Ok(Some(run::Step {
+            row,
+            loss: None,
+            interrupted: false,
+        }))
+    }
+
+    fn record(&self, meta: &mut CheckpointMeta) {
+        meta.obs_norm = self.learner.norm.clone();
+        meta.progress.env_steps = self.env_steps;
+        meta.progress.bc_coef = self.learner.demos.is_some().then_some(self.bc_coef);
+    }
+
+    fn saved_model(&self) -> Result<ActorCritic> {
+        self.learner.saved_model()
+    }
+
+    fn eval_actions(&self, rows: Vec<f32>) -> Result<Vec<f32>> {
+        self.learner.mean_env_actions(rows)
+    }
+
+    fn optimizer(&self) -> &AdamW {
+        &self.learner.opt
+    }
+}
+
 /// Runs PPO (or BC-PPO when `cfg.bc_coef > 0` and demos are given).
-pub fn train_ppo<E: RlEnv>(
-    run: PpoRun<E>,
-    progress: super::log::Progress<'_>,
-) -> Result<PpoSummary> {
+pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<PpoSummary> {
     let PpoRun {
         mut cfg,
-        mut env,
+        env,
         spec,
         action,
         demos,
@@ -468,7 +640,7 @@ pub fn train_ppo<E: RlEnv>(
                     m.arch.obs_dim, m.arch.act_dim
                 )));
             }
-            let transform = ActionTransform::of_checkpoint(&m, &action.limits())?;
+            let transform = m.action_transform(&action.limits())?;
             let unfolded = transform.unfold(&bc_model, &m.obs_norm)?;
             cfg.actor_hidden = unfolded.arch.actor_hidden.clone();
             cfg.activation = m.arch.activation;
@@ -502,8 +674,6 @@ pub fn train_ppo<E: RlEnv>(
     } else {
         "ppo"
     };
-    let ck_dir = out.join("checkpoints");
-    std::fs::create_dir_all(&ck_dir).map_err(super::io_err(&ck_dir))?;
     if let Some((ws, m, bc_model, transform)) = warm {
         learner
             .model
@@ -548,222 +718,56 @@ pub fn train_ppo<E: RlEnv>(
         action_norm: None,
         chunk,
     };
-    let mut start = 0usize;
-    let mut env_steps = 0u64;
-    let mut best: Option<(f64, usize)> = None;
-    if resume && ck_dir.join("last.json").is_file() {
-        let (m, loaded) = checkpoint::load(&ck_dir.join("last.json"), &device)?;
-        if m.arch != meta.arch || m.algorithm != algorithm {
-            return Err(TrainError::Checkpoint {
-                path: ck_dir.join("last.json"),
-                detail: format!(
-                    "cannot resume: it is a {} run with other shapes",
-                    m.algorithm
-                ),
-            });
-        }
-        learner.model = learner.transform.unfold(&loaded, &m.obs_norm)?;
-        learner.opt = AdamW::new(learner.model.store.vars(), m.progress.lr, cfg.weight_decay)?;
-        checkpoint::load_optimizer(
-            &ck_dir,
-            "last",
-            &mut learner.opt,
-            m.progress.optimizer_steps,
-            &device,
-        )?;
-        learner.norm = m.obs_norm.clone();
-        start = m.progress.completed;
-        env_steps = m.progress.env_steps;
-        best = m.progress.best_success.map(|s| (s, start));
-        // Fresh random streams for the continued run.
-        learner.rng = nn::rng(seed.wrapping_add(1).wrapping_add(start as u64 * 7919));
-        learner.bc_rng = nn::rng(seed.wrapping_add(2).wrapping_add(start as u64 * 7919));
-        meta.progress = m.progress;
-        tracing::info!(iteration = start, "resuming PPO");
-    }
-    let mut log = CsvLog::open(&out.join("log.csv"), resume && start > 0)?;
-    let t0 = std::time::Instant::now();
-    // `last` with the optimiser state, for `--resume`.
-    let save_last = |model: &ActorCritic, meta: &CheckpointMeta, opt: &AdamW| {
-        checkpoint::save(&ck_dir, "last", model, meta, Some(opt))
-    };
-    let success_of = |spec: &TaskSpec, learner: &PpoLearner| -> Result<f64> {
-        let mut ensemble = eval::ChunkEnsemble::new(chunk, ad, cfg.eval_episodes);
-        let rep = eval::evaluate(
+    let settings = RunSettings {
+        out,
+        steps: cfg.iterations,
+        eval_every: cfg.eval_every,
+        save_every: cfg.save_every,
+        numbered: "iter",
+        resume,
+        device,
+        stop,
+        evaluation: spec.map(|spec| Evaluation {
             spec,
-            &cfg.obs_keys,
-            cfg.eval_episodes,
-            seed ^ 0x5eed,
-            cfg.threads,
-            None,
-            |active, rows| ensemble.step(active, &learner.mean_env_actions(rows)?),
-        )?;
-        Ok(rep.success.rate)
+            obs_keys: cfg.obs_keys.clone(),
+            episodes: cfg.eval_episodes,
+            seed,
+            threads: cfg.threads,
+            chunk,
+            act_dim: ad,
+        }),
     };
-    // A warm start is scored before any update (logged as iteration 0), so
-    // `best` is never worse, on the trainer's evaluation, than the policy
-    // the run started from.
-    if let Some(spec) = spec
-        .as_ref()
-        .filter(|_| cfg.warm_start.is_some() && start == 0 && cfg.eval_every > 0)
-    {
-        let rate = success_of(spec, &learner)?;
-        best = Some((rate, 0));
-        meta.progress.best_success = Some(rate);
-        checkpoint::save(&ck_dir, "best", &learner.saved_model()?, &meta, None)?;
-        log.write(&LogRow {
-            iteration: 0,
-            eval_success: Some(rate),
-            seconds: t0.elapsed().as_secs_f64(),
-            ..Default::default()
-        })?;
-    }
-    let mut obs = env.reset()?;
-    let mut ep_ret = vec![0f64; nenv];
-    let all_envs: Vec<usize> = (0..nenv).collect();
-    let mut ensemble = eval::ChunkEnsemble::new(chunk, ad, nenv);
-    let mut summary = PpoSummary {
-        iterations: start,
+    let mut trainer = PpoTrainer {
+        learner,
+        env,
+        warm_start: cfg.warm_start.is_some(),
+        seed,
+        obs: None,
+        ep_ret: vec![0f64; nenv],
+        ensemble: ChunkEnsemble::new(chunk, ad, nenv),
+        env_steps: 0,
+        bc_coef: 0.0,
         mean_rewards: vec![],
         mean_returns: vec![],
-        best_success: best,
-        last_checkpoint: PathBuf::new(),
-        interrupted: false,
-        steps_per_s: 0.0,
-        rollout_steps_per_s: 0.0,
-        update_samples_per_s: 0.0,
         diverged_episodes: 0,
+        steps_this_run: 0,
+        rollout_s: 0.0,
+        update_s: 0.0,
     };
-    let mut steps_this_run = 0u64;
-    let (mut rollout_s, mut update_s) = (0f64, 0f64);
-    let gamma = cfg.gamma as f32;
-    for it in start + 1..=cfg.iterations {
-        if stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed)) {
-            summary.interrupted = true;
-            break;
-        }
-        let ti = std::time::Instant::now();
-        let mut r = Rollout::default();
-        let mut finished: Vec<f64> = vec![];
-        let mut succ = 0usize;
-        let sigma = learner.model.policy.std()?;
-        for _ in 0..cfg.steps_per_env {
-            let (o, a, lp, mu, v) = learner.act(&obs)?;
-            let mut env_a = a.clone();
-            learner.transform.to_env(&learner.norm, &obs, &mut env_a);
-            let b = env.step(&ensemble.step(&all_envs, &env_a)?)?;
-            for e in 0..nenv {
-                let mut rew = b.rewards[e];
-                ep_ret[e] += f64::from(rew);
-                if b.timeouts[e] {
-                    rew += gamma * v[e];
-                }
-                r.rewards.push(rew);
-                r.dones.push(b.dones[e]);
-                if b.dones[e] {
-                    ensemble.reset(e);
-                    summary.diverged_episodes += u64::from(b.diverged[e]);
-                    finished.push(ep_ret[e]);
-                    succ += usize::from(b.successes[e]);
-                    ep_ret[e] = 0.0;
-                }
-                r.sigma.extend_from_slice(&sigma);
-            }
-            r.obs.extend(o);
-            r.actions.extend(a);
-            r.logp.extend(lp);
-            r.mu.extend(mu);
-            r.values.extend(v);
-            obs = b.obs;
-        }
-        let last_v = learner.values(&obs)?;
-        let (ret, adv) = gae(&r.rewards, &r.values, &r.dones, &last_v, cfg.gamma, cfg.lam);
-        let m = adv.iter().map(|&a| f64::from(a)).sum::<f64>() / adv.len() as f64;
-        let var = adv.iter().map(|&a| (f64::from(a) - m).powi(2)).sum::<f64>()
-            / (adv.len().max(2) - 1) as f64;
-        let sd = var.sqrt() + 1e-8;
-        r.advantages = adv
-            .iter()
-            .map(|&a| ((f64::from(a) - m) / sd) as f32)
-            .collect();
-        r.returns = ret;
-        rollout_s += ti.elapsed().as_secs_f64();
-        let tu = std::time::Instant::now();
-        let bc_coef = cfg.bc_coef * cfg.bc_coef_decay.powi(it as i32 - 1);
-        let st = learner.update(&r, bc_coef)?;
-        update_s += tu.elapsed().as_secs_f64();
-        let n_steps = (nenv * cfg.steps_per_env) as u64;
-        env_steps += n_steps;
-        steps_this_run += n_steps;
-        let mean_reward =
-            r.rewards.iter().map(|&x| f64::from(x)).sum::<f64>() / r.rewards.len() as f64;
-        let mean_return =
-            (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
-        summary.mean_rewards.push(mean_reward);
-        summary.mean_returns.push(mean_return);
-        let mut row = LogRow {
-            iteration: it,
-            env_steps: Some(env_steps),
-            train_loss: Some(st.total),
-            surrogate_loss: Some(st.surrogate),
-            value_loss: Some(st.value),
-            entropy: Some(st.entropy),
-            bc_loss: st.bc,
-            bc_coef: learner.demos.is_some().then_some(bc_coef),
-            kl: Some(st.kl),
-            lr: Some(st.lr),
-            mean_reward: Some(mean_reward),
-            mean_return,
-            success: (!finished.is_empty()).then(|| succ as f64 / finished.len() as f64),
-            grad_norm: Some(st.grad_norm),
-            steps_per_s: Some(n_steps as f64 / ti.elapsed().as_secs_f64().max(1e-9)),
-            seconds: t0.elapsed().as_secs_f64(),
-            ..Default::default()
-        };
-        meta.obs_norm = learner.norm.clone();
-        meta.progress.completed = it;
-        meta.progress.env_steps = env_steps;
-        meta.progress.optimizer_steps = learner.opt.t;
-        meta.progress.lr = learner.opt.lr;
-        meta.progress.bc_coef = learner.demos.is_some().then_some(bc_coef);
-        meta.progress.success = None;
-        // The iteration's policy in checkpoint form, folded once for every
-        // file it is saved to.
-        let saved = learner.saved_model()?;
-        if let Some(spec) = spec
-            .as_ref()
-            .filter(|_| cfg.eval_every > 0 && (it % cfg.eval_every == 0 || it == cfg.iterations))
-        {
-            let rate = success_of(spec, &learner)?;
-            row.eval_success = Some(rate);
-            meta.progress.success = Some(rate);
-            if best.is_none_or(|b| rate > b.0) {
-                best = Some((rate, it));
-                meta.progress.best_success = Some(rate);
-                checkpoint::save(&ck_dir, "best", &saved, &meta, None)?;
-            }
-        }
-        if cfg.save_every > 0 && it % cfg.save_every == 0 {
-            checkpoint::save(&ck_dir, &format!("iter_{it:05}"), &saved, &meta, None)?;
-        }
-        summary.last_checkpoint = save_last(&saved, &meta, &learner.opt)?;
-        summary.iterations = it;
-        log.write(&row)?;
-        progress(&row, cfg.iterations);
-    }
-    // Every iteration saved `last`; a run that did none (already complete,
-    // or stopped before its first) saves the state it holds.
-    if summary.iterations == start {
-        summary.last_checkpoint = save_last(&learner.saved_model()?, &meta, &learner.opt)?;
-    }
-    summary.best_success = best;
-    summary.steps_per_s = steps_this_run as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-    summary.rollout_steps_per_s = steps_this_run as f64 / rollout_s.max(1e-9);
-    summary.update_samples_per_s = (steps_this_run * cfg.epochs as u64) as f64 / update_s.max(1e-9);
-    if let Err(e) = super::log::plot_csv(&out.join("log.csv"), &out.join("curves.png")) {
-        tracing::warn!("could not draw curves: {e}");
-    }
-    Ok(summary)
+    let outcome = run::run(&mut trainer, &mut meta, settings, progress)?;
+    let steps = trainer.steps_this_run;
+    Ok(PpoSummary {
+        iterations: outcome.completed,
+        mean_rewards: trainer.mean_rewards,
+        mean_returns: trainer.mean_returns,
+        best_success: outcome.best,
+        last_checkpoint: outcome.last_checkpoint,
+        interrupted: outcome.interrupted,
+        steps_per_s: steps as f64 / outcome.seconds.max(1e-9),
+        rollout_steps_per_s: steps as f64 / trainer.rollout_s.max(1e-9),
+        update_samples_per_s: (steps * cfg.epochs as u64) as f64 / trainer.update_s.max(1e-9),
+        diverged_episodes: trainer.diverged_episodes,
+    })
 }
 
 #[cfg(test)]

@@ -17,10 +17,10 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::checkpoint::Policy;
 use dexbridge::train::config::load_config_over;
 use dexbridge::train::eval::{evaluate_policy, EvalReport};
 use dexbridge::train::log::time_to_best;
+use dexbridge::train::policy::Policy;
 use dexbridge::train::{BcConfig, BcLoss, PpoConfig, TrainError};
 use dexbridge_datasets::curation;
 use serde::{Deserialize, Serialize};

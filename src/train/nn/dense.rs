@@ -1,14 +1,27 @@
-//! The element-wise kernels of a dense layer's forward and backward passes:
-//! the bias and activation applied to a product in place, the activation's
+//! The hidden-layer [`Activation`]s and the element-wise kernels of a dense
+//! layer's forward and backward passes: the bias and activation applied to
+//! a product in place, the activation's
 //! derivative (from the layer's output) multiplied into a gradient in place,
 //! and the column sums that give the bias gradient. On the CPU each is one
 //! pass over the data without allocating; on other devices the same
 //! arithmetic runs as tensor ops.
 
 use candle_core::{CpuStorage, CustomOp1, InplaceOp2, Layout, Shape, Tensor};
+use serde::{Deserialize, Serialize};
 
-use crate::train::config::Activation;
-use crate::train::Result;
+use crate::train::error::Result;
+
+/// Hidden-layer activation of an MLP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// max(0, x).
+    Relu,
+    /// Exponential linear unit with alpha 1.
+    Elu,
+    /// Hyperbolic tangent.
+    Tanh,
+}
 
 /// `z = act(z + b)` row by row, in place; `z` is `(rows, out)` and owned by
 /// the caller, `b` is `(out,)`.
