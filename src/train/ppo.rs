@@ -509,6 +509,7 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
         let mut finished: Vec<f64> = vec![];
         let mut succ = 0usize;
         let learner = &mut self.learner;
+        let ep_ret = &mut self.ep_ret;
         let sigma = learner.model.policy.std()?;
         for _ in 0..cfg.steps_per_env {
             let (o, a, lp, mu, v) = learner.act(&obs)?;
@@ -517,7 +518,7 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
             let b = self.env.step(&self.ensemble.step(&all_envs, &env_a)?)?;
             for e in 0..nenv {
                 let mut rew = b.rewards[e];
-                self.ep_ret[e] += f64::from(rew);
+                ep_ret[e] += f64::from(rew);
                 if b.timeouts[e] {
                     rew += gamma * v[e];
                 }
@@ -526,9 +527,9 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
                 if b.dones[e] {
                     self.ensemble.reset(e);
                     self.diverged_episodes += u64::from(b.diverged[e]);
-                    finished.push(self.ep_ret[e]);
+                    finished.push(ep_ret[e]);
                     succ += usize::from(b.successes[e]);
-                    self.ep_ret[e] = 0.0;
+                    ep_ret[e] = 0.0;
                 }
                 r.sigma.extend_from_slice(&sigma);
             }
