@@ -1,5 +1,5 @@
 //! What can go wrong in the trainers: [`TrainError`], the [`Result`] alias
-//! every module of `train` returns, and [`io_err`], which ties an I/O error
+//! every module of `train` returns, and `io_err`, which ties an I/O error
 //! to its file.
 
 use std::path::PathBuf;
