@@ -3,12 +3,14 @@
 //! teleop, the expert and the trainers drive.
 
 mod env;
+pub mod failure;
 pub mod home;
 mod robot;
 pub mod task;
 mod vec_env;
 
 pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
+pub use failure::FailureMode;
 pub use robot::SERVO_SPEED_LIMIT;
 pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ, MAX_JOINT_SPEED};
 pub use vec_env::{par_episodes, VecEnv};
