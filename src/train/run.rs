@@ -224,6 +224,9 @@ pub fn run<T: Trainer + ?Sized>(
             });
         }
         trainer.restore(&m, &loaded, &ck_dir, "last")?;
+        // The sidecar carries the restored state (PPO's running observation
+        // statistics) even when no step runs before `last` is saved again.
+        trainer.record(meta);
         start = m.progress.completed;
         best = m
             .progress
@@ -344,6 +347,9 @@ mod tests {
         restored: Option<usize>,
         /// Raised after this step.
         stop_after: Option<(usize, StopFlag)>,
+        /// Samples its running statistics have seen (one per step), as
+        /// PPO's observation normaliser: restored and recorded.
+        seen: f64,
     }
 
     fn arch() -> Arch {
@@ -367,6 +373,7 @@ mod tests {
             steps: vec![],
             restored: None,
             stop_after: None,
+            seen: 0.0,
         }
     }
 
@@ -379,11 +386,17 @@ mod tests {
             _: &str,
         ) -> Result<()> {
             self.restored = Some(meta.progress.completed);
+            self.seen = meta.obs_norm.count;
             Ok(())
+        }
+
+        fn record(&self, meta: &mut CheckpointMeta) {
+            meta.obs_norm.count = self.seen;
         }
 
         fn step(&mut self, it: usize) -> Result<Option<Step>> {
             self.steps.push(it);
+            self.seen += 1.0;
             if let Some((at, flag)) = &self.stop_after {
                 flag.store(it >= *at, Ordering::Relaxed);
             }
@@ -505,6 +518,37 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("cannot resume"), "{e}");
+    }
+
+    #[test]
+    fn resuming_a_finished_run_keeps_the_trainers_recorded_state_in_last() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        let mut t = scripted(&[1.0; 3]);
+        run(
+            &mut t,
+            &mut meta(),
+            settings(out, 3, false, None),
+            &mut |_, _| {},
+        )
+        .unwrap();
+        let count = |name| {
+            checkpoint::load_meta(&checkpoint_dir(out), name)
+                .unwrap()
+                .obs_norm
+                .count
+        };
+        assert_eq!(count("last"), 3.0);
+        let mut t = scripted(&[1.0; 3]);
+        let o = run(
+            &mut t,
+            &mut meta(),
+            settings(out, 3, true, None),
+            &mut |_, _| {},
+        )
+        .unwrap();
+        assert_eq!((t.steps.len(), o.completed), (0, 3));
+        assert_eq!(count("last"), 3.0);
     }
 
     #[test]
