@@ -96,6 +96,81 @@ pub enum DatasetError {
         /// The dataset.
         path: PathBuf,
     },
+    /// A group, dataset or attribute the format requires is absent.
+    #[error("{}: {object} is missing", path.display())]
+    Missing {
+        /// The file.
+        path: PathBuf,
+        /// What is absent, e.g. `index/success` or `data attribute env_args`.
+        object: String,
+    },
+    /// A dataset or attribute is stored with a type the format does not use there.
+    #[error("{}: {object} is not {expected}", path.display())]
+    WrongType {
+        /// The file.
+        path: PathBuf,
+        /// The dataset or attribute.
+        object: String,
+        /// What the format stores there, e.g. `a number`.
+        expected: &'static str,
+    },
+    /// A stored value is outside what the format allows (e.g. a boolean byte of 2).
+    #[error("{}: {object} holds {value}, expected {expected}", path.display())]
+    BadValue {
+        /// The file.
+        path: PathBuf,
+        /// Where the value is, naming the demo, e.g. `index/success of demo_3`.
+        object: String,
+        /// The offending value, as text.
+        value: String,
+        /// What is allowed, e.g. `0 or 1`.
+        expected: String,
+    },
+    /// A string (or link name) read from the file is not valid UTF-8.
+    #[error("{}: {object} is not valid UTF-8", path.display())]
+    NotUtf8 {
+        /// The file.
+        path: PathBuf,
+        /// Where the string is, e.g. `index/operator of demo_0`.
+        object: String,
+    },
+    /// A declared shape is malformed, larger than the data the file stores, or
+    /// larger than [`MAX_ELEMENTS`](crate::MAX_ELEMENTS); refused before any allocation.
+    #[error("{}: {object}: shape {shape:?} {problem}", path.display())]
+    BadShape {
+        /// The file.
+        path: PathBuf,
+        /// The dataset or attribute.
+        object: String,
+        /// The declared dimensions.
+        shape: Vec<u64>,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// Two row counts that must agree do not (index columns, index and episode data).
+    #[error("{}: {object} has {rows} rows, but {counted_by} says {expected}", path.display())]
+    RowMismatch {
+        /// The file.
+        path: PathBuf,
+        /// The dataset whose rows were counted.
+        object: String,
+        /// Its rows.
+        rows: u64,
+        /// The count it should have.
+        expected: u64,
+        /// Where that count comes from, e.g. `index attribute count`.
+        counted_by: String,
+    },
+    /// A storage feature this reader refuses (external raw data, virtual datasets).
+    #[error("{}: {object}: {what} is not supported", path.display())]
+    Unsupported {
+        /// The file.
+        path: PathBuf,
+        /// The dataset.
+        object: String,
+        /// The feature.
+        what: &'static str,
+    },
     /// An HDF5 call failed.
     #[error("{}: {context}: {source}", path.display())]
     Hdf5 {

@@ -36,6 +36,7 @@
 //! episode file's attributes by an atomic copy-edit-rename of that file.
 #![warn(missing_docs)]
 
+mod checked;
 pub mod curation;
 mod error;
 mod reader;
@@ -44,6 +45,7 @@ mod schema;
 mod store;
 pub mod synthetic;
 
+pub use checked::MAX_ELEMENTS;
 pub use error::DatasetError;
 pub use hdf5;
 pub use reader::{Dataset, DemoGroup, DemoInfo, Layout, ObsKeyInfo};

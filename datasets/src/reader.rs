@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
+use crate::checked::{self, Shape};
 use crate::error::Ctx;
 use crate::schema::{demo_index, demo_name, EnvArgs, Episode, EpisodeMeta, Matrix};
 pub use crate::store::Layout;
@@ -191,10 +192,7 @@ impl Dataset {
         match self.manifest.layout {
             Layout::Manifest => {
                 let p = store::episode_file(&self.path, d.index);
-                let f = store::open_h5(&p, false).map_err(|e| DatasetError::Corrupt {
-                    path: p.clone(),
-                    detail: e.to_string().lines().next().unwrap_or("").to_string(),
-                })?;
+                let f = store::open_hdf5(&p)?;
                 let group = f
                     .group(store::EPISODE_GROUP)
                     .ctx(&p, "open episode group")?;
@@ -222,27 +220,54 @@ impl Dataset {
         })
     }
 
+    /// Checks a per-step key's shape: within what the file stores (see
+    /// [`MAX_ELEMENTS`](crate::MAX_ELEMENTS)) and one row per step of the
+    /// demo, as the index counts them. Returns the shape and the row width.
+    fn step_shape(&self, demo: &str, key: &str, ds: &hdf5::Dataset) -> Result<(Shape, usize)> {
+        let object = format!("data/{demo}/{key}");
+        let shape = checked::shape(ds, &self.path, &object)?;
+        let steps = self.find(demo)?.num_samples;
+        let bad = |problem: &str| DatasetError::BadShape {
+            path: self.path.clone(),
+            object: object.clone(),
+            shape: shape.dims_u64(),
+            problem: problem.to_string(),
+        };
+        let Some(&rows) = shape.dims.first() else {
+            return Err(bad("is a scalar, not one row per step"));
+        };
+        if rows as u64 != steps {
+            return Err(DatasetError::RowMismatch {
+                path: self.path.clone(),
+                object,
+                rows: rows as u64,
+                expected: steps,
+                counted_by: format!("index/num_samples of {demo}"),
+            });
+        }
+        let width = shape
+            .row_width()
+            .ok_or_else(|| bad("has more elements than 64 bits can count"))?;
+        Ok((shape, width))
+    }
+
     /// Reads an f32 key of one demo (`actions`, `rewards`, `obs/eef_pose`, ...)
-    /// as a matrix (1-D keys give one column).
+    /// as a matrix (1-D keys give one column). The key must have one row per
+    /// step of the demo.
     pub fn read_key(&self, demo: &str, key: &str) -> Result<Matrix> {
         let ds = self.open_key(demo, key)?;
-        let shape = ds.shape();
-        let cols = if shape.len() >= 2 {
-            shape[1..].iter().product()
-        } else {
-            1
-        };
-        let data: Vec<f32> = ds
-            .read_raw()
-            .ctx(&self.path, &format!("read data/{demo}/{key}"))?;
+        let (_, cols) = self.step_shape(demo, key, &ds)?;
+        let (_, data) =
+            checked::read_numbers::<f32>(&ds, &self.path, &format!("data/{demo}/{key}"))?;
         Ok(Matrix::new(cols, data))
     }
 
-    /// Reads a u8 key of one demo (`dones`, flags such as `tracking_stale`).
+    /// Reads a u8 key of one demo (`dones`, flags such as `tracking_stale`),
+    /// one value per step.
     pub fn read_u8(&self, demo: &str, key: &str) -> Result<Vec<u8>> {
         let ds = self.open_key(demo, key)?;
-        ds.read_raw()
-            .ctx(&self.path, &format!("read data/{demo}/{key}"))
+        self.step_shape(demo, key, &ds)?;
+        Ok(checked::read_numbers::<u8>(&ds, &self.path, &format!("data/{demo}/{key}"))?.1)
     }
 
     /// Whether a demo has a key.
@@ -254,14 +279,7 @@ impl Dataset {
     pub fn keys(&self, demo: &str) -> Result<Vec<String>> {
         self.find(demo)?;
         let g = self.demo_group(demo)?;
-        let mut names: Vec<String> = g
-            .datasets()
-            .ctx(&self.path, "list keys")?
-            .iter()
-            .map(|d| d.name().rsplit('/').next().unwrap_or("").to_string())
-            .collect();
-        names.sort();
-        Ok(names)
+        checked::dataset_names(&g, &self.path, &format!("data/{demo}"))
     }
 
     /// Observation keys and widths, read from the first demo (none if empty).
@@ -269,20 +287,19 @@ impl Dataset {
         let Some(first) = self.demos.first() else {
             return Ok(Vec::new());
         };
-        let g = self.demo_group(&first.name)?;
-        let g = g.group("obs").ctx(&self.path, "open obs")?;
+        let demo = &first.name;
+        let g = self.demo_group(demo)?;
+        let object = format!("data/{demo}/obs");
+        let g = checked::group(&g, "obs", &self.path, &object)?;
         let mut out = Vec::new();
-        for d in g.datasets().ctx(&self.path, "list obs")? {
-            let name = d.name().rsplit('/').next().unwrap_or("").to_string();
-            let shape = d.shape();
-            let dim = if shape.len() >= 2 {
-                shape[1..].iter().product()
-            } else {
-                1
-            };
+        for name in checked::dataset_names(&g, &self.path, &object)? {
+            let key = format!("obs/{name}");
+            let ds = g
+                .dataset(&name)
+                .ctx(&self.path, &format!("open data/{demo}/{key}"))?;
+            let (_, dim) = self.step_shape(demo, &key, &ds)?;
             out.push(ObsKeyInfo { name, dim });
         }
-        out.sort_by(|a, b| a.name.cmp(&b.name));
         Ok(out)
     }
 
@@ -298,11 +315,10 @@ impl Dataset {
             ..Default::default()
         };
         for group in ["obs", "next_obs"] {
-            let g = self
-                .demo_group(demo)?
-                .group(group)
-                .ctx(&self.path, &format!("open {group}"))?;
-            for name in g.member_names().ctx(&self.path, "list obs")? {
+            let object = format!("data/{demo}/{group}");
+            let dg = self.demo_group(demo)?;
+            let g = checked::group(&dg, group, &self.path, &object)?;
+            for name in checked::member_names(&g, &self.path, &object)? {
                 let m = self.read_key(demo, &format!("{group}/{name}"))?;
                 if group == "obs" {
                     ep.obs.insert(name, m);

@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 
 use hdf5::types::{FixedAscii, VarLenUnicode};
 
+use crate::checked::{self, MAX_ELEMENTS};
 use crate::error::Ctx;
-use crate::schema::{demo_index, demo_name, EnvArgs, Episode, EpisodeMeta, Matrix};
+use crate::schema::{demo_index, demo_name, EnvArgs, Episode, EpisodeMeta, Matrix, Source};
 use crate::{DatasetError, Result, FORMAT_VERSION};
 
 /// Root attribute holding the format version.
@@ -226,13 +227,19 @@ pub(crate) fn check_version(file: &hdf5::File, path: &Path) -> Result<String> {
             reason,
         });
     }
-    let found: u32 = file
-        .attr(VERSION_ATTR)
-        .and_then(|a| a.read_scalar::<u32>())
-        .map_err(|e| DatasetError::Foreign {
-            path: path.to_path_buf(),
-            reason: format!("unreadable {VERSION_ATTR}: {}", first_line(&e.to_string())),
-        })?;
+    let found: u32 = match checked::attr_num::<u32>(file, VERSION_ATTR, path, "") {
+        Ok(v) => v,
+        Err(DatasetError::Hdf5 { source, .. }) => {
+            return Err(DatasetError::Foreign {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "unreadable {VERSION_ATTR}: {}",
+                    first_line(&source.to_string())
+                ),
+            })
+        }
+        Err(e) => return Err(e),
+    };
     if found != FORMAT_VERSION {
         return Err(DatasetError::Version {
             path: path.to_path_buf(),
@@ -240,7 +247,7 @@ pub(crate) fn check_version(file: &hdf5::File, path: &Path) -> Result<String> {
             supported: FORMAT_VERSION,
         });
     }
-    read_str_attr(file, KIND_ATTR, path)
+    checked::attr_str(file, KIND_ATTR, path, "")
 }
 
 /// Writes a scalar string attribute.
@@ -260,32 +267,6 @@ pub(crate) fn write_attr<T: hdf5::H5Type>(
     value: &T,
 ) -> hdf5::Result<()> {
     loc.new_attr::<T>().create(name)?.write_scalar(value)
-}
-
-/// Reads a scalar string attribute.
-pub(crate) fn read_str_attr(loc: &hdf5::Location, name: &str, path: &Path) -> Result<String> {
-    let v = loc
-        .attr(name)
-        .and_then(|a| a.read_scalar::<VarLenUnicode>())
-        .map_err(|e| DatasetError::Foreign {
-            path: path.to_path_buf(),
-            reason: format!("attribute {name}: {}", first_line(&e.to_string())),
-        })?;
-    Ok(v.as_str().to_string())
-}
-
-/// Reads a scalar attribute.
-pub(crate) fn read_attr<T: hdf5::H5Type>(
-    loc: &hdf5::Location,
-    name: &str,
-    path: &Path,
-) -> Result<T> {
-    loc.attr(name)
-        .and_then(|a| a.read_scalar::<T>())
-        .map_err(|e| DatasetError::Foreign {
-            path: path.to_path_buf(),
-            reason: format!("attribute {name}: {}", first_line(&e.to_string())),
-        })
 }
 
 /// Writes a chunked, compressed 2-D f32 dataset.
@@ -421,24 +402,78 @@ pub(crate) fn write_episode_file(
     })
 }
 
-/// Reads an episode group's metadata and action ranges (used to adopt orphans).
+/// Largest demo number a file may list (2^63 - 1), so that the next one never overflows.
+pub(crate) const MAX_DEMO: u64 = i64::MAX as u64;
+
+/// A `source` string read from `object` as a [`Source`].
+fn parse_source(s: &str, path: &Path, object: &str) -> Result<Source> {
+    s.parse().map_err(|_| DatasetError::BadValue {
+        path: path.to_path_buf(),
+        object: object.to_string(),
+        value: format!("{s:?}"),
+        expected: "teleop, synthetic or policy".into(),
+    })
+}
+
+/// A step count read from `object`, at most [`MAX_ELEMENTS`].
+fn check_steps(n: i128, path: &Path, object: &str) -> Result<u64> {
+    if (0..=i128::from(MAX_ELEMENTS)).contains(&n) {
+        Ok(n as u64)
+    } else {
+        Err(DatasetError::BadValue {
+            path: path.to_path_buf(),
+            object: object.to_string(),
+            value: n.to_string(),
+            expected: format!("a step count from 0 to {MAX_ELEMENTS}"),
+        })
+    }
+}
+
+/// Reads an episode group's metadata and action ranges (used to adopt
+/// orphans); `path` is the episode file, `g` its `demo` group.
 pub(crate) fn read_row_from_group(g: &hdf5::Group, demo: u64, path: &Path) -> Result<IndexRow> {
-    let num_samples = read_attr::<i64>(g, "num_samples", path)?.max(0) as u64;
-    let tags_json = read_str_attr(g, "tags", path)?;
+    let o = EPISODE_GROUP;
+    let num_samples = check_steps(
+        checked::attr_num::<i64>(g, "num_samples", path, o)?.into(),
+        path,
+        &format!("{o} attribute num_samples"),
+    )?;
+    let tags_json = checked::attr_str(g, "tags", path, o)?;
     let meta = EpisodeMeta {
-        success: read_attr::<bool>(g, "success", path)?,
-        source: read_str_attr(g, "source", path)?.parse()?,
-        seed: read_attr::<u64>(g, "seed", path)?,
-        operator: read_str_attr(g, "operator", path)?,
-        created: read_str_attr(g, "created", path)?,
-        duration_s: read_attr::<f64>(g, "duration_s", path)?,
+        success: checked::attr_bool(g, "success", path, o)?,
+        source: parse_source(
+            &checked::attr_str(g, "source", path, o)?,
+            path,
+            &format!("{o} attribute source"),
+        )?,
+        seed: checked::attr_num::<u64>(g, "seed", path, o)?,
+        operator: checked::attr_str(g, "operator", path, o)?,
+        created: checked::attr_str(g, "created", path, o)?,
+        duration_s: checked::attr_num::<f64>(g, "duration_s", path, o)?,
         tags: serde_json::from_str(&tags_json).unwrap_or_default(),
     };
-    let ds = g.dataset("actions").ctx(path, "open actions")?;
-    let shape = ds.shape();
-    let cols = shape.get(1).copied().unwrap_or(1);
-    let data: Vec<f32> = ds.read_raw().ctx(path, "read actions")?;
-    let (action_min, action_max) = col_ranges(&Matrix::new(cols, data));
+    let object = format!("{o}/actions");
+    let ds = checked::dataset(g, "actions", path, &object)?;
+    let (shape, data) = checked::read_numbers::<f32>(&ds, path, &object)?;
+    if shape.dims.len() != 2 {
+        return Err(DatasetError::BadShape {
+            path: path.to_path_buf(),
+            object,
+            shape: shape.dims_u64(),
+            problem: "is not steps x action components".into(),
+        });
+    }
+    let rows = shape.dims[0] as u64;
+    if rows != num_samples {
+        return Err(DatasetError::RowMismatch {
+            path: path.to_path_buf(),
+            object,
+            rows,
+            expected: num_samples,
+            counted_by: format!("{o} attribute num_samples"),
+        });
+    }
+    let (action_min, action_max) = col_ranges(&Matrix::new(shape.dims[1], data));
     Ok(IndexRow {
         demo,
         num_samples,
@@ -622,15 +657,6 @@ pub(crate) fn write_manifest(path: &Path, m: &Manifest) -> Result<()> {
     Ok(())
 }
 
-/// Reads an index string column.
-fn read_strs(idx: &hdf5::Group, name: &str, path: &Path) -> Result<Vec<String>> {
-    let v: Vec<VarLenUnicode> = idx
-        .dataset(name)
-        .and_then(|d| d.read_raw())
-        .ctx(path, &format!("read index/{name}"))?;
-    Ok(v.iter().map(|s| s.as_str().to_string()).collect())
-}
-
 /// Reads the manifest part of an open, version-checked file.
 pub(crate) fn read_manifest(f: &hdf5::File, path: &Path, kind: &str) -> Result<Manifest> {
     let layout = match kind {
@@ -648,85 +674,47 @@ pub(crate) fn read_manifest(f: &hdf5::File, path: &Path, kind: &str) -> Result<M
         reason: reason.to_string(),
     };
     let data = f.group("data").map_err(|_| foreign("no data group"))?;
-    let env_args_json = read_str_attr(&data, "env_args", path)?;
+    let env_args_json = checked::attr_str(&data, "env_args", path, "data")?;
     let env_args: EnvArgs = serde_json::from_str(&env_args_json)
         .map_err(|e| foreign(&format!("env_args is not dexbridge env args: {e}")))?;
+    env_args.validate().map_err(|e| match e {
+        DatasetError::Invalid(msg) => foreign(&format!("env_args: {msg}")),
+        other => other,
+    })?;
     let idx = f.group("index").map_err(|_| foreign("no index group"))?;
-    let count = read_attr::<u64>(&idx, "count", path)? as usize;
-    let mut rows = Vec::with_capacity(count);
-    if count > 0 {
-        let u64s = |name: &str| -> Result<Vec<u64>> {
-            idx.dataset(name)
-                .and_then(|d| d.read_raw::<u64>())
-                .ctx(path, &format!("read index/{name}"))
-        };
-        let demo = u64s("demo")?;
-        let ns = u64s("num_samples")?;
-        let seed = u64s("seed")?;
-        let success: Vec<u8> = idx
-            .dataset("success")
-            .and_then(|d| d.read_raw())
-            .ctx(path, "read index/success")?;
-        let dur: Vec<f64> = idx
-            .dataset("duration_s")
-            .and_then(|d| d.read_raw())
-            .ctx(path, "read index/duration_s")?;
-        let source = read_strs(&idx, "source", path)?;
-        let operator = read_strs(&idx, "operator", path)?;
-        let created = read_strs(&idx, "created", path)?;
-        let tags = read_strs(&idx, "tags", path)?;
-        let amin: Vec<f32> = idx
-            .dataset("action_min")
-            .and_then(|d| d.read_raw())
-            .ctx(path, "read index")?;
-        let amax: Vec<f32> = idx
-            .dataset("action_max")
-            .and_then(|d| d.read_raw())
-            .ctx(path, "read index")?;
-        let a = env_args.env_kwargs.action_layout.len().max(1);
-        let lens = [
-            demo.len(),
-            ns.len(),
-            seed.len(),
-            success.len(),
-            dur.len(),
-            source.len(),
-            operator.len(),
-            created.len(),
-            tags.len(),
-            amin.len() / a,
-            amax.len() / a,
-        ];
-        if lens.iter().any(|&l| l != count) {
-            return Err(foreign("index columns disagree in length"));
-        }
-        for i in 0..count {
-            rows.push(IndexRow {
-                demo: demo[i],
-                num_samples: ns[i],
-                meta: EpisodeMeta {
-                    success: success[i] != 0,
-                    source: source[i].parse()?,
-                    seed: seed[i],
-                    operator: operator[i].clone(),
-                    created: created[i].clone(),
-                    duration_s: dur[i],
-                    tags: serde_json::from_str(&tags[i]).unwrap_or_default(),
-                },
-                action_min: amin[i * a..(i + 1) * a].to_vec(),
-                action_max: amax[i * a..(i + 1) * a].to_vec(),
-            });
-        }
-    }
+    let count = checked::attr_num::<u64>(&idx, "count", path, "index")?;
+    let a = env_args.env_kwargs.action_layout.len();
+    let mut rows = read_index(&idx, path, count, a)?;
     rows.sort_by_key(|r| r.demo);
+    if let Some(w) = rows.windows(2).find(|w| w[0].demo == w[1].demo) {
+        return Err(DatasetError::BadValue {
+            path: path.to_path_buf(),
+            object: "index/demo".into(),
+            value: format!("{} twice", demo_name(w[0].demo)),
+            expected: "each demo listed once".into(),
+        });
+    }
     let mut masks = BTreeMap::new();
     if let Ok(mg) = f.group("mask") {
-        for name in mg.member_names().ctx(path, "list masks")? {
-            let v: Vec<MaskStr> = mg
-                .dataset(&name)
-                .and_then(|d| d.read_raw())
-                .ctx(path, &format!("read mask/{name}"))?;
-            masks.insert(name, v.iter().map(|s| s.as_str().to_string()).collect());
+        for name in checked::member_names(&mg, path, "mask")? {
+            let object = format!("mask/{name}");
+            let ds = checked::dataset(&mg, &name, path, &object)?;
+            let (shape, v) = checked::read_strings::<MaskStr>(
+                &ds,
+                path,
+                &object,
+                |s| s.as_bytes(),
+                |i| format!("{object} element {i}"),
+            )?;
+            if shape.dims.len() != 1 {
+                return Err(DatasetError::BadShape {
+                    path: path.to_path_buf(),
+                    object,
+                    shape: shape.dims_u64(),
+                    problem: "is not a list of demo names".into(),
+                });
+            }
+            masks.insert(name, v);
         }
     }
     Ok(Manifest {
@@ -736,6 +724,117 @@ pub(crate) fn read_manifest(f: &hdf5::File, path: &Path, kind: &str) -> Result<M
         masks,
         layout,
     })
+}
+
+/// Reads the `index` group's `count` rows (columns of `a` action components
+/// for the action ranges), checking every column's shape against `count`
+/// before anything is allocated for the rows.
+fn read_index(idx: &hdf5::Group, path: &Path, count: u64, a: usize) -> Result<Vec<IndexRow>> {
+    if count == 0 && !idx.link_exists("demo") {
+        // An empty index has no columns.
+        return Ok(Vec::new());
+    }
+    // Opens a column and checks its rows (and width) against the count.
+    let column = |name: &str, width: Option<usize>| -> Result<(hdf5::Dataset, String)> {
+        let object = format!("index/{name}");
+        let ds = checked::dataset(idx, name, path, &object)?;
+        let shape = checked::shape(&ds, path, &object)?;
+        let rows = shape.dims.first().copied().unwrap_or(0) as u64;
+        let want_rank = if width.is_some() { 2 } else { 1 };
+        if shape.dims.len() != want_rank || (width.is_some() && shape.dims.get(1) != width.as_ref())
+        {
+            return Err(DatasetError::BadShape {
+                path: path.to_path_buf(),
+                object,
+                shape: shape.dims_u64(),
+                problem: match width {
+                    Some(w) => format!("is not demos x {w} action components"),
+                    None => "is not one value per demo".into(),
+                },
+            });
+        }
+        if rows != count {
+            return Err(DatasetError::RowMismatch {
+                path: path.to_path_buf(),
+                object,
+                rows,
+                expected: count,
+                counted_by: "index attribute count".into(),
+            });
+        }
+        Ok((ds, object))
+    };
+    let u64s = |name: &str| -> Result<Vec<u64>> {
+        let (ds, object) = column(name, None)?;
+        Ok(checked::read_numbers::<u64>(&ds, path, &object)?.1)
+    };
+    let demo = u64s("demo")?;
+    // Names a row by its demo in messages.
+    let of = |col: &str, i: usize| match demo.get(i) {
+        Some(&d) => format!("index/{col} of {}", demo_name(d)),
+        None => format!("index/{col} row {i}"),
+    };
+    if let Some(i) = demo.iter().position(|&d| d > MAX_DEMO) {
+        return Err(DatasetError::BadValue {
+            path: path.to_path_buf(),
+            object: format!("index/demo row {i}"),
+            value: demo[i].to_string(),
+            expected: format!("a demo number up to {MAX_DEMO}"),
+        });
+    }
+    let ns = u64s("num_samples")?;
+    for (i, &n) in ns.iter().enumerate() {
+        check_steps(n.into(), path, &of("num_samples", i))?;
+    }
+    let seed = u64s("seed")?;
+    let success = {
+        let (ds, object) = column("success", None)?;
+        checked::read_flags(&ds, path, &object, |i| of("success", i))?.1
+    };
+    let dur = {
+        let (ds, object) = column("duration_s", None)?;
+        checked::read_numbers::<f64>(&ds, path, &object)?.1
+    };
+    let strs = |name: &str| -> Result<Vec<String>> {
+        let (ds, object) = column(name, None)?;
+        Ok(checked::read_strings::<VarLenUnicode>(
+            &ds,
+            path,
+            &object,
+            |s| s.as_bytes(),
+            |i| of(name, i),
+        )?
+        .1)
+    };
+    let source = strs("source")?;
+    let operator = strs("operator")?;
+    let created = strs("created")?;
+    let tags = strs("tags")?;
+    let ranges = |name: &str| -> Result<Vec<f32>> {
+        let (ds, object) = column(name, Some(a))?;
+        Ok(checked::read_numbers::<f32>(&ds, path, &object)?.1)
+    };
+    let amin = ranges("action_min")?;
+    let amax = ranges("action_max")?;
+    let mut rows = Vec::with_capacity(demo.len());
+    for i in 0..demo.len() {
+        rows.push(IndexRow {
+            demo: demo[i],
+            num_samples: ns[i],
+            meta: EpisodeMeta {
+                success: success[i],
+                source: parse_source(&source[i], path, &of("source", i))?,
+                seed: seed[i],
+                operator: operator[i].clone(),
+                created: created[i].clone(),
+                duration_s: dur[i],
+                tags: serde_json::from_str(&tags[i]).unwrap_or_default(),
+            },
+            action_min: amin[i * a..(i + 1) * a].to_vec(),
+            action_max: amax[i * a..(i + 1) * a].to_vec(),
+        });
+    }
+    Ok(rows)
 }
 
 /// Opens, checks and reads a manifest or packed file.
@@ -786,7 +885,11 @@ pub(crate) fn recover(path: &Path, m: &mut Manifest) -> Result<usize> {
             let _ = fs::remove_file(e.path());
             continue;
         }
-        let Some(n) = name.strip_suffix(".h5").and_then(demo_index) else {
+        let Some(n) = name
+            .strip_suffix(".h5")
+            .and_then(demo_index)
+            .filter(|&n| n <= MAX_DEMO)
+        else {
             continue;
         };
         if listed.contains(&n) {
