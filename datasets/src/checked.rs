@@ -445,3 +445,105 @@ pub(crate) fn dataset_names(g: &hdf5::Group, path: &Path, object: &str) -> Resul
     out.sort();
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn booleans_are_bytes_0_or_1() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("b.h5");
+        let f = hdf5::File::create(&p).unwrap();
+        let g = f.create_group("demo").unwrap();
+        for (name, b) in [("f", 0u8), ("t", 1), ("two", 2), ("ff", 255)] {
+            g.new_attr::<BoolByte>()
+                .create(name)
+                .unwrap()
+                .write_scalar(&BoolByte(b))
+                .unwrap();
+        }
+        g.new_attr::<i64>()
+            .create("int")
+            .unwrap()
+            .write_scalar(&1i64)
+            .unwrap();
+        g.new_attr::<f32>()
+            .create("float")
+            .unwrap()
+            .write_scalar(&1f32)
+            .unwrap();
+        assert!(!attr_bool(&g, "f", &p, "demo").unwrap());
+        assert!(attr_bool(&g, "t", &p, "demo").unwrap());
+        assert!(attr_bool(&g, "int", &p, "demo").unwrap());
+        let e = attr_bool(&g, "two", &p, "demo").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "{}: demo attribute two holds 2, expected 0 or 1 (a boolean)",
+                p.display()
+            )
+        );
+        assert!(matches!(
+            attr_bool(&g, "ff", &p, "demo"),
+            Err(DatasetError::BadValue { .. })
+        ));
+        assert!(matches!(
+            attr_bool(&g, "float", &p, "demo"),
+            Err(DatasetError::WrongType { .. })
+        ));
+        assert!(matches!(
+            attr_bool(&g, "nope", &p, "demo"),
+            Err(DatasetError::Missing { .. })
+        ));
+        // A boolean is not a number, nor a string.
+        assert!(matches!(
+            attr_num::<u64>(&g, "t", &p, "demo"),
+            Err(DatasetError::WrongType { .. })
+        ));
+        assert!(matches!(
+            attr_str(&g, "int", &p, "demo"),
+            Err(DatasetError::WrongType { .. })
+        ));
+    }
+
+    #[test]
+    fn shape_checks_multiply_with_care() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.h5");
+        let f = hdf5::File::create(&p).unwrap();
+        let good = f.new_dataset::<f32>().shape((4, 3)).create("good").unwrap();
+        good.write_raw(&[0f32; 12]).unwrap();
+        assert_eq!(
+            shape(&good, &p, "good").unwrap(),
+            Shape {
+                dims: vec![4, 3],
+                elements: 12
+            }
+        );
+        // No data written: contiguous storage is never allocated.
+        let empty = f
+            .new_dataset::<f32>()
+            .shape((4, 3))
+            .create("empty")
+            .unwrap();
+        assert!(matches!(
+            shape(&empty, &p, "empty"),
+            Err(DatasetError::BadShape { .. })
+        ));
+        // Dimensions whose product overflows 64 bits.
+        // (the `hdf5` crate itself would overflow declaring it: resize instead)
+        let big = f
+            .new_dataset::<u8>()
+            .shape(hdf5::SimpleExtents::resizable([1, 1024]))
+            .chunk((1, 1024))
+            .create("big")
+            .unwrap();
+        big.resize((1usize << 40, 1usize << 30)).unwrap();
+        let e = shape(&big, &p, "big").unwrap_err();
+        assert!(e.to_string().contains("more elements than 64 bits"), "{e}");
+        // A zero-row dataset is fine even with wide rows.
+        let none = f.new_dataset::<u8>().shape((0, 5)).create("none").unwrap();
+        assert_eq!(shape(&none, &p, "none").unwrap().elements, 0);
+    }
+}
