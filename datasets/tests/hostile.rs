@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use dexbridge_datasets::curation;
+use dexbridge_datasets::hdf5;
 use dexbridge_datasets::{Dataset, DatasetError, Recorder};
 
 mod corpus;
@@ -80,4 +81,40 @@ fn an_orphan_whose_success_byte_is_2_is_not_adopted() {
     // A well-formed orphan beside it is still adopted.
     std::fs::copy(corpus::episode(&p, 1), corpus::episode(&p, 3)).unwrap();
     assert_eq!(Recorder::open(&p).unwrap().len(), 3);
+}
+
+#[test]
+fn a_link_name_that_is_not_utf8_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = corpus::good(dir.path());
+    {
+        let f = corpus::rw(&p);
+        let m = f.group("mask").unwrap();
+        m.new_dataset::<hdf5::types::FixedAscii<32>>()
+            .shape(0)
+            .create("ok")
+            .unwrap();
+        let id = m.id();
+        // SAFETY: `id` is the open mask group; both names are NUL-terminated.
+        let r = hdf5::sync::sync(|| unsafe {
+            hdf5_sys::h5l::H5Lcreate_hard(
+                id,
+                c"ok".as_ptr(),
+                id,
+                c"tr\xffin".as_ptr(),
+                hdf5_sys::h5p::H5P_DEFAULT,
+                hdf5_sys::h5p::H5P_DEFAULT,
+            )
+        });
+        assert!(r >= 0);
+    }
+    let before = corpus::snapshot(dir.path());
+    let e = Dataset::open(&p).err().unwrap();
+    assert!(matches!(e, DatasetError::NotUtf8 { .. }), "{e:?}");
+    assert!(
+        e.to_string()
+            .ends_with("d.h5: a link name in mask is not valid UTF-8"),
+        "{e}"
+    );
+    assert!(corpus::snapshot(dir.path()) == before);
 }

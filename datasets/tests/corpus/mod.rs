@@ -289,6 +289,20 @@ pub fn build(dir: &Path) -> Vec<Case> {
         },
     );
     add(
+        "obs_external_link",
+        true,
+        "d.h5: data/demo_0/obs/elsewhere: a soft or external link is not supported",
+        |e| matches!(e, DatasetError::Unsupported { .. }),
+        &|p| {
+            let f = rw(&episode(p, 0));
+            f.group("demo/obs")
+                .unwrap()
+                .link_external("demo_1.h5", "/demo/obs/arm_joint_pos", "elsewhere")
+                .unwrap();
+            p.to_path_buf()
+        },
+    );
+    add(
         "index_count_disagrees",
         true,
         "d.h5: index/demo has 2 rows, but index attribute count says 3",
