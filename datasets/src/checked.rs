@@ -236,20 +236,22 @@ impl Shape {
     }
 }
 
-/// Opens dataset `name` of `g`; `object` is its full name for messages.
-pub(crate) fn dataset(
+/// Opens dataset `name` of `g` and checks its shape (see [`check`]);
+/// `object` is its full name for messages.
+pub(crate) fn dataset<'p>(
     g: &hdf5::Group,
     name: &str,
-    path: &Path,
+    path: &'p Path,
     object: &str,
-) -> Result<hdf5::Dataset> {
+) -> Result<Checked<'p>> {
     if !g.link_exists(name) {
         return Err(DatasetError::Missing {
             path: path.to_path_buf(),
             object: object.to_string(),
         });
     }
-    g.dataset(name).ctx(path, &format!("open {object}"))
+    let ds = g.dataset(name).ctx(path, &format!("open {object}"))?;
+    check(ds, path, object)
 }
 
 /// Opens subgroup `name` of `g`; `object` is its full name for messages.
@@ -263,11 +265,21 @@ pub(crate) fn group(g: &hdf5::Group, name: &str, path: &Path, object: &str) -> R
     g.group(name).ctx(path, &format!("open {object}"))
 }
 
+/// A dataset whose declared shape passed [`check`]; data is read only through it.
+pub(crate) struct Checked<'p> {
+    ds: hdf5::Dataset,
+    path: &'p Path,
+    object: String,
+    /// The checked shape.
+    pub shape: Shape,
+}
+
 /// Checks a dataset's declared shape before anything is read: the element
 /// count (checked multiplication) is at most [`MAX_ELEMENTS`], the bytes it
 /// implies fit in what the file stores for the dataset (times
 /// [`MAX_COMPRESSION`] for chunked data), and the data lies in this file.
-pub(crate) fn shape(ds: &hdf5::Dataset, path: &Path, object: &str) -> Result<Shape> {
+/// `object` names it in messages.
+pub(crate) fn check<'p>(ds: hdf5::Dataset, path: &'p Path, object: &str) -> Result<Checked<'p>> {
     let space = ds
         .space()
         .ctx(path, &format!("read the shape of {object}"))?;
@@ -336,70 +348,89 @@ pub(crate) fn shape(ds: &hdf5::Dataset, path: &Path, object: &str) -> Result<Sha
             what: "raw data outside this file (external storage)",
         });
     }
-    Ok(Shape {
-        dims,
-        // At most MAX_ELEMENTS, which fits usize on every supported target.
-        elements: elements as usize,
+    Ok(Checked {
+        ds,
+        path,
+        object: object.to_string(),
+        shape: Shape {
+            dims,
+            // At most MAX_ELEMENTS, which fits usize on every supported target.
+            elements: elements as usize,
+        },
     })
 }
 
-/// Reads a whole numeric dataset after checking its shape and type.
-pub(crate) fn read_numbers<T: H5Type>(
-    ds: &hdf5::Dataset,
-    path: &Path,
-    object: &str,
-) -> Result<(Shape, Vec<T>)> {
-    let s = shape(ds, path, object)?;
-    check_type(ds, Want::Number, path, object)?;
-    let v: Vec<T> = ds.read_raw().ctx(path, &format!("read {object}"))?;
-    Ok((s, v))
-}
+impl Checked<'_> {
+    /// The dataset's name in messages.
+    pub fn object(&self) -> &str {
+        &self.object
+    }
 
-/// Reads a whole boolean dataset (bytes 0 or 1); `label(i)` names element `i`
-/// in messages.
-pub(crate) fn read_flags(
-    ds: &hdf5::Dataset,
-    path: &Path,
-    object: &str,
-    label: impl Fn(usize) -> String,
-) -> Result<(Shape, Vec<bool>)> {
-    let s = shape(ds, path, object)?;
-    let ctx = format!("read {object}");
-    let raw: Vec<i64> = match check_type(ds, Want::Flag, path, object)? {
-        Stored::BoolEnum => ds
-            .read_raw::<BoolByte>()
-            .ctx(path, &ctx)?
-            .into_iter()
-            .map(|b| i64::from(b.0))
-            .collect(),
-        Stored::Other => ds.read_raw::<i64>().ctx(path, &ctx)?,
-    };
-    let v = raw
-        .into_iter()
-        .enumerate()
-        .map(|(i, v)| to_bool(v, path, &label(i)))
-        .collect::<Result<_>>()?;
-    Ok((s, v))
-}
+    /// Rows (the first dimension; 0 for a scalar).
+    pub fn rows(&self) -> u64 {
+        self.shape.dims.first().copied().unwrap_or(0) as u64
+    }
 
-/// Reads a whole string dataset as `S` (a variable- or fixed-length string
-/// type), checking that every element is UTF-8; `label(i)` names element `i`.
-pub(crate) fn read_strings<S: H5Type>(
-    ds: &hdf5::Dataset,
-    path: &Path,
-    object: &str,
-    bytes: impl Fn(&S) -> &[u8],
-    label: impl Fn(usize) -> String,
-) -> Result<(Shape, Vec<String>)> {
-    let s = shape(ds, path, object)?;
-    check_type(ds, Want::Text, path, object)?;
-    let raw: Vec<S> = ds.read_raw().ctx(path, &format!("read {object}"))?;
-    let v = raw
-        .iter()
-        .enumerate()
-        .map(|(i, x)| utf8(bytes(x), path, &label(i)))
-        .collect::<Result<_>>()?;
-    Ok((s, v))
+    /// A [`DatasetError::BadShape`] for this dataset.
+    pub fn bad_shape(&self, problem: impl Into<String>) -> DatasetError {
+        DatasetError::BadShape {
+            path: self.path.to_path_buf(),
+            object: self.object.clone(),
+            shape: self.shape.dims_u64(),
+            problem: problem.into(),
+        }
+    }
+
+    /// Reads all elements as `T` (which may differ from the stored type).
+    fn read<T: H5Type>(&self) -> Result<Vec<T>> {
+        let v: Vec<T> = self
+            .ds
+            .read_raw()
+            .ctx(self.path, &format!("read {}", self.object))?;
+        if v.len() != self.shape.elements {
+            return Err(self.bad_shape(format!("gave {} elements", v.len())));
+        }
+        Ok(v)
+    }
+
+    /// Reads a numeric dataset (HDF5 converts between number types).
+    pub fn numbers<T: H5Type>(&self) -> Result<Vec<T>> {
+        check_type(&self.ds, Want::Number, self.path, &self.object)?;
+        self.read()
+    }
+
+    /// Reads a boolean dataset (bytes 0 or 1); `label(i)` names element `i`
+    /// in messages.
+    pub fn flags(&self, label: impl Fn(usize) -> String) -> Result<Vec<bool>> {
+        let raw: Vec<i64> = match check_type(&self.ds, Want::Flag, self.path, &self.object)? {
+            Stored::BoolEnum => self
+                .read::<BoolByte>()?
+                .into_iter()
+                .map(|b| i64::from(b.0))
+                .collect(),
+            Stored::Other => self.read::<i64>()?,
+        };
+        raw.into_iter()
+            .enumerate()
+            .map(|(i, v)| to_bool(v, self.path, &label(i)))
+            .collect()
+    }
+
+    /// Reads a string dataset as `S` (a variable- or fixed-length string
+    /// type whose bytes `bytes` gives), checking that every element is UTF-8;
+    /// `label(i)` names element `i` in messages.
+    pub fn strings<S: H5Type>(
+        &self,
+        bytes: impl Fn(&S) -> &[u8],
+        label: impl Fn(usize) -> String,
+    ) -> Result<Vec<String>> {
+        check_type(&self.ds, Want::Text, self.path, &self.object)?;
+        self.read::<S>()?
+            .iter()
+            .enumerate()
+            .map(|(i, x)| utf8(bytes(x), self.path, &label(i)))
+            .collect()
+    }
 }
 
 /// The names of the links in group `g` (`object` names it), each checked to
@@ -515,7 +546,7 @@ mod tests {
         let good = f.new_dataset::<f32>().shape((4, 3)).create("good").unwrap();
         good.write_raw(&[0f32; 12]).unwrap();
         assert_eq!(
-            shape(&good, &p, "good").unwrap(),
+            check(good, &p, "good").unwrap().shape,
             Shape {
                 dims: vec![4, 3],
                 elements: 12
@@ -528,7 +559,7 @@ mod tests {
             .create("empty")
             .unwrap();
         assert!(matches!(
-            shape(&empty, &p, "empty"),
+            check(empty, &p, "empty").map(|c| c.shape),
             Err(DatasetError::BadShape { .. })
         ));
         // Dimensions whose product overflows 64 bits.
@@ -540,10 +571,10 @@ mod tests {
             .create("big")
             .unwrap();
         big.resize((1usize << 40, 1usize << 30)).unwrap();
-        let e = shape(&big, &p, "big").unwrap_err();
+        let e = check(big, &p, "big").err().unwrap();
         assert!(e.to_string().contains("more elements than 64 bits"), "{e}");
         // A zero-row dataset is fine even with wide rows.
         let none = f.new_dataset::<u8>().shape((0, 5)).create("none").unwrap();
-        assert_eq!(shape(&none, &p, "none").unwrap().elements, 0);
+        assert_eq!(check(none, &p, "none").unwrap().shape.elements, 0);
     }
 }

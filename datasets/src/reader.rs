@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
-use crate::checked::{self, Shape};
+use crate::checked;
 use crate::error::Ctx;
 use crate::schema::{demo_index, demo_name, EnvArgs, Episode, EpisodeMeta, Matrix};
 pub use crate::store::Layout;
@@ -220,54 +220,51 @@ impl Dataset {
         })
     }
 
-    /// Checks a per-step key's shape: within what the file stores (see
-    /// [`MAX_ELEMENTS`](crate::MAX_ELEMENTS)) and one row per step of the
-    /// demo, as the index counts them. Returns the shape and the row width.
-    fn step_shape(&self, demo: &str, key: &str, ds: &hdf5::Dataset) -> Result<(Shape, usize)> {
-        let object = format!("data/{demo}/{key}");
-        let shape = checked::shape(ds, &self.path, &object)?;
+    /// Checks the shape of per-step key `key` (dataset `ds`) of a demo:
+    /// within what the file stores (see [`MAX_ELEMENTS`](crate::MAX_ELEMENTS))
+    /// and one row per step, as the index counts them. Returns it with its
+    /// row width.
+    fn step_key(
+        &self,
+        demo: &str,
+        key: &str,
+        ds: hdf5::Dataset,
+    ) -> Result<(checked::Checked<'_>, usize)> {
+        let ds = checked::check(ds, &self.path, &format!("data/{demo}/{key}"))?;
         let steps = self.find(demo)?.num_samples;
-        let bad = |problem: &str| DatasetError::BadShape {
-            path: self.path.clone(),
-            object: object.clone(),
-            shape: shape.dims_u64(),
-            problem: problem.to_string(),
-        };
-        let Some(&rows) = shape.dims.first() else {
-            return Err(bad("is a scalar, not one row per step"));
-        };
-        if rows as u64 != steps {
+        if ds.shape.dims.is_empty() {
+            return Err(ds.bad_shape("is a scalar, not one row per step"));
+        }
+        if ds.rows() != steps {
             return Err(DatasetError::RowMismatch {
                 path: self.path.clone(),
-                object,
-                rows: rows as u64,
+                object: ds.object().to_string(),
+                rows: ds.rows(),
                 expected: steps,
                 counted_by: format!("index/num_samples of {demo}"),
             });
         }
-        let width = shape
+        let width = ds
+            .shape
             .row_width()
-            .ok_or_else(|| bad("has more elements than 64 bits can count"))?;
-        Ok((shape, width))
+            .ok_or_else(|| ds.bad_shape("has more elements than 64 bits can count"))?;
+        Ok((ds, width))
     }
 
     /// Reads an f32 key of one demo (`actions`, `rewards`, `obs/eef_pose`, ...)
     /// as a matrix (1-D keys give one column). The key must have one row per
     /// step of the demo.
     pub fn read_key(&self, demo: &str, key: &str) -> Result<Matrix> {
-        let ds = self.open_key(demo, key)?;
-        let (_, cols) = self.step_shape(demo, key, &ds)?;
-        let (_, data) =
-            checked::read_numbers::<f32>(&ds, &self.path, &format!("data/{demo}/{key}"))?;
-        Ok(Matrix::new(cols, data))
+        let (ds, cols) = self.step_key(demo, key, self.open_key(demo, key)?)?;
+        Ok(Matrix::new(cols, ds.numbers::<f32>()?))
     }
 
     /// Reads a u8 key of one demo (`dones`, flags such as `tracking_stale`),
     /// one value per step.
     pub fn read_u8(&self, demo: &str, key: &str) -> Result<Vec<u8>> {
-        let ds = self.open_key(demo, key)?;
-        self.step_shape(demo, key, &ds)?;
-        Ok(checked::read_numbers::<u8>(&ds, &self.path, &format!("data/{demo}/{key}"))?.1)
+        self.step_key(demo, key, self.open_key(demo, key)?)?
+            .0
+            .numbers::<u8>()
     }
 
     /// Whether a demo has a key.
@@ -288,16 +285,16 @@ impl Dataset {
             return Ok(Vec::new());
         };
         let demo = &first.name;
-        let g = self.demo_group(demo)?;
         let object = format!("data/{demo}/obs");
-        let g = checked::group(&g, "obs", &self.path, &object)?;
+        let dg = self.demo_group(demo)?;
+        let g = checked::group(&dg, "obs", &self.path, &object)?;
         let mut out = Vec::new();
         for name in checked::dataset_names(&g, &self.path, &object)? {
             let key = format!("obs/{name}");
             let ds = g
                 .dataset(&name)
                 .ctx(&self.path, &format!("open data/{demo}/{key}"))?;
-            let (_, dim) = self.step_shape(demo, &key, &ds)?;
+            let (_, dim) = self.step_key(demo, &key, ds)?;
             out.push(ObsKeyInfo { name, dim });
         }
         Ok(out)

@@ -452,28 +452,20 @@ pub(crate) fn read_row_from_group(g: &hdf5::Group, demo: u64, path: &Path) -> Re
         duration_s: checked::attr_num::<f64>(g, "duration_s", path, o)?,
         tags: serde_json::from_str(&tags_json).unwrap_or_default(),
     };
-    let object = format!("{o}/actions");
-    let ds = checked::dataset(g, "actions", path, &object)?;
-    let (shape, data) = checked::read_numbers::<f32>(&ds, path, &object)?;
-    if shape.dims.len() != 2 {
-        return Err(DatasetError::BadShape {
-            path: path.to_path_buf(),
-            object,
-            shape: shape.dims_u64(),
-            problem: "is not steps x action components".into(),
-        });
-    }
-    let rows = shape.dims[0] as u64;
-    if rows != num_samples {
+    let actions = checked::dataset(g, "actions", path, &format!("{o}/actions"))?;
+    let &[rows, cols] = actions.shape.dims.as_slice() else {
+        return Err(actions.bad_shape("is not steps x action components"));
+    };
+    if rows as u64 != num_samples {
         return Err(DatasetError::RowMismatch {
             path: path.to_path_buf(),
-            object,
-            rows,
+            object: actions.object().to_string(),
+            rows: rows as u64,
             expected: num_samples,
             counted_by: format!("{o} attribute num_samples"),
         });
     }
-    let (action_min, action_max) = col_ranges(&Matrix::new(shape.dims[1], data));
+    let (action_min, action_max) = col_ranges(&Matrix::new(cols, actions.numbers::<f32>()?));
     Ok(IndexRow {
         demo,
         num_samples,
@@ -699,21 +691,10 @@ pub(crate) fn read_manifest(f: &hdf5::File, path: &Path, kind: &str) -> Result<M
         for name in checked::member_names(&mg, path, "mask")? {
             let object = format!("mask/{name}");
             let ds = checked::dataset(&mg, &name, path, &object)?;
-            let (shape, v) = checked::read_strings::<MaskStr>(
-                &ds,
-                path,
-                &object,
-                |s| s.as_bytes(),
-                |i| format!("{object} element {i}"),
-            )?;
-            if shape.dims.len() != 1 {
-                return Err(DatasetError::BadShape {
-                    path: path.to_path_buf(),
-                    object,
-                    shape: shape.dims_u64(),
-                    problem: "is not a list of demo names".into(),
-                });
+            if ds.shape.dims.len() != 1 {
+                return Err(ds.bad_shape("is not a list of demo names"));
             }
+            let v = ds.strings::<MaskStr>(|s| s.as_bytes(), |i| format!("{object} element {i}"))?;
             masks.insert(name, v);
         }
     }
@@ -735,39 +716,31 @@ fn read_index(idx: &hdf5::Group, path: &Path, count: u64, a: usize) -> Result<Ve
         return Ok(Vec::new());
     }
     // Opens a column and checks its rows (and width) against the count.
-    let column = |name: &str, width: Option<usize>| -> Result<(hdf5::Dataset, String)> {
-        let object = format!("index/{name}");
-        let ds = checked::dataset(idx, name, path, &object)?;
-        let shape = checked::shape(&ds, path, &object)?;
-        let rows = shape.dims.first().copied().unwrap_or(0) as u64;
-        let want_rank = if width.is_some() { 2 } else { 1 };
-        if shape.dims.len() != want_rank || (width.is_some() && shape.dims.get(1) != width.as_ref())
-        {
-            return Err(DatasetError::BadShape {
-                path: path.to_path_buf(),
-                object,
-                shape: shape.dims_u64(),
-                problem: match width {
-                    Some(w) => format!("is not demos x {w} action components"),
-                    None => "is not one value per demo".into(),
-                },
-            });
+    let column = |name: &str, width: Option<usize>| -> Result<checked::Checked> {
+        let ds = checked::dataset(idx, name, path, &format!("index/{name}"))?;
+        let dims = &ds.shape.dims;
+        let shape_ok = match width {
+            None => dims.len() == 1,
+            Some(w) => dims.len() == 2 && dims[1] == w,
+        };
+        if !shape_ok {
+            return Err(ds.bad_shape(match width {
+                Some(w) => format!("is not demos x {w} action components"),
+                None => "is not one value per demo".into(),
+            }));
         }
-        if rows != count {
+        if ds.rows() != count {
             return Err(DatasetError::RowMismatch {
                 path: path.to_path_buf(),
-                object,
-                rows,
+                object: ds.object().to_string(),
+                rows: ds.rows(),
                 expected: count,
                 counted_by: "index attribute count".into(),
             });
         }
-        Ok((ds, object))
+        Ok(ds)
     };
-    let u64s = |name: &str| -> Result<Vec<u64>> {
-        let (ds, object) = column(name, None)?;
-        Ok(checked::read_numbers::<u64>(&ds, path, &object)?.1)
-    };
+    let u64s = |name: &str| -> Result<Vec<u64>> { column(name, None)?.numbers::<u64>() };
     let demo = u64s("demo")?;
     // Names a row by its demo in messages.
     let of = |col: &str, i: usize| match demo.get(i) {
@@ -787,33 +760,16 @@ fn read_index(idx: &hdf5::Group, path: &Path, count: u64, a: usize) -> Result<Ve
         check_steps(n.into(), path, &of("num_samples", i))?;
     }
     let seed = u64s("seed")?;
-    let success = {
-        let (ds, object) = column("success", None)?;
-        checked::read_flags(&ds, path, &object, |i| of("success", i))?.1
-    };
-    let dur = {
-        let (ds, object) = column("duration_s", None)?;
-        checked::read_numbers::<f64>(&ds, path, &object)?.1
-    };
+    let success = column("success", None)?.flags(|i| of("success", i))?;
+    let dur = column("duration_s", None)?.numbers::<f64>()?;
     let strs = |name: &str| -> Result<Vec<String>> {
-        let (ds, object) = column(name, None)?;
-        Ok(checked::read_strings::<VarLenUnicode>(
-            &ds,
-            path,
-            &object,
-            |s| s.as_bytes(),
-            |i| of(name, i),
-        )?
-        .1)
+        column(name, None)?.strings::<VarLenUnicode>(|s| s.as_bytes(), |i| of(name, i))
     };
     let source = strs("source")?;
     let operator = strs("operator")?;
     let created = strs("created")?;
     let tags = strs("tags")?;
-    let ranges = |name: &str| -> Result<Vec<f32>> {
-        let (ds, object) = column(name, Some(a))?;
-        Ok(checked::read_numbers::<f32>(&ds, path, &object)?.1)
-    };
+    let ranges = |name: &str| -> Result<Vec<f32>> { column(name, Some(a))?.numbers::<f32>() };
     let amin = ranges("action_min")?;
     let amax = ranges("action_max")?;
     let mut rows = Vec::with_capacity(demo.len());
