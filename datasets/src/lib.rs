@@ -34,6 +34,14 @@
 //!
 //! Tags are authoritative in the manifest index and mirrored into the
 //! episode file's attributes by an atomic copy-edit-rename of that file.
+//!
+//! # Untrusted files
+//!
+//! Files are read as untrusted input: booleans are read as bytes (0 or 1),
+//! strings must be UTF-8, and every dataset's declared shape is checked
+//! against what the file stores and [`MAX_ELEMENTS`] before it is read, so a
+//! malformed file gives a one-line [`DatasetError`] naming the file and the
+//! object instead of a panic, an abort or a huge allocation.
 #![warn(missing_docs)]
 
 mod checked;
