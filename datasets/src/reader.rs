@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
+use crate::checked;
 use crate::error::Ctx;
 use crate::schema::{demo_index, demo_name, EnvArgs, Episode, EpisodeMeta, Matrix};
 pub use crate::store::Layout;
@@ -191,10 +192,7 @@ impl Dataset {
         match self.manifest.layout {
             Layout::Manifest => {
                 let p = store::episode_file(&self.path, d.index);
-                let f = store::open_h5(&p, false).map_err(|e| DatasetError::Corrupt {
-                    path: p.clone(),
-                    detail: e.to_string().lines().next().unwrap_or("").to_string(),
-                })?;
+                let f = store::open_hdf5(&p)?;
                 let group = f
                     .group(store::EPISODE_GROUP)
                     .ctx(&p, "open episode group")?;
@@ -222,27 +220,51 @@ impl Dataset {
         })
     }
 
-    /// Reads an f32 key of one demo (`actions`, `rewards`, `obs/eef_pose`, ...)
-    /// as a matrix (1-D keys give one column).
-    pub fn read_key(&self, demo: &str, key: &str) -> Result<Matrix> {
-        let ds = self.open_key(demo, key)?;
-        let shape = ds.shape();
-        let cols = if shape.len() >= 2 {
-            shape[1..].iter().product()
-        } else {
-            1
-        };
-        let data: Vec<f32> = ds
-            .read_raw()
-            .ctx(&self.path, &format!("read data/{demo}/{key}"))?;
-        Ok(Matrix::new(cols, data))
+    /// Checks the shape of per-step key `key` (dataset `ds`) of a demo:
+    /// within what the file stores (see [`MAX_ELEMENTS`](crate::MAX_ELEMENTS))
+    /// and one row per step, as the index counts them. Returns it with its
+    /// row width.
+    fn step_key(
+        &self,
+        demo: &str,
+        key: &str,
+        ds: hdf5::Dataset,
+    ) -> Result<(checked::Checked<'_>, usize)> {
+        let ds = checked::check(ds, &self.path, &format!("data/{demo}/{key}"))?;
+        let steps = self.find(demo)?.num_samples;
+        if ds.shape.dims.is_empty() {
+            return Err(ds.bad_shape("is a scalar, not one row per step"));
+        }
+        if ds.rows() != steps {
+            return Err(DatasetError::RowMismatch {
+                path: self.path.clone(),
+                object: ds.object().to_string(),
+                rows: ds.rows(),
+                expected: steps,
+                counted_by: format!("index/num_samples of {demo}"),
+            });
+        }
+        let width = ds
+            .shape
+            .row_width()
+            .ok_or_else(|| ds.bad_shape("has more elements than 64 bits can count"))?;
+        Ok((ds, width))
     }
 
-    /// Reads a u8 key of one demo (`dones`, flags such as `tracking_stale`).
+    /// Reads an f32 key of one demo (`actions`, `rewards`, `obs/eef_pose`, ...)
+    /// as a matrix (1-D keys give one column). The key must have one row per
+    /// step of the demo.
+    pub fn read_key(&self, demo: &str, key: &str) -> Result<Matrix> {
+        let (ds, cols) = self.step_key(demo, key, self.open_key(demo, key)?)?;
+        Ok(Matrix::new(cols, ds.numbers::<f32>()?))
+    }
+
+    /// Reads a u8 key of one demo (`dones`, flags such as `tracking_stale`),
+    /// one value per step.
     pub fn read_u8(&self, demo: &str, key: &str) -> Result<Vec<u8>> {
-        let ds = self.open_key(demo, key)?;
-        ds.read_raw()
-            .ctx(&self.path, &format!("read data/{demo}/{key}"))
+        self.step_key(demo, key, self.open_key(demo, key)?)?
+            .0
+            .numbers::<u8>()
     }
 
     /// Whether a demo has a key.
@@ -254,14 +276,7 @@ impl Dataset {
     pub fn keys(&self, demo: &str) -> Result<Vec<String>> {
         self.find(demo)?;
         let g = self.demo_group(demo)?;
-        let mut names: Vec<String> = g
-            .datasets()
-            .ctx(&self.path, "list keys")?
-            .iter()
-            .map(|d| d.name().rsplit('/').next().unwrap_or("").to_string())
-            .collect();
-        names.sort();
-        Ok(names)
+        checked::dataset_names(&g, &self.path, &format!("data/{demo}"))
     }
 
     /// Observation keys and widths, read from the first demo (none if empty).
@@ -269,20 +284,19 @@ impl Dataset {
         let Some(first) = self.demos.first() else {
             return Ok(Vec::new());
         };
-        let g = self.demo_group(&first.name)?;
-        let g = g.group("obs").ctx(&self.path, "open obs")?;
+        let demo = &first.name;
+        let object = format!("data/{demo}/obs");
+        let dg = self.demo_group(demo)?;
+        let g = checked::group(&dg, "obs", &self.path, &object)?;
         let mut out = Vec::new();
-        for d in g.datasets().ctx(&self.path, "list obs")? {
-            let name = d.name().rsplit('/').next().unwrap_or("").to_string();
-            let shape = d.shape();
-            let dim = if shape.len() >= 2 {
-                shape[1..].iter().product()
-            } else {
-                1
-            };
+        for name in checked::dataset_names(&g, &self.path, &object)? {
+            let key = format!("obs/{name}");
+            let ds = g
+                .dataset(&name)
+                .ctx(&self.path, &format!("open data/{demo}/{key}"))?;
+            let (_, dim) = self.step_key(demo, &key, ds)?;
             out.push(ObsKeyInfo { name, dim });
         }
-        out.sort_by(|a, b| a.name.cmp(&b.name));
         Ok(out)
     }
 
@@ -298,11 +312,10 @@ impl Dataset {
             ..Default::default()
         };
         for group in ["obs", "next_obs"] {
-            let g = self
-                .demo_group(demo)?
-                .group(group)
-                .ctx(&self.path, &format!("open {group}"))?;
-            for name in g.member_names().ctx(&self.path, "list obs")? {
+            let object = format!("data/{demo}/{group}");
+            let dg = self.demo_group(demo)?;
+            let g = checked::group(&dg, group, &self.path, &object)?;
+            for name in checked::member_names(&g, &self.path, &object)? {
                 let m = self.read_key(demo, &format!("{group}/{name}"))?;
                 if group == "obs" {
                     ep.obs.insert(name, m);
