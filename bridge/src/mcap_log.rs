@@ -40,11 +40,7 @@ use serde_json::{json, Value};
 
 use crate::clock::now_ns;
 use crate::robot::{action_joints, ACTION_DIM};
-use crate::shm::payload::{
-    CommandMsg, FrameMsg, StepMsg, CMD_CALIBRATED, CMD_HAND_LOST, CMD_HAND_STALE, STEP_DIVERGED,
-    STEP_DONE, STEP_END, STEP_HOLD, STEP_OVERRUN, STEP_RECOVERING, STEP_RESET, STEP_STEP,
-    STEP_SUCCESS, STEP_TIMED_OUT,
-};
+use crate::shm::payload::{CommandFlags, CommandMsg, FrameMsg, StepFlags, StepKind, StepMsg};
 use crate::tracking::frame::{FOREARM_JOINT_NAMES, JOINT_NAMES};
 use crate::tracking::{json as frame_json, Side, TrackingFrame};
 
@@ -354,7 +350,9 @@ impl McapLog {
         )?;
         let scene_due = match self.last_scene_ns {
             None => true,
-            Some(last) => s.kind == STEP_RESET || t.saturating_sub(last) >= SCENE_EVERY_NS,
+            Some(last) => {
+                s.kind() == Some(StepKind::Reset) || t.saturating_sub(last) >= SCENE_EVERY_NS
+            }
         };
         if scene_due {
             self.last_scene_ns = Some(t);
@@ -452,44 +450,11 @@ pub fn frame_of(f: &FrameMsg, side: Side) -> TrackingFrame {
     frame
 }
 
-const CMD_FLAGS: [(u32, &str); 3] = [
-    (CMD_CALIBRATED, "calibrated"),
-    (CMD_HAND_STALE, "hand_stale"),
-    (CMD_HAND_LOST, "hand_lost"),
-];
-
-const STEP_FLAGS: [(u32, &str); 7] = [
-    (STEP_HOLD, "hold"),
-    (STEP_RECOVERING, "recovering"),
-    (STEP_DONE, "done"),
-    (STEP_SUCCESS, "success"),
-    (STEP_TIMED_OUT, "timed_out"),
-    (STEP_OVERRUN, "overrun"),
-    (STEP_DIVERGED, "diverged"),
-];
-
-/// The names of the set bits of `bits` in `table`, then `bit_N` for unknown ones.
-fn flag_names(bits: u32, table: &[(u32, &'static str)]) -> Vec<String> {
-    let mut out: Vec<String> = table
-        .iter()
-        .filter(|(b, _)| bits & b != 0)
-        .map(|(_, n)| n.to_string())
-        .collect();
-    let known = table.iter().fold(0, |a, (b, _)| a | b);
-    for i in 0..32 {
-        if bits & !known & (1 << i) != 0 {
-            out.push(format!("bit_{i}"));
-        }
-    }
-    out
-}
-
-fn step_kind(kind: u32) -> String {
-    match kind {
-        STEP_RESET => "reset".into(),
-        STEP_STEP => "step".into(),
-        STEP_END => "end".into(),
-        k => format!("kind_{k}"),
+/// A step kind's name, or `kind_N` for an unknown wire value `N`.
+fn step_kind(s: &StepMsg) -> String {
+    match s.kind() {
+        Some(k) => k.name().into(),
+        None => format!("kind_{}", s.kind),
     }
 }
 
@@ -498,7 +463,7 @@ fn command_value(c: &CommandMsg) -> Value {
         "seq": c.seq,
         "episode": c.episode,
         "published_ns": c.published_ns,
-        "flags": flag_names(c.flags, &CMD_FLAGS),
+        "flags": c.flags().names(),
         "flag_bits": c.flags,
         "targets": c.targets.to_vec(),
         "frame_seq": c.frame.seq,
@@ -513,8 +478,8 @@ fn step_value(s: &StepMsg) -> Value {
         "episode": s.episode,
         "episode_seed": s.episode_seed,
         "step": s.step,
-        "kind": step_kind(s.kind),
-        "flags": flag_names(s.flags, &STEP_FLAGS),
+        "kind": step_kind(s),
+        "flags": s.flags().names(),
         "flag_bits": s.flags,
         "sim_time_s": s.sim_time_s,
         "reward": s.reward,
@@ -635,7 +600,7 @@ pub mod schemas {
         v
     }
 
-    fn flags(table: &[(u32, &str)]) -> Value {
+    fn flags<F>(table: &[(F, &str)]) -> Value {
         let names: Vec<&str> = table.iter().map(|(_, n)| *n).collect();
         json!({"type": "array", "items": {"type": "string"},
                "description": format!("names of the set flags: {}", names.join(", "))})
@@ -706,7 +671,7 @@ pub mod schemas {
                 "seq": {"type": "integer"},
                 "episode": {"type": "integer"},
                 "published_ns": {"type": "integer", "description": "monotonic stamp (ns)"},
-                "flags": flags(&CMD_FLAGS),
+                "flags": flags(CommandFlags::NAMES),
                 "flag_bits": {"type": "integer"},
                 "targets": numbers(Some(ACTION_DIM), &format!("joint targets (rad): {}", joints.join(", "))),
                 "frame_seq": {"type": "integer"},
@@ -728,8 +693,8 @@ pub mod schemas {
                 "episode": {"type": "integer"},
                 "episode_seed": {"type": "integer"},
                 "step": {"type": "integer"},
-                "kind": {"type": "string", "enum": ["reset", "step", "end"]},
-                "flags": flags(&STEP_FLAGS),
+                "kind": {"type": "string", "enum": StepKind::ALL.map(StepKind::name)},
+                "flags": flags(StepFlags::NAMES),
                 "flag_bits": {"type": "integer"},
                 "sim_time_s": number(),
                 "reward": number(),

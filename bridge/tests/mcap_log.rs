@@ -14,8 +14,7 @@ use dexbridge_bridge::mcap_log::{
     SIM_STATE_TOPIC, TF_TOPIC,
 };
 use dexbridge_bridge::shm::payload::{
-    CommandMsg, FrameMsg, HandMsg, StepMsg, CMD_CALIBRATED, CMD_HAND_STALE, STEP_DONE, STEP_RESET,
-    STEP_STEP, STEP_SUCCESS,
+    CommandFlags, CommandMsg, FrameMsg, HandMsg, StepFlags, StepKind, StepMsg,
 };
 use dexbridge_bridge::source::mcap::McapSource;
 use dexbridge_bridge::source::{FrameSource, Poll};
@@ -80,7 +79,9 @@ fn write_log(path: &Path) -> mcap_log::McapSummary {
         let mut c = CommandMsg::EMPTY;
         c.seq = k as u64 + 1;
         c.published_ns = f.published_ns + 1_000_000;
-        c.flags = CMD_CALIBRATED | if k == 3 { CMD_HAND_STALE } else { 0 };
+        let mut flags = CommandFlags::CALIBRATED;
+        flags.set_if(CommandFlags::HAND_STALE, k == 3);
+        c.flags = flags.bits();
         c.targets = std::array::from_fn(|i| i as f32 * 0.01 + k as f32);
         c.frame = f;
         log.command(&c).expect("command");
@@ -89,12 +90,15 @@ fn write_log(path: &Path) -> mcap_log::McapSummary {
         let mut s = StepMsg::EMPTY;
         s.seq = k as u64 + 1;
         s.step = k as u64;
-        s.kind = if k == 0 { STEP_RESET } else { STEP_STEP };
-        s.flags = if k == STEPS {
-            STEP_DONE | STEP_SUCCESS
+        s.kind = if k == 0 {
+            StepKind::Reset
         } else {
-            0
-        };
+            StepKind::Step
+        }
+        .wire();
+        if k == STEPS {
+            s.flags = (StepFlags::DONE | StepFlags::SUCCESS).bits();
+        }
         s.published_ns = T0 + k as u64 * 10_000_000;
         s.reward = k as f32 * 0.5;
         s.obs_len = 3;

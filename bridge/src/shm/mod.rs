@@ -2,10 +2,16 @@
 //! frames, joint commands and simulator steps, typed endpoints over them,
 //! and the clean-up of resources that dead nodes left behind.
 //!
+//! Control signals (episode resets, clock ticks, the end of a session) and
+//! step outcomes travel as `u32` fields of the messages; [`StepKind`] and
+//! the flag sets ([`FrameFlags`], [`CommandFlags`], [`StepFlags`]) are the
+//! typed views to read and write them.
+//!
 //! Service names are `dexbridge/<session>/<topic>`, so several sessions can
 //! run side by side. Every opener uses the same quality-of-service settings
 //! ([`Topic::settings`]), which iceoryx2 requires for a service to be shared.
 
+mod flags;
 pub mod payload;
 
 use std::time::Duration;
@@ -18,7 +24,10 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
-pub use payload::{CommandMsg, FrameMsg, HandMsg, StepMsg};
+pub use payload::{
+    CommandFlags, CommandMsg, FrameFlags, FrameMsg, HandMsg, PipelineMsg, StepFlags, StepKind,
+    StepMsg,
+};
 
 /// Errors of the shared-memory layer.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

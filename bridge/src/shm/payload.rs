@@ -5,6 +5,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 use nalgebra::Matrix4;
 
+pub use super::flags::{CommandFlags, FrameFlags, StepFlags, StepKind};
 use crate::robot::ACTION_DIM;
 use crate::tracking::frame::FOREARM_JOINT_COUNT;
 use crate::tracking::{Hand, HandStatus, HAND_JOINT_COUNT};
@@ -139,7 +140,7 @@ pub struct FrameMsg {
     pub received_ns: u64,
     /// When the source stage published it (monotonic ns).
     pub published_ns: u64,
-    /// `FRAME_*` flags.
+    /// [`FrameFlags`] bits (read them with [`FrameMsg::flags`]).
     pub flags: u32,
     /// Padding.
     pub _pad: u32,
@@ -176,7 +177,7 @@ pub struct CommandMsg {
     pub episode: u64,
     /// When the retarget stage published it (monotonic ns).
     pub published_ns: u64,
-    /// `CMD_*` flags.
+    /// [`CommandFlags`] bits (read them with [`CommandMsg::flags`]).
     pub flags: u32,
     /// Padding.
     pub _pad: u32,
@@ -223,9 +224,9 @@ pub struct StepMsg {
     pub episode_seed: u64,
     /// Step index in the episode (0 for a reset).
     pub step: u64,
-    /// `STEP_RESET`, `STEP_STEP` or `STEP_END`.
+    /// The [`StepKind`] on the wire (read it with [`StepMsg::kind`]).
     pub kind: u32,
-    /// `STEP_*` flags.
+    /// [`StepFlags`] bits (read them with [`StepMsg::flags`]).
     pub flags: u32,
     /// The step's deadline on the 100 Hz grid (monotonic ns).
     pub deadline_ns: u64,
@@ -260,6 +261,31 @@ pub struct StepMsg {
     pub command: CommandMsg,
 }
 
+/// A message of the pipeline's topics: numbered by the stage that publishes
+/// it and stamped with the moment it was published.
+pub trait PipelineMsg: std::fmt::Debug + ZeroCopySend + Copy + 'static {
+    /// When it was published (monotonic ns; 0 before).
+    fn published_ns(&self) -> u64;
+    /// Sets its sequence number and publication time (monotonic ns).
+    fn stamp(&mut self, seq: u64, published_ns: u64);
+}
+
+macro_rules! pipeline_msg {
+    ($($t:ty),*) => {$(
+        impl PipelineMsg for $t {
+            fn published_ns(&self) -> u64 {
+                self.published_ns
+            }
+            fn stamp(&mut self, seq: u64, published_ns: u64) {
+                self.seq = seq;
+                self.published_ns = published_ns;
+            }
+        }
+    )*};
+}
+
+pipeline_msg!(FrameMsg, CommandMsg, StepMsg);
+
 impl FrameMsg {
     /// An all-zero frame (no hand).
     pub const EMPTY: FrameMsg = FrameMsg {
@@ -274,6 +300,11 @@ impl FrameMsg {
         head: [0.0; 16],
         hand: HandMsg::ABSENT,
     };
+
+    /// The frame's flags.
+    pub fn flags(&self) -> FrameFlags {
+        FrameFlags::from_bits(self.flags)
+    }
 }
 
 impl CommandMsg {
@@ -288,6 +319,11 @@ impl CommandMsg {
         _pad2: [0.0; 3],
         frame: FrameMsg::EMPTY,
     };
+
+    /// The command's flags.
+    pub fn flags(&self) -> CommandFlags {
+        CommandFlags::from_bits(self.flags)
+    }
 }
 
 impl StepMsg {
@@ -297,7 +333,7 @@ impl StepMsg {
         episode: 0,
         episode_seed: 0,
         step: 0,
-        kind: STEP_STEP,
+        kind: StepKind::Step.wire(),
         flags: 0,
         deadline_ns: 0,
         applied_ns: 0,
@@ -315,6 +351,29 @@ impl StepMsg {
         _pad: [0.0; 3],
         command: CommandMsg::EMPTY,
     };
+
+    /// The message's kind, if its wire value is one.
+    pub fn kind(&self) -> Option<StepKind> {
+        StepKind::from_wire(self.kind)
+    }
+
+    /// The step's flags.
+    pub fn flags(&self) -> StepFlags {
+        StepFlags::from_bits(self.flags)
+    }
+
+    /// Copies the observations and the simulator state into the message,
+    /// each cut to its capacity, and sets their used lengths (`next_obs`
+    /// shares `obs`'s length).
+    pub fn set_vectors(&mut self, obs: &[f32], next_obs: &[f32], state: &[f32]) {
+        let n = obs.len().min(OBS_CAPACITY);
+        self.obs[..n].copy_from_slice(&obs[..n]);
+        self.next_obs[..n].copy_from_slice(&next_obs[..n.min(next_obs.len())]);
+        self.obs_len = n as u32;
+        let m = state.len().min(STATE_CAPACITY);
+        self.state[..m].copy_from_slice(&state[..m]);
+        self.state_len = m as u32;
+    }
 
     /// The used part of `obs`.
     pub fn obs(&self) -> &[f32] {
