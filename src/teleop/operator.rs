@@ -22,8 +22,7 @@ use dexbridge_bridge::retarget::{
     Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER, HUMAN_ANGLES,
 };
 use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
-use dexbridge_bridge::shm::payload::{STEP_HOLD, STEP_RECOVERING, STEP_RESET};
-use dexbridge_bridge::shm::StepMsg;
+use dexbridge_bridge::shm::{StepKind, StepMsg};
 use dexbridge_bridge::source::{decode_payload, FrameSource, Incoming, Poll, SourceError};
 use dexbridge_bridge::tracking::{json, y_up_to_z_up, Hand, Side, TrackingFrame};
 use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
@@ -312,12 +311,12 @@ impl FrameSource for VirtualOperator {
     }
 
     fn on_step(&mut self, step: &StepMsg) {
-        if step.kind == STEP_RESET {
+        if step.kind() == Some(StepKind::Reset) {
             self.start(step);
             return;
         }
         if let Some(p) = self.performance.as_mut().filter(|p| p.steps > 0) {
-            if step.flags & (STEP_HOLD | STEP_RECOVERING) != 0 {
+            if step.flags().safety_engaged() {
                 p.waited_s += (step.session_time_s - p.last_step_s).max(0.0);
             }
             p.last_step_s = step.session_time_s;

@@ -150,23 +150,6 @@ pub struct FrameMsg {
     pub hand: HandMsg,
 }
 
-/// Frame flag: not a frame but a clock tick: the source has delivered every
-/// frame due by `session_time_s` (paced replay keeps the stages in lock-step).
-pub const FRAME_TICK: u32 = 1;
-/// Frame flag: the source is exhausted; nothing follows.
-pub const FRAME_END: u32 = 2;
-
-/// Command flag: the retargeter was calibrated (targets are meaningful).
-pub const CMD_CALIBRATED: u32 = 1;
-/// Command flag: the frame's hand was stale (frozen).
-pub const CMD_HAND_STALE: u32 = 2;
-/// Command flag: the frame had no operator hand.
-pub const CMD_HAND_LOST: u32 = 4;
-/// Command flag: a forwarded clock tick (no targets).
-pub const CMD_TICK: u32 = 8;
-/// Command flag: the source ended.
-pub const CMD_END: u32 = 16;
-
 /// Joint targets retargeted from one frame.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -188,29 +171,6 @@ pub struct CommandMsg {
     /// The frame the targets came from.
     pub frame: FrameMsg,
 }
-
-/// Step message kind: an episode was reset; `obs` is its first observation.
-pub const STEP_RESET: u32 = 0;
-/// Step message kind: one control step.
-pub const STEP_STEP: u32 = 1;
-/// Step message kind: the session ends; no more messages follow.
-pub const STEP_END: u32 = 2;
-
-/// Step flag: the robot held its last safe command (tracking stale or missing).
-pub const STEP_HOLD: u32 = 1;
-/// Step flag: the robot was moving back to tracking, rate-limited.
-pub const STEP_RECOVERING: u32 = 2;
-/// Step flag: the episode ended with this step.
-pub const STEP_DONE: u32 = 4;
-/// Step flag: the task counts as solved.
-pub const STEP_SUCCESS: u32 = 8;
-/// Step flag: the episode ended on its step limit.
-pub const STEP_TIMED_OUT: u32 = 16;
-/// Step flag: the step missed its deadline by more than a period.
-pub const STEP_OVERRUN: u32 = 32;
-/// Step flag: the physics diverged on this step, which ends the episode
-/// (with [`STEP_DONE`]) as a failure; its observation is the step's start.
-pub const STEP_DIVERGED: u32 = 64;
 
 /// One simulator step (or an episode reset), with everything the recorder needs.
 #[repr(C)]

@@ -1,0 +1,44 @@
+//! The four stage loops of a teleop session and the harness they share.
+//!
+//! | stage | reads | writes | module |
+//! | --- | --- | --- | --- |
+//! | source | steps | frames | [`source`] |
+//! | retarget | frames, steps | commands | [`retarget`] |
+//! | sim | commands | steps | [`sim`] |
+//! | recorder | steps | dataset, MCAP log | [`recorder`] |
+//!
+//! Each stage opens its own iceoryx2 node and ports through the
+//! [`harness`], so a stage runs the same as a thread of `teleop` or as its
+//! own process (`dexbridge node <stage>`), and returns its report.
+//!
+//! Start-up order is carried by the services themselves: the simulator
+//! waits until the source, retargeter and recorder have subscribed to its
+//! steps, and the source releases no frame before the first episode reset,
+//! so nothing is published before its readers exist.
+
+mod harness;
+mod log;
+pub mod recorder;
+pub mod retarget;
+pub mod sim;
+pub mod source;
+
+use dexbridge_bridge::robot::ACTION_DIM;
+
+use crate::sim::Observation;
+
+pub use recorder::{run_recorder, EpisodeSummary, RecorderReport};
+pub use retarget::{run_retarget, RetargetReport, CALIBRATION_DELAY_S};
+pub use sim::{run_sim, SimReport, LOCKSTEP_TIMEOUT, STARTUP_TIMEOUT, STEP_SUBSCRIBERS};
+pub use source::{open_source, run_source, validator_config, SourceReport};
+
+/// Seconds of a monotonic stamp (ns).
+fn seconds(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+/// The 21 joint positions of a flat observation ([`Observation::flat_all`]
+/// order), as the step messages carry it.
+fn joint_positions(flat: &[f32]) -> Option<[f32; ACTION_DIM]> {
+    Observation::from_flat_all(flat).map(|o| o.joint_positions())
+}

@@ -1,0 +1,293 @@
+//! The recorder stage: [`StepMsg`]s in, finished episodes appended to the
+//! dataset and every message to the session's MCAP log ([`super::log`]).
+//! An episode is written only once its last step arrived, through the
+//! datasets crate's crash-safe append, so a dataset never holds half an
+//! episode; an episode with a missed step message is discarded.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use dexbridge_bridge::latency::LatencySet;
+use dexbridge_bridge::shm::{StepFlags, StepKind, StepMsg, Topic};
+use dexbridge_datasets::{Recorder, Source};
+use serde::Serialize;
+
+use super::harness::{Flow, Harness, Inbox, Scheduling};
+use super::log::SessionLog;
+use crate::record::{env_args, EpisodeCollector};
+use crate::sim::{Env, URDF};
+use crate::teleop::{SessionConfig, SessionControl};
+use crate::train::eval::FailureMode;
+
+/// How long the stage sleeps for step messages.
+const STEP_WAIT: Duration = Duration::from_millis(20);
+/// After a stop request, how long the stage waits for the simulator's
+/// [`StepKind::End`] before it ends anyway.
+const STOP_GRACE: Duration = Duration::from_secs(2);
+
+/// One recorded episode's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeSummary {
+    /// Episode index in the session.
+    pub episode: u64,
+    /// Its seed.
+    pub seed: u64,
+    /// Solved.
+    pub success: bool,
+    /// Ended because the physics diverged (tagged `failure:diverged`).
+    pub diverged: bool,
+    /// Steps.
+    pub steps: u64,
+    /// Steps held.
+    pub hold_steps: u64,
+    /// Demo number in the dataset, when recorded.
+    pub demo: Option<u64>,
+}
+
+/// What the recorder stage wrote.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RecorderReport {
+    /// Finished episodes, in order.
+    pub episodes: Vec<EpisodeSummary>,
+    /// Step messages missed (the episodes they were in were discarded).
+    pub missed_steps: u64,
+    /// Messages written to the MCAP log, when one was asked for.
+    pub mcap_messages: Option<u64>,
+    /// Latency histograms of this stage.
+    #[serde(skip)]
+    pub latency: LatencySet,
+}
+
+/// The recorder stage: [`StepMsg`]s in, finished episodes appended to the
+/// dataset (never a half episode: one is written only when its last step
+/// arrived, through the datasets crate's crash-safe append).
+pub fn run_recorder(cfg: &SessionConfig, control: &SessionControl) -> Result<RecorderReport> {
+    // It writes files, so it keeps normal priority.
+    let h = Harness::open(cfg, control, "recorder", Scheduling::Normal)?;
+    let mut stage = RecorderStage::open(h)?;
+    stage.run()?;
+    stage.finish()
+}
+
+/// The episode being collected.
+struct Recording {
+    episode: u64,
+    seed: u64,
+    steps: EpisodeCollector,
+    holds: u64,
+}
+
+/// The recorder stage's port, outputs and state.
+struct RecorderStage<'a> {
+    steps: Inbox<StepMsg>,
+    log: Option<SessionLog>,
+    dataset: Option<Recorder>,
+    /// The operator name written into the episodes.
+    operator: String,
+    report: RecorderReport,
+    current: Option<Recording>,
+    /// Sequence number of the newest step message (0 before the first).
+    last_seq: u64,
+    stop_seen: Option<Instant>,
+    /// Last, so the node outlives the port.
+    h: Harness<'a>,
+}
+
+/// Opens the session's dataset, when one was asked for: its env arguments
+/// say how the simulator was built and how the tracking rows are laid out.
+fn open_dataset(cfg: &SessionConfig, env: &Env) -> Result<Option<Recorder>> {
+    let Some(p) = &cfg.out else {
+        return Ok(None);
+    };
+    let mut args = env_args(env);
+    args.env_kwargs.extra.insert(
+        "tracking_layout".into(),
+        format!(
+            "operator {} hand as sent: present, has_forearm, status (0 absent, 1 live, 2 stale), frozen_s, \
+wrist 4x4 (16, column-major, native Y-up world), 24 finger joints 4x4 wrist-local (384), 2 forearm joints 4x4 (32)",
+            cfg.side
+        )
+        .into(),
+    );
+    let recorder = Recorder::open_or_create(p, args)
+        .with_context(|| format!("opening dataset {}", p.display()))?;
+    Ok(Some(recorder))
+}
+
+impl<'a> RecorderStage<'a> {
+    fn open(h: Harness<'a>) -> Result<Self> {
+        let cfg = h.cfg;
+        let steps = h.inbox(Topic::Steps, Some("hop.steps"))?;
+        let log = match &cfg.mcap {
+            Some(p) => Some(SessionLog::open(cfg, p)?),
+            None => None,
+        };
+        let env = Env::new(cfg.spec.clone(), URDF).context("building the simulator")?;
+        Ok(RecorderStage {
+            steps,
+            log,
+            dataset: open_dataset(cfg, &env)?,
+            operator: cfg.source.operator_name(),
+            report: RecorderReport::default(),
+            current: None,
+            last_seq: 0,
+            stop_seen: None,
+            h,
+        })
+    }
+
+    /// Records step messages until the simulator ends the session, or a
+    /// while after a stop request.
+    fn run(&mut self) -> Result<()> {
+        while !self.stop_grace_over() {
+            self.steps.wait(STEP_WAIT)?;
+            while let Some(s) = self.h.receive(&self.steps)? {
+                if let Some(l) = self.log.as_mut() {
+                    l.step(&s)?;
+                }
+                self.check_sequence(&s);
+                match s.kind() {
+                    Some(StepKind::End) => return Ok(()),
+                    Some(StepKind::Reset) => self.start_episode(&s),
+                    _ => {
+                        if self.collect_step(&s) == Flow::End {
+                            self.finish_episode(&s)?;
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether a stop was requested longer than [`STOP_GRACE`] ago (the
+    /// simulator ends the session with [`StepKind::End`]; don't wait
+    /// forever for it).
+    fn stop_grace_over(&mut self) -> bool {
+        if !self.h.stop_requested() {
+            return false;
+        }
+        let since = *self.stop_seen.get_or_insert_with(Instant::now);
+        since.elapsed() > STOP_GRACE
+    }
+
+    /// Counts the step messages missed before `s` and discards the episode
+    /// they were in.
+    fn check_sequence(&mut self, s: &StepMsg) {
+        if self.last_seq != 0 && s.seq != self.last_seq + 1 {
+            let missed = s.seq.saturating_sub(self.last_seq + 1);
+            self.report.missed_steps += missed;
+            if let Some(r) = self.current.take() {
+                tracing::error!(
+                    "recorder missed {missed} step messages; episode {} is discarded",
+                    r.episode
+                );
+            }
+        }
+        self.last_seq = s.seq;
+    }
+
+    /// Starts collecting the episode that reset `s` started.
+    fn start_episode(&mut self, s: &StepMsg) {
+        let mut steps = EpisodeCollector::new();
+        let noise = self.h.cfg.action_noise;
+        if !noise.is_zero() {
+            steps.tag(noise.tag());
+        }
+        self.current = Some(Recording {
+            episode: s.episode,
+            seed: s.episode_seed,
+            steps,
+            holds: 0,
+        });
+    }
+
+    /// Adds step `s` to its episode, when that is being collected;
+    /// [`Flow::End`] when the step ended it.
+    fn collect_step(&mut self, s: &StepMsg) -> Flow {
+        let Some(r) = self.current.as_mut().filter(|r| r.episode == s.episode) else {
+            return Flow::Continue;
+        };
+        let flags = s.flags();
+        let hold = flags.contains(StepFlags::HOLD);
+        r.holds += hold as u64;
+        let stale = !s.command.flags().hand_live() || s.command.seq == 0;
+        let row = s.command.frame.hand.to_row();
+        let done = flags.contains(StepFlags::DONE);
+        r.steps.push_flat(
+            s.obs(),
+            s.next_obs(),
+            s.state(),
+            &s.action,
+            s.reward,
+            done,
+            Some(&row),
+            &[
+                ("tracking_stale", stale as u8),
+                ("safety_hold", hold as u8),
+                (
+                    "safety_recovering",
+                    flags.contains(StepFlags::RECOVERING) as u8,
+                ),
+            ],
+        );
+        if done {
+            Flow::End
+        } else {
+            Flow::Continue
+        }
+    }
+
+    /// Writes the episode that step `s` ended into the dataset and the report.
+    fn finish_episode(&mut self, s: &StepMsg) -> Result<()> {
+        let Some(mut r) = self.current.take() else {
+            return Ok(());
+        };
+        let success = s.flags().contains(StepFlags::SUCCESS);
+        let diverged = s.flags().contains(StepFlags::DIVERGED);
+        if diverged {
+            r.steps.tag(FailureMode::Diverged.tag());
+        }
+        let steps_n = r.steps.len() as u64;
+        let ep = r
+            .steps
+            .finish(success, Source::Teleop, r.seed, &self.operator);
+        let demo = match (self.dataset.as_mut(), ep) {
+            (Some(d), Some(ep)) => Some(d.append(&ep).context("recording an episode")?),
+            _ => None,
+        };
+        tracing::info!(
+            "episode {}: {} in {steps_n} steps ({} held)",
+            r.episode,
+            match (success, diverged) {
+                (true, _) => "success",
+                (false, true) => "failure (physics diverged)",
+                (false, false) => "failure",
+            },
+            r.holds
+        );
+        self.report.episodes.push(EpisodeSummary {
+            episode: r.episode,
+            seed: r.seed,
+            success,
+            diverged,
+            steps: steps_n,
+            hold_steps: r.holds,
+            demo,
+        });
+        Ok(())
+    }
+
+    /// Closes the MCAP log; an unfinished episode is not recorded.
+    fn finish(mut self) -> Result<RecorderReport> {
+        if let Some(r) = &self.current {
+            tracing::warn!("episode {} was not finished; it is not recorded", r.episode);
+        }
+        if let Some(l) = self.log.take() {
+            let summary = l.finish()?;
+            self.report.mcap_messages = Some(summary.messages.values().sum());
+        }
+        self.report.latency = self.h.take_latency();
+        Ok(self.report)
+    }
+}

@@ -1,0 +1,244 @@
+//! The retarget stage: validated [`FrameMsg`]s in, joint [`CommandMsg`]s
+//! out, one command per frame. It follows the simulator's steps to
+//! calibrate the wrist once per episode (on the first still frame after the
+//! reset) and to know the robot's pose for a re-calibration; the source's
+//! clock signals pass through as [`CommandFlags::TICK`] and
+//! [`CommandFlags::END`].
+
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use dexbridge_bridge::clock::now_ns;
+use dexbridge_bridge::kinematics::RobotModel;
+use dexbridge_bridge::latency::LatencySet;
+use dexbridge_bridge::retarget::{RetargetStats, Retargeter};
+use dexbridge_bridge::robot::ACTION_DIM;
+use dexbridge_bridge::shm::{CommandFlags, CommandMsg, FrameMsg, StepKind, StepMsg, Topic};
+use dexbridge_bridge::tracking::Hand;
+use serde::Serialize;
+
+use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};
+use super::joint_positions;
+use crate::teleop::{SessionConfig, SessionControl};
+
+/// The retargeter calibrates on the first frame at least this long after an
+/// episode reset: the operator's hand is still then (the virtual operator
+/// holds from [`crate::teleop::operator::RETURN_S`] to
+/// [`crate::teleop::operator::START_S`]).
+pub const CALIBRATION_DELAY_S: f64 = 0.25;
+
+/// How long the stage sleeps for a frame when none is queued.
+const FRAME_WAIT: Duration = Duration::from_millis(10);
+
+/// What the retarget stage did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RetargetReport {
+    /// Retargeter counters.
+    pub retarget: RetargetStats,
+    /// Commands published.
+    pub commands: u64,
+    /// Frames without the operator hand.
+    pub hand_lost: u64,
+    /// Latency histograms of this stage.
+    #[serde(skip)]
+    pub latency: LatencySet,
+}
+
+/// The retarget stage: [`FrameMsg`]s in, [`CommandMsg`]s out.
+pub fn run_retarget(cfg: &SessionConfig, control: &SessionControl) -> Result<RetargetReport> {
+    let h = Harness::open(cfg, control, "retarget", Scheduling::Realtime)?;
+    let mut stage = RetargetStage::open(h)?;
+    stage.run()?;
+    Ok(stage.finish())
+}
+
+/// An episode reset awaiting its calibration frame.
+#[derive(Debug, Clone, Copy)]
+struct PendingCalibration {
+    episode: u64,
+    /// The robot's configuration at the reset.
+    robot: [f32; ACTION_DIM],
+    /// Session time of the reset (s).
+    reset_s: f64,
+}
+
+/// The retarget stage's ports and state.
+struct RetargetStage<'a> {
+    frames: Inbox<FrameMsg>,
+    steps: Inbox<StepMsg>,
+    commands: Outbox<CommandMsg>,
+    rt: Retargeter,
+    report: RetargetReport,
+    /// The episode the retargeter was calibrated for.
+    episode: u64,
+    pending: Option<PendingCalibration>,
+    /// The newest targets (the robot's reset pose until the first retarget).
+    targets: [f32; ACTION_DIM],
+    /// The robot's configuration after the newest step (for re-calibration).
+    robot: [f32; ACTION_DIM],
+    /// Last, so the node outlives the ports.
+    h: Harness<'a>,
+}
+
+impl<'a> RetargetStage<'a> {
+    fn open(h: Harness<'a>) -> Result<Self> {
+        let frames = h.inbox(Topic::Frames, Some("hop.frames"))?;
+        let steps = h.inbox(Topic::Steps, None)?;
+        let commands = h.outbox(Topic::Commands)?;
+        let model = RobotModel::embedded().context("loading the robot model")?;
+        let cfg = h.cfg;
+        Ok(RetargetStage {
+            frames,
+            steps,
+            commands,
+            rt: Retargeter::new(cfg.retarget.clone(), cfg.method, cfg.side, &model)?,
+            report: RetargetReport::default(),
+            episode: 0,
+            pending: None,
+            targets: [0.0; ACTION_DIM],
+            robot: [0.0; ACTION_DIM],
+            h,
+        })
+    }
+
+    /// Turns frames into commands until the source or the simulator ends
+    /// the session or a stop is requested. Steps are taken before each
+    /// frame, so an episode reset published before a frame is seen first.
+    fn run(&mut self) -> Result<()> {
+        while !self.h.stop_requested() {
+            if self.follow_steps()? == Flow::End {
+                return Ok(());
+            }
+            let Some(f) = self.h.receive(&self.frames)? else {
+                self.frames.wait(FRAME_WAIT)?;
+                continue;
+            };
+            let flags = self.command_flags(&f);
+            if self.publish_command(f, flags)? == Flow::End {
+                return Ok(());
+            }
+        }
+        Ok(())
+    }
+
+    /// Takes the queued step messages: a reset starts a new episode's
+    /// calibration, a step updates the robot's configuration.
+    fn follow_steps(&mut self) -> Result<Flow> {
+        while let Some(s) = self.h.receive(&self.steps)? {
+            match s.kind() {
+                Some(StepKind::End) => return Ok(Flow::End),
+                Some(StepKind::Reset) => {
+                    self.rt.reset();
+                    let q = joint_positions(s.obs()).unwrap_or([0.0; ACTION_DIM]);
+                    self.targets = q;
+                    self.robot = q;
+                    self.pending = Some(PendingCalibration {
+                        episode: s.episode,
+                        robot: q,
+                        reset_s: s.session_time_s,
+                    });
+                }
+                _ => {
+                    if let Some(q) = joint_positions(s.next_obs()) {
+                        self.robot = q;
+                    }
+                }
+            }
+        }
+        Ok(Flow::Continue)
+    }
+
+    /// Whether the retargeter is calibrated for the current episode.
+    fn calibrated(&self) -> bool {
+        self.rt.calibration().is_some() && self.pending.is_none()
+    }
+
+    /// Retargets the frame's hand (when it has one) and says what the
+    /// command carries; a clock signal is forwarded as is.
+    fn command_flags(&mut self, f: &FrameMsg) -> CommandFlags {
+        if let Some(signal) = f.flags().forwarded() {
+            return signal;
+        }
+        let mut flags = CommandFlags::EMPTY;
+        match f.hand.hand() {
+            None => {
+                self.report.hand_lost += 1;
+                flags |= CommandFlags::HAND_LOST;
+            }
+            Some(hand) => {
+                let stale = f.hand.is_stale();
+                flags.set_if(CommandFlags::HAND_STALE, stale);
+                if !stale {
+                    self.calibrate_if_due(&hand, f);
+                    self.recalibrate_if_asked(&hand, f);
+                }
+                if self.calibrated() {
+                    self.retarget(&hand, f);
+                }
+            }
+        }
+        flags.set_if(CommandFlags::CALIBRATED, self.calibrated());
+        flags
+    }
+
+    /// Calibrates on a live hand once the episode's calibration delay passed.
+    fn calibrate_if_due(&mut self, hand: &Hand, f: &FrameMsg) {
+        let Some(p) = self.pending else {
+            return;
+        };
+        if f.session_time_s >= p.reset_s + CALIBRATION_DELAY_S {
+            self.rt.calibrate(hand, &p.robot, f.capture_time_s);
+            self.episode = p.episode;
+            self.pending = None;
+        }
+    }
+
+    /// Re-calibrates on a live hand when asked: the operator's hand then
+    /// maps to where the robot is now.
+    fn recalibrate_if_asked(&mut self, hand: &Hand, f: &FrameMsg) {
+        if self.calibrated() && self.h.take_recalibration_request() {
+            self.rt.calibrate(hand, &self.robot, f.capture_time_s);
+            tracing::info!("re-calibrated on frame {}", f.source_seq);
+        }
+    }
+
+    /// Retargets `hand`, keeping the previous targets when it fails.
+    fn retarget(&mut self, hand: &Hand, f: &FrameMsg) {
+        let t0 = now_ns();
+        match self.rt.retarget(hand, f.capture_time_s) {
+            Ok(t) => self.targets = t,
+            Err(e) => tracing::debug!("retarget: {e}"),
+        }
+        self.h.record("retarget.compute", t0, now_ns());
+    }
+
+    /// Publishes the command of frame `f`; [`Flow::End`] after the end.
+    fn publish_command(&mut self, f: FrameMsg, flags: CommandFlags) -> Result<Flow> {
+        let sent = self.commands.send(CommandMsg {
+            episode: self.episode,
+            flags: flags.bits(),
+            targets: self.targets,
+            frame: f,
+            ..CommandMsg::EMPTY
+        })?;
+        self.report.commands += 1;
+        if flags.has_targets() {
+            self.h.record(
+                "frame_received_to_command_published",
+                f.received_ns,
+                sent.published_ns,
+            );
+        }
+        Ok(if flags.contains(CommandFlags::END) {
+            Flow::End
+        } else {
+            Flow::Continue
+        })
+    }
+
+    fn finish(mut self) -> RetargetReport {
+        self.report.retarget = self.rt.stats();
+        self.report.latency = self.h.take_latency();
+        self.report
+    }
+}

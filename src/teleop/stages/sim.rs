@@ -1,0 +1,316 @@
+//! The simulator stage: joint commands in, one [`StepMsg`] per 10 ms
+//! control step out (plus one per episode reset, and a last
+//! [`StepKind::End`]). Live it keeps 100 Hz on absolute deadlines using the
+//! newest command it has; in paced replay (`--fast`) it steps once the
+//! source's tick for the previous step came through the retargeter. Every
+//! command passes the first-order hold and the safety gate before the
+//! simulator applies it.
+
+mod clock;
+mod commands;
+mod episode;
+
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use dexbridge_bridge::clock::now_ns;
+use dexbridge_bridge::latency::LatencySet;
+use dexbridge_bridge::robot::ACTION_DIM;
+use dexbridge_bridge::safety::CommandView;
+use dexbridge_bridge::shm::{CommandMsg, StepFlags, StepKind, StepMsg, Topic};
+use serde::Serialize;
+
+use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};
+use crate::sim::{Env, SimError, Step, URDF};
+use crate::teleop::{SessionConfig, SessionControl};
+use clock::StepClock;
+use commands::CommandStream;
+use episode::Episode;
+
+/// Subscribers the simulator waits for on its steps (source, retarget, recorder).
+pub const STEP_SUBSCRIBERS: usize = 3;
+
+/// How long the simulator waits for the other stages to subscribe.
+pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// In lock-step, how long the simulator waits for the tick of a step before
+/// stepping anyway (the tracking then ages and the robot holds). Only a
+/// dead or stuck source stage takes this long: on a loaded machine a live
+/// one can take hundreds of milliseconds, and stepping without its tick
+/// would make the session depend on timing.
+pub const LOCKSTEP_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// In lock-step, how long one wait for commands lasts.
+const LOCKSTEP_POLL: Duration = Duration::from_millis(5);
+/// How often the start-up checks the subscriber count.
+const STARTUP_POLL: Duration = Duration::from_millis(5);
+
+/// What the simulator stage did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SimReport {
+    /// Episodes completed (done by success, failure or time-out).
+    pub episodes: u64,
+    /// Of those, solved.
+    pub successes: u64,
+    /// Control steps taken.
+    pub steps: u64,
+    /// Steps on which the robot held (stale or missing tracking).
+    pub hold_steps: u64,
+    /// Steps spent recovering after a hold.
+    pub recovering_steps: u64,
+    /// Steps that started more than a period late.
+    pub overruns: u64,
+    /// An episode in progress when the session ended, discarded.
+    pub discarded_episode: bool,
+    /// Why the session ended early, if it did.
+    pub ended_early: Option<String>,
+    /// Latency histograms of this stage.
+    #[serde(skip)]
+    pub latency: LatencySet,
+}
+
+/// The simulator stage: commands in, one [`StepMsg`] per 10 ms step out.
+pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimReport> {
+    let mut stage = SimStage::open(Harness::open(cfg, control, "sim", Scheduling::Realtime)?)?;
+    if stage.await_readers()? == Flow::Continue {
+        stage.run()?;
+    }
+    Ok(stage.finish())
+}
+
+/// The simulator stage's ports and state.
+struct SimStage<'a> {
+    commands: Inbox<CommandMsg>,
+    steps: Outbox<StepMsg>,
+    env: Env,
+    limits: [(f32, f32); ACTION_DIM],
+    report: SimReport,
+    stream: CommandStream,
+    clock: StepClock,
+    /// Last, so the node outlives the ports.
+    h: Harness<'a>,
+}
+
+impl<'a> SimStage<'a> {
+    fn open(h: Harness<'a>) -> Result<Self> {
+        let commands = h.inbox(Topic::Commands, Some("hop.commands"))?;
+        let steps = h.outbox(Topic::Steps)?;
+        let env = Env::new(h.cfg.spec.clone(), URDF).context("building the simulator")?;
+        Ok(SimStage {
+            commands,
+            steps,
+            limits: env.action_limits().map(|l| (l[0], l[1])),
+            env,
+            report: SimReport::default(),
+            stream: CommandStream::default(),
+            clock: StepClock::new(h.cfg.fast),
+            h,
+        })
+    }
+
+    /// Waits until the other stages subscribed to the steps;
+    /// [`Flow::End`] when a stop is requested first.
+    fn await_readers(&self) -> Result<Flow> {
+        let waited = Instant::now();
+        while self.steps.subscriber_count() < STEP_SUBSCRIBERS {
+            if self.h.stop_requested() {
+                return Ok(Flow::End);
+            }
+            if waited.elapsed() > STARTUP_TIMEOUT {
+                bail!(
+                    "session `{}`: only {} of the {STEP_SUBSCRIBERS} stages (source, retarget, recorder) started within {}s",
+                    self.h.cfg.session,
+                    self.steps.subscriber_count(),
+                    STARTUP_TIMEOUT.as_secs()
+                );
+            }
+            std::thread::sleep(STARTUP_POLL);
+        }
+        Ok(Flow::Continue)
+    }
+
+    /// Runs the session's episodes, until a stop or the source's end, and
+    /// publishes the end of the session.
+    fn run(&mut self) -> Result<()> {
+        self.clock.start();
+        for index in 0..self.h.cfg.episodes as u64 {
+            let mut episode = self.reset_episode(index)?;
+            if self.run_episode(&mut episode)? == Flow::End {
+                self.report.ended_early = Some("interrupted".into());
+                self.report.discarded_episode = true;
+                break;
+            }
+            self.stream.forget_episode();
+            if self.stream.source_ended {
+                // A finished recording: the episode it was in ran to its end
+                // (the robot held once tracking aged); start no other.
+                self.report.ended_early = Some("the source ended".into());
+                break;
+            }
+        }
+        self.steps.send(StepMsg {
+            kind: StepKind::End.wire(),
+            ..StepMsg::EMPTY
+        })?;
+        Ok(())
+    }
+
+    /// Steps episode `ep` until it is done; [`Flow::End`] when a stop
+    /// interrupted it.
+    fn run_episode(&mut self, ep: &mut Episode) -> Result<Flow> {
+        loop {
+            if self.await_step_moment(ep.index)? == Flow::End {
+                return Ok(Flow::End);
+            }
+            let start = self.start_step();
+            let action = self.safe_action(ep);
+            let state = self.env.state();
+            let done = match ep.step(&mut self.env, action) {
+                Ok((step, label)) => self.publish_step(ep, &step, label, &state, start)?,
+                Err(SimError::Diverged { step, what }) => {
+                    // The episode ends here as a failure; the session goes on.
+                    tracing::warn!(
+                        "episode {}: physics diverged at step {step}: {what}",
+                        ep.index
+                    );
+                    let msg = ep.divergence_message(step as u64, action, &state);
+                    self.steps.send(self.stamped(msg, now_ns()))?;
+                    self.clock.next_deadline();
+                    self.report.episodes += 1;
+                    true
+                }
+                Err(e) => return Err(e).context("stepping the simulator"),
+            };
+            if done {
+                return Ok(Flow::Continue);
+            }
+        }
+    }
+
+    /// Resets the simulator for episode `index` and publishes the reset.
+    fn reset_episode(&mut self, index: u64) -> Result<Episode> {
+        let (episode, reset) = Episode::reset(&mut self.env, self.h.cfg, self.limits, index)?;
+        self.steps.send(StepMsg {
+            sim_time_s: self.clock.sim_time,
+            session_time_s: self.clock.session_time(),
+            ..reset
+        })?;
+        self.clock.catch_up();
+        Ok(episode)
+    }
+
+    /// Takes commands until the step's moment: its deadline (live) or the
+    /// tick of the previous step (lock-step); [`Flow::End`] on a stop.
+    fn await_step_moment(&mut self, episode: u64) -> Result<Flow> {
+        let wait_from = Instant::now();
+        loop {
+            if self.h.stop_requested() {
+                return Ok(Flow::End);
+            }
+            let timeout = if self.h.cfg.fast {
+                if self.stream.acknowledged(self.steps.last_seq())
+                    || wait_from.elapsed() > LOCKSTEP_TIMEOUT
+                {
+                    return Ok(Flow::Continue);
+                }
+                LOCKSTEP_POLL
+            } else {
+                match self.clock.time_to_wake() {
+                    Some(t) => t,
+                    None => return Ok(Flow::Continue),
+                }
+            };
+            self.commands.wait(timeout)?;
+            while let Some(c) = self.h.receive(&self.commands)? {
+                self.stream.take(c, episode);
+            }
+        }
+    }
+
+    /// Live, sleeps to the deadline and records the jitter; returns the
+    /// step's start (monotonic ns).
+    fn start_step(&mut self) -> u64 {
+        if self.h.cfg.fast {
+            return now_ns();
+        }
+        let start = self.clock.sleep_to_deadline();
+        self.h.record("loop.jitter", self.clock.deadline, start);
+        if self.clock.overran(start) {
+            self.report.overruns += 1;
+        }
+        start
+    }
+
+    /// The joint targets to apply now: the held command through the safety gate.
+    fn safe_action(&mut self, ep: &mut Episode) -> [f32; ACTION_DIM] {
+        let held = self
+            .stream
+            .held(ep.index, self.clock.session_time(), self.h.cfg.hold);
+        ep.safe_action(held.as_ref().map(|(targets, age_s, stale)| CommandView {
+            targets,
+            age_s: *age_s,
+            stale: *stale,
+        }))
+    }
+
+    /// Stamps a step message with its deadline, its application time
+    /// `applied_ns`, the session's times and the newest command.
+    fn stamped(&self, msg: StepMsg, applied_ns: u64) -> StepMsg {
+        StepMsg {
+            deadline_ns: self.clock.deadline,
+            applied_ns,
+            sim_time_s: self.clock.sim_time,
+            session_time_s: self.clock.session_time(),
+            command: self.stream.newest_or_empty(),
+            ..msg
+        }
+    }
+
+    /// Publishes a step the simulator took from `state`, with its clean
+    /// `label`; returns whether it ended the episode.
+    fn publish_step(
+        &mut self,
+        ep: &mut Episode,
+        step: &Step,
+        label: [f32; ACTION_DIM],
+        state: &[f32],
+        start: u64,
+    ) -> Result<bool> {
+        let applied_ns = now_ns();
+        self.clock.advance_sim_time();
+        self.report.steps += 1;
+        let msg = ep.step_message(step, label, state);
+        let flags = msg.flags();
+        self.report.hold_steps += flags.contains(StepFlags::HOLD) as u64;
+        self.report.recovering_steps += flags.contains(StepFlags::RECOVERING) as u64;
+        let sent = self.steps.send(self.stamped(msg, applied_ns))?;
+        self.record_step_latency(start, applied_ns, sent.published_ns);
+        self.clock.next_deadline();
+        if step.done {
+            self.report.episodes += 1;
+            self.report.successes += step.info.progress.success as u64;
+        }
+        Ok(step.done)
+    }
+
+    /// Records the latency of a step: from its command to the simulator and
+    /// from the command's frame to the published step, and its compute time.
+    fn record_step_latency(&mut self, start: u64, applied_ns: u64, published_ns: u64) {
+        if let Some(c) = &self.stream.latest {
+            let (command_ns, frame_ns) = (c.published_ns, c.frame.received_ns);
+            self.h
+                .record("command_published_to_applied", command_ns, applied_ns);
+            self.h.record(
+                "end_to_end.frame_received_to_state_published",
+                frame_ns,
+                published_ns,
+            );
+        }
+        self.h.record("sim.step_compute", start, applied_ns);
+    }
+
+    fn finish(mut self) -> SimReport {
+        self.report.latency = self.h.take_latency();
+        self.report
+    }
+}
