@@ -39,11 +39,10 @@ pub const RETURN_S: f64 = 0.15;
 pub const START_S: f64 = 0.35;
 
 /// Default tremor amplitude per axis (m): 0.2 mm at 8-11 Hz, an RMS of
-/// 0.14 mm, within the 15-250 um RMS measured at hand-held instrument tips.
-/// Larger amplitudes make the hand's velocity swing by a large fraction of
-/// the motion itself (1.5 mm: +-0.09 m/s against 0.2-0.3 m/s), which the
-/// recorded actions then carry as noise: the table's pick-and-place BC
-/// evaluated 0-13% per epoch on demos at 1.5 mm, 0-60% at 0.2 mm.
+/// 0.14 mm, within the 15-250 um RMS of physiological tremor at hand-held
+/// instrument tips. Much larger amplitudes make the hand's velocity swing by
+/// a large fraction of the motion itself (at 1.5 mm, +-0.09 m/s against a
+/// 0.2-0.3 m/s motion), noise the recorded actions then carry.
 pub const DEFAULT_TREMOR_M: f64 = 0.0002;
 
 /// Settings of the virtual operator.

@@ -294,8 +294,9 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
     /// (returns at once when data is already queued).
     ///
     /// It polls the listener's file descriptor with `ppoll`, whose timeout
-    /// has nanosecond resolution: iceoryx2's own `timed_wait` overshot short
-    /// timeouts by 4-10 ms here, which a 10 ms control loop cannot afford.
+    /// has nanosecond resolution: iceoryx2's own `timed_wait` can overshoot
+    /// a short timeout by several milliseconds, which a 10 ms control loop
+    /// cannot afford.
     pub fn wait(&self, timeout: Duration) -> Result<(), ShmError> {
         if !self
             .port
