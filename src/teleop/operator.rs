@@ -22,8 +22,7 @@ use dexbridge_bridge::retarget::{
     Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER, HUMAN_ANGLES,
 };
 use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
-use dexbridge_bridge::shm::payload::{STEP_HOLD, STEP_RECOVERING, STEP_RESET};
-use dexbridge_bridge::shm::StepMsg;
+use dexbridge_bridge::shm::{StepKind, StepMsg};
 use dexbridge_bridge::source::{decode_payload, FrameSource, Incoming, Poll, SourceError};
 use dexbridge_bridge::tracking::{json, y_up_to_z_up, Hand, Side, TrackingFrame};
 use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
@@ -40,11 +39,10 @@ pub const RETURN_S: f64 = 0.15;
 pub const START_S: f64 = 0.35;
 
 /// Default tremor amplitude per axis (m): 0.2 mm at 8-11 Hz, an RMS of
-/// 0.14 mm, within the 15-250 um RMS measured at hand-held instrument tips.
-/// Larger amplitudes make the hand's velocity swing by a large fraction of
-/// the motion itself (1.5 mm: +-0.09 m/s against 0.2-0.3 m/s), which the
-/// recorded actions then carry as noise: the table's pick-and-place BC
-/// evaluated 0-13% per epoch on demos at 1.5 mm, 0-60% at 0.2 mm.
+/// 0.14 mm, within the 15-250 um RMS of physiological tremor at hand-held
+/// instrument tips. Much larger amplitudes make the hand's velocity swing by
+/// a large fraction of the motion itself (at 1.5 mm, +-0.09 m/s against a
+/// 0.2-0.3 m/s motion), noise the recorded actions then carry.
 pub const DEFAULT_TREMOR_M: f64 = 0.0002;
 
 /// Settings of the virtual operator.
@@ -312,12 +310,12 @@ impl FrameSource for VirtualOperator {
     }
 
     fn on_step(&mut self, step: &StepMsg) {
-        if step.kind == STEP_RESET {
+        if step.kind() == Some(StepKind::Reset) {
             self.start(step);
             return;
         }
         if let Some(p) = self.performance.as_mut().filter(|p| p.steps > 0) {
-            if step.flags & (STEP_HOLD | STEP_RECOVERING) != 0 {
+            if step.flags().safety_engaged() {
                 p.waited_s += (step.session_time_s - p.last_step_s).max(0.0);
             }
             p.last_step_s = step.session_time_s;
