@@ -15,12 +15,8 @@ use super::policy::Policy;
 use crate::expert::episode_seed;
 use crate::metrics::SuccessRate;
 use crate::record::{env_args, EpisodeCollector};
-use crate::sim::{Env, Observation, TaskKind, TaskSpec, VecEnv, URDF};
+use crate::sim::{Env, FailureMode, Observation, TaskKind, TaskSpec, VecEnv, URDF};
 use dexbridge_datasets::Source;
-
-/// Re-exported from [`crate::sim`], where tasks define it, for callers
-/// that still import it from here.
-pub use crate::sim::FailureMode;
 
 /// One evaluated episode.
 #[derive(Debug, Clone, Serialize)]

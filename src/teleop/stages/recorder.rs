@@ -17,7 +17,7 @@ use super::log::SessionLog;
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::{Env, URDF};
 use crate::teleop::{SessionConfig, SessionControl};
-use crate::train::eval::FailureMode;
+use crate::sim::FailureMode;
 
 /// How long the stage sleeps for step messages.
 const STEP_WAIT: Duration = Duration::from_millis(20);
