@@ -6,8 +6,8 @@
 //! for this) and the proof that the physics can grasp. Every episode varies
 //! speed, approach path, grasp aperture and pauses from its own seed.
 
-use dexbridge_bridge::kinematics::ur5;
-use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::kinematics::ur5;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

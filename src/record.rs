@@ -4,8 +4,8 @@
 
 use std::time::Instant;
 
-use dexbridge_bridge::robot;
 use dexbridge_datasets::{ActionLayout, EnvArgs, Episode, EpisodeBuffer, EpisodeMeta, Source};
+use dexbridge_robot::joints;
 
 use crate::sim::{Env, Observation, Step, TaskKind, CONTROL_RATE_HZ, OBS_KEYS, STATE_LAYOUT};
 
@@ -17,7 +17,7 @@ pub const ROBOT: &str = "ur5_adapt_hand";
 pub fn env_args(env: &Env) -> EnvArgs {
     let limits = env.action_limits();
     let layout = ActionLayout {
-        names: robot::action_joints().map(str::to_string).collect(),
+        names: joints::action_joints().map(str::to_string).collect(),
         lower: limits.iter().map(|l| l[0]).collect(),
         upper: limits.iter().map(|l| l[1]).collect(),
     };
@@ -122,7 +122,7 @@ impl EpisodeCollector {
         obs: &Observation,
         state: &[f32],
         step: &Step,
-        action: &[f32; dexbridge_bridge::robot::ACTION_DIM],
+        action: &[f32; dexbridge_robot::joints::ACTION_DIM],
     ) {
         let (now, next) = (keyed(obs), keyed(&step.obs));
         self.buf.push(

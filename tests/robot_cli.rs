@@ -176,7 +176,7 @@ fn info_lists_joints_couplings_and_masses() {
 fn urdf_option_reads_a_file_and_reports_bad_ones() {
     let dir = tempfile::tempdir().unwrap();
     let good = dir.path().join("robot.urdf");
-    std::fs::write(&good, dexbridge_bridge::kinematics::EMBEDDED_URDF).unwrap();
+    std::fs::write(&good, dexbridge_robot::kinematics::EMBEDDED_URDF).unwrap();
     let g = good.to_str().unwrap();
     let a = json(&[
         "robot", "fk", "--json", "--urdf", g, "--joints", "0.1", "0.2", "0.3", "0.4", "0.5", "0.6",
@@ -187,7 +187,7 @@ fn urdf_option_reads_a_file_and_reports_bad_ones() {
     assert_eq!(a, b);
 
     let bad = dir.path().join("bad.urdf");
-    let text = dexbridge_bridge::kinematics::EMBEDDED_URDF.replace(
+    let text = dexbridge_robot::kinematics::EMBEDDED_URDF.replace(
         r#"<mimic joint="ring_pip_joint" multiplier="1" offset="0"/>"#,
         "",
     );

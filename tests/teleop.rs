@@ -195,7 +195,7 @@ fn jsonl_closing_hand_raises_every_flexion_target_and_moves_the_tool_where_ik_sa
         "little_pip_joint",
     ];
     for name in flexion {
-        let j = dexbridge_bridge::robot::action_index(name).expect("joint");
+        let j = dexbridge_robot::joints::action_index(name).expect("joint");
         let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
         // Monotonic up to the first-order hold's overshoot where the
         // closing slows down: at most a frame's increment, there ~1e-4 rad.
@@ -639,7 +639,7 @@ fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
     let demo = &ds.demos()[0].name;
     let (cols, applied) = read(&ds, demo, "next_obs/prev_action");
     let n = applied.len() / cols;
-    let j = dexbridge_bridge::robot::action_index("index_mcp_joint").expect("joint");
+    let j = dexbridge_robot::joints::action_index("index_mcp_joint").expect("joint");
     assert!(
         applied[(n - 1) * cols + j] - applied[j] > 0.5,
         "the hand did not close"

@@ -12,7 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::robot::ACTION_DIM;
+use dexbridge_robot::joints::ACTION_DIM;
 
 /// How the control loop turns the newest commands into this tick's targets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

@@ -1,8 +1,6 @@
-//! dexbridge-bridge: the robot side of the teleop bridge.
+//! dexbridge-bridge: the teleop bridge between a hand tracker and the
+//! robot (whose joint table and kinematics are in `dexbridge-robot`).
 //!
-//! It owns the joint table of the UR5 + Adapt Hand ([`robot`]) and its
-//! kinematics ([`kinematics`]): the URDF model, forward kinematics of the arm
-//! and fingertips, and the UR5's analytic inverse kinematics.
 //! Tracking frames, their wire encodings and validation are in [`tracking`];
 //! where frames come from in [`source`]; retargeting onto the robot in
 //! [`retarget`]; the shared-memory services in [`shm`]; the safety hold in
@@ -11,11 +9,9 @@
 
 pub mod clock;
 pub mod hold;
-pub mod kinematics;
 pub mod latency;
 pub mod mcap_log;
 pub mod retarget;
-pub mod robot;
 pub mod safety;
 pub mod shm;
 pub mod source;

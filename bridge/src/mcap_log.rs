@@ -39,10 +39,10 @@ use nalgebra::{Isometry3, Matrix4};
 use serde_json::{json, Value};
 
 use crate::clock::now_ns;
-use crate::robot::{action_joints, ACTION_DIM};
 use crate::shm::payload::{CommandFlags, CommandMsg, FrameMsg, StepFlags, StepKind, StepMsg};
 use crate::tracking::frame::{FOREARM_JOINT_NAMES, JOINT_NAMES};
 use crate::tracking::{json as frame_json, Side, TrackingFrame};
+use dexbridge_robot::joints::{action_joints, ACTION_DIM};
 
 /// Topic of the tracking frames.
 pub const FRAMES_TOPIC: &str = "/tracking/frames";

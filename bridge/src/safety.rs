@@ -5,7 +5,7 @@
 //! what goes out stays inside the joint limits and moves at most
 //! `max_rate * dt` per step.
 
-use crate::robot::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
 
 /// Settings of the gate.
 #[derive(Debug, Clone, Copy, PartialEq)]

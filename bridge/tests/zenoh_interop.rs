@@ -13,15 +13,15 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use dexbridge_bridge::kinematics::RobotModel;
 use dexbridge_bridge::retarget::{
     FingerMethod, HandAngles, HandSkeleton, RetargetConfig, Retargeter,
 };
-use dexbridge_bridge::robot::{action_index, ACTION_DIM};
 use dexbridge_bridge::source::zenoh::{session_config, ZenohSource, DEFAULT_KEY};
 use dexbridge_bridge::source::{FrameSource, Poll};
 use dexbridge_bridge::tracking::json::write_frame;
 use dexbridge_bridge::tracking::{FrameValidator, Hand, Side, TrackingFrame, ValidatorConfig};
+use dexbridge_robot::joints::{action_index, ACTION_DIM};
+use dexbridge_robot::kinematics::RobotModel;
 use nalgebra::{Matrix4, Vector3};
 
 const FRAMES: usize = 40;

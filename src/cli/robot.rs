@@ -14,9 +14,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use dexbridge_bridge::kinematics::ur5::{self, IkSolution};
-use dexbridge_bridge::kinematics::{JointRole, RobotModel};
-use dexbridge_bridge::robot::{self, ACTION_DIM, ARM_DOF, ARM_JOINTS};
+use dexbridge_robot::joints::{self, ACTION_DIM, ARM_DOF, ARM_JOINTS};
+use dexbridge_robot::kinematics::ur5::{self, IkSolution};
+use dexbridge_robot::kinematics::{JointRole, RobotModel};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde_json::json;
 
@@ -258,7 +258,7 @@ fn ik(pose: &[f64], near: Option<&[f64]>, args: &ModelArgs) -> anyhow::Result<()
 
 fn info(args: &ModelArgs) -> anyhow::Result<()> {
     let model = load_model(args)?;
-    let action_name = |i: usize| robot::action_joints().nth(i).unwrap_or("?");
+    let action_name = |i: usize| joints::action_joints().nth(i).unwrap_or("?");
     let hand_mass = model.hand_mass();
     let total_mass: f64 = model.links().iter().map(|l| l.mass).sum();
     let n_coupled = model

@@ -6,7 +6,7 @@
 //! targets (radians), clamped to the joint limits and rate-limited to the
 //! joint velocity limit before they reach the motors.
 
-use dexbridge_bridge::robot::{action_joints, ACTION_DIM, ARM_DOF, HAND_DOF};
+use dexbridge_robot::joints::{action_joints, ACTION_DIM, ARM_DOF, HAND_DOF};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
@@ -527,7 +527,7 @@ fn build_world(
 mod tests {
     use super::*;
     use crate::sim::MAX_JOINT_SPEED;
-    use dexbridge_bridge::robot::HAND_JOINTS;
+    use dexbridge_robot::joints::HAND_JOINTS;
 
     #[test]
     fn a_joint_past_the_speed_bound_or_not_finite_is_divergence() {

@@ -2,8 +2,8 @@
 //! arm configuration, solved by the UR5's analytic IK, that puts the grasp
 //! centre at [`START_OFFSET`] from a cube on the task's first box.
 
-use dexbridge_bridge::kinematics::{ur5, KinematicsError};
-use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::kinematics::{ur5, KinematicsError};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// The grasp centre in the tool0 frame: midway between the open thumb and

@@ -9,7 +9,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use dexbridge_bridge::robot::{self, ACTION_DIM, ARM_DOF, COUPLINGS};
+use dexbridge_robot::joints::{self, ACTION_DIM, ARM_DOF, COUPLINGS};
 use rapier3d::prelude::*;
 use rapier3d_urdf::{UrdfLoaderOptions, UrdfMultibodyOptions, UrdfRobot};
 
@@ -185,12 +185,12 @@ pub fn insert_robot(
             .cloned()
             .ok_or_else(|| SimError::Urdf(format!("joint {name} missing from the URDF")))
     };
-    let action = robot::action_joints()
+    let action = joints::action_joints()
         .map(take)
         .collect::<Result<Vec<_>, _>>()?;
     let mut followers = Vec::new();
     for c in COUPLINGS {
-        let leader = robot::action_index(c.leader)
+        let leader = joints::action_index(c.leader)
             .ok_or_else(|| SimError::Urdf(format!("{} is not an action joint", c.leader)))?;
         followers.push((take(c.follower)?, leader, c.ratio as f32));
     }

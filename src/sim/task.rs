@@ -4,7 +4,7 @@
 //! World frame = UR5 `base_link`, z up. Geometry follows DESIGN.md and the
 //! thesis (sections 3.2.2, 3.3.4, 4.4.2).
 
-use dexbridge_bridge::robot::ACTION_DIM;
+use dexbridge_robot::joints::ACTION_DIM;
 use rand::Rng;
 use rapier3d::math::Vector;
 use serde::{Deserialize, Serialize};

@@ -17,14 +17,14 @@
 use std::time::Duration;
 
 use dexbridge_bridge::clock::now_ns;
-use dexbridge_bridge::kinematics::ur5;
 use dexbridge_bridge::retarget::{
     Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER, HUMAN_ANGLES,
 };
-use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF};
 use dexbridge_bridge::shm::{StepKind, StepMsg};
 use dexbridge_bridge::source::{decode_payload, FrameSource, Incoming, Poll, SourceError};
 use dexbridge_bridge::tracking::{json, y_up_to_z_up, Hand, Side, TrackingFrame};
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::kinematics::ur5;
 use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -14,7 +14,7 @@ use super::error::{Result, TrainError};
 use super::model::{ActorCritic, Arch};
 use super::nn::{Activation, ObsNorm};
 use crate::sim::OBS_KEYS;
-use dexbridge_bridge::robot::{ACTION_DIM, ARM_DOF, HAND_DOF};
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF, HAND_DOF};
 
 /// The action layout a policy's normalised outputs map onto.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,7 +31,7 @@ impl ActionSpec {
     /// The simulator's 21 action joints and limits.
     pub fn from_limits(limits: &[[f32; 2]]) -> Self {
         ActionSpec {
-            names: dexbridge_bridge::robot::action_joints()
+            names: dexbridge_robot::joints::action_joints()
                 .map(String::from)
                 .collect(),
             lower: limits.iter().map(|l| l[0]).collect(),

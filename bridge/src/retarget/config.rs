@@ -9,7 +9,7 @@ use serde::Deserialize;
 
 use super::hand::{human_angle_index, HUMAN_ANGLES};
 use super::RetargetError;
-use crate::robot::{ARM_DOF, HAND_JOINTS};
+use dexbridge_robot::joints::{ARM_DOF, HAND_JOINTS};
 
 /// The map shipped with the binary.
 pub const EMBEDDED_MAP: &str = include_str!("../../../assets/retarget/adapt_hand.toml");

@@ -17,10 +17,10 @@ pub mod optim;
 
 use nalgebra::{Isometry3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use crate::kinematics::{ur5, KinematicsError, RobotModel};
-use crate::robot::{ACTION_DIM, ARM_DOF};
 use crate::tracking::{y_up_to_z_up, Hand, Side};
 pub use config::{RetargetConfig, FINGER_DOF, FIRST_FINGER};
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::kinematics::{ur5, KinematicsError, RobotModel};
 pub use hand::{AngleError, HandAngles, HandSkeleton, HUMAN_ANGLES};
 
 /// Errors of retargeting.

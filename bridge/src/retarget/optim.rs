@@ -12,9 +12,9 @@ use nalgebra::{DMatrix, DVector, Vector3};
 use super::config::{FINGER_DOF, FIRST_FINGER};
 use super::hand::HandAngles;
 use super::RetargetError;
-use crate::kinematics::RobotModel;
-use crate::robot::{ACTION_DIM, ARM_DOF};
 use crate::tracking::{Hand, Side};
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
+use dexbridge_robot::kinematics::RobotModel;
 
 /// Thumb and finger tip joints in the tracking skeleton.
 const HUMAN_TIPS: [usize; 5] = [4, 9, 14, 19, 24];
@@ -53,7 +53,7 @@ impl FingertipRetargeter {
     fn robot_vectors(&self, q: &[f64; FINGER_DOF]) -> [Vector3<f64>; 4] {
         let mut a = [0.0; ACTION_DIM];
         a[ARM_DOF + FIRST_FINGER..].copy_from_slice(q);
-        let base = crate::kinematics::ur5::fk(&[0.0; ARM_DOF]).inverse();
+        let base = dexbridge_robot::kinematics::ur5::fk(&[0.0; ARM_DOF]).inverse();
         let tips = self.model.fingertip_poses(&a);
         let thumb = (base * tips[0]).translation.vector;
         std::array::from_fn(|i| (base * tips[i + 1]).translation.vector - thumb)

@@ -6,9 +6,9 @@ use iceoryx2::prelude::ZeroCopySend;
 use nalgebra::Matrix4;
 
 pub use super::flags::{CommandFlags, FrameFlags, StepFlags, StepKind};
-use crate::robot::ACTION_DIM;
 use crate::tracking::frame::FOREARM_JOINT_COUNT;
 use crate::tracking::{Hand, HandStatus, HAND_JOINT_COUNT};
+use dexbridge_robot::joints::ACTION_DIM;
 
 /// Capacity of an observation vector in a [`StepMsg`].
 pub const OBS_CAPACITY: usize = 64;

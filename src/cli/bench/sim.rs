@@ -25,7 +25,7 @@ use std::time::Instant;
 use anyhow::Context;
 use dexbridge::expert::{episode_seed, ScriptedExpert};
 use dexbridge::sim::{par_episodes, task, Env, TaskKind, TaskSpec, SOLVER_ITERATIONS, URDF};
-use dexbridge_bridge::robot::{self, ACTION_DIM, COUPLINGS};
+use dexbridge_robot::joints::{self, ACTION_DIM, COUPLINGS};
 use serde::{Deserialize, Serialize};
 
 /// The MuJoCo side of the benchmark, shipped inside the binary.
@@ -423,7 +423,7 @@ fn run_mujoco(
             task: spec.kind.name(),
             seed,
             dt: task::CONTROL_DT,
-            action_joints: robot::action_joints().collect(),
+            action_joints: joints::action_joints().collect(),
             couplings: COUPLINGS
                 .iter()
                 .map(|c| (c.follower, c.leader, c.ratio))

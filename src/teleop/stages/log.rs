@@ -5,10 +5,10 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use dexbridge_bridge::kinematics::RobotModel;
 use dexbridge_bridge::mcap_log::{McapLog, McapSummary, SceneSpec};
-use dexbridge_bridge::robot::ACTION_DIM;
 use dexbridge_bridge::shm::{StepKind, StepMsg};
+use dexbridge_robot::joints::ACTION_DIM;
+use dexbridge_robot::kinematics::RobotModel;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use super::joint_positions;

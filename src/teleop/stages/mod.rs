@@ -23,7 +23,7 @@ pub mod retarget;
 pub mod sim;
 pub mod source;
 
-use dexbridge_bridge::robot::ACTION_DIM;
+use dexbridge_robot::joints::ACTION_DIM;
 
 use crate::sim::Observation;
 

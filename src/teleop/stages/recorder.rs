@@ -15,9 +15,9 @@ use serde::Serialize;
 use super::harness::{Flow, Harness, Inbox, Scheduling};
 use super::log::SessionLog;
 use crate::record::{env_args, EpisodeCollector};
+use crate::sim::FailureMode;
 use crate::sim::{Env, URDF};
 use crate::teleop::{SessionConfig, SessionControl};
-use crate::sim::FailureMode;
 
 /// How long the stage sleeps for step messages.
 const STEP_WAIT: Duration = Duration::from_millis(20);

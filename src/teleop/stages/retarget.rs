@@ -9,12 +9,12 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use dexbridge_bridge::clock::now_ns;
-use dexbridge_bridge::kinematics::RobotModel;
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::retarget::{RetargetStats, Retargeter};
-use dexbridge_bridge::robot::ACTION_DIM;
 use dexbridge_bridge::shm::{CommandFlags, CommandMsg, FrameMsg, StepKind, StepMsg, Topic};
 use dexbridge_bridge::tracking::Hand;
+use dexbridge_robot::joints::ACTION_DIM;
+use dexbridge_robot::kinematics::RobotModel;
 use serde::Serialize;
 
 use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};

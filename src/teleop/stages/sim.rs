@@ -15,9 +15,9 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use dexbridge_bridge::clock::now_ns;
 use dexbridge_bridge::latency::LatencySet;
-use dexbridge_bridge::robot::ACTION_DIM;
 use dexbridge_bridge::safety::CommandView;
 use dexbridge_bridge::shm::{CommandMsg, StepFlags, StepKind, StepMsg, Topic};
+use dexbridge_robot::joints::ACTION_DIM;
 use serde::Serialize;
 
 use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};

@@ -3,8 +3,8 @@
 //! newest command of any kind, and the lock-step acknowledgements.
 
 use dexbridge_bridge::hold::{self, HoldMode, TimedTargets};
-use dexbridge_bridge::robot::ACTION_DIM;
 use dexbridge_bridge::shm::{CommandFlags, CommandMsg};
+use dexbridge_robot::joints::ACTION_DIM;
 
 /// The commands the simulator received, as its control loop uses them.
 #[derive(Debug, Default)]

@@ -3,9 +3,9 @@
 //! times and command).
 
 use anyhow::Result;
-use dexbridge_bridge::robot::ACTION_DIM;
 use dexbridge_bridge::safety::{CommandView, GateState, SafetyGate};
 use dexbridge_bridge::shm::{StepFlags, StepKind, StepMsg};
+use dexbridge_robot::joints::ACTION_DIM;
 
 use crate::expert::{episode_seed, step_with_noise, NoiseProcess};
 use crate::sim::{Env, SimError, Step, CONTROL_DT};

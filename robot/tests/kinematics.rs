@@ -1,11 +1,11 @@
 //! Kinematics tests: the URDF against the joint table and the DH model, and
 //! the UR5 IK (analytic, nearest choice, DLS near singularities, unreachable).
 
-use dexbridge_bridge::kinematics::ur5::{self, IkMethod, LIMITS};
-use dexbridge_bridge::kinematics::{
+use dexbridge_robot::joints::{self, ACTION_DIM, ARM_JOINTS, COUPLINGS, FINGERTIPS};
+use dexbridge_robot::kinematics::ur5::{self, IkMethod, LIMITS};
+use dexbridge_robot::kinematics::{
     JointKind, JointRole, KinematicsError, RobotModel, EMBEDDED_URDF,
 };
-use dexbridge_bridge::robot::{self, ACTION_DIM, ARM_JOINTS, COUPLINGS, FINGERTIPS};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -69,7 +69,7 @@ fn urdf_has_28_movable_joints_21_action_7_coupled() {
         .filter(|j| matches!(j.role, JointRole::Coupled { .. }))
         .count();
     assert_eq!((action, coupled), (21, 7));
-    for (i, name) in robot::action_joints().enumerate() {
+    for (i, name) in joints::action_joints().enumerate() {
         let j = m.joint(name).expect("action joint present");
         assert_eq!(j.kind, JointKind::Revolute, "{name}");
         assert_eq!(j.role, JointRole::Action(i));
@@ -104,7 +104,7 @@ fn urdf_mimic_tags_match_the_coupling_table() {
     let m = model();
     for c in COUPLINGS {
         let j = m.joint(c.follower).unwrap();
-        let leader = robot::action_index(c.leader).unwrap();
+        let leader = joints::action_index(c.leader).unwrap();
         assert_eq!(
             j.role,
             JointRole::Coupled {
@@ -159,7 +159,7 @@ fn full_joint_positions_apply_couplings() {
     assert_eq!(&full[..ACTION_DIM], &a[..]);
     for c in COUPLINGS {
         let j = m.joint(c.follower).unwrap();
-        let lead = a[robot::action_index(c.leader).unwrap()];
+        let lead = a[joints::action_index(c.leader).unwrap()];
         assert_eq!(
             full[j.movable_index.unwrap()],
             c.ratio * lead,
@@ -248,7 +248,7 @@ fn fingertips_sit_at_the_design_segment_lengths() {
 
     // Flexing the index PIP by pi/2 moves the DIP too (coupling): the middle
     // segment points to -y (palm side), the distal one back down (-z).
-    let pip = robot::action_index("index_pip_joint").unwrap();
+    let pip = joints::action_index("index_pip_joint").unwrap();
     a[pip] = FRAC_PI_2;
     let p = palm.inverse() * m.fingertip_poses(&a)[1];
     let want = base("index_spread_joint") + Vector3::new(0.0, -0.030, 0.040 - 0.0175);

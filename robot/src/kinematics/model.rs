@@ -1,12 +1,12 @@
 //! The UR5 + Adapt Hand URDF as a kinematic tree.
 //!
 //! [`RobotModel`] parses the URDF (urdf-rs), checks it against the joint
-//! table in [`crate::robot`] (every action joint present and revolute, every
+//! table in [`crate::joints`] (every action joint present and revolute, every
 //! coupled joint carrying the matching `mimic` tag), and evaluates link poses
 //! in `base_link`.
 //!
 //! Joint positions come in two shapes:
-//! - the **action** vector `[f64; 21]` (6 arm + 15 hand, [`robot::action_joints`]
+//! - the **action** vector `[f64; 21]` (6 arm + 15 hand, [`joints::action_joints`]
 //!   order); couplings are applied to get the followers;
 //! - the **full** vector over [`RobotModel::movable_joints`] (28 entries): the
 //!   21 action joints first, in action order, then the 7 followers.
@@ -20,7 +20,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use super::KinematicsError;
-use crate::robot::{self, ACTION_DIM, COUPLINGS, FINGERTIPS};
+use crate::joints::{self, ACTION_DIM, COUPLINGS, FINGERTIPS};
 
 /// The repository's `assets/ur5_adapt_hand.urdf`, compiled in.
 pub const EMBEDDED_URDF: &str = include_str!("../../../assets/ur5_adapt_hand.urdf");
@@ -216,7 +216,7 @@ impl Chain {
     }
 }
 
-/// The robot's kinematic tree, validated against [`crate::robot`].
+/// The robot's kinematic tree, validated against [`crate::joints`].
 #[derive(Debug, Clone)]
 pub struct RobotModel {
     name: String,
@@ -522,7 +522,7 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
                 return Err(invalid(format!("fixed joint `{}` has a mimic tag", j.name)));
             }
             JointRole::Fixed
-        } else if let Some(i) = robot::action_index(&j.name) {
+        } else if let Some(i) = joints::action_index(&j.name) {
             if kind != JointKind::Revolute {
                 return Err(invalid(format!(
                     "action joint `{}` is {}, not revolute",
@@ -546,7 +546,7 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
         } else if let Some(c) = coupling(&j.name) {
             let Some(m) = &mimic else {
                 return Err(invalid(format!(
-                    "joint `{}` should follow `{}` x {} (robot::COUPLINGS) but has no mimic tag",
+                    "joint `{}` should follow `{}` x {} (joints::COUPLINGS) but has no mimic tag",
                     j.name, c.leader, c.ratio
                 )));
             };
@@ -555,18 +555,18 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
                 || m.offset.abs() > TABLE_EPS
             {
                 return Err(invalid(format!(
-                    "joint `{}` mimics `{}` x {} + {} but robot::COUPLINGS says `{}` x {}",
+                    "joint `{}` mimics `{}` x {} + {} but joints::COUPLINGS says `{}` x {}",
                     j.name, m.leader, m.multiplier, m.offset, c.leader, c.ratio
                 )));
             }
-            let leader = robot::action_index(c.leader).unwrap_or(0);
+            let leader = joints::action_index(c.leader).unwrap_or(0);
             JointRole::Coupled {
                 leader,
                 ratio: c.ratio,
             }
         } else {
             return Err(invalid(format!(
-                "movable joint `{}` is neither an action joint nor in robot::COUPLINGS",
+                "movable joint `{}` is neither an action joint nor in joints::COUPLINGS",
                 j.name
             )));
         };
@@ -590,7 +590,7 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
     }
 
     // Every action joint and coupled joint must be present.
-    for name in robot::action_joints().chain(COUPLINGS.iter().map(|c| c.follower)) {
+    for name in joints::action_joints().chain(COUPLINGS.iter().map(|c| c.follower)) {
         if !joint_index.contains_key(name) {
             return Err(invalid(format!(
                 "joint `{name}` from the robot table is missing"
@@ -655,7 +655,7 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
     }
 
     // Movable order: action joints (action order), then followers (URDF order).
-    let mut movable: Vec<usize> = robot::action_joints().map(|n| joint_index[n]).collect();
+    let mut movable: Vec<usize> = joints::action_joints().map(|n| joint_index[n]).collect();
     movable
         .extend((0..joints.len()).filter(|&j| matches!(joints[j].role, JointRole::Coupled { .. })));
     for (m, &j) in movable.iter().enumerate() {
@@ -707,6 +707,6 @@ mod tests {
             .take(ACTION_DIM)
             .map(|j| j.name.as_str())
             .collect();
-        assert_eq!(names, robot::action_joints().collect::<Vec<_>>());
+        assert_eq!(names, joints::action_joints().collect::<Vec<_>>());
     }
 }
