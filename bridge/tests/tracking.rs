@@ -1,17 +1,21 @@
 //! Tracking frame tests: JSON and binary round trips, every drop reason
 //! counted, random bytes and mutated JSON never panicking, JSONL replay with
-//! malformed lines, the Z-up conversion, duplicates and stale hands.
+//! malformed and oversized lines, the Tracking Streamer app's own
+//! recordings, the Z-up conversion, duplicates and stale hands, future
+//! frames and time-base resets, bounded replay pacing, crafted MCAP files.
 
 use dexbridge_bridge::tracking::binary::{self, MatrixFormat};
 use dexbridge_bridge::tracking::json::{parse_frame, write_frame};
 use dexbridge_bridge::tracking::jsonl::JsonlReader;
 use dexbridge_bridge::tracking::{
     y_up_to_z_up, DropCounts, DropKind, DropReason, FrameError, FrameValidator, Hand, HandStatus,
-    Side, TrackingFrame, ValidatorConfig, JOINT_NAMES,
+    Side, TrackingFrame, ValidatorConfig, JOINT_NAMES, MAX_FRAME_BYTES,
 };
 use nalgebra::{Matrix4, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::io::Read;
+use std::time::Duration;
 
 fn pose(rng: &mut ChaCha8Rng, centre: [f32; 3], spread: f32) -> Matrix4<f32> {
     let q = UnitQuaternion::from_euler_angles(
@@ -310,6 +314,7 @@ fn each_bad_frame_kind_is_counted() {
         wrist_jump: 1,
         duplicate: 1,
         out_of_order: 1,
+        ..DropCounts::default()
     };
     assert_eq!(*v.drops(), expected);
     assert_eq!(v.stats().accepted, 1);
@@ -543,4 +548,443 @@ fn joint_table_matches_the_design_order() {
     assert_eq!(JOINT_NAMES[4], "thumbTip");
     assert_eq!(JOINT_NAMES[5], "indexFingerMetacarpal");
     assert_eq!(JOINT_NAMES[24], "littleFingerTip");
+}
+
+#[path = "support/app_recording.rs"]
+mod app_recording;
+use app_recording::{app_line, AppFrame, AppHand, Missing, APP_FINGER_KEYS};
+
+/// `f` as the Tracking Streamer app records it.
+fn app_frame(f: &TrackingFrame) -> AppFrame {
+    let app_hand = |h: &Hand| AppHand {
+        wrist: h.wrist,
+        fingers: std::array::from_fn(|i| h.joints[i + 1]),
+        forearm_wrist: h.forearm.map(|f| f[0]),
+        forearm_arm: h.forearm.map(|f| f[1]),
+    };
+    AppFrame {
+        timestamp: f.capture_time_s,
+        system_time: 1_765_000_000.0 + f.capture_time_s,
+        head: f.head,
+        left: f.left.as_ref().map(app_hand),
+        right: f.right.as_ref().map(app_hand),
+        video_frame_index: f.seq as i64,
+        video_width: 1920,
+        video_height: 1080,
+    }
+}
+
+#[test]
+fn app_recording_lines_parse_exactly_with_the_apps_joint_names() {
+    let mut rng = ChaCha8Rng::seed_from_u64(20);
+    for i in 0..20u64 {
+        // Even seqs have a right forearm (see `frame`).
+        let mut f = frame(&mut rng, i, i as f64 / 90.0);
+        if i % 3 == 0 {
+            f.left = None;
+        }
+        let missing = if i % 2 == 0 {
+            Missing::Omitted
+        } else {
+            Missing::Null
+        };
+        let line = app_line(&app_frame(&f), missing);
+        assert!(line.contains("\"indexKnuckle\"") && !line.contains("Finger"));
+        assert!(line.contains("\"systemTime\"") && line.contains("\"videoFrameIndex\""));
+        // No `seq` in the app's lines: the caller's fallback (a line number).
+        f.seq = 1000 + i;
+        assert_eq!(parse_frame(&line, 1000 + i), Ok(f), "frame {i}: {line}");
+    }
+}
+
+#[test]
+fn app_recording_forearms_count_only_when_both_are_tracked() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let f = frame(&mut rng, 2, 1.0); // even seq: right hand with forearm
+    let both = app_frame(&f);
+    assert!(both.right.as_ref().is_some_and(|h| h.forearm_arm.is_some()));
+    let parsed = parse_frame(&app_line(&both, Missing::Omitted), 0).expect("parses");
+    assert_eq!(
+        parsed.right.as_ref().and_then(|h| h.forearm),
+        f.right.as_ref().and_then(|h| h.forearm)
+    );
+
+    // The app leaves out each untracked forearm joint on its own.
+    let mut half = both.clone();
+    if let Some(h) = half.right.as_mut() {
+        h.forearm_arm = None;
+    }
+    let parsed = parse_frame(&app_line(&half, Missing::Omitted), 0).expect("half a forearm parses");
+    assert_eq!(parsed.right.as_ref().map(|h| h.forearm), Some(None));
+    assert_eq!(
+        parsed.right.as_ref().map(|h| h.joints),
+        f.right.as_ref().map(|h| h.joints)
+    );
+
+    // An untracked forearm joint written with a zero translation (here all
+    // zero, not even a rotation) is no forearm either, and no drop.
+    let mut zero = both;
+    if let Some(h) = zero.right.as_mut() {
+        h.forearm_wrist = Some(Matrix4::zeros());
+    }
+    let parsed = parse_frame(&app_line(&zero, Missing::Omitted), 0).expect("parses");
+    assert_eq!(parsed.right.as_ref().map(|h| h.forearm), Some(None));
+    assert!(FrameValidator::default().push(parsed).is_ok());
+}
+
+#[test]
+fn app_recording_bad_hands_are_still_counted_drops() {
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let line = app_line(&app_frame(&frame(&mut rng, 1, 1.0)), Missing::Omitted);
+    let edit = |f: &dyn Fn(&mut serde_json::Value)| {
+        let mut v: serde_json::Value = serde_json::from_str(&line).expect("valid JSON");
+        f(&mut v);
+        parse_frame(&v.to_string(), 0)
+    };
+    let e = edit(&|v| {
+        v["rightHand"]
+            .as_object_mut()
+            .expect("hand")
+            .remove("indexTip");
+    })
+    .unwrap_err();
+    assert_eq!(e.kind(), DropKind::JointSet);
+    assert!(e.to_string().contains("missing indexTip"), "{e}");
+    let e = edit(&|v| {
+        v["leftHand"]["ringKnuckle"]
+            .as_array_mut()
+            .expect("matrix")
+            .pop();
+    })
+    .unwrap_err();
+    assert_eq!(e.kind(), DropKind::Malformed);
+    assert_eq!(
+        e.to_string(),
+        "leftHand.ringKnuckle: expected 16 numbers, got 15"
+    );
+    // The two name sets do not mix within a hand.
+    let e = edit(&|v| {
+        let h = v["leftHand"].as_object_mut().expect("hand");
+        let m = h.remove("littleTip").expect("joint");
+        h.insert("littleFingerTip".into(), m);
+    })
+    .unwrap_err();
+    assert_eq!(e.kind(), DropKind::JointSet);
+    let e = edit(&|v| {
+        let h = v["leftHand"].as_object_mut().expect("hand");
+        h.insert("indexSixthJoint".into(), h["wrist"].clone());
+    })
+    .unwrap_err();
+    assert_eq!(e.to_string(), "leftHand: unknown joint \"indexSixthJoint\"");
+    // The key list the generator writes is the app's: 24 finger joints.
+    assert_eq!(APP_FINGER_KEYS.len(), 24);
+}
+
+#[test]
+fn an_app_recording_file_replays_line_by_line() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let frames: Vec<TrackingFrame> = (0..5)
+        .map(|i| frame(&mut rng, i, i as f64 / 60.0))
+        .collect();
+    let text: String = frames
+        .iter()
+        .map(|f| app_line(&app_frame(f), Missing::Omitted) + "\n")
+        .collect();
+    let read: Vec<_> = JsonlReader::new(text.as_bytes())
+        .map(|r| r.expect("no I/O error"))
+        .collect();
+    assert_eq!(read.len(), 5);
+    for (i, (r, f)) in read.iter().zip(&frames).enumerate() {
+        assert_eq!(r.line, i + 1);
+        assert_eq!(r.frame.seq, i as u64 + 1);
+        assert_eq!(r.frame.right, f.right);
+        assert_eq!(r.frame.left, f.left);
+    }
+}
+
+#[test]
+fn oversized_jsonl_lines_are_skipped_and_counted() {
+    let mut rng = ChaCha8Rng::seed_from_u64(24);
+    let good = |t: f64, rng: &mut ChaCha8Rng| write_frame(&frame(rng, 0, t)) + "\n";
+    let (a, b) = (good(1.0, &mut rng), good(2.0, &mut rng));
+    // A 64 MiB line, generated as it is read; then a line one byte over.
+    let huge = std::io::repeat(b'x').take(64 << 20);
+    let over = format!("\n{}\n", "x".repeat(MAX_FRAME_BYTES + 1));
+    let input = std::io::BufReader::new(
+        a.as_bytes()
+            .chain(huge)
+            .chain(over.as_bytes())
+            .chain(b.as_bytes()),
+    );
+    let mut reader = JsonlReader::new(input);
+    let lines: Vec<usize> = reader
+        .by_ref()
+        .map(|r| r.expect("no I/O error").line)
+        .collect();
+    assert_eq!(lines, vec![1, 4]);
+    assert_eq!(reader.counts().oversized, 2, "{:?}", reader.counts());
+    assert_eq!(reader.skipped_count(), 2);
+    let msgs: Vec<String> = reader.skipped().iter().map(|s| s.to_string()).collect();
+    let limit = format!("is over the {MAX_FRAME_BYTES}-byte limit");
+    assert_eq!(
+        msgs[0],
+        format!("line 2: frame of {} bytes {limit}", (64 << 20) + 1)
+    );
+    assert_eq!(
+        msgs[1],
+        format!("line 3: frame of {} bytes {limit}", MAX_FRAME_BYTES + 1)
+    );
+    // Parsing itself refuses text over the limit.
+    let padded = format!("{}{}", " ".repeat(MAX_FRAME_BYTES), a.trim());
+    assert_eq!(
+        parse_frame(&padded, 0).map_err(|e| e.kind()),
+        Err(DropKind::Oversized)
+    );
+}
+
+/// A frame of `frame()` moved to capture time `t`, its head nudged so it is
+/// never a duplicate.
+fn at(base: &TrackingFrame, t: f64) -> TrackingFrame {
+    let mut f = base.clone();
+    f.capture_time_s = t;
+    f.head[(0, 3)] = (t as f32 * 1e-3).sin() * 0.01;
+    f
+}
+
+#[test]
+fn a_frame_ahead_of_the_receive_clock_is_dropped_as_future() {
+    let mut rng = ChaCha8Rng::seed_from_u64(25);
+    let base = frame(&mut rng, 0, 0.0);
+    let mut v = FrameValidator::default();
+    // The receiver's clock has another origin than the sender's.
+    let recv = |t: f64| 5000.0 + t;
+    for i in 0..10 {
+        let t = i as f64 / 90.0;
+        assert!(
+            v.push_received(Ok(at(&base, t)), recv(t)).is_ok(),
+            "frame {i}"
+        );
+    }
+    // One frame stamped a day ahead (received on time) is dropped ...
+    let e = v.push_received(Ok(at(&base, 86_400.0)), recv(10.0 / 90.0));
+    assert_eq!(e.map_err(|r| r.kind()), Err(DropKind::Future));
+    // ... and does not lock out the frames after it.
+    for i in 11..20 {
+        let t = i as f64 / 90.0;
+        assert!(
+            v.push_received(Ok(at(&base, t)), recv(t)).is_ok(),
+            "frame {i}"
+        );
+    }
+    // Network jitter is not the future: a frame that arrives late, then one
+    // on time.
+    let t = 20.0 / 90.0;
+    assert!(v.push_received(Ok(at(&base, t)), recv(t) + 0.2).is_ok());
+    assert!(v
+        .push_received(Ok(at(&base, t + 1.0 / 90.0)), recv(t + 1.0 / 90.0))
+        .is_ok());
+    assert_eq!(v.drops().future, 1);
+    assert_eq!(v.drops().total(), 1);
+    assert_eq!(v.stats().accepted, 21);
+}
+
+#[test]
+fn a_restarted_sender_clock_starts_a_new_time_base() {
+    let mut rng = ChaCha8Rng::seed_from_u64(26);
+    let base = frame(&mut rng, 0, 0.0);
+    for with_receive_clock in [false, true] {
+        let mut v = FrameValidator::default();
+        let mut push = |f: TrackingFrame, recv: f64| {
+            if with_receive_clock {
+                v.push_received(Ok(f), recv)
+            } else {
+                v.push(f)
+            }
+        };
+        for i in 0..10 {
+            let t = 500.0 + i as f64 / 90.0;
+            assert!(push(at(&base, t), i as f64 / 90.0).is_ok());
+        }
+        // The sender restarts: its clock starts again near 0.
+        let mut kinds = Vec::new();
+        for i in 10..20 {
+            let t = (i - 10) as f64 / 90.0;
+            kinds.push(
+                push(at(&base, t), i as f64 / 90.0)
+                    .map(|_| ())
+                    .map_err(|r| r.kind()),
+            );
+        }
+        let ok: Vec<bool> = kinds.iter().map(|k| k.is_ok()).collect();
+        assert_eq!(
+            ok,
+            [false, false, true, true, true, true, true, true, true, true],
+            "receive clock {with_receive_clock}: {kinds:?}"
+        );
+        assert_eq!(kinds[0], Err(DropKind::OutOfOrder));
+        drop(push);
+        let d = *v.drops();
+        assert_eq!(d.time_base_reset, 2, "{d:?}");
+        assert_eq!(d.out_of_order, 0, "{d:?}");
+        assert_eq!(v.stats().accepted, 18);
+    }
+}
+
+#[test]
+fn one_accepted_far_future_frame_does_not_lock_the_stream_out() {
+    let mut rng = ChaCha8Rng::seed_from_u64(27);
+    let base = frame(&mut rng, 0, 0.0);
+    let mut v = FrameValidator::default();
+    assert!(v.push(at(&base, 1.0)).is_ok());
+    // Without a receive clock nothing says it is in the future.
+    assert!(v.push(at(&base, 1e9)).is_ok());
+    let accepted = (2..40)
+        .filter(|i| v.push(at(&base, 1.0 + *i as f64 / 90.0)).is_ok())
+        .count();
+    assert_eq!(accepted, 36, "{:?}", v.drops());
+    assert_eq!(v.drops().time_base_reset, 2);
+}
+
+#[test]
+fn a_forward_clock_step_starts_a_new_time_base_too() {
+    let mut rng = ChaCha8Rng::seed_from_u64(28);
+    let base = frame(&mut rng, 0, 0.0);
+    let mut v = FrameValidator::default();
+    for i in 0..10 {
+        let t = i as f64 / 90.0;
+        assert!(v.push_received(Ok(at(&base, t)), t).is_ok());
+    }
+    // The sender's clock steps 30 s ahead and stays there.
+    let kinds: Vec<_> = (10..15)
+        .map(|i| {
+            let t = i as f64 / 90.0;
+            v.push_received(Ok(at(&base, 30.0 + t)), t)
+                .map(|_| ())
+                .map_err(|r| r.kind())
+        })
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            Err(DropKind::Future),
+            Err(DropKind::Future),
+            Ok(()),
+            Ok(()),
+            Ok(())
+        ]
+    );
+    assert_eq!(v.drops().time_base_reset, 2);
+    assert_eq!(v.drops().future, 0);
+}
+
+#[test]
+fn one_old_frame_far_behind_stays_out_of_order() {
+    let mut rng = ChaCha8Rng::seed_from_u64(29);
+    let base = frame(&mut rng, 0, 0.0);
+    let mut v = FrameValidator::default();
+    for i in 0..30 {
+        let t = 100.0 + i as f64 / 90.0;
+        if i == 15 {
+            assert_eq!(
+                v.push(at(&base, 50.0)).map_err(|r| r.kind()),
+                Err(DropKind::OutOfOrder)
+            );
+        }
+        assert!(v.push(at(&base, t)).is_ok(), "frame {i}");
+    }
+    assert_eq!(v.drops().out_of_order, 1);
+    assert_eq!(v.drops().time_base_reset, 0);
+}
+
+#[test]
+fn a_future_stamped_frame_cannot_skip_the_wrist_jump_check() {
+    let mut rng = ChaCha8Rng::seed_from_u64(30);
+    let base = frame(&mut rng, 0, 0.0);
+    let mut v = FrameValidator::default();
+    assert!(v.push(at(&base, 1.0)).is_ok());
+    let mut far = at(&base, 1e6);
+    far.right.as_mut().expect("hand").wrist[(0, 3)] += 1.0;
+    let e = v.push(far).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            DropReason::WristJump {
+                side: Side::Right,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    // The stream goes on where it was.
+    assert!(v.push(at(&base, 1.0 + 1.0 / 90.0)).is_ok());
+}
+
+#[test]
+fn a_far_future_line_delays_jsonl_replay_by_at_most_the_pacing_bound() {
+    use dexbridge_bridge::source::jsonl::JsonlSource;
+    use dexbridge_bridge::source::{FrameSource, Poll, MAX_PACING_GAP_S};
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let base = frame(&mut rng, 0, 0.0);
+    let times = [0.0, 0.011, 1e9, 0.033, 0.044];
+    let text: String = times
+        .iter()
+        .map(|&t| write_frame(&at(&base, t)) + "\n")
+        .collect();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("future.jsonl");
+    std::fs::write(&path, text).expect("write");
+    let mut src = JsonlSource::open(&path).expect("opens");
+    let mut released = Vec::new();
+    let mut now = 0.0;
+    while now < 5.0 {
+        match src.poll(now, Duration::ZERO).expect("poll") {
+            Poll::Frame(inc) => released.push((now, inc.decoded.expect("decodes").capture_time_s)),
+            Poll::Idle => now += 0.001,
+            Poll::End => break,
+        }
+    }
+    let got: Vec<f64> = released.iter().map(|r| r.1).collect();
+    assert_eq!(got, times, "every frame is released");
+    // The far-future frame waited the bound, not 1e9 s; the ones after it
+    // (earlier stamps) go at once, then pacing resumes.
+    let due = |i: usize| released[i].0;
+    assert!(
+        (due(2) - due(1) - MAX_PACING_GAP_S).abs() < 0.002,
+        "{released:?}"
+    );
+    assert!((due(3) - due(2)).abs() < 0.002, "{released:?}");
+    assert!((due(4) - due(3) - 0.011).abs() < 0.002, "{released:?}");
+}
+
+/// A file with the MCAP magic, a header record and then a record whose
+/// length field claims `len` bytes.
+fn crafted_mcap(opcode: u8, len: u64) -> Vec<u8> {
+    let mut b = mcap::MAGIC.to_vec();
+    let mut header = Vec::new();
+    for s in ["", "crafted"] {
+        header.extend_from_slice(&(s.len() as u32).to_le_bytes());
+        header.extend_from_slice(s.as_bytes());
+    }
+    b.push(0x01);
+    b.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    b.extend_from_slice(&header);
+    b.push(opcode);
+    b.extend_from_slice(&len.to_le_bytes());
+    b.extend_from_slice(&[0u8; 64]);
+    b
+}
+
+#[test]
+fn a_crafted_mcap_record_length_is_a_one_line_error_not_an_abort() {
+    use dexbridge_bridge::source::mcap::McapSource;
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A message (0x05), a schema (0x03) and a channel (0x04) record each
+    // claiming about 4.6e18 bytes.
+    for opcode in [0x05u8, 0x03, 0x04] {
+        let path = dir.path().join(format!("crafted-{opcode}.mcap"));
+        std::fs::write(&path, crafted_mcap(opcode, u64::MAX / 4)).expect("write");
+        let e = McapSource::open(&path).err().expect("refused").to_string();
+        assert_eq!(e.lines().count(), 1, "{e}");
+        assert!(e.contains("exceeds limit"), "{e}");
+    }
 }

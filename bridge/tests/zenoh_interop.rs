@@ -7,6 +7,11 @@
 //! Python comes from `DEXBRIDGE_PYTHON` or build/venv/bin/python; without
 //! one that has `zenoh` the test is skipped, except under `CI=true`, where
 //! it fails (`make pydeps`, part of `make test`, installs it).
+//!
+//! Rust to Rust (no Python): the default session caps zenoh messages,
+//! payloads over the frame size limit are counted `oversized` unparsed, and
+//! frames are stamped on arrival, so a backlog that waited in the queue is
+//! dropped as `late` instead of passing as fresh.
 
 use std::io::Write;
 use std::path::Path;
@@ -80,7 +85,11 @@ fn avp_forward_to_zenoh_source_retargets_a_closing_hand() {
     )
     .unwrap();
     let config = session_config(Some(&conf)).expect("config file loads");
-    let mut source = ZenohSource::open(DEFAULT_KEY, config).expect("zenoh source");
+    // Interop, not timing: a loaded test machine may fall behind by more
+    // than the live age limit.
+    let mut source = ZenohSource::open(DEFAULT_KEY, config)
+        .expect("zenoh source")
+        .with_max_queue_age(Duration::from_secs(30));
 
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/avp_forward.py");
     let mut child = Command::new(&py)
@@ -172,4 +181,133 @@ fn avp_forward_to_zenoh_source_retargets_a_closing_hand() {
             );
         }
     }
+}
+
+/// A `ZenohSource` on a free loopback port with the default (capped)
+/// config, and a publisher session connected to it, once a probe frame has
+/// made it through.
+fn connected_pair() -> (ZenohSource, zenoh::Session) {
+    use zenoh::Wait;
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut config = session_config(None).expect("default config");
+    config
+        .insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
+        .expect("listen endpoint");
+    let mut source = ZenohSource::open(DEFAULT_KEY, config).expect("zenoh source");
+    let mut pc = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"peer\"".to_string()),
+        ("connect/endpoints", format!("[\"{endpoint}\"]")),
+        ("listen/endpoints", "[]".to_string()),
+        ("scouting/multicast/enabled", "false".to_string()),
+    ] {
+        pc.insert_json5(k, &v).expect("publisher config");
+    }
+    let publisher = zenoh::open(pc).wait().expect("publisher session");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        assert!(Instant::now() < deadline, "the publisher never got through");
+        publisher
+            .put(DEFAULT_KEY, write_frame(&closing_frame(0)))
+            .wait()
+            .expect("put");
+        if let Poll::Frame(_) = source.poll(0.0, Duration::from_millis(100)).expect("poll") {
+            break;
+        }
+    }
+    // Drain the probes still on their way.
+    std::thread::sleep(Duration::from_millis(200));
+    while let Poll::Frame(_) = source.poll(0.0, Duration::from_millis(50)).expect("poll") {}
+    (source, publisher)
+}
+
+/// Polls until a frame comes (at most 10 s).
+fn next_frame(source: &mut ZenohSource) -> dexbridge_bridge::source::Incoming {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        if let Poll::Frame(inc) = source.poll(0.0, Duration::from_millis(50)).expect("poll") {
+            return *inc;
+        }
+    }
+    panic!("no frame arrived");
+}
+
+#[test]
+fn the_default_session_caps_zenoh_messages_and_oversized_payloads_are_counted() {
+    use dexbridge_bridge::source::zenoh::ZENOH_MAX_MESSAGE_BYTES;
+    use dexbridge_bridge::tracking::{DropKind, MAX_FRAME_BYTES};
+    use zenoh::Wait;
+    let config = session_config(None).expect("default config");
+    assert_eq!(
+        config
+            .get_json("transport/link/rx/max_message_size")
+            .expect("the key exists in zenoh 1.10"),
+        ZENOH_MAX_MESSAGE_BYTES.to_string()
+    );
+    let (mut source, publisher) = connected_pair();
+    let mut validator = FrameValidator::default();
+    // Over our limit, under zenoh's: arrives, counted, never parsed (it is
+    // valid JSON padding that would otherwise decode as a frame).
+    let good = write_frame(&closing_frame(1));
+    let padded = format!("{good}{}", " ".repeat(MAX_FRAME_BYTES));
+    let block = zenoh::qos::CongestionControl::Block;
+    publisher
+        .put(DEFAULT_KEY, padded)
+        .congestion_control(block)
+        .wait()
+        .expect("put");
+    let inc = next_frame(&mut source);
+    assert_eq!(
+        validator.push_decoded(inc.decoded).map_err(|r| r.kind()),
+        Err(DropKind::Oversized)
+    );
+    assert_eq!(validator.drops().oversized, 1);
+    // Over zenoh's cap: dropped by the transport; the next frame is the
+    // next one that arrives.
+    let huge = format!("{}{good}", " ".repeat(ZENOH_MAX_MESSAGE_BYTES + 1));
+    publisher
+        .put(DEFAULT_KEY, huge)
+        .congestion_control(block)
+        .wait()
+        .expect("put");
+    publisher
+        .put(DEFAULT_KEY, good)
+        .congestion_control(block)
+        .wait()
+        .expect("put");
+    let inc = next_frame(&mut source);
+    let frame = inc.decoded.expect("the small frame decodes");
+    assert_eq!(frame, closing_frame(1));
+}
+
+#[test]
+fn frames_are_stamped_on_arrival_and_a_stale_backlog_is_dropped_as_late() {
+    use dexbridge_bridge::clock::now_ns;
+    use zenoh::Wait;
+    let (mut source, publisher) = connected_pair();
+    let late_before = source.decode_drops().late;
+    // A backlog the bridge did not take in time (it was busy).
+    for k in 1..=10 {
+        publisher
+            .put(DEFAULT_KEY, write_frame(&closing_frame(k)))
+            .wait()
+            .expect("put");
+    }
+    std::thread::sleep(Duration::from_millis(400));
+    let sent_ns = now_ns();
+    publisher
+        .put(DEFAULT_KEY, write_frame(&closing_frame(11)))
+        .wait()
+        .expect("put");
+    std::thread::sleep(Duration::from_millis(30));
+    let inc = next_frame(&mut source);
+    let polled_ns = now_ns();
+    assert_eq!(inc.decoded.expect("decodes"), closing_frame(11));
+    // Stamped when it arrived, before it was polled 50 ms later.
+    assert!(inc.received_ns >= sent_ns, "stamped before it was sent");
+    assert!(
+        polled_ns - inc.received_ns >= 25_000_000,
+        "stamped at the poll, not on arrival"
+    );
+    assert_eq!(source.decode_drops().late - late_before, 10);
 }

@@ -133,7 +133,7 @@ impl SessionReport {
         );
         s.push_str(&format!(
             "frames: {} accepted, {} dropped (malformed {}, joint set {}, non-finite {}, not a rotation {}, absurd position {}, \
-wrist jump {}, duplicate {}, out of order {}), {} with a frozen hand\n",
+wrist jump {}, duplicate {}, out of order {}, oversized {}, future {}, time-base reset {}, late {}), {} with a frozen hand\n",
             self.frames_accepted,
             d.total(),
             d.malformed,
@@ -144,6 +144,10 @@ wrist jump {}, duplicate {}, out of order {}), {} with a frozen hand\n",
             d.wrist_jump,
             d.duplicate,
             d.out_of_order,
+            d.oversized,
+            d.future,
+            d.time_base_reset,
+            d.late,
             self.frames_stale
         ));
         s.push_str(&format!(

@@ -1,16 +1,21 @@
 //! `--source mcap:PATH`: replay of the `/tracking/frames` channel of a
 //! bridge session log ([`crate::mcap_log`]), through the same decoding as
 //! live frames ([`super::decode_payload`]), at recorded timing: a frame is
-//! released once the session clock reaches its capture-time offset from the
-//! first frame's (as JSONL replay does; a `--fast` session's log times are
-//! wall time, its capture times simulated time). A frame that does not decode
-//! is paced by its log time instead.
+//! released its capture-time gap after the previous one (as JSONL replay
+//! does; a `--fast` session's log times are wall time, its capture times
+//! simulated time), the gap bounded by
+//! [`MAX_PACING_GAP_S`](super::MAX_PACING_GAP_S). A frame that does not
+//! decode is paced by its log time instead.
 //!
 //! The file is streamed, not loaded. A log cut short (the session was
 //! killed, so there is no summary section, perhaps half a record at the
 //! end) replays its readable prefix and logs one warning when the cut is
 //! reached. A file that is not MCAP, or an MCAP without a readable
 //! `/tracking/frames` message, fails [`McapSource::open`] with one line.
+//!
+//! Record lengths come from the file and are not trusted: no record or
+//! chunk over [`MAX_RECORD_BYTES`] is read (the reader stops there with an
+//! error, as at a cut), so a crafted length cannot make it allocate more.
 
 use std::fs::File;
 use std::io::{BufReader, Read};
@@ -18,10 +23,17 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use mcap::io::MessageReader;
+use mcap::sans_io::LinearReaderOptions;
 
-use super::{decode_payload, FrameSource, Incoming, Poll, SourceError};
+use super::{decode_payload, FrameSource, Incoming, Pacer, Poll, SourceError};
 use crate::clock::now_ns;
 use crate::mcap_log::FRAMES_TOPIC;
+
+/// The largest MCAP record, or chunk (compressed or not), a replay reads
+/// (bytes): 64 MiB, far above what the session log writes (a frame is at
+/// most [`MAX_FRAME_BYTES`](crate::tracking::MAX_FRAME_BYTES), a chunk about
+/// a second of log).
+pub const MAX_RECORD_BYTES: usize = 64 << 20;
 
 /// One message of the frames channel.
 struct Pending {
@@ -29,6 +41,8 @@ struct Pending {
     data: Vec<u8>,
     /// Capture time of the frame, when it decodes.
     capture_s: Option<f64>,
+    /// When it is due (session time, s), once the replay has started.
+    due_s: Option<f64>,
 }
 
 /// An MCAP session log being replayed.
@@ -36,8 +50,7 @@ pub struct McapSource {
     path: PathBuf,
     reader: MessageReader<BufReader<File>>,
     pending: Option<Pending>,
-    first_log_time: u64,
-    first_capture_s: Option<f64>,
+    pacer: Pacer,
     start_s: Option<f64>,
     replayed: u64,
     ended: bool,
@@ -61,29 +74,25 @@ impl McapSource {
         let file = File::open(path).map_err(|e| io(e.to_string()))?;
         let mut src = McapSource {
             path: path.to_path_buf(),
-            reader: MessageReader::new(BufReader::new(file)),
+            reader: MessageReader::new_with_options(
+                BufReader::new(file),
+                LinearReaderOptions::default().with_record_length_limit(MAX_RECORD_BYTES),
+            ),
             pending: None,
-            first_log_time: 0,
-            first_capture_s: None,
+            pacer: Pacer::default(),
             start_s: None,
             replayed: 0,
             ended: false,
             truncated: None,
         };
         src.advance();
-        match &src.pending {
-            Some(p) => {
-                src.first_log_time = p.log_time;
-                src.first_capture_s = p.capture_s;
-            }
-            None => {
-                return Err(io(match &src.truncated {
-                    Some(e) => {
-                        format!("no readable {FRAMES_TOPIC} message before the file ends ({e})")
-                    }
-                    None => format!("no {FRAMES_TOPIC} channel: not a dexbridge session log"),
-                }))
-            }
+        if src.pending.is_none() {
+            return Err(io(match &src.truncated {
+                Some(e) => {
+                    format!("no readable {FRAMES_TOPIC} message before the file ends ({e})")
+                }
+                None => format!("no {FRAMES_TOPIC} channel: not a dexbridge session log"),
+            }));
         }
         Ok(src)
     }
@@ -110,6 +119,7 @@ impl McapSource {
                             log_time: m.log_time,
                             data,
                             capture_s,
+                            due_s: None,
                         });
                         return;
                     }
@@ -139,15 +149,24 @@ fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
 
 impl FrameSource for McapSource {
     fn poll(&mut self, now_s: f64, _timeout: Duration) -> Result<Poll, SourceError> {
-        let Some(p) = &self.pending else {
+        let Some(p) = &mut self.pending else {
             return Ok(Poll::End);
         };
         let start = *self.start_s.get_or_insert(now_s);
-        let offset_s = match (p.capture_s, self.first_capture_s) {
-            (Some(c), Some(first)) => (c - first).max(0.0),
-            _ => p.log_time.saturating_sub(self.first_log_time) as f64 * 1e-9,
+        let due = match p.due_s {
+            Some(d) => d,
+            None => {
+                let (path, index) = (&self.path, self.replayed + 1);
+                let d = self
+                    .pacer
+                    .due(start, p.capture_s, p.log_time as f64 * 1e-9, || {
+                        format!("{} frame {index}", path.display())
+                    });
+                p.due_s = Some(d);
+                d
+            }
         };
-        if start + offset_s > now_s {
+        if due > now_s {
             return Ok(Poll::Idle);
         }
         let Some(p) = self.pending.take() else {
@@ -157,7 +176,7 @@ impl FrameSource for McapSource {
         let incoming = Incoming {
             decoded: decode_payload(&p.data, self.replayed),
             received_ns: now_ns(),
-            due_s: Some(start + offset_s),
+            due_s: Some(due),
         };
         self.advance();
         if self.pending.is_none() {

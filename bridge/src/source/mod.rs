@@ -9,7 +9,13 @@
 //! release a frame once its recorded offset is due, so replay runs at
 //! recorded timing when the clock is wall time and in lock-step with the
 //! simulator when the clock is simulated time (`--fast`). Live sources
-//! ignore the clock.
+//! ignore the clock. A recording's pacing gap between consecutive frames
+//! is bounded by [`MAX_PACING_GAP_S`] (a far-future timestamp does not stall
+//! the replay), and a backward step releases the frame at once.
+//!
+//! Size: no source parses a payload or line over
+//! [`MAX_FRAME_BYTES`](crate::tracking::MAX_FRAME_BYTES); such frames count
+//! as `oversized`.
 
 pub mod jsonl;
 pub mod mcap;
@@ -18,7 +24,11 @@ pub mod zenoh;
 use std::time::Duration;
 
 use crate::shm::StepMsg;
-use crate::tracking::{binary, json, DropCounts, FrameError, TrackingFrame};
+use crate::tracking::{binary, json, DropCounts, FrameError, TrackingFrame, MAX_FRAME_BYTES};
+
+/// The longest wait between two consecutive frames of a replayed recording
+/// (s); a longer gap in the capture times is cut to this, with a warning.
+pub const MAX_PACING_GAP_S: f64 = 1.0;
 
 /// Errors that end a source.
 #[derive(Debug, thiserror::Error)]
@@ -52,6 +62,58 @@ pub struct Incoming {
     pub due_s: Option<f64>,
 }
 
+impl Incoming {
+    /// The frame's time on the session clock: when it was due for paced
+    /// sources, its arrival otherwise (s). What
+    /// [`FrameValidator::push_received`](crate::tracking::FrameValidator::push_received)
+    /// takes as the receive time.
+    pub fn receive_time_s(&self) -> f64 {
+        self.due_s.unwrap_or(self.received_ns as f64 * 1e-9)
+    }
+}
+
+/// Release times of a replayed recording: each frame is due its gap after
+/// the previous one, the gap bounded to `[0, MAX_PACING_GAP_S]`. The gap is
+/// that of the capture times when both frames have one, else that of the
+/// fallback times (an MCAP message's log time).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Pacer {
+    /// The previous frame's capture time, fallback time and due time (s).
+    previous: Option<(Option<f64>, f64, f64)>,
+}
+
+impl Pacer {
+    /// When a frame with `capture_s` (and `fallback_s`) is due, the first
+    /// one at `start_s`; `what` names it in the warning a cut gap logs.
+    pub(crate) fn due(
+        &mut self,
+        start_s: f64,
+        capture_s: Option<f64>,
+        fallback_s: f64,
+        what: impl FnOnce() -> String,
+    ) -> f64 {
+        let due = match self.previous {
+            None => start_s,
+            Some((prev_capture, prev_fallback, prev_due)) => {
+                let gap = match (capture_s, prev_capture) {
+                    (Some(c), Some(p)) => c - p,
+                    _ => fallback_s - prev_fallback,
+                };
+                if gap > MAX_PACING_GAP_S {
+                    tracing::warn!(
+                        "{}: the recorded time jumps {gap:.3} s ahead; replaying it {MAX_PACING_GAP_S} s after the previous frame",
+                        what()
+                    );
+                }
+                // Backward steps (and a NaN gap) release the frame at once.
+                prev_due + gap.clamp(0.0, MAX_PACING_GAP_S).max(0.0)
+            }
+        };
+        self.previous = Some((capture_s, fallback_s, due));
+        due
+    }
+}
+
 /// The result of polling a source.
 #[derive(Debug, Clone)]
 pub enum Poll {
@@ -83,8 +145,15 @@ pub trait FrameSource: Send {
 }
 
 /// Decodes a wire payload: the binary encoding when it starts with its
-/// magic, the JSON frame object otherwise.
+/// magic, the JSON frame object otherwise. A payload over
+/// [`MAX_FRAME_BYTES`] is rejected unread ([`FrameError::Oversized`]).
 pub fn decode_payload(bytes: &[u8], fallback_seq: u64) -> Result<TrackingFrame, FrameError> {
+    if bytes.len() > MAX_FRAME_BYTES {
+        return Err(FrameError::Oversized {
+            bytes: bytes.len(),
+            limit: MAX_FRAME_BYTES,
+        });
+    }
     if bytes.starts_with(&binary::MAGIC) {
         return binary::decode(bytes);
     }
@@ -112,5 +181,28 @@ mod tests {
         assert_eq!(decode_payload(&b, 0).expect("binary").seq, 7);
         assert!(decode_payload(&[0xff, 0xfe, 0x00], 0).is_err());
         assert!(decode_payload(&b[..10], 0).is_err());
+        let big = vec![b' '; MAX_FRAME_BYTES + 1];
+        assert_eq!(
+            decode_payload(&big, 0).map_err(|e| e.kind()),
+            Err(crate::tracking::DropKind::Oversized)
+        );
+    }
+
+    #[test]
+    fn pacing_gaps_are_bounded_and_backward_steps_release_at_once() {
+        let mut p = Pacer::default();
+        let what = || String::from("test");
+        let mut due = |c: f64| p.due(10.0, Some(c), 0.0, what);
+        assert_eq!(due(100.0), 10.0);
+        assert!((due(100.5) - 10.5).abs() < 1e-9);
+        // A far-future stamp waits MAX_PACING_GAP_S, not a day.
+        assert!((due(86_500.0) - 11.5).abs() < 1e-9);
+        // Back to normal: released at once, then paced again.
+        assert!((due(100.6) - 11.5).abs() < 1e-9);
+        assert!((due(100.7) - 11.6).abs() < 1e-9);
+        // Without a capture time the fallback times pace.
+        let mut p = Pacer::default();
+        assert_eq!(p.due(0.0, None, 5.0, what), 0.0);
+        assert!((p.due(0.0, Some(1.0), 5.25, what) - 0.25).abs() < 1e-9);
     }
 }

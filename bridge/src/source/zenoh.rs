@@ -2,18 +2,32 @@
 //! (default [`DEFAULT_KEY`]) in either wire encoding.
 //!
 //! Without a config file the session is a peer that listens on
-//! `tcp/127.0.0.1:7447` only, with multicast scouting off: nothing outside
+//! `tcp/127.0.0.1:7447` only, with multicast scouting off, and whose
+//! transport drops messages over [`ZENOH_MAX_MESSAGE_BYTES`]: nothing outside
 //! this machine can reach it until the user says so. `--zenoh-config FILE`
 //! loads a zenoh config (JSON5) instead, for other endpoints, TLS/mTLS and
 //! access control; see the README's "Headset on another host".
+//!
+//! Samples are stamped with their arrival time in the subscriber callback
+//! and queued (at most [`QUEUE_CAPACITY`]); a payload over
+//! [`MAX_FRAME_BYTES`] is queued as its length only (counted `oversized`,
+//! never copied). A frame that has waited in the queue longer than the
+//! source's maximum age (default [`DEFAULT_MAX_QUEUE_AGE`], the safety
+//! gate's tracking age) is dropped as `late` when taken out, as is one that
+//! finds the queue full: a backlog of old frames is not passed on as fresh.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
+use std::sync::Arc;
 use std::time::Duration;
 
+use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 use super::{decode_payload, FrameSource, Incoming, Poll, SourceError};
 use crate::clock::now_ns;
+use crate::tracking::{DropCounts, FrameError, MAX_FRAME_BYTES};
 
 /// The key frames are published on unless `zenoh:KEY` says otherwise.
 pub const DEFAULT_KEY: &str = "dexbridge/tracking/frames";
@@ -21,11 +35,25 @@ pub const DEFAULT_KEY: &str = "dexbridge/tracking/frames";
 /// The endpoint the default session listens on.
 pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 
+/// The default session's cap on one zenoh message (bytes,
+/// `transport/link/rx/max_message_size`): twice [`MAX_FRAME_BYTES`], so
+/// payloads up to it arrive and are counted as `oversized`, and bigger ones
+/// are dropped by zenoh before they are reassembled.
+pub const ZENOH_MAX_MESSAGE_BYTES: usize = 2 * MAX_FRAME_BYTES;
+
+/// Frames the receive queue holds (about 2.8 s at 90 Hz).
+pub const QUEUE_CAPACITY: usize = 256;
+
+/// How long a frame may wait in the receive queue by default: the safety
+/// gate's default tracking age ([`crate::safety::SafetyConfig::max_age_s`]).
+pub const DEFAULT_MAX_QUEUE_AGE: Duration = Duration::from_millis(100);
+
 fn zerr(what: &str) -> impl FnOnce(zenoh::Error) -> SourceError + '_ {
     move |e| SourceError::Zenoh(format!("{what}: {e}"))
 }
 
-/// The zenoh config of a session: `file` if given, else the local-only default.
+/// The zenoh config of a session: `file` if given, else the local-only,
+/// size-capped default.
 pub fn session_config(file: Option<&Path>) -> Result<zenoh::Config, SourceError> {
     match file {
         Some(p) => zenoh::Config::from_file(p)
@@ -43,17 +71,35 @@ pub fn session_config(file: Option<&Path>) -> Result<zenoh::Config, SourceError>
                 &format!("[\"{DEFAULT_LISTEN}\"]"),
             )?;
             set(&mut c, "scouting/multicast/enabled", "false")?;
+            set(
+                &mut c,
+                "transport/link/rx/max_message_size",
+                &ZENOH_MAX_MESSAGE_BYTES.to_string(),
+            )?;
             Ok(c)
         }
     }
 }
 
+/// A sample as the subscriber callback queued it.
+struct Arrival {
+    /// When the callback ran (monotonic ns).
+    received_ns: u64,
+    /// The payload, or the length of one over [`MAX_FRAME_BYTES`].
+    payload: Result<ZBytes, usize>,
+}
+
 /// A zenoh subscriber delivering frames.
 pub struct ZenohSource {
     key: String,
+    queue: Receiver<Arrival>,
+    /// Frames that found the queue full.
+    overflowed: Arc<AtomicU64>,
+    max_age_ns: u64,
+    /// Frames taken out of the queue too old.
+    late: u64,
     // Declared before the session so it is dropped first.
-    subscriber:
-        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
     _session: zenoh::Session,
     received: u64,
 }
@@ -64,37 +110,103 @@ impl ZenohSource {
         let session = zenoh::open(config)
             .wait()
             .map_err(zerr("opening session"))?;
+        let (tx, queue): (SyncSender<Arrival>, _) = std::sync::mpsc::sync_channel(QUEUE_CAPACITY);
+        let overflowed = Arc::new(AtomicU64::new(0));
+        let full = Arc::clone(&overflowed);
         let subscriber = session
             .declare_subscriber(key.to_string())
+            .callback(move |sample| {
+                let received_ns = now_ns();
+                let bytes = sample.payload().len();
+                let payload = if bytes > MAX_FRAME_BYTES {
+                    Err(bytes)
+                } else {
+                    Ok(sample.payload().clone())
+                };
+                match tx.try_send(Arrival {
+                    received_ns,
+                    payload,
+                }) {
+                    Ok(()) | Err(TrySendError::Disconnected(_)) => {}
+                    Err(TrySendError::Full(_)) => {
+                        full.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+            })
             .wait()
             .map_err(zerr("declaring subscriber"))?;
         tracing::info!("zenoh: subscribed to `{key}` (session {})", session.zid());
         Ok(ZenohSource {
             key: key.to_string(),
-            subscriber,
+            queue,
+            overflowed,
+            max_age_ns: DEFAULT_MAX_QUEUE_AGE.as_nanos() as u64,
+            late: 0,
+            _subscriber: subscriber,
             _session: session,
             received: 0,
         })
+    }
+
+    /// Sets how long a frame may wait in the receive queue before it is
+    /// dropped as `late` (default [`DEFAULT_MAX_QUEUE_AGE`]).
+    pub fn with_max_queue_age(mut self, age: Duration) -> Self {
+        self.max_age_ns = u64::try_from(age.as_nanos()).unwrap_or(u64::MAX);
+        self
+    }
+
+    /// The next queued arrival that is not too old, waiting at most
+    /// `timeout` for the first one.
+    fn next_fresh(&mut self, timeout: Duration) -> Result<Option<Arrival>, SourceError> {
+        let mut next = match self.queue.recv_timeout(timeout) {
+            Ok(a) => Some(a),
+            Err(RecvTimeoutError::Timeout) => None,
+            Err(RecvTimeoutError::Disconnected) => {
+                return Err(SourceError::Zenoh("the subscriber stopped".into()))
+            }
+        };
+        while let Some(a) = next {
+            if now_ns().saturating_sub(a.received_ns) <= self.max_age_ns {
+                return Ok(Some(a));
+            }
+            self.late += 1;
+            next = match self.queue.try_recv() {
+                Ok(a) => Some(a),
+                Err(TryRecvError::Empty) => None,
+                Err(TryRecvError::Disconnected) => {
+                    return Err(SourceError::Zenoh("the subscriber stopped".into()))
+                }
+            };
+        }
+        Ok(None)
     }
 }
 
 impl FrameSource for ZenohSource {
     fn poll(&mut self, _now_s: f64, timeout: Duration) -> Result<Poll, SourceError> {
-        let sample = self
-            .subscriber
-            .recv_timeout(timeout)
-            .map_err(|e| SourceError::Zenoh(format!("receiving: {e}")))?;
-        let Some(sample) = sample else {
+        let Some(arrival) = self.next_fresh(timeout)? else {
             return Ok(Poll::Idle);
         };
-        let received_ns = now_ns();
         self.received += 1;
-        let bytes = sample.payload().to_bytes();
+        let decoded = match &arrival.payload {
+            Ok(payload) => decode_payload(&payload.to_bytes(), self.received),
+            Err(bytes) => Err(FrameError::Oversized {
+                bytes: *bytes,
+                limit: MAX_FRAME_BYTES,
+            }),
+        };
         Ok(Poll::Frame(Box::new(Incoming {
-            decoded: decode_payload(&bytes, self.received),
-            received_ns,
+            decoded,
+            received_ns: arrival.received_ns,
             due_s: None,
         })))
+    }
+
+    fn decode_drops(&self) -> DropCounts {
+        DropCounts {
+            late: self.late + self.overflowed.load(Ordering::Relaxed),
+            ..DropCounts::default()
+        }
     }
 
     fn describe(&self) -> String {

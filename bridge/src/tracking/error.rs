@@ -40,6 +40,15 @@ pub enum FrameError {
         /// More detail (a missing joint), possibly empty.
         detail: String,
     },
+    /// The payload or line is longer than [`super::MAX_FRAME_BYTES`]; it was
+    /// not parsed.
+    #[error("frame of {bytes} bytes is over the {limit}-byte limit")]
+    Oversized {
+        /// Its length (bytes).
+        bytes: usize,
+        /// The limit (bytes).
+        limit: usize,
+    },
     /// The binary buffer is shorter than its header says.
     #[error("binary frame truncated: need {need} bytes, got {got}")]
     Truncated {
@@ -67,6 +76,7 @@ impl FrameError {
     pub fn kind(&self) -> DropKind {
         match self {
             FrameError::UnknownJoint { .. } | FrameError::JointCount { .. } => DropKind::JointSet,
+            FrameError::Oversized { .. } => DropKind::Oversized,
             _ => DropKind::Malformed,
         }
     }
@@ -95,4 +105,13 @@ pub enum DropKind {
     /// Capture time not after the last accepted frame's (a stale repeat or
     /// an out-of-order frame).
     OutOfOrder,
+    /// Longer than [`super::MAX_FRAME_BYTES`]; not parsed.
+    Oversized,
+    /// Capture time further ahead of the receive clock than allowed.
+    Future,
+    /// Dropped while a jump of the sender's clock was confirmed, once it was
+    /// (the frames that then started a new time base).
+    TimeBaseReset,
+    /// Waited in the receive queue longer than a frame may be old.
+    Late,
 }

@@ -9,7 +9,8 @@
 //!   orientation is **Y-up**; [`TrackingFrame::to_z_up`] converts to the
 //!   robot's Z-up world;
 //! - the 25 hand joints ([`JOINT_NAMES`], ARKit `HandSkeleton.JointName`
-//!   spelling) are **wrist-local**: `joints[i]` maps joint `i` into the
+//!   spelling; the Tracking Streamer app's own recordings use
+//!   [`APP_JOINT_NAMES`], the same without "Finger") are **wrist-local**: `joints[i]` maps joint `i` into the
 //!   wrist frame, so `joints[0]` (the wrist itself) is the identity and
 //!   neither wire encoding carries it;
 //! - two optional forearm joints ([`FOREARM_JOINT_NAMES`]) are wrist-local
@@ -55,12 +56,49 @@ pub const JOINT_NAMES: [&str; HAND_JOINT_COUNT] = [
     "littleFingerTip",
 ];
 
+/// The same 25 joints as the Tracking Streamer app's recorder names them
+/// (`RecordingManager.swift`, `HandJointData`): [`JOINT_NAMES`] without
+/// "Finger" (`indexMetacarpal`, `littleTip`, ...); wrist and thumb names are
+/// the same in both sets.
+pub const APP_JOINT_NAMES: [&str; HAND_JOINT_COUNT] = [
+    "wrist",
+    "thumbKnuckle",
+    "thumbIntermediateBase",
+    "thumbIntermediateTip",
+    "thumbTip",
+    "indexMetacarpal",
+    "indexKnuckle",
+    "indexIntermediateBase",
+    "indexIntermediateTip",
+    "indexTip",
+    "middleMetacarpal",
+    "middleKnuckle",
+    "middleIntermediateBase",
+    "middleIntermediateTip",
+    "middleTip",
+    "ringMetacarpal",
+    "ringKnuckle",
+    "ringIntermediateBase",
+    "ringIntermediateTip",
+    "ringTip",
+    "littleMetacarpal",
+    "littleKnuckle",
+    "littleIntermediateBase",
+    "littleIntermediateTip",
+    "littleTip",
+];
+
 /// The two optional forearm joint names, in frame order.
 pub const FOREARM_JOINT_NAMES: [&str; FOREARM_JOINT_COUNT] = ["forearmWrist", "forearmArm"];
 
 /// Index of a hand joint in [`JOINT_NAMES`], if the name is one.
 pub fn joint_index(name: &str) -> Option<usize> {
     JOINT_NAMES.iter().position(|n| *n == name)
+}
+
+/// Index of a hand joint in [`APP_JOINT_NAMES`], if the name is one.
+pub fn app_joint_index(name: &str) -> Option<usize> {
+    APP_JOINT_NAMES.iter().position(|n| *n == name)
 }
 
 /// Index of a forearm joint in [`FOREARM_JOINT_NAMES`], if the name is one.
@@ -231,6 +269,10 @@ mod tests {
             assert_eq!(joint_index(n), Some(i));
         }
         assert_eq!(joint_index("forearmArm"), None);
+        for (i, (arkit, app)) in JOINT_NAMES.iter().zip(APP_JOINT_NAMES).enumerate() {
+            assert_eq!(arkit.replace("Finger", ""), app);
+            assert_eq!(app_joint_index(app), Some(i));
+        }
         assert_eq!(forearm_joint_index("forearmArm"), Some(1));
     }
 

@@ -18,8 +18,18 @@
 //!   with exactly the 25 names of [`JOINT_NAMES`], or those and the two
 //!   [`FOREARM_JOINT_NAMES`]. `wrist` is the **world** wrist pose; every
 //!   other joint is wrist-local.
+//! - The Tracking Streamer app's own recordings (`tracking.jsonl`, written
+//!   by its `RecordingManager`) name the joints [`APP_JOINT_NAMES`] (no
+//!   "Finger") and leave out each forearm joint while it is not tracked. A
+//!   hand with any ARKit-only name is read with [`JOINT_NAMES`] (both
+//!   forearm joints or neither), otherwise with [`APP_JOINT_NAMES`], where a
+//!   forearm counts only when both joints are present with a non-zero
+//!   translation (else the hand has none). The two sets do not mix in one
+//!   hand. The app's `systemTime` and `video*` keys are ignored; its
+//!   `timestamp` (seconds since the recording started) is the capture time.
 //!
-//! Other top-level keys are ignored. Numbers are read as `f64` and narrowed
+//! Other top-level keys are ignored. Text over
+//! [`MAX_FRAME_BYTES`](super::MAX_FRAME_BYTES) is rejected before parsing. Numbers are read as `f64` and narrowed
 //! to `f32`; values that overflow become infinite and are caught by the
 //! validator, not here. The writer emits joints in table order and the
 //! shortest `f32` text, so parse(write(frame)) is exact.
@@ -31,12 +41,21 @@ use serde_json::{Map, Value};
 
 use super::error::FrameError;
 use super::frame::{
-    forearm_joint_index, joint_index, Hand, Side, TrackingFrame, FOREARM_JOINT_COUNT,
-    FOREARM_JOINT_NAMES, HAND_JOINT_COUNT, JOINT_NAMES,
+    app_joint_index, forearm_joint_index, joint_index, Hand, Side, TrackingFrame, APP_JOINT_NAMES,
+    FOREARM_JOINT_COUNT, FOREARM_JOINT_NAMES, HAND_JOINT_COUNT, JOINT_NAMES,
 };
+use super::MAX_FRAME_BYTES;
 
 /// Parse one JSON frame object; `fallback_seq` is used when it has no `seq`.
+/// Text longer than [`MAX_FRAME_BYTES`] is rejected unparsed
+/// ([`FrameError::Oversized`]).
 pub fn parse_frame(text: &str, fallback_seq: u64) -> Result<TrackingFrame, FrameError> {
+    if text.len() > MAX_FRAME_BYTES {
+        return Err(FrameError::Oversized {
+            bytes: text.len(),
+            limit: MAX_FRAME_BYTES,
+        });
+    }
     let value: Value = serde_json::from_str(text).map_err(|e| FrameError::Json(e.to_string()))?;
     frame_from_value(&value, fallback_seq)
 }
@@ -106,6 +125,58 @@ fn matrix_from_value(v: &Value, field: &str) -> Result<Matrix4<f32>, FrameError>
     Ok(Matrix4::from_column_slice(&m))
 }
 
+/// Which joint-name table a hand object uses.
+#[derive(Clone, Copy)]
+enum NameSet {
+    /// [`JOINT_NAMES`]: the forwarder, MCAP logs, our writer.
+    Arkit,
+    /// [`APP_JOINT_NAMES`]: the Tracking Streamer app's recorder.
+    App,
+}
+
+impl NameSet {
+    /// The set of a hand object: ARKit as soon as one key is an ARKit-only
+    /// name (`...Finger...`), else the app's if one key is an app-only name,
+    /// else ARKit (wrist and thumb names are shared).
+    fn of(joints: &Map<String, Value>) -> NameSet {
+        let only = |set: &[&str], other: &[&str], k: &str| set.contains(&k) && !other.contains(&k);
+        if joints
+            .keys()
+            .any(|k| only(&JOINT_NAMES, &APP_JOINT_NAMES, k))
+        {
+            NameSet::Arkit
+        } else if joints
+            .keys()
+            .any(|k| only(&APP_JOINT_NAMES, &JOINT_NAMES, k))
+        {
+            NameSet::App
+        } else {
+            NameSet::Arkit
+        }
+    }
+
+    fn names(self) -> &'static [&'static str; HAND_JOINT_COUNT] {
+        match self {
+            NameSet::Arkit => &JOINT_NAMES,
+            NameSet::App => &APP_JOINT_NAMES,
+        }
+    }
+
+    fn index(self, name: &str) -> Option<usize> {
+        match self {
+            NameSet::Arkit => joint_index(name),
+            NameSet::App => app_joint_index(name),
+        }
+    }
+}
+
+/// Whether a forearm joint as the app records it counts as tracked: the app
+/// leaves an untracked one out, other writers send it with a translation of
+/// exactly zero.
+fn forearm_tracked(m: &Matrix4<f32>) -> bool {
+    m[(0, 3)] != 0.0 || m[(1, 3)] != 0.0 || m[(2, 3)] != 0.0
+}
+
 fn hand_from_value(obj: &Map<String, Value>, side: Side) -> Result<Option<Hand>, FrameError> {
     let joints_obj = match obj.get(side.json_key()) {
         None | Some(Value::Null) => return Ok(None),
@@ -117,10 +188,11 @@ fn hand_from_value(obj: &Map<String, Value>, side: Side) -> Result<Option<Hand>,
             })
         }
     };
+    let set = NameSet::of(joints_obj);
     let mut joints: [Option<Matrix4<f32>>; HAND_JOINT_COUNT] = [None; HAND_JOINT_COUNT];
     let mut forearm: [Option<Matrix4<f32>>; FOREARM_JOINT_COUNT] = [None; FOREARM_JOINT_COUNT];
     for (name, v) in joints_obj {
-        let slot = if let Some(i) = joint_index(name) {
+        let slot = if let Some(i) = set.index(name) {
             &mut joints[i]
         } else if let Some(i) = forearm_joint_index(name) {
             &mut forearm[i]
@@ -145,13 +217,20 @@ fn hand_from_value(obj: &Map<String, Value>, side: Side) -> Result<Option<Hand>,
         got: count,
         detail: detail.unwrap_or_default(),
     };
-    if let Some(detail) = missing(&JOINT_NAMES, &joints) {
+    if let Some(detail) = missing(set.names(), &joints) {
         return Err(joint_count_err(Some(detail)));
     }
-    let forearm = match forearm {
-        [Some(a), Some(b)] => Some([a, b]),
-        [None, None] => None,
-        _ => return Err(joint_count_err(missing(&FOREARM_JOINT_NAMES, &forearm))),
+    let forearm = match (set, forearm) {
+        (NameSet::App, [Some(a), Some(b)]) if forearm_tracked(&a) && forearm_tracked(&b) => {
+            Some([a, b])
+        }
+        // The app records each forearm joint only while it is tracked.
+        (NameSet::App, _) => None,
+        (NameSet::Arkit, [Some(a), Some(b)]) => Some([a, b]),
+        (NameSet::Arkit, [None, None]) => None,
+        (NameSet::Arkit, _) => {
+            return Err(joint_count_err(missing(&FOREARM_JOINT_NAMES, &forearm)))
+        }
     };
     let mut all = [Matrix4::identity(); HAND_JOINT_COUNT];
     for (dst, src) in all.iter_mut().zip(joints) {

@@ -10,6 +10,10 @@
 //! without a `seq` get their line number as `seq`. Content checks (NaN,
 //! rotations, jumps) are left to [`super::validate::FrameValidator`].
 //! Only an I/O error ends the stream early; it is yielded once as `Err`.
+//!
+//! Lines are read with a bounded buffer: a line longer than
+//! [`MAX_FRAME_BYTES`] is skipped as `oversized` without being held in
+//! memory whole (its bytes are counted and discarded as they are read).
 
 use std::fs::File;
 use std::io::{BufRead, BufReader};
@@ -19,6 +23,7 @@ use super::error::{DropKind, FrameError};
 use super::frame::TrackingFrame;
 use super::json::parse_frame;
 use super::validate::DropCounts;
+use super::MAX_FRAME_BYTES;
 
 /// How many skipped-line messages a reader keeps (all are counted).
 pub const MAX_KEPT_MESSAGES: usize = 100;
@@ -87,7 +92,8 @@ impl<R: BufRead> JsonlReader<R> {
         self.counts.total()
     }
 
-    /// Skipped lines by reason (only `malformed` and `joint_set` occur).
+    /// Skipped lines by reason (only `malformed`, `joint_set` and
+    /// `oversized` occur).
     pub fn counts(&self) -> &DropCounts {
         &self.counts
     }
@@ -109,15 +115,78 @@ impl<R: BufRead> JsonlReader<R> {
     }
 }
 
+/// What one bounded line read found.
+enum Line {
+    /// End of input.
+    Eof,
+    /// A whole line (terminator included) is in the buffer.
+    Complete,
+    /// The line had this many bytes (terminator included), more than the
+    /// buffer keeps; the buffer is cleared.
+    TooLong(usize),
+}
+
+/// Reads one line into `buf`, keeping at most `limit` bytes plus its
+/// terminator (`\r\n`); the rest of a longer line is read and discarded.
+fn read_line_bounded(
+    input: &mut impl BufRead,
+    buf: &mut Vec<u8>,
+    limit: usize,
+) -> std::io::Result<Line> {
+    buf.clear();
+    let keep = limit.saturating_add(2);
+    let mut total = 0usize;
+    let mut too_long = false;
+    loop {
+        let available = match input.fill_buf() {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
+        if available.is_empty() {
+            break;
+        }
+        let (chunk, end) = match available.iter().position(|&b| b == b'\n') {
+            Some(i) => (&available[..=i], true),
+            None => (available, false),
+        };
+        let n = chunk.len();
+        total = total.saturating_add(n);
+        if !too_long {
+            if buf.len() + n <= keep {
+                buf.extend_from_slice(chunk);
+            } else {
+                too_long = true;
+                buf.clear();
+            }
+        }
+        input.consume(n);
+        if end {
+            break;
+        }
+    }
+    Ok(match (total, too_long) {
+        (0, _) => Line::Eof,
+        (_, false) => Line::Complete,
+        (n, true) => Line::TooLong(n),
+    })
+}
+
 impl<R: BufRead> Iterator for JsonlReader<R> {
     type Item = std::io::Result<JsonlFrame>;
 
     fn next(&mut self) -> Option<Self::Item> {
         while !self.done {
-            self.buf.clear();
-            match self.input.read_until(b'\n', &mut self.buf) {
-                Ok(0) => self.done = true,
-                Ok(_) => {
+            match read_line_bounded(&mut self.input, &mut self.buf, MAX_FRAME_BYTES) {
+                Ok(Line::Eof) => self.done = true,
+                Ok(Line::TooLong(bytes)) => {
+                    self.line += 1;
+                    self.skip(FrameError::Oversized {
+                        bytes,
+                        limit: MAX_FRAME_BYTES,
+                    });
+                }
+                Ok(Line::Complete) => {
                     self.line += 1;
                     let text = match std::str::from_utf8(&self.buf) {
                         Ok(t) => t.trim(),
@@ -141,7 +210,6 @@ impl<R: BufRead> Iterator for JsonlReader<R> {
                         Err(e) => self.skip(e),
                     }
                 }
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Err(e) => {
                     self.done = true;
                     return Some(Err(e));

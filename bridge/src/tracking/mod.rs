@@ -11,6 +11,12 @@
 //!
 //! `bridge/TRACKING.md` documents both encodings and the validation rules.
 
+/// The largest wire frame accepted, in bytes (256 KiB): a JSON frame of
+/// both hands with forearms is about 15 KB, a binary one at most 3.3 KB.
+/// Bigger zenoh payloads, MCAP messages and JSONL lines are dropped and
+/// counted as `oversized` before they are parsed.
+pub const MAX_FRAME_BYTES: usize = 256 * 1024;
+
 pub mod binary;
 pub mod error;
 pub mod frame;
@@ -20,7 +26,8 @@ pub mod validate;
 
 pub use error::{DropKind, FrameError};
 pub use frame::{
-    y_up_to_z_up, Hand, Side, TrackingFrame, FOREARM_JOINT_NAMES, HAND_JOINT_COUNT, JOINT_NAMES,
+    y_up_to_z_up, Hand, Side, TrackingFrame, APP_JOINT_NAMES, FOREARM_JOINT_NAMES,
+    HAND_JOINT_COUNT, JOINT_NAMES,
 };
 pub use validate::{
     Accepted, DropCounts, DropReason, FrameValidator, HandStatus, ValidationStats, ValidatorConfig,

@@ -14,12 +14,29 @@
 //!    frame (a re-sent sample, whatever its timestamp or seq);
 //! 5. **out of order**: capture time not after the last accepted frame's
 //!    (a stale repeat of old data, or reordering on the network);
-//! 6. **wrist jump**: a wrist more than `max_wrist_jump_m` from the same
-//!    hand's wrist in the last accepted frame. The check only applies when
-//!    that frame is at most `jump_window_s` older; after a longer gap (the
-//!    hand was lost, or the jump persisted) the hand is re-acquired where it
-//!    is, so a real relocation locks the stream out for at most
+//! 6. **future**: with a receive time ([`FrameValidator::push_received`]),
+//!    a capture time more than `max_ahead_s` ahead of the receive clock,
+//!    which is the last accepted frame's capture time plus the receive time
+//!    elapsed since it arrived (so the two clocks need no common origin);
+//! 7. **wrist jump**: a wrist more than `max_wrist_jump_m` from the same
+//!    hand's wrist in the last accepted frame, whatever the time between
+//!    them. A jump that persists is re-acquired: once a frame was dropped
+//!    for that hand's jump, a later one more than `jump_window_s` after the
+//!    last accepted frame (or one that starts a new time base) is accepted
+//!    where it is, so a real relocation locks the stream out for at most
 //!    `jump_window_s`.
+//!
+//! **Time base reset.** A sender whose clock restarts (or steps), or one
+//! bogus far-future frame that got accepted, would otherwise make every
+//! later frame out of order or future for good. A frame more than
+//! `time_reset_s` behind the last accepted one, or one dropped as future,
+//! is a candidate for a new time base; `time_reset_frames` consecutive
+//! candidates that are in order among themselves (and, with receive times,
+//! not ahead of each other's receive clock) start one: the last is checked
+//! on (wrist jump) and accepted as the new reference, and the candidates
+//! dropped before it are re-counted from `out_of_order` / `future` to
+//! `time_base_reset`. Any other frame that reaches the time checks ends
+//! the run of candidates.
 //!
 //! Decode errors (bad JSON, wrong joint set, bad binary framing) are counted
 //! with [`FrameValidator::count_decode_error`], so one [`DropCounts`] covers
@@ -52,10 +69,19 @@ pub struct ValidatorConfig {
     pub max_local_position_m: f32,
     /// Largest wrist move between consecutive accepted frames (m).
     pub max_wrist_jump_m: f32,
-    /// The jump check applies only against a frame at most this old (s).
+    /// A wrist that keeps jumping is re-acquired once its frames are this
+    /// much newer than the last accepted one (s).
     pub jump_window_s: f64,
     /// A hand unchanged for longer than this is flagged stale (s).
     pub stale_after_s: f64,
+    /// Largest lead of a capture time over the receive clock (s); only
+    /// frames pushed with a receive time are checked.
+    pub max_ahead_s: f64,
+    /// A frame this much behind the last accepted one (s), or a future one,
+    /// is a candidate for a new time base.
+    pub time_reset_s: f64,
+    /// Consecutive candidates that start a new time base.
+    pub time_reset_frames: usize,
 }
 
 impl Default for ValidatorConfig {
@@ -67,6 +93,9 @@ impl Default for ValidatorConfig {
             max_wrist_jump_m: 0.4,
             jump_window_s: 0.25,
             stale_after_s: 0.15,
+            max_ahead_s: 0.5,
+            time_reset_s: 1.0,
+            time_reset_frames: 3,
         }
     }
 }
@@ -129,6 +158,18 @@ pub enum DropReason {
         /// The last accepted capture time.
         previous_s: f64,
     },
+    /// Capture time too far ahead of the receive clock.
+    #[error(
+        "capture time {time_s} s is {ahead_s:.3} s ahead of the receive clock (limit {limit_s} s)"
+    )]
+    Future {
+        /// This frame's capture time.
+        time_s: f64,
+        /// How far ahead of the receive clock (s).
+        ahead_s: f64,
+        /// The bound (s).
+        limit_s: f64,
+    },
 }
 
 impl DropReason {
@@ -142,13 +183,15 @@ impl DropReason {
             DropReason::WristJump { .. } => DropKind::WristJump,
             DropReason::Duplicate { .. } => DropKind::Duplicate,
             DropReason::OutOfOrder { .. } => DropKind::OutOfOrder,
+            DropReason::Future { .. } => DropKind::Future,
         }
     }
 }
 
 /// Dropped frames, counted by [`DropKind`]; serialises as a flat JSON
-/// object (`{"malformed": 0, "joint_set": 2, ...}`).
+/// object (`{"malformed": 0, "joint_set": 2, ...}`; missing keys read as 0).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct DropCounts {
     /// Undecodable frames.
     pub malformed: u64,
@@ -166,6 +209,14 @@ pub struct DropCounts {
     pub duplicate: u64,
     /// Frames not newer than the last accepted one.
     pub out_of_order: u64,
+    /// Payloads or lines over [`super::MAX_FRAME_BYTES`].
+    pub oversized: u64,
+    /// Frames too far ahead of the receive clock.
+    pub future: u64,
+    /// Frames dropped while a new time base was confirmed.
+    pub time_base_reset: u64,
+    /// Frames that waited in the receive queue past their useful age.
+    pub late: u64,
 }
 
 impl DropCounts {
@@ -185,6 +236,10 @@ impl DropCounts {
             DropKind::WristJump => self.wrist_jump,
             DropKind::Duplicate => self.duplicate,
             DropKind::OutOfOrder => self.out_of_order,
+            DropKind::Oversized => self.oversized,
+            DropKind::Future => self.future,
+            DropKind::TimeBaseReset => self.time_base_reset,
+            DropKind::Late => self.late,
         }
     }
 
@@ -198,6 +253,10 @@ impl DropCounts {
             DropKind::WristJump => &mut self.wrist_jump,
             DropKind::Duplicate => &mut self.duplicate,
             DropKind::OutOfOrder => &mut self.out_of_order,
+            DropKind::Oversized => &mut self.oversized,
+            DropKind::Future => &mut self.future,
+            DropKind::TimeBaseReset => &mut self.time_base_reset,
+            DropKind::Late => &mut self.late,
         }
     }
 
@@ -211,6 +270,10 @@ impl DropCounts {
         self.wrist_jump += other.wrist_jump;
         self.duplicate += other.duplicate;
         self.out_of_order += other.out_of_order;
+        self.oversized += other.oversized;
+        self.future += other.future;
+        self.time_base_reset += other.time_base_reset;
+        self.late += other.late;
     }
 
     /// All drops.
@@ -223,6 +286,10 @@ impl DropCounts {
             + self.wrist_jump
             + self.duplicate
             + self.out_of_order
+            + self.oversized
+            + self.future
+            + self.time_base_reset
+            + self.late
     }
 }
 
@@ -275,13 +342,40 @@ impl Accepted {
     }
 }
 
+/// A frame dropped as a candidate for a new time base.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    capture_s: f64,
+    received_s: Option<f64>,
+    /// What it was counted as.
+    kind: DropKind,
+}
+
+/// How a frame that passed the content and duplicate checks stands against
+/// the current time base.
+enum Timing {
+    /// Newer than the last accepted frame and not in the future.
+    InOrder,
+    /// Dropped for its time (`candidate` when it may start a new base).
+    Drop { reason: DropReason, candidate: bool },
+    /// The candidate that starts a new time base, if the rest passes.
+    Reset,
+}
+
 /// The stateful validator of one frame stream (see the module docs).
 #[derive(Debug, Clone, Default)]
 pub struct FrameValidator {
     config: ValidatorConfig,
     previous: Option<TrackingFrame>,
+    /// Receive time of `previous`, when it was pushed with one (s).
+    previous_received_s: Option<f64>,
     /// Per side, the capture time at which the hand's pose last changed.
     changed_at: [Option<f64>; 2],
+    /// Per side, whether a frame was dropped for that wrist's jump since
+    /// the last accepted frame.
+    jumped: [bool; 2],
+    /// The current run of time-base candidates.
+    candidates: Vec<Candidate>,
     stats: ValidationStats,
 }
 
@@ -323,7 +417,8 @@ impl FrameValidator {
         reason
     }
 
-    /// Validate a decode result: decode errors are counted, frames checked.
+    /// Validate a decode result: decode errors are counted, frames checked
+    /// (without the future check: see [`FrameValidator::push_received`]).
     pub fn push_decoded(
         &mut self,
         decoded: Result<TrackingFrame, FrameError>,
@@ -334,11 +429,39 @@ impl FrameValidator {
         }
     }
 
+    /// [`FrameValidator::push_decoded`] for a frame that arrived at
+    /// `received_s` on the receiver's clock (s, any origin, e.g. the session
+    /// clock): frames too far ahead of it are dropped as future.
+    pub fn push_received(
+        &mut self,
+        decoded: Result<TrackingFrame, FrameError>,
+        received_s: f64,
+    ) -> Result<Accepted, DropReason> {
+        match decoded {
+            Ok(frame) => self.check_and_accept(frame, Some(received_s)),
+            Err(e) => Err(self.count_decode_error(e)),
+        }
+    }
+
     /// Check `frame` against its content and the stream so far; accepted
-    /// frames become the new reference, dropped ones are counted.
+    /// frames become the new reference, dropped ones are counted. Without a
+    /// receive time there is no future check.
     pub fn push(&mut self, frame: TrackingFrame) -> Result<Accepted, DropReason> {
-        match self.check(&frame) {
-            Ok(()) => Ok(self.accept(frame)),
+        self.check_and_accept(frame, None)
+    }
+
+    fn check_and_accept(
+        &mut self,
+        frame: TrackingFrame,
+        received_s: Option<f64>,
+    ) -> Result<Accepted, DropReason> {
+        match self.check(&frame, received_s) {
+            Ok(reset) => {
+                if reset {
+                    self.reset_time_base(&frame);
+                }
+                Ok(self.accept(frame, received_s))
+            }
             Err(reason) => {
                 self.stats.dropped.add(reason.kind());
                 Err(reason)
@@ -346,40 +469,131 @@ impl FrameValidator {
         }
     }
 
-    fn check(&self, frame: &TrackingFrame) -> Result<(), DropReason> {
+    /// `Ok(true)` when the frame is accepted and starts a new time base.
+    fn check(
+        &mut self,
+        frame: &TrackingFrame,
+        received_s: Option<f64>,
+    ) -> Result<bool, DropReason> {
         check_content(frame, &self.config)?;
         let Some(prev) = &self.previous else {
-            return Ok(());
+            return Ok(false);
         };
         if frame.same_payload(prev) {
             return Err(DropReason::Duplicate {
                 previous_seq: prev.seq,
             });
         }
-        if frame.capture_time_s <= prev.capture_time_s {
-            return Err(DropReason::OutOfOrder {
-                time_s: frame.capture_time_s,
-                previous_s: prev.capture_time_s,
-            });
-        }
-        if frame.capture_time_s - prev.capture_time_s <= self.config.jump_window_s {
-            for side in Side::BOTH {
-                if let (Some(h), Some(p)) = (frame.hand(side), prev.hand(side)) {
-                    let d = (translation(&h.wrist) - translation(&p.wrist)).norm();
-                    if d > self.config.max_wrist_jump_m {
-                        return Err(DropReason::WristJump {
-                            side,
-                            metres: d,
-                            limit: self.config.max_wrist_jump_m,
-                        });
-                    }
+        let reset = match self.timing(frame, received_s) {
+            Timing::InOrder => {
+                self.candidates.clear();
+                false
+            }
+            Timing::Drop { reason, candidate } => {
+                if candidate {
+                    self.candidates.push(Candidate {
+                        capture_s: frame.capture_time_s,
+                        received_s,
+                        kind: reason.kind(),
+                    });
+                } else {
+                    self.candidates.clear();
+                }
+                return Err(reason);
+            }
+            Timing::Reset => true,
+        };
+        let Some(prev) = &self.previous else {
+            return Ok(reset);
+        };
+        // Across a new time base the time since the last accepted frame is
+        // unknown: a persisting jump is re-acquired at once.
+        let gap_s = if reset {
+            f64::INFINITY
+        } else {
+            frame.capture_time_s - prev.capture_time_s
+        };
+        for side in Side::BOTH {
+            if let (Some(h), Some(p)) = (frame.hand(side), prev.hand(side)) {
+                let d = (translation(&h.wrist) - translation(&p.wrist)).norm();
+                let reacquire = self.jumped[side_index(side)] && gap_s > self.config.jump_window_s;
+                if d > self.config.max_wrist_jump_m && !reacquire {
+                    self.jumped[side_index(side)] = true;
+                    return Err(DropReason::WristJump {
+                        side,
+                        metres: d,
+                        limit: self.config.max_wrist_jump_m,
+                    });
                 }
             }
         }
-        Ok(())
+        Ok(reset)
     }
 
-    fn accept(&mut self, frame: TrackingFrame) -> Accepted {
+    /// The time checks (out of order, future) and the time-base candidates.
+    fn timing(&mut self, frame: &TrackingFrame, received_s: Option<f64>) -> Timing {
+        let Some(prev) = &self.previous else {
+            return Timing::InOrder;
+        };
+        let t = frame.capture_time_s;
+        let reason = if t <= prev.capture_time_s {
+            let candidate = prev.capture_time_s - t > self.config.time_reset_s;
+            let reason = DropReason::OutOfOrder {
+                time_s: t,
+                previous_s: prev.capture_time_s,
+            };
+            (reason, candidate)
+        } else {
+            match ahead_s(t, received_s, prev.capture_time_s, self.previous_received_s) {
+                Some(ahead) if ahead > self.config.max_ahead_s => (
+                    DropReason::Future {
+                        time_s: t,
+                        ahead_s: ahead,
+                        limit_s: self.config.max_ahead_s,
+                    },
+                    true,
+                ),
+                _ => return Timing::InOrder,
+            }
+        };
+        let (reason, candidate) = reason;
+        if !candidate {
+            return Timing::Drop { reason, candidate };
+        }
+        // A candidate extends the run if it follows the last one in order
+        // (and not ahead of it); otherwise it starts a new run.
+        if let Some(last) = self.candidates.last() {
+            let follows = t > last.capture_s
+                && ahead_s(t, received_s, last.capture_s, last.received_s)
+                    .is_none_or(|a| a <= self.config.max_ahead_s);
+            if !follows {
+                self.candidates.clear();
+            }
+        }
+        if self.candidates.len() + 1 >= self.config.time_reset_frames.max(1) {
+            Timing::Reset
+        } else {
+            Timing::Drop { reason, candidate }
+        }
+    }
+
+    /// `frame` starts a new time base: the candidates dropped before it are
+    /// re-counted as `time_base_reset`, and per-hand timing starts over.
+    fn reset_time_base(&mut self, frame: &TrackingFrame) {
+        for c in self.candidates.drain(..) {
+            let slot = self.stats.dropped.slot(c.kind);
+            *slot = slot.saturating_sub(1);
+            self.stats.dropped.add(DropKind::TimeBaseReset);
+        }
+        self.changed_at = [None; 2];
+        tracing::warn!(
+            "tracking: new time base at capture time {} s (the last accepted frame was at {} s): the sender's clock jumped",
+            frame.capture_time_s,
+            self.previous.as_ref().map_or(f64::NAN, |p| p.capture_time_s)
+        );
+    }
+
+    fn accept(&mut self, frame: TrackingFrame, received_s: Option<f64>) -> Accepted {
         let t = frame.capture_time_s;
         let mut status = [HandStatus::Absent; 2];
         for side in Side::BOTH {
@@ -413,12 +627,30 @@ impl FrameValidator {
         if matches!(status[1], HandStatus::Stale { .. }) {
             self.stats.stale_right += 1;
         }
+        self.jumped = [false; 2];
+        self.candidates.clear();
         self.previous = Some(frame.clone());
+        self.previous_received_s = received_s;
         Accepted {
             frame,
             left: status[0],
             right: status[1],
         }
+    }
+}
+
+/// How far capture time `t`, received at `received_s`, is ahead of a
+/// reference frame's capture time advanced by the receive time elapsed since
+/// it arrived; `None` without both receive times.
+fn ahead_s(
+    t: f64,
+    received_s: Option<f64>,
+    ref_capture_s: f64,
+    ref_received_s: Option<f64>,
+) -> Option<f64> {
+    match (received_s, ref_received_s) {
+        (Some(r), Some(r0)) => Some(t - (ref_capture_s + (r - r0))),
+        _ => None,
     }
 }
 
