@@ -794,7 +794,7 @@ fn a_restarted_sender_clock_starts_a_new_time_base() {
     let base = frame(&mut rng, 0, 0.0);
     for with_receive_clock in [false, true] {
         let mut v = FrameValidator::default();
-        let mut push = |f: TrackingFrame, recv: f64| {
+        let push = |v: &mut FrameValidator, f: TrackingFrame, recv: f64| {
             if with_receive_clock {
                 v.push_received(Ok(f), recv)
             } else {
@@ -803,17 +803,14 @@ fn a_restarted_sender_clock_starts_a_new_time_base() {
         };
         for i in 0..10 {
             let t = 500.0 + i as f64 / 90.0;
-            assert!(push(at(&base, t), i as f64 / 90.0).is_ok());
+            assert!(push(&mut v, at(&base, t), i as f64 / 90.0).is_ok());
         }
         // The sender restarts: its clock starts again near 0.
         let mut kinds = Vec::new();
         for i in 10..20 {
             let t = (i - 10) as f64 / 90.0;
-            kinds.push(
-                push(at(&base, t), i as f64 / 90.0)
-                    .map(|_| ())
-                    .map_err(|r| r.kind()),
-            );
+            let r = push(&mut v, at(&base, t), i as f64 / 90.0);
+            kinds.push(r.map(|_| ()).map_err(|r| r.kind()));
         }
         let ok: Vec<bool> = kinds.iter().map(|k| k.is_ok()).collect();
         assert_eq!(
@@ -822,7 +819,6 @@ fn a_restarted_sender_clock_starts_a_new_time_base() {
             "receive clock {with_receive_clock}: {kinds:?}"
         );
         assert_eq!(kinds[0], Err(DropKind::OutOfOrder));
-        drop(push);
         let d = *v.drops();
         assert_eq!(d.time_base_reset, 2, "{d:?}");
         assert_eq!(d.out_of_order, 0, "{d:?}");

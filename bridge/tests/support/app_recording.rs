@@ -119,7 +119,7 @@ fn hand(h: &AppHand) -> String {
 
 /// A JSON object with sorted keys, as `.sortedKeys` writes it.
 fn object(mut entries: Vec<(&str, String)>) -> String {
-    entries.sort_by(|a, b| a.0.cmp(b.0));
+    entries.sort_by_key(|e| e.0);
     let items: Vec<String> = entries
         .iter()
         .map(|(k, v)| format!("\"{k}\":{v}"))
