@@ -140,11 +140,22 @@ fn replays_and_closes(name: &str, frames: &[AppFrame], missing: Missing) {
     ] {
         let j = dexbridge_bridge::robot::action_index(name).expect("joint");
         let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
-        // Open while the recorded hand is, then closing, then closed.
-        let (start, mid, end) = (v[0], v[n / 2], v[n - 1]);
+        // Closing as the recorded hand closes: never opening (up to the
+        // first-order hold's overshoot of ~1e-4 rad), and by the end closed
+        // far beyond where it started.
+        for w in v.windows(2) {
+            assert!(
+                w[1] >= w[0] - 1e-3,
+                "{name} went down: {} -> {}",
+                w[0],
+                w[1]
+            );
+        }
         assert!(
-            end - start > 0.3 && mid > start + 0.05 && end > mid + 0.05,
-            "{name}: {start} -> {mid} -> {end}"
+            v[n - 1] - v[0] > 0.3,
+            "{name} rose only {} -> {}",
+            v[0],
+            v[n - 1]
         );
     }
 }
