@@ -1,10 +1,8 @@
 //! `dexbridge dataset info` on crafted, malformed files (the corpus of
 //! `datasets/tests/corpus`): a non-zero exit, one line on stderr naming the
 //! file and the problem, no panic, and the files unchanged.
-#[path = "../datasets/tests/corpus/mod.rs"]
+#[path = "../../datasets/tests/integration/corpus/mod.rs"]
 mod corpus;
-
-mod common;
 
 #[test]
 fn dataset_info_refuses_every_crafted_file_in_one_line() {
@@ -18,7 +16,7 @@ fn dataset_info_refuses_every_crafted_file_in_one_line() {
             if json {
                 args.push("--json");
             }
-            let o = common::run(&args);
+            let o = crate::common::run(&args);
             let err = String::from_utf8_lossy(&o.stderr);
             assert!(!o.status.success(), "{}: info succeeded", case.name);
             assert_eq!(o.status.code(), Some(1), "{}: {err}", case.name);

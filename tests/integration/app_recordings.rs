@@ -6,16 +6,14 @@
 //! the robot's fingers close as the recorded hand closes: with both hands
 //! and forearms tracked, and with a `null` left hand and no forearm joints.
 
-mod common;
-
-#[path = "../bridge/tests/support/app_recording.rs"]
+#[path = "../../bridge/tests/integration/support/app_recording.rs"]
 mod app_recording;
 
 use std::io::Write;
 use std::path::Path;
 
+use crate::common::json;
 use app_recording::{app_line, AppFrame, AppHand, Missing};
-use common::json;
 use dexbridge_bridge::retarget::{HandAngles, HandSkeleton};
 use dexbridge_bridge::tracking::Side;
 use dexbridge_datasets::Dataset;
@@ -138,7 +136,7 @@ fn replays_and_closes(name: &str, frames: &[AppFrame], missing: Missing) {
         "ring_pip_joint",
         "little_mcp_joint",
     ] {
-        let j = dexbridge_bridge::robot::action_index(name).expect("joint");
+        let j = dexbridge_robot::joints::action_index(name).expect("joint");
         let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
         // Closing as the recorded hand closes: never opening (up to the
         // first-order hold's overshoot of ~1e-4 rad), and by the end closed

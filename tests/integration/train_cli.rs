@@ -8,8 +8,7 @@ use std::path::Path;
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::demos::write_expert_dataset;
 
-mod common;
-use common::{bin, fails, ok};
+use crate::common::{bin, fails, ok};
 
 fn dataset(dir: &Path) -> std::path::PathBuf {
     let p = dir.join("demos.h5");

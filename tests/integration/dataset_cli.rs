@@ -3,8 +3,7 @@ use std::path::{Path, PathBuf};
 
 use dexbridge_datasets::{hdf5, Dataset, Recorder};
 
-mod common;
-use common::{fails_one_line as fails, ok};
+use crate::common::{fails_one_line as fails, ok};
 
 fn record(dir: &Path, name: &str, n: u64) -> PathBuf {
     let p = dir.join(name);

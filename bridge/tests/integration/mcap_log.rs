@@ -366,8 +366,7 @@ fn mcap_source_refuses_foreign_and_non_mcap_files() {
     assert!(McapSource::open(&missing).is_err());
 }
 
-mod common;
-use common::python_with;
+use crate::common::python_with;
 
 #[test]
 fn mcap_log_reads_in_python() {

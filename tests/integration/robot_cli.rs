@@ -1,8 +1,7 @@
 //! `dexbridge robot` end to end: fk -> ik round trips through JSON, info, and
 //! bad input (unreachable poses, wrong argument counts, bad quaternions).
 
-mod common;
-use common::{fails, fails_one_line, json, ok};
+use crate::common::{fails, fails_one_line, json, ok};
 
 fn floats(v: &serde_json::Value) -> Vec<f64> {
     v.as_array()

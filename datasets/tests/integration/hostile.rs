@@ -7,7 +7,7 @@ use dexbridge_datasets::curation;
 use dexbridge_datasets::hdf5;
 use dexbridge_datasets::{Dataset, DatasetError, Recorder};
 
-mod corpus;
+use crate::corpus;
 use corpus::{Case, RawBool};
 
 /// Opens a dataset and reads everything a user of the library can: every

@@ -31,8 +31,7 @@ use nalgebra::{Matrix4, Vector3};
 
 const FRAMES: usize = 40;
 
-mod common;
-use common::python_with;
+use crate::common::python_with;
 
 /// Frame `k` of a right hand closing from open (k = 0) to a fist.
 fn closing_frame(k: usize) -> TrackingFrame {

@@ -4,14 +4,12 @@
 //! bad frames, tracking stalls and the safety hold, separate processes, a
 //! real-time session's 100 Hz loop, and Ctrl-C.
 
-mod common;
-
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{bin, json};
+use crate::common::{bin, json};
 use dexbridge_bridge::retarget::{HandAngles, HandSkeleton};
 use dexbridge_bridge::tracking::{json::frame_to_value, Hand, Side, TrackingFrame};
 use dexbridge_datasets::Dataset;
@@ -538,7 +536,7 @@ fn an_mcap_session_log_replays_into_the_same_episode() {
         "the replay retargeted differently"
     );
     // An existing log is never overwritten.
-    let e = common::fails_one_line(&[
+    let e = crate::common::fails_one_line(&[
         "teleop",
         "--task",
         "lift",

@@ -1,0 +1,7 @@
+//! The integration tests of this crate, one module per area, linked into one
+//! test binary (one link of the dependency set instead of one per file).
+
+mod common;
+mod mcap_log;
+mod tracking;
+mod zenoh_interop;

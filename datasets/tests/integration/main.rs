@@ -1,0 +1,6 @@
+//! The integration tests of this crate, one module per area, linked into one
+//! test binary (one link of the dependency set instead of one per file).
+
+mod corpus;
+mod hostile;
+mod roundtrip;

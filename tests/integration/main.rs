@@ -1,0 +1,17 @@
+//! The integration tests of this crate, one module per area, linked into one
+//! test binary (one link of the dependency set instead of one per file).
+
+mod app_recordings;
+mod architecture;
+mod bench_sim;
+mod common;
+mod dataset_cli;
+mod dataset_crash;
+mod dataset_hostile;
+mod dataset_interop;
+mod dataset_tui_tmux;
+mod robot_cli;
+mod sim_env;
+mod teleop;
+mod train_cli;
+mod train_core;
