@@ -128,34 +128,18 @@ fn replays_and_closes(name: &str, frames: &[AppFrame], missing: Missing) {
     let (cols, applied) = (m.cols, m.data);
     let n = applied.len() / cols;
     assert!(n > 100, "{n} steps");
-    for name in [
-        "thumb_mcp_joint",
-        "index_mcp_joint",
-        "index_pip_joint",
-        "middle_mcp_joint",
-        "ring_pip_joint",
-        "little_mcp_joint",
-    ] {
-        let j = dexbridge_robot::joints::action_index(name).expect("joint");
-        let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
-        // Closing as the recorded hand closes: never opening (up to the
-        // first-order hold's overshoot of ~1e-4 rad), and by the end closed
-        // far beyond where it started.
-        for w in v.windows(2) {
-            assert!(
-                w[1] >= w[0] - 1e-3,
-                "{name} went down: {} -> {}",
-                w[0],
-                w[1]
-            );
-        }
-        assert!(
-            v[n - 1] - v[0] > 0.3,
-            "{name} rose only {} -> {}",
-            v[0],
-            v[n - 1]
-        );
-    }
+    crate::common::assert_joints_close(
+        &applied,
+        cols,
+        &[
+            "thumb_mcp_joint",
+            "index_mcp_joint",
+            "index_pip_joint",
+            "middle_mcp_joint",
+            "ring_pip_joint",
+            "little_mcp_joint",
+        ],
+    );
 }
 
 #[test]

@@ -192,26 +192,7 @@ fn jsonl_closing_hand_raises_every_flexion_target_and_moves_the_tool_where_ik_sa
         "little_mcp_joint",
         "little_pip_joint",
     ];
-    for name in flexion {
-        let j = dexbridge_robot::joints::action_index(name).expect("joint");
-        let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
-        // Monotonic up to the first-order hold's overshoot where the
-        // closing slows down: at most a frame's increment, there ~1e-4 rad.
-        for w in v.windows(2) {
-            assert!(
-                w[1] >= w[0] - 1e-3,
-                "{name} went down: {} -> {}",
-                w[0],
-                w[1]
-            );
-        }
-        assert!(
-            v[n - 1] - v[0] > 0.3,
-            "{name} rose only {} -> {}",
-            v[0],
-            v[n - 1]
-        );
-    }
+    crate::common::assert_joints_close(&applied, cols, &flexion);
     // The wrist moved D; the tool (simulated, at the end) moved D too.
     let (c, eef) = read(&ds, demo, "obs/eef_pose");
     let start = Vector3::new(eef[0], eef[1], eef[2]);

@@ -191,13 +191,14 @@ impl<'a> SourceStage<'a> {
 
     /// Validates one incoming frame and publishes it, or counts its drop.
     fn validate_and_publish(&mut self, incoming: Incoming) -> Result<()> {
+        let received_s = incoming.receive_time_s();
         let Incoming {
             decoded,
             received_ns,
             due_s,
         } = incoming;
         let cfg = self.h.cfg;
-        match self.validator.push_decoded(decoded) {
+        match self.validator.push_received(decoded, received_s) {
             Ok(acc) => {
                 let status = acc.status(cfg.side);
                 self.frames.send(FrameMsg {

@@ -43,3 +43,30 @@ pub fn fails_one_line(args: &[&str]) -> String {
     assert!(e.starts_with("error: "), "{e}");
     e
 }
+
+/// Asserts that every named action joint's applied targets (`applied`,
+/// rows of `cols` values) close as a recorded hand closes: never opening
+/// beyond the first-order hold's overshoot where the closing slows (at most
+/// a frame's increment, ~1e-4 rad), and ending more than 0.3 rad beyond
+/// where they started.
+pub fn assert_joints_close(applied: &[f32], cols: usize, names: &[&str]) {
+    let n = applied.len() / cols;
+    for name in names {
+        let j = dexbridge_robot::joints::action_index(name).expect("joint");
+        let v: Vec<f32> = (0..n).map(|i| applied[i * cols + j]).collect();
+        for w in v.windows(2) {
+            assert!(
+                w[1] >= w[0] - 1e-3,
+                "{name} went down: {} -> {}",
+                w[0],
+                w[1]
+            );
+        }
+        assert!(
+            v[n - 1] - v[0] > 0.3,
+            "{name} rose only {} -> {}",
+            v[0],
+            v[n - 1]
+        );
+    }
+}
