@@ -1,4 +1,4 @@
-//! Benchmark of the datasets crate (figures for BENCHMARKS.datasets.md).
+//! Benchmark of the datasets crate (figures for BENCHMARKS.md).
 //!
 //! `cargo run --release -p dexbridge-datasets --example datasets_bench -- OUT_DIR [EPISODES] [STEPS]`
 //! records EPISODES synthetic episodes of STEPS steps (default 1000 × 500),

@@ -1,6 +1,6 @@
 //! `dexbridge bench sim` end to end: it runs both tasks on one and on all
 //! threads and prints machine-readable figures. Behaviour only: no speed is
-//! asserted (the figures belong in BENCHMARKS.sim.md, not in CI).
+//! asserted (the figures belong in BENCHMARKS.md, not in CI).
 
 use std::process::Command;
 
