@@ -14,7 +14,7 @@ use std::path::Path;
 
 use crate::common::json;
 use app_recording::{app_line, AppFrame, AppHand, Missing};
-use dexbridge_bridge::retarget::{HandAngles, HandSkeleton};
+use dexbridge_bridge::retarget::HandSkeleton;
 use dexbridge_bridge::tracking::Side;
 use dexbridge_datasets::Dataset;
 use nalgebra::{Matrix4, Vector3};
@@ -31,15 +31,7 @@ fn smooth(x: f64) -> f32 {
 /// A hand at closure `c` (0 open, 1 a fist), its wrist at `at` (native
 /// Y-up world, m), with the forearm joints if `forearm`.
 fn app_hand(side: Side, c: f32, at: Vector3<f32>, forearm: bool) -> AppHand {
-    let mut a = HandAngles::default();
-    a.thumb.cmc_flex = 0.2 + 0.6 * c;
-    a.thumb.mcp = 0.5 * c;
-    a.thumb.ip = 0.4 * c;
-    for f in a.fingers.iter_mut() {
-        f.mcp = 1.0 * c;
-        f.pip = 0.9 * c;
-        f.dip = 0.6 * c;
-    }
+    let a = crate::common::closing_hand_angles(c);
     let local = |z: f32| Matrix4::new_translation(&Vector3::new(0.0, 0.0, z));
     AppHand {
         wrist: Matrix4::new_translation(&at),

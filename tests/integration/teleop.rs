@@ -10,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::common::{bin, json};
-use dexbridge_bridge::retarget::{HandAngles, HandSkeleton};
+use dexbridge_bridge::retarget::HandSkeleton;
 use dexbridge_bridge::tracking::{json::frame_to_value, Hand, Side, TrackingFrame};
 use dexbridge_datasets::Dataset;
 use nalgebra::{Matrix4, Vector3};
@@ -24,15 +24,7 @@ fn session(name: &str) -> String {
 /// The operator's hand at closure `c` (0 open, 1 closed), wrist displaced
 /// by `d` (Z-up world, m) from its start, as a Vision Pro frame at time `t`.
 fn hand_frame(seq: u64, t: f64, c: f32, d: Vector3<f32>) -> TrackingFrame {
-    let mut a = HandAngles::default();
-    a.thumb.cmc_flex = 0.2 + 0.6 * c;
-    a.thumb.mcp = 0.5 * c;
-    a.thumb.ip = 0.4 * c;
-    for f in a.fingers.iter_mut() {
-        f.mcp = 1.0 * c;
-        f.pip = 0.9 * c;
-        f.dip = 0.6 * c;
-    }
+    let a = crate::common::closing_hand_angles(c);
     // Native Y-up: Z-up (x, y, z) is native (x, z, -y). A real hand is never
     // perfectly still: 0.3 mm of tremor (a bit-identical pose counts as frozen).
     let mut wrist = Matrix4::identity();

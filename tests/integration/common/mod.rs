@@ -70,3 +70,18 @@ pub fn assert_joints_close(applied: &[f32], cols: usize, names: &[&str]) {
         );
     }
 }
+
+/// Operator hand angles at closure `c` (0 open, 1 a fist): thumb and
+/// fingers flex together, as the replayed closing-hand recordings do.
+pub fn closing_hand_angles(c: f32) -> dexbridge_bridge::retarget::HandAngles {
+    let mut a = dexbridge_bridge::retarget::HandAngles::default();
+    a.thumb.cmc_flex = 0.2 + 0.6 * c;
+    a.thumb.mcp = 0.5 * c;
+    a.thumb.ip = 0.4 * c;
+    for f in a.fingers.iter_mut() {
+        f.mcp = 1.0 * c;
+        f.pip = 0.9 * c;
+        f.dip = 0.6 * c;
+    }
+    a
+}
