@@ -12,6 +12,9 @@ use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
 pub struct SafetyConfig {
     /// Tracking older than this holds the robot (s).
     pub max_age_s: f64,
+    /// Tracking stamped more than this ahead of the simulator's clock holds
+    /// the robot too: its age cannot be trusted (s).
+    pub max_lead_s: f64,
     /// Arm joint rate while recovering (rad/s).
     pub recovery_arm_rate: f32,
     /// Hand joint rate while recovering (rad/s).
@@ -26,6 +29,7 @@ impl Default for SafetyConfig {
     fn default() -> Self {
         SafetyConfig {
             max_age_s: 0.1,
+            max_lead_s: crate::shm::check::MAX_LEAD_S,
             recovery_arm_rate: 0.5,
             recovery_hand_rate: 2.0,
             max_rate: std::f32::consts::PI,
@@ -98,8 +102,8 @@ impl SafetyGate {
 
     /// The targets to apply this step, `dt` seconds after the last one.
     pub fn step(&mut self, command: Option<CommandView<'_>>, dt: f32) -> [f32; ACTION_DIM] {
-        let fresh =
-            command.filter(|c| !c.stale && c.age_s.is_finite() && c.age_s <= self.config.max_age_s);
+        let (max_age, max_lead) = (self.config.max_age_s, self.config.max_lead_s);
+        let fresh = command.filter(|c| !c.stale && (-max_lead..=max_age).contains(&c.age_s));
         let Some(c) = fresh else {
             self.state = GateState::Holding;
             return self.out;
@@ -162,10 +166,13 @@ mod tests {
         let out = g.step(view(&near, 0.0), 0.01);
         assert_eq!(g.state(), GateState::Following);
         assert_eq!(out, near);
-        // Tracking 150 ms old: hold, whatever the command says.
+        // Tracking 150 ms old, or stamped a second ahead of the clock, or
+        // of no time at all: hold, whatever the command says.
         let far = [0.8; ACTION_DIM];
-        assert_eq!(g.step(view(&far, 0.15), 0.01), near);
-        assert_eq!(g.state(), GateState::Holding);
+        for age in [0.15, -1.0, f64::NAN] {
+            assert_eq!(g.step(view(&far, age), 0.01), near, "age {age}");
+            assert_eq!(g.state(), GateState::Holding);
+        }
         assert_eq!(g.step(None, 0.01), near);
         assert_eq!(
             g.step(
@@ -192,6 +199,9 @@ mod tests {
             assert!(steps < 1000);
         }
         assert!(steps > 100, "recovered in {steps} steps");
+        // A frame stamped a little ahead (within `max_lead_s`) is fresh.
+        assert_eq!(g.step(view(&far, -0.01), 0.01), far);
+        assert_eq!(g.state(), GateState::Following);
     }
 
     #[test]

@@ -302,9 +302,13 @@ pub fn session_config(
 }
 
 /// The session's controls: Ctrl-C stops it; on a terminal, `c` + Enter
-/// re-calibrates the wrist.
-fn session_control() -> Result<Arc<SessionControl>> {
-    let control = Arc::new(SessionControl::default());
+/// re-calibrates the wrist; `watch_peers` when the stages are separate
+/// processes.
+fn session_control(watch_peers: bool) -> Result<Arc<SessionControl>> {
+    let control = Arc::new(SessionControl {
+        watch_peers,
+        ..SessionControl::default()
+    });
     let c = control.clone();
     ctrlc::set_handler(move || {
         if c.stop.swap(true, Ordering::Relaxed) {
@@ -331,7 +335,7 @@ fn session_control() -> Result<Arc<SessionControl>> {
 /// Runs `dexbridge teleop`.
 pub fn run_teleop(args: TeleopArgs) -> Result<()> {
     let cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
-    let control = session_control()?;
+    let control = session_control(false)?;
     let report = run_session(&cfg, &control)?;
     if args.output.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -348,14 +352,14 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
         bail!("--out and --mcap belong to the recorder stage");
     }
     let cfg = session_config(&args.session, out.out, out.mcap)?;
-    let control = session_control()?;
+    let control = session_control(true)?;
     let stop = &*control;
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {
         tracing::info!("cleaned the shared-memory resources of {n} dead nodes");
     }
     let (report, latency, text) = match args.stage {
         StageArg::Source => {
-            let r = stages::run_source(&cfg, stop)?;
+            let r = stages::run_source(&cfg, stop).context("source stage")?;
             (
                 serde_json::to_value(&r)?,
                 r.latency.clone(),
@@ -363,7 +367,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             )
         }
         StageArg::Retarget => {
-            let r = stages::run_retarget(&cfg, stop)?;
+            let r = stages::run_retarget(&cfg, stop).context("retarget stage")?;
             (
                 serde_json::to_value(&r)?,
                 r.latency.clone(),
@@ -371,7 +375,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             )
         }
         StageArg::Sim => {
-            let r = stages::run_sim(&cfg, stop)?;
+            let r = stages::run_sim(&cfg, stop).context("sim stage")?;
             let text = format!(
                 "{} episodes, {} solved, {} steps",
                 r.episodes, r.successes, r.steps
@@ -379,7 +383,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             (serde_json::to_value(&r)?, r.latency.clone(), text)
         }
         StageArg::Recorder => {
-            let r = stages::run_recorder(&cfg, stop)?;
+            let r = stages::run_recorder(&cfg, stop).context("recorder stage")?;
             let solved = r.episodes.iter().filter(|e| e.success).count();
             let text = format!("{} episodes recorded, {solved} solved", r.episodes.len());
             (serde_json::to_value(&r)?, r.latency.clone(), text)

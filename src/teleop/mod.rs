@@ -37,6 +37,9 @@ pub struct SessionControl {
     /// Re-calibrate the wrist on the next live frame: the operator's hand
     /// then maps to the robot's current pose.
     pub recalibrate: AtomicBool,
+    /// The stages are separate processes (`dexbridge node`): each watches
+    /// for another's process dying.
+    pub watch_peers: bool,
 }
 
 /// Where frames come from (`--source`).

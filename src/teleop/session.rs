@@ -7,12 +7,12 @@ use std::sync::atomic::Ordering;
 
 use anyhow::{anyhow, Result};
 use dexbridge_bridge::latency::{LatencySet, LatencySummary};
-use dexbridge_bridge::shm::ShmNode;
+use dexbridge_bridge::shm::{FaultCounts, ShmNode};
 use dexbridge_bridge::tracking::DropCounts;
 use serde::Serialize;
 
 use super::stages::{
-    self, EpisodeSummary, RecorderReport, RetargetReport, SimReport, SourceReport,
+    self, EpisodeSummary, PeerLost, RecorderReport, RetargetReport, SimReport, SourceReport,
 };
 use super::{SessionConfig, SessionControl};
 use crate::metrics::SuccessRate;
@@ -43,6 +43,9 @@ pub struct SessionReport {
     pub frames_dropped: DropCounts,
     /// Accepted frames whose operator hand was frozen.
     pub frames_stale: u64,
+    /// Messages the stages read from shared memory and dropped (not
+    /// finite, out of range, unknown or stamped ahead), by fault.
+    pub messages_rejected: FaultCounts,
     /// Control steps.
     pub steps: u64,
     /// Steps the robot held.
@@ -82,6 +85,10 @@ impl SessionReport {
         let rate = SuccessRate::new(successes, recorder.episodes.len());
         let mut dropped = source.frames.dropped;
         dropped.merge(&source.skipped_by_source);
+        let mut rejected = source.rejected;
+        for r in [&retarget.rejected, &sim.rejected, &recorder.rejected] {
+            rejected.merge(r);
+        }
         let mut latency = LatencySet::default();
         for l in [
             &source.latency,
@@ -103,6 +110,7 @@ impl SessionReport {
             frames_accepted: source.frames.accepted,
             frames_dropped: dropped,
             frames_stale: source.frames.stale_left + source.frames.stale_right,
+            messages_rejected: rejected,
             steps: sim.steps,
             hold_steps: sim.hold_steps,
             recovering_steps: sim.recovering_steps,
@@ -154,6 +162,17 @@ wrist jump {}, duplicate {}, out of order {}, oversized {}, future {}, time-base
             "steps: {} ({} held, {} recovering, {} overruns); IK misses {}\n",
             self.steps, self.hold_steps, self.recovering_steps, self.overruns, self.ik_failures
         ));
+        let r = &self.messages_rejected;
+        if r.total() > 0 {
+            s.push_str(&format!(
+                "shared-memory messages dropped: {} (non-finite {}, out of range {}, unknown {}, future {})\n",
+                r.total(),
+                r.non_finite,
+                r.out_of_range,
+                r.unknown,
+                r.future
+            ));
+        }
         if self.diverged > 0 {
             s.push_str(&format!(
                 "physics diverged in {} episodes (recorded as failures, tagged failure:diverged)\n",
@@ -175,44 +194,96 @@ wrist jump {}, duplicate {}, out of order {}, oversized {}, future {}, time-base
 }
 
 /// Runs all four stages as threads until the episodes are done, the source
-/// ends or `control.stop` is set; a failing stage stops the others.
+/// ends or `control.stop` is set. A stage that fails or panics stops the
+/// others (the simulator ends the session on its next control step); the
+/// error names the stage that failed first, not the stages that stopped
+/// because it did.
 pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<SessionReport> {
     match ShmNode::clean_dead_nodes() {
         Ok(0) => {}
         Ok(n) => tracing::info!("cleaned the shared-memory resources of {n} dead nodes"),
         Err(e) => tracing::warn!("could not look for dead nodes: {e}"),
     }
-    let fail = |name: &str, e: anyhow::Error| {
+    let (source, retarget, sim, recorder) = std::thread::scope(|s| {
+        let source = s.spawn(|| run_stage("source", control, || stages::run_source(cfg, control)));
+        let retarget =
+            s.spawn(|| run_stage("retarget", control, || stages::run_retarget(cfg, control)));
+        let recorder =
+            s.spawn(|| run_stage("recorder", control, || stages::run_recorder(cfg, control)));
+        let sim = s.spawn(|| run_stage("sim", control, || stages::run_sim(cfg, control)));
+        (
+            joined("source", source.join()),
+            joined("retarget", retarget.join()),
+            joined("sim", sim.join()),
+            joined("recorder", recorder.join()),
+        )
+    });
+    let failures = [
+        source.as_ref().err(),
+        retarget.as_ref().err(),
+        sim.as_ref().err(),
+        recorder.as_ref().err(),
+    ];
+    if let Some(e) = failures
+        .iter()
+        .flatten()
+        .find(|e| e.downcast_ref::<PeerLost>().is_none())
+        .or(failures.iter().flatten().next())
+    {
+        return Err(anyhow!("{e:#}"));
+    }
+    Ok(SessionReport::new(cfg, source?, retarget?, sim?, recorder?))
+}
+
+/// Runs one stage's loop: an error or a panic becomes an error naming the
+/// stage, and asks the other stages to stop.
+fn run_stage<T>(
+    name: &str,
+    control: &SessionControl,
+    stage: impl FnOnce() -> Result<T>,
+) -> Result<T> {
+    let result = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(stage)) {
+        Ok(r) => r,
+        Err(panic) => Err(anyhow!("panicked: {}", panic_message(panic.as_ref()))),
+    };
+    result.map_err(|e| {
         control.stop.store(true, Ordering::Relaxed);
         e.context(format!("{name} stage"))
-    };
-    let (source, retarget, sim, recorder) = std::thread::scope(|s| {
-        let source = s.spawn(|| stages::run_source(cfg, control).map_err(|e| fail("source", e)));
-        let retarget =
-            s.spawn(|| stages::run_retarget(cfg, control).map_err(|e| fail("retarget", e)));
-        let recorder =
-            s.spawn(|| stages::run_recorder(cfg, control).map_err(|e| fail("recorder", e)));
-        let sim = s.spawn(|| stages::run_sim(cfg, control).map_err(|e| fail("sim", e)));
-        let sim = sim
-            .join()
-            .map_err(|_| anyhow!("sim stage panicked"))
-            .and_then(|r| r);
-        let source = source
-            .join()
-            .map_err(|_| anyhow!("source stage panicked"))
-            .and_then(|r| r);
-        let retarget = retarget
-            .join()
-            .map_err(|_| anyhow!("retarget stage panicked"))
-            .and_then(|r| r);
-        let recorder = recorder
-            .join()
-            .map_err(|_| anyhow!("recorder stage panicked"))
-            .and_then(|r| r);
-        (source, retarget, sim, recorder)
-    });
-    // The first real error wins over the knock-on ones.
-    let sim = sim?;
-    let recorder = recorder?;
-    Ok(SessionReport::new(cfg, source?, retarget?, sim, recorder))
+    })
+}
+
+/// The message a panic was raised with.
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> &str {
+    panic
+        .downcast_ref::<&str>()
+        .copied()
+        .or_else(|| panic.downcast_ref::<String>().map(String::as_str))
+        .unwrap_or("(no message)")
+}
+
+/// A stage thread's result ([`run_stage`] already caught its panics).
+fn joined<T>(name: &str, r: std::thread::Result<Result<T>>) -> Result<T> {
+    r.map_err(|_| anyhow!("{name} stage: its thread panicked"))?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panicking_stage_becomes_an_error_naming_it_and_stops_the_session() {
+        let control = SessionControl::default();
+        let r: Result<()> = run_stage("retarget", &control, || panic!("boom at frame 3"));
+        let e = r.expect_err("a panic is an error");
+        assert_eq!(
+            format!("{e:#}"),
+            "retarget stage: panicked: boom at frame 3"
+        );
+        assert!(control.stop.load(Ordering::Relaxed));
+
+        let control = SessionControl::default();
+        let r = run_stage("sim", &control, || Ok(3));
+        assert_eq!(r.expect("no failure"), 3);
+        assert!(!control.stop.load(Ordering::Relaxed));
+    }
 }

@@ -43,6 +43,10 @@ pub enum RetargetError {
     /// Retargeting before the first calibration.
     #[error("not calibrated: no calibration frame yet")]
     NotCalibrated,
+    /// A time, a pose or the resulting targets were NaN or infinite; the
+    /// retargeter's state was left as it was.
+    #[error("non-finite {0}")]
+    NonFinite(&'static str),
 }
 
 /// How finger targets are computed.
@@ -101,6 +105,11 @@ pub fn isometry(m: &Matrix4<f32>) -> Isometry3<f64> {
         Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
         UnitQuaternion::from_rotation_matrix(&r),
     )
+}
+
+/// Whether every entry of `pose` is finite.
+fn finite_pose(pose: &Isometry3<f64>) -> bool {
+    pose.to_homogeneous().iter().all(|v| v.is_finite())
 }
 
 /// The operator's arm-driving pose of `hand` in the Z-up world and the
@@ -204,9 +213,24 @@ impl Retargeter {
     /// Calibrates: the operator's current pose of `hand` maps to the robot's
     /// tool pose at `robot` (21 joint positions; its arm part seeds the IK).
     /// Rate limits restart from `robot`.
-    pub fn calibrate(&mut self, hand: &Hand, robot: &[f32; ACTION_DIM], time_s: f64) {
+    /// A non-finite time, robot configuration or hand pose is refused.
+    pub fn calibrate(
+        &mut self,
+        hand: &Hand,
+        robot: &[f32; ACTION_DIM],
+        time_s: f64,
+    ) -> Result<(), RetargetError> {
+        if !time_s.is_finite() {
+            return Err(RetargetError::NonFinite("capture time"));
+        }
+        if !robot.iter().all(|q| q.is_finite()) {
+            return Err(RetargetError::NonFinite("robot configuration"));
+        }
         let arm: [f64; ARM_DOF] = std::array::from_fn(|i| robot[i] as f64);
         let (operator, _) = arm_pose(hand, self.config.wrist.use_forearm);
+        if !finite_pose(&operator) {
+            return Err(RetargetError::NonFinite("hand pose"));
+        }
         self.calibration = Some(Calibration {
             operator,
             tool: ur5::fk(&arm),
@@ -216,6 +240,7 @@ impl Retargeter {
         self.arm_seed = arm;
         self.last = Some((*robot, time_s));
         self.stats.calibrations += 1;
+        Ok(())
     }
 
     /// Forgets the calibration (the next frame must be calibrated first).
@@ -246,11 +271,17 @@ impl Retargeter {
         time_s: f64,
     ) -> Result<[f32; ACTION_DIM], RetargetError> {
         let cal = self.calibration.ok_or(RetargetError::NotCalibrated)?;
+        if !time_s.is_finite() {
+            return Err(RetargetError::NonFinite("capture time"));
+        }
         let (last, last_t) = self.last.unwrap_or(([0.0; ACTION_DIM], time_s));
         let mut raw = last;
         self.stats.frames += 1;
 
         let (pose, wrist_angles) = arm_pose(hand, self.config.wrist.use_forearm);
+        if !finite_pose(&pose) || !wrist_angles.iter().all(|a| a.is_finite()) {
+            return Err(RetargetError::NonFinite("hand pose"));
+        }
         match ur5::ik_nearest(&cal.tool_for(&pose), &self.arm_seed) {
             Ok(q) => {
                 self.arm_seed = q;
@@ -282,6 +313,9 @@ impl Retargeter {
             let step = f.max_rate(i) * dt;
             out[i] = (last[i] + (filtered - last[i]).clamp(-step, step)).clamp(lo, hi);
         }
+        if !out.iter().all(|v| v.is_finite()) {
+            return Err(RetargetError::NonFinite("joint targets"));
+        }
         self.last = Some((out, time_s));
         Ok(out)
     }
@@ -307,6 +341,46 @@ mod tests {
             (cal.tool_for(&cal.operator).translation.vector - cal.tool.translation.vector).norm()
                 < 1e-12
         );
+    }
+
+    #[test]
+    fn non_finite_input_is_refused_and_leaves_the_state_as_it_was() {
+        let model = RobotModel::embedded().expect("robot model");
+        let config = RetargetConfig::embedded().expect("retarget map");
+        let mut rt =
+            Retargeter::new(config, FingerMethod::Linear, Side::Right, &model).expect("retargeter");
+        let h = std::f32::consts::FRAC_PI_2;
+        let mut home = [0.0f32; ACTION_DIM];
+        home[..ARM_DOF].copy_from_slice(&[0.0, -h, h, -h, -h, 0.0]);
+        let hand = Hand::new(
+            Matrix4::new_translation(&Vector3::new(0.1, 1.0, -0.3)),
+            [Matrix4::identity(); 24],
+        );
+        assert!(matches!(
+            rt.calibrate(&hand, &home, f64::NAN),
+            Err(RetargetError::NonFinite("capture time"))
+        ));
+        let mut nan_hand = hand.clone();
+        nan_hand.wrist[(0, 3)] = f32::NAN;
+        assert!(matches!(
+            rt.calibrate(&nan_hand, &home, 1.0),
+            Err(RetargetError::NonFinite("hand pose"))
+        ));
+        assert!(rt.calibration().is_none());
+        rt.calibrate(&hand, &home, 1.0).expect("calibrates");
+        let before = rt.retarget(&hand, 1.01).expect("retargets");
+        for t in [f64::NAN, f64::INFINITY] {
+            assert!(matches!(
+                rt.retarget(&hand, t),
+                Err(RetargetError::NonFinite("capture time"))
+            ));
+        }
+        assert!(rt.retarget(&nan_hand, 1.02).is_err());
+        let after = rt.retarget(&hand, 1.03).expect("retargets");
+        assert!(after.iter().all(|v| v.is_finite()));
+        for (a, b) in before.iter().zip(after) {
+            assert!((a - b).abs() < 0.1, "{before:?} -> {after:?}");
+        }
     }
 
     #[test]

@@ -72,6 +72,9 @@ macro_rules! wire_flags {
             /// No flag set.
             pub const EMPTY: $set = $set(0);
 
+            /// The bits of every named flag.
+            const KNOWN_BITS: u32 = 0 $(| $bit)*;
+
             /// Every flag with its name in logs, in bit order.
             pub const NAMES: &'static [($set, &'static str)] = &[$( ($set::$flag, $label) ),*];
 
@@ -83,6 +86,11 @@ macro_rules! wire_flags {
             /// The set's wire bits.
             pub const fn bits(self) -> u32 {
                 self.0
+            }
+
+            /// Whether every set bit is a named flag.
+            pub const fn is_known(self) -> bool {
+                self.0 & !Self::KNOWN_BITS == 0
             }
 
             /// Whether every flag of `other` is set.
@@ -115,10 +123,9 @@ macro_rules! wire_flags {
                     .filter(|(f, _)| self.contains(*f))
                     .map(|(_, n)| n.to_string())
                     .collect();
-                let known = Self::NAMES.iter().fold(0, |a, (f, _)| a | f.0);
                 out.extend(
                     (0..32)
-                        .filter(|i| self.0 & !known & (1 << i) != 0)
+                        .filter(|i| self.0 & !Self::KNOWN_BITS & (1 << i) != 0)
                         .map(|i| format!("bit_{i}")),
                 );
                 out

@@ -7,10 +7,14 @@
 //! the flag sets ([`FrameFlags`], [`CommandFlags`], [`StepFlags`]) are the
 //! typed views to read and write them.
 //!
+//! Stages re-check every message they read ([`check`]): a message that is
+//! not finite, in range and known is dropped and counted, never used.
+//!
 //! Service names are `dexbridge/<session>/<topic>`, so several sessions can
 //! run side by side. Every opener uses the same quality-of-service settings
 //! ([`Topic::settings`]), which iceoryx2 requires for a service to be shared.
 
+pub mod check;
 mod flags;
 pub mod payload;
 
@@ -24,6 +28,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
+pub use check::{Fault, FaultCounts};
 pub use payload::{
     CommandFlags, CommandMsg, FrameFlags, FrameMsg, HandMsg, PipelineMsg, StepFlags, StepKind,
     StepMsg,
@@ -113,6 +118,9 @@ fn quiet_iceoryx2() {
     set_log_level(LogLevel::Error);
 }
 
+/// Node names are `dexbridge-<session>-<stage>`.
+const NODE_PREFIX: &str = "dexbridge-";
+
 /// A pipeline node: one per stage (and per thread: iceoryx2's `ipc` ports
 /// stay on the thread that made them).
 pub struct ShmNode {
@@ -125,7 +133,7 @@ impl ShmNode {
     /// the binary handles Ctrl-C).
     pub fn new(session: &str, name: &str) -> Result<Self, ShmError> {
         quiet_iceoryx2();
-        let node_name = NodeName::new(&format!("dexbridge-{session}-{name}"))
+        let node_name = NodeName::new(&format!("{NODE_PREFIX}{session}-{name}"))
             .map_err(iox(format!("node name `{name}`")))?;
         let node = NodeBuilder::new()
             .name(&node_name)
@@ -158,6 +166,34 @@ impl ShmNode {
             }
         }
         Ok(cleaned)
+    }
+
+    /// The stages of `session` that have a node, by name (`source`,
+    /// `retarget`, ...), each with whether its process is alive (a dead one
+    /// was killed without leaving the session).
+    pub fn session_stages(session: &str) -> Result<Vec<(String, bool)>, ShmError> {
+        use iceoryx2::node::NodeView;
+        quiet_iceoryx2();
+        let prefix = format!("{NODE_PREFIX}{session}-");
+        let mut stages = Vec::new();
+        Node::<ipc::Service>::list(Config::global_config(), |state| {
+            let (details, alive) = match &state {
+                NodeState::Alive(v) => (v.details(), true),
+                NodeState::Dead(v) => (v.details(), false),
+                NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
+                    return CallbackProgression::Continue
+                }
+            };
+            if let Some(stage) = details
+                .as_ref()
+                .and_then(|d| d.name().as_str().strip_prefix(&prefix).map(str::to_string))
+            {
+                stages.push((stage, alive));
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(iox("listing nodes"))?;
+        Ok(stages)
     }
 
     fn service<T: std::fmt::Debug + ZeroCopySend + 'static>(

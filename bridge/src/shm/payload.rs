@@ -5,6 +5,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 use nalgebra::Matrix4;
 
+use super::check::{finite, finite_time, pose, session_time, Fault, MAX_TARGET_RAD};
 pub use super::flags::{CommandFlags, FrameFlags, StepFlags, StepKind};
 use crate::tracking::frame::FOREARM_JOINT_COUNT;
 use crate::tracking::{Hand, HandStatus, HAND_JOINT_COUNT};
@@ -228,6 +229,8 @@ pub trait PipelineMsg: std::fmt::Debug + ZeroCopySend + Copy + 'static {
     fn published_ns(&self) -> u64;
     /// Sets its sequence number and publication time (monotonic ns).
     fn stamp(&mut self, seq: u64, published_ns: u64);
+    /// Whether every field is finite, in range and known ([`super::check`]).
+    fn check(&self) -> Result<(), Fault>;
 }
 
 macro_rules! pipeline_msg {
@@ -239,6 +242,9 @@ macro_rules! pipeline_msg {
             fn stamp(&mut self, seq: u64, published_ns: u64) {
                 self.seq = seq;
                 self.published_ns = published_ns;
+            }
+            fn check(&self) -> Result<(), Fault> {
+                <$t>::check(self)
             }
         }
     )*};
@@ -351,9 +357,182 @@ impl StepMsg {
     }
 }
 
+impl HandMsg {
+    /// Checks the hand's markers and poses ([`super::check`]).
+    pub fn check(&self) -> Result<(), Fault> {
+        if self.present > 1 || self.has_forearm > 1 || self.status > 2 {
+            return Err(Fault::Unknown("hand status"));
+        }
+        if self.present == 0 {
+            return Ok(());
+        }
+        if !self.frozen_s.is_finite() {
+            return Err(Fault::NonFinite("frozen time"));
+        }
+        if self.frozen_s < 0.0 {
+            return Err(Fault::OutOfRange("frozen time"));
+        }
+        pose("wrist", &self.wrist)?;
+        self.joints
+            .iter()
+            .try_for_each(|j| pose("finger joint", j))?;
+        if self.has_forearm == 1 {
+            self.forearm
+                .iter()
+                .try_for_each(|j| pose("forearm joint", j))?;
+        }
+        Ok(())
+    }
+}
+
+impl FrameMsg {
+    /// Checks the frame's flags, times, head pose and hand.
+    pub fn check(&self) -> Result<(), Fault> {
+        if !self.flags().is_known() {
+            return Err(Fault::Unknown("frame flags"));
+        }
+        finite_time("capture time", self.capture_time_s)?;
+        session_time("frame session time", self.session_time_s)?;
+        finite("head pose", &self.head)?;
+        self.hand.check()
+    }
+}
+
+impl CommandMsg {
+    /// Checks the command's flags and targets, and the frame it came from.
+    pub fn check(&self) -> Result<(), Fault> {
+        if !self.flags().is_known() {
+            return Err(Fault::Unknown("command flags"));
+        }
+        finite("joint targets", &self.targets)?;
+        if self.targets.iter().any(|t| t.abs() > MAX_TARGET_RAD) {
+            return Err(Fault::OutOfRange("joint targets"));
+        }
+        self.frame.check()
+    }
+}
+
+impl StepMsg {
+    /// Checks the step's kind, flags, lengths, times and vectors (the
+    /// command it carries included).
+    pub fn check(&self) -> Result<(), Fault> {
+        if self.kind().is_none() {
+            return Err(Fault::Unknown("step kind"));
+        }
+        if !self.flags().is_known() {
+            return Err(Fault::Unknown("step flags"));
+        }
+        if self.obs_len as usize > OBS_CAPACITY || self.state_len as usize > STATE_CAPACITY {
+            return Err(Fault::OutOfRange("vector length"));
+        }
+        session_time("simulated time", self.sim_time_s)?;
+        session_time("step session time", self.session_time_s)?;
+        finite("reward", &[self.reward, self.cube_height])?;
+        finite("observation", self.obs())?;
+        finite("observation", self.next_obs())?;
+        finite("simulator state", self.state())?;
+        finite("action", &self.action)?;
+        self.command.check()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn live_hand() -> HandMsg {
+        let eye: [f32; 16] = std::array::from_fn(|i| if i % 5 == 0 { 1.0 } else { 0.0 });
+        HandMsg {
+            present: 1,
+            status: 1,
+            wrist: eye,
+            joints: [eye; 24],
+            ..HandMsg::ABSENT
+        }
+    }
+
+    fn frame() -> FrameMsg {
+        FrameMsg {
+            capture_time_s: 1.7e9,
+            session_time_s: 3.0,
+            hand: live_hand(),
+            ..FrameMsg::EMPTY
+        }
+    }
+
+    #[test]
+    fn clean_messages_pass() {
+        assert_eq!(frame().check(), Ok(()));
+        assert_eq!(FrameMsg::EMPTY.check(), Ok(()));
+        let c = CommandMsg {
+            flags: (CommandFlags::CALIBRATED | CommandFlags::HAND_STALE).bits(),
+            frame: frame(),
+            ..CommandMsg::EMPTY
+        };
+        assert_eq!(c.check(), Ok(()));
+        let mut s = StepMsg {
+            flags: (StepFlags::DONE | StepFlags::DIVERGED).bits(),
+            command: c,
+            ..StepMsg::EMPTY
+        };
+        s.set_vectors(&[0.1; 40], &[0.2; 40], &[0.3; 90]);
+        assert_eq!(s.check(), Ok(()));
+    }
+
+    #[test]
+    fn each_corruption_is_named() {
+        let mut f = frame();
+        f.capture_time_s = f64::NAN;
+        assert_eq!(f.check(), Err(Fault::NonFinite("capture time")));
+        let mut f = frame();
+        f.session_time_s = -1.0;
+        assert_eq!(f.check(), Err(Fault::OutOfRange("frame session time")));
+        let mut f = frame();
+        f.flags = FrameFlags::TICK.bits() | 1 << 9;
+        assert_eq!(f.check(), Err(Fault::Unknown("frame flags")));
+        let mut f = frame();
+        f.hand.joints[3][13] = f32::INFINITY;
+        assert_eq!(f.check(), Err(Fault::NonFinite("finger joint")));
+        let mut f = frame();
+        f.hand.wrist[12] = 1e6;
+        assert_eq!(f.check(), Err(Fault::OutOfRange("wrist")));
+        let mut f = frame();
+        f.hand.wrist[0] = 3.0;
+        assert_eq!(f.check(), Err(Fault::OutOfRange("wrist")));
+        let mut f = frame();
+        f.hand.status = 7;
+        assert_eq!(f.check(), Err(Fault::Unknown("hand status")));
+        let mut f = frame();
+        f.hand.frozen_s = f64::NAN;
+        assert_eq!(f.check(), Err(Fault::NonFinite("frozen time")));
+
+        let mut c = CommandMsg {
+            frame: frame(),
+            ..CommandMsg::EMPTY
+        };
+        c.targets[4] = f32::NAN;
+        assert_eq!(c.check(), Err(Fault::NonFinite("joint targets")));
+        c.targets[4] = 100.0;
+        assert_eq!(c.check(), Err(Fault::OutOfRange("joint targets")));
+        c.targets[4] = 0.0;
+        c.frame.capture_time_s = f64::INFINITY;
+        assert_eq!(c.check(), Err(Fault::NonFinite("capture time")));
+
+        let mut s = StepMsg {
+            kind: 9,
+            ..StepMsg::EMPTY
+        };
+        assert_eq!(s.check(), Err(Fault::Unknown("step kind")));
+        s.kind = StepMsg::EMPTY.kind;
+        s.obs_len = OBS_CAPACITY as u32 + 1;
+        assert_eq!(s.check(), Err(Fault::OutOfRange("vector length")));
+        s.obs_len = 2;
+        s.next_obs[1] = f32::NAN;
+        assert_eq!(s.check(), Err(Fault::NonFinite("observation")));
+        s.next_obs[1] = 0.0;
+        s.sim_time_s = f64::NAN;
+        assert_eq!(s.check(), Err(Fault::NonFinite("simulated time")));
+    }
 
     #[test]
     fn hand_message_round_trips() {

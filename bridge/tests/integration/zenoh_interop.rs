@@ -127,7 +127,9 @@ fn avp_forward_to_zenoh_source_retargets_a_closing_hand() {
                     .expect("every frame validates");
                 let hand = accepted.frame.right.as_ref().expect("right hand");
                 if targets.is_empty() {
-                    retargeter.calibrate(hand, &home, frame.capture_time_s);
+                    retargeter
+                        .calibrate(hand, &home, frame.capture_time_s)
+                        .expect("calibrates");
                 }
                 targets.push(
                     retargeter

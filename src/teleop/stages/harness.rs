@@ -1,17 +1,43 @@
 //! What every stage loop shares: its iceoryx2 node, the thread's scheduling,
 //! the session's stop and re-calibration requests, typed ports that number,
-//! stamp and time the messages crossing them, and the stage's latency
-//! histograms.
+//! stamp, time and check the messages crossing them (a message that fails
+//! [`dexbridge_bridge::shm::check`] is dropped and counted), the watch on
+//! the other stages' processes, and the stage's latency histograms.
 
+use std::collections::BTreeSet;
 use std::sync::atomic::Ordering;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use dexbridge_bridge::clock::{now_ns, set_realtime_priority};
 use dexbridge_bridge::latency::LatencySet;
-use dexbridge_bridge::shm::{PipelineMsg, Publisher, ShmNode, Subscriber, Topic};
+use dexbridge_bridge::shm::{
+    Fault, FaultCounts, PipelineMsg, Publisher, ShmNode, Subscriber, Topic,
+};
 
 use crate::teleop::{SessionConfig, SessionControl};
+
+/// How often a stage of a multi-process session looks at the other stages'
+/// processes.
+const PEER_CHECK_EVERY: Duration = Duration::from_millis(200);
+/// How long a stage that was seen may be missing before the session ends
+/// (time for the simulator's last message, published before it leaves, to
+/// be read).
+const MISSING_FOR: Duration = Duration::from_millis(300);
+/// The shortest interval between two warnings about dropped messages.
+const WARN_EVERY: Duration = Duration::from_secs(1);
+
+/// Another stage is gone: the session cannot go on without it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PeerLost {
+    /// Its process was killed without leaving the session.
+    #[error("the {0} stage's process died")]
+    Died(String),
+    /// It (`the retarget stage`, ...) left the session before the
+    /// simulator ended it: it failed.
+    #[error("{0} left the session")]
+    Left(String),
+}
 
 /// How a stage's thread is scheduled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -38,9 +64,19 @@ pub(super) struct Harness<'a> {
     /// The session's configuration.
     pub cfg: &'a SessionConfig,
     control: &'a SessionControl,
+    name: &'static str,
     node: ShmNode,
     /// Latency histograms of the stage (hops are recorded by [`Harness::receive`]).
     latency: LatencySet,
+    /// Messages dropped, by fault.
+    rejected: FaultCounts,
+    last_warning: Option<Instant>,
+    /// When the other stages' processes are next looked at, when they are watched.
+    next_peer_check: Option<Instant>,
+    /// The other stages seen alive so far.
+    peers_seen: BTreeSet<String>,
+    /// Since when one of them is missing.
+    peer_missing_since: Option<Instant>,
 }
 
 impl<'a> Harness<'a> {
@@ -63,14 +99,65 @@ impl<'a> Harness<'a> {
         Ok(Harness {
             cfg,
             control,
+            name,
             node,
             latency: LatencySet::default(),
+            rejected: FaultCounts::default(),
+            last_warning: None,
+            next_peer_check: control.watch_peers.then(Instant::now),
+            peers_seen: BTreeSet::new(),
+            peer_missing_since: None,
         })
     }
 
     /// Whether the session was asked to end.
     pub fn stop_requested(&self) -> bool {
         self.control.stop.load(Ordering::Relaxed)
+    }
+
+    /// Whether the stage goes on: `false` once the session was asked to
+    /// end. When the session's stages are separate processes, an error once
+    /// another stage's process died, or a stage seen before is missing for
+    /// [`MISSING_FOR`] (looked at every [`PEER_CHECK_EVERY`]).
+    pub fn proceed(&mut self) -> Result<bool> {
+        if self.stop_requested() {
+            return Ok(false);
+        }
+        if let Some(at) = self.next_peer_check.filter(|at| *at <= Instant::now()) {
+            self.next_peer_check = Some(at.max(Instant::now()) + PEER_CHECK_EVERY);
+            self.watch_peers()?;
+        }
+        Ok(true)
+    }
+
+    /// Looks at the other stages' processes once (see [`Harness::proceed`]).
+    fn watch_peers(&mut self) -> Result<(), PeerLost> {
+        let stages = match ShmNode::session_stages(&self.cfg.session) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::debug!("{}: could not list the session's stages: {e}", self.name);
+                return Ok(());
+            }
+        };
+        let mut alive = BTreeSet::new();
+        for (stage, is_alive) in stages.into_iter().filter(|(s, _)| s != self.name) {
+            if !is_alive {
+                return Err(PeerLost::Died(stage));
+            }
+            alive.insert(stage);
+        }
+        let missing = self.peers_seen.difference(&alive).next().cloned();
+        self.peers_seen.extend(alive);
+        match missing {
+            None => self.peer_missing_since = None,
+            Some(stage) => {
+                let since = *self.peer_missing_since.get_or_insert_with(Instant::now);
+                if since.elapsed() > MISSING_FOR {
+                    return Err(PeerLost::Left(format!("the {stage} stage")));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Whether a re-calibration was asked for since the last call (taking
@@ -88,6 +175,7 @@ impl<'a> Harness<'a> {
     ) -> Result<Inbox<T>> {
         Ok(Inbox {
             port: self.node.subscriber(topic)?,
+            topic,
             hop,
         })
     }
@@ -100,13 +188,39 @@ impl<'a> Harness<'a> {
         })
     }
 
-    /// The oldest message queued in `inbox`, if any, its hop timed.
+    /// The oldest message queued in `inbox` that passes its check, if any,
+    /// its hop timed; the ones before it that failed are dropped and counted.
     pub fn receive<T: PipelineMsg>(&mut self, inbox: &Inbox<T>) -> Result<Option<T>> {
-        let msg = inbox.port.recv()?;
-        if let (Some(m), Some(hop)) = (&msg, inbox.hop) {
-            self.latency.record_between(hop, m.published_ns(), now_ns());
+        while let Some(m) = inbox.port.recv()? {
+            if let Some(hop) = inbox.hop {
+                self.latency.record_between(hop, m.published_ns(), now_ns());
+            }
+            match m.check() {
+                Ok(()) => return Ok(Some(m)),
+                Err(fault) => self.reject(inbox.topic, fault),
+            }
         }
-        Ok(msg)
+        Ok(None)
+    }
+
+    /// Counts a message of `topic` the stage dropped for `fault`, with a
+    /// warning at most every [`WARN_EVERY`].
+    pub fn reject(&mut self, topic: Topic, fault: Fault) {
+        self.rejected.add(fault);
+        if self.last_warning.is_none_or(|t| t.elapsed() > WARN_EVERY) {
+            self.last_warning = Some(Instant::now());
+            tracing::warn!(
+                "{}: dropped a message on `{}`: {fault} ({} dropped so far)",
+                self.name,
+                topic.name(),
+                self.rejected.total()
+            );
+        }
+    }
+
+    /// The messages dropped so far, by fault.
+    pub fn rejected(&self) -> FaultCounts {
+        self.rejected
     }
 
     /// Records `end_ns - start_ns` under `interval` (nothing when `start_ns` is 0).
@@ -123,6 +237,7 @@ impl<'a> Harness<'a> {
 /// A typed subscription of a stage.
 pub(super) struct Inbox<T: PipelineMsg> {
     port: Subscriber<T>,
+    topic: Topic,
     hop: Option<&'static str>,
 }
 

@@ -27,6 +27,7 @@ use dexbridge_robot::joints::ACTION_DIM;
 
 use crate::sim::Observation;
 
+pub use harness::PeerLost;
 pub use recorder::{run_recorder, EpisodeSummary, RecorderReport};
 pub use retarget::{run_retarget, RetargetReport, CALIBRATION_DELAY_S};
 pub use sim::{run_sim, SimReport, LOCKSTEP_TIMEOUT, STARTUP_TIMEOUT, STEP_SUBSCRIBERS};

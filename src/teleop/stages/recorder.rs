@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use dexbridge_bridge::latency::LatencySet;
-use dexbridge_bridge::shm::{StepFlags, StepKind, StepMsg, Topic};
+use dexbridge_bridge::shm::{FaultCounts, StepFlags, StepKind, StepMsg, Topic};
 use dexbridge_datasets::{Recorder, Source};
 use serde::Serialize;
 
@@ -51,6 +51,9 @@ pub struct RecorderReport {
     pub episodes: Vec<EpisodeSummary>,
     /// Step messages missed (the episodes they were in were discarded).
     pub missed_steps: u64,
+    /// Step messages read from shared memory and dropped, by fault (each
+    /// counts as missed too).
+    pub rejected: FaultCounts,
     /// Messages written to the MCAP log, when one was asked for.
     pub mcap_messages: Option<u64>,
     /// Latency histograms of this stage.
@@ -65,8 +68,10 @@ pub fn run_recorder(cfg: &SessionConfig, control: &SessionControl) -> Result<Rec
     // It writes files, so it keeps normal priority.
     let h = Harness::open(cfg, control, "recorder", Scheduling::Normal)?;
     let mut stage = RecorderStage::open(h)?;
-    stage.run()?;
-    stage.finish()
+    let run = stage.run();
+    // The MCAP log is closed whatever ended the session.
+    let report = stage.finish();
+    run.and(report)
 }
 
 /// The episode being collected.
@@ -139,7 +144,7 @@ impl<'a> RecorderStage<'a> {
     /// Records step messages until the simulator ends the session, or a
     /// while after a stop request.
     fn run(&mut self) -> Result<()> {
-        while !self.stop_grace_over() {
+        while !self.stop_grace_over()? {
             self.steps.wait(STEP_WAIT)?;
             while let Some(s) = self.h.receive(&self.steps)? {
                 if let Some(l) = self.log.as_mut() {
@@ -163,12 +168,13 @@ impl<'a> RecorderStage<'a> {
     /// Whether a stop was requested longer than [`STOP_GRACE`] ago (the
     /// simulator ends the session with [`StepKind::End`]; don't wait
     /// forever for it).
-    fn stop_grace_over(&mut self) -> bool {
-        if !self.h.stop_requested() {
-            return false;
+    /// An error when another stage's process died.
+    fn stop_grace_over(&mut self) -> Result<bool> {
+        if self.h.proceed()? {
+            return Ok(false);
         }
         let since = *self.stop_seen.get_or_insert_with(Instant::now);
-        since.elapsed() > STOP_GRACE
+        Ok(since.elapsed() > STOP_GRACE)
     }
 
     /// Counts the step messages missed before `s` and discards the episode
@@ -287,6 +293,7 @@ impl<'a> RecorderStage<'a> {
             let summary = l.finish()?;
             self.report.mcap_messages = Some(summary.messages.values().sum());
         }
+        self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();
         Ok(self.report)
     }

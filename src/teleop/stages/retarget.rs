@@ -11,14 +11,17 @@ use anyhow::{Context, Result};
 use dexbridge_bridge::clock::now_ns;
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::retarget::{RetargetStats, Retargeter};
-use dexbridge_bridge::shm::{CommandFlags, CommandMsg, FrameMsg, StepKind, StepMsg, Topic};
+use dexbridge_bridge::shm::check::not_ahead;
+use dexbridge_bridge::shm::{
+    CommandFlags, CommandMsg, FaultCounts, FrameMsg, StepKind, StepMsg, Topic,
+};
 use dexbridge_bridge::tracking::Hand;
 use dexbridge_robot::joints::ACTION_DIM;
 use dexbridge_robot::kinematics::RobotModel;
 use serde::Serialize;
 
 use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};
-use super::joint_positions;
+use super::{joint_positions, seconds};
 use crate::teleop::{SessionConfig, SessionControl};
 
 /// The retargeter calibrates on the first frame at least this long after an
@@ -39,6 +42,8 @@ pub struct RetargetReport {
     pub commands: u64,
     /// Frames without the operator hand.
     pub hand_lost: u64,
+    /// Frames and steps read from shared memory and dropped, by fault.
+    pub rejected: FaultCounts,
     /// Latency histograms of this stage.
     #[serde(skip)]
     pub latency: LatencySet,
@@ -76,6 +81,8 @@ struct RetargetStage<'a> {
     targets: [f32; ACTION_DIM],
     /// The robot's configuration after the newest step (for re-calibration).
     robot: [f32; ACTION_DIM],
+    /// Session time of the newest step (the session clock in paced replay).
+    step_time_s: Option<f64>,
     /// Last, so the node outlives the ports.
     h: Harness<'a>,
 }
@@ -97,34 +104,60 @@ impl<'a> RetargetStage<'a> {
             pending: None,
             targets: [0.0; ACTION_DIM],
             robot: [0.0; ACTION_DIM],
+            step_time_s: None,
             h,
         })
     }
 
-    /// Turns frames into commands until the source or the simulator ends
-    /// the session or a stop is requested. Steps are taken before each
-    /// frame, so an episode reset published before a frame is seen first.
+    /// Turns frames into commands until the simulator ends the session or
+    /// a stop is requested; after the source's end it only follows the
+    /// steps. Steps are taken before each frame, so an episode reset
+    /// published before a frame is seen first.
     fn run(&mut self) -> Result<()> {
-        while !self.h.stop_requested() {
+        let mut source_ended = false;
+        while self.h.proceed()? {
             if self.follow_steps()? == Flow::End {
                 return Ok(());
             }
-            let Some(f) = self.h.receive(&self.frames)? else {
-                self.frames.wait(FRAME_WAIT)?;
+            let f = match source_ended {
+                false => self.h.receive(&self.frames)?,
+                true => None,
+            };
+            let Some(f) = f.filter(|f| self.on_time(f)) else {
+                match source_ended {
+                    false => self.frames.wait(FRAME_WAIT)?,
+                    true => self.steps.wait(FRAME_WAIT)?,
+                }
                 continue;
             };
             let flags = self.command_flags(&f);
-            if self.publish_command(f, flags)? == Flow::End {
-                return Ok(());
-            }
+            source_ended = self.publish_command(f, flags)? == Flow::End;
         }
         Ok(())
+    }
+
+    /// Whether frame `f` is not stamped ahead of the session clock (the
+    /// newest step's time in paced replay, the monotonic clock live); a
+    /// frame that is gets dropped and counted.
+    fn on_time(&mut self, f: &FrameMsg) -> bool {
+        let now_s = match self.h.cfg.fast {
+            true => self.step_time_s,
+            false => Some(seconds(now_ns())),
+        };
+        match now_s.map(|now| not_ahead("frame", f.session_time_s, now)) {
+            Some(Err(fault)) => {
+                self.h.reject(Topic::Frames, fault);
+                false
+            }
+            _ => true,
+        }
     }
 
     /// Takes the queued step messages: a reset starts a new episode's
     /// calibration, a step updates the robot's configuration.
     fn follow_steps(&mut self) -> Result<Flow> {
         while let Some(s) = self.h.receive(&self.steps)? {
+            self.step_time_s = Some(s.session_time_s);
             match s.kind() {
                 Some(StepKind::End) => return Ok(Flow::End),
                 Some(StepKind::Reset) => {
@@ -187,9 +220,13 @@ impl<'a> RetargetStage<'a> {
             return;
         };
         if f.session_time_s >= p.reset_s + CALIBRATION_DELAY_S {
-            self.rt.calibrate(hand, &p.robot, f.capture_time_s);
-            self.episode = p.episode;
-            self.pending = None;
+            match self.rt.calibrate(hand, &p.robot, f.capture_time_s) {
+                Ok(()) => {
+                    self.episode = p.episode;
+                    self.pending = None;
+                }
+                Err(e) => tracing::debug!("calibration on frame {}: {e}", f.source_seq),
+            }
         }
     }
 
@@ -197,8 +234,10 @@ impl<'a> RetargetStage<'a> {
     /// maps to where the robot is now.
     fn recalibrate_if_asked(&mut self, hand: &Hand, f: &FrameMsg) {
         if self.calibrated() && self.h.take_recalibration_request() {
-            self.rt.calibrate(hand, &self.robot, f.capture_time_s);
-            tracing::info!("re-calibrated on frame {}", f.source_seq);
+            match self.rt.calibrate(hand, &self.robot, f.capture_time_s) {
+                Ok(()) => tracing::info!("re-calibrated on frame {}", f.source_seq),
+                Err(e) => tracing::warn!("no re-calibration on frame {}: {e}", f.source_seq),
+            }
         }
     }
 
@@ -212,7 +251,8 @@ impl<'a> RetargetStage<'a> {
         self.h.record("retarget.compute", t0, now_ns());
     }
 
-    /// Publishes the command of frame `f`; [`Flow::End`] after the end.
+    /// Publishes the command of frame `f`; [`Flow::End`] after the
+    /// source's end.
     fn publish_command(&mut self, f: FrameMsg, flags: CommandFlags) -> Result<Flow> {
         let sent = self.commands.send(CommandMsg {
             episode: self.episode,
@@ -238,6 +278,7 @@ impl<'a> RetargetStage<'a> {
 
     fn finish(mut self) -> RetargetReport {
         self.report.retarget = self.rt.stats();
+        self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();
         self.report
     }

@@ -16,19 +16,26 @@ use anyhow::{bail, Context, Result};
 use dexbridge_bridge::clock::now_ns;
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::safety::CommandView;
-use dexbridge_bridge::shm::{CommandMsg, StepFlags, StepKind, StepMsg, Topic};
+use dexbridge_bridge::shm::check::not_ahead;
+use dexbridge_bridge::shm::{
+    CommandMsg, FaultCounts, ShmNode, StepFlags, StepKind, StepMsg, Topic,
+};
 use dexbridge_robot::joints::ACTION_DIM;
 use serde::Serialize;
 
-use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};
+use super::harness::{Flow, Harness, Inbox, Outbox, PeerLost, Scheduling};
 use crate::sim::{Env, SimError, Step, URDF};
 use crate::teleop::{SessionConfig, SessionControl};
 use clock::StepClock;
 use commands::CommandStream;
 use episode::Episode;
 
-/// Subscribers the simulator waits for on its steps (source, retarget, recorder).
-pub const STEP_SUBSCRIBERS: usize = 3;
+/// The stages that subscribe to the simulator's steps; the simulator waits
+/// for them at the start and ends the session when one leaves before it.
+pub const STEP_READERS: [&str; 3] = ["source", "retarget", "recorder"];
+
+/// Subscribers the simulator waits for on its steps ([`STEP_READERS`]).
+pub const STEP_SUBSCRIBERS: usize = STEP_READERS.len();
 
 /// How long the simulator waits for the other stages to subscribe.
 pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
@@ -64,6 +71,8 @@ pub struct SimReport {
     pub discarded_episode: bool,
     /// Why the session ended early, if it did.
     pub ended_early: Option<String>,
+    /// Commands read from shared memory and dropped, by fault.
+    pub rejected: FaultCounts,
     /// Latency histograms of this stage.
     #[serde(skip)]
     pub latency: LatencySet,
@@ -73,7 +82,13 @@ pub struct SimReport {
 pub fn run_sim(cfg: &SessionConfig, control: &SessionControl) -> Result<SimReport> {
     let mut stage = SimStage::open(Harness::open(cfg, control, "sim", Scheduling::Realtime)?)?;
     if stage.await_readers()? == Flow::Continue {
-        stage.run()?;
+        if let Err(e) = stage.run() {
+            // The other stages end with the session, whatever ended it.
+            if let Err(end) = stage.publish_end() {
+                tracing::warn!("could not publish the end of the session: {end}");
+            }
+            return Err(e);
+        }
     }
     Ok(stage.finish())
 }
@@ -110,10 +125,10 @@ impl<'a> SimStage<'a> {
 
     /// Waits until the other stages subscribed to the steps;
     /// [`Flow::End`] when a stop is requested first.
-    fn await_readers(&self) -> Result<Flow> {
+    fn await_readers(&mut self) -> Result<Flow> {
         let waited = Instant::now();
         while self.steps.subscriber_count() < STEP_SUBSCRIBERS {
-            if self.h.stop_requested() {
+            if !self.h.proceed()? {
                 return Ok(Flow::End);
             }
             if waited.elapsed() > STARTUP_TIMEOUT {
@@ -148,11 +163,34 @@ impl<'a> SimStage<'a> {
                 break;
             }
         }
+        self.publish_end()
+    }
+
+    /// Publishes the end of the session.
+    fn publish_end(&mut self) -> Result<()> {
         self.steps.send(StepMsg {
             kind: StepKind::End.wire(),
             ..StepMsg::EMPTY
         })?;
         Ok(())
+    }
+
+    /// An error naming the stage that left the session, when one of
+    /// [`STEP_READERS`] no longer reads the steps (it failed: the stages stay
+    /// until the simulator ends the session).
+    fn readers_present(&self) -> Result<()> {
+        if self.steps.subscriber_count() >= STEP_SUBSCRIBERS {
+            return Ok(());
+        }
+        let present = ShmNode::session_stages(&self.h.cfg.session)?;
+        let gone = STEP_READERS
+            .iter()
+            .find(|r| !present.iter().any(|(stage, alive)| stage == *r && *alive))
+            .map_or_else(
+                || format!("one of the {} stages", STEP_READERS.join(", ")),
+                |r| format!("the {r} stage"),
+            );
+        Err(PeerLost::Left(gone).into())
     }
 
     /// Steps episode `ep` until it is done; [`Flow::End`] when a stop
@@ -204,8 +242,16 @@ impl<'a> SimStage<'a> {
     fn await_step_moment(&mut self, episode: u64) -> Result<Flow> {
         let wait_from = Instant::now();
         loop {
-            if self.h.stop_requested() {
+            if !self.h.proceed()? {
                 return Ok(Flow::End);
+            }
+            if let Err(e) = self.readers_present() {
+                // A stage that saw a stop request may already have left.
+                return if self.h.stop_requested() {
+                    Ok(Flow::End)
+                } else {
+                    Err(e)
+                };
             }
             let timeout = if self.h.cfg.fast {
                 if self.stream.acknowledged(self.steps.last_seq())
@@ -222,7 +268,11 @@ impl<'a> SimStage<'a> {
             };
             self.commands.wait(timeout)?;
             while let Some(c) = self.h.receive(&self.commands)? {
-                self.stream.take(c, episode);
+                let now_s = self.clock.session_time();
+                match not_ahead("command's frame", c.frame.session_time_s, now_s) {
+                    Ok(()) => self.stream.take(c, episode),
+                    Err(fault) => self.h.reject(Topic::Commands, fault),
+                }
             }
         }
     }
@@ -310,6 +360,7 @@ impl<'a> SimStage<'a> {
     }
 
     fn finish(mut self) -> SimReport {
+        self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();
         self.report
     }

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use dexbridge_bridge::clock::now_ns;
 use dexbridge_bridge::latency::LatencySet;
-use dexbridge_bridge::shm::{FrameFlags, FrameMsg, HandMsg, StepKind, StepMsg, Topic};
+use dexbridge_bridge::shm::{FaultCounts, FrameFlags, FrameMsg, HandMsg, StepKind, StepMsg, Topic};
 use dexbridge_bridge::source::{self, FrameSource, Incoming, Poll};
 use dexbridge_bridge::tracking::{DropCounts, FrameValidator, ValidationStats, ValidatorConfig};
 use serde::Serialize;
@@ -68,6 +68,8 @@ pub struct SourceReport {
     pub skipped_by_source: DropCounts,
     /// Whether the source ran out.
     pub exhausted: bool,
+    /// Step messages read from shared memory and dropped, by fault.
+    pub rejected: FaultCounts,
     /// Latency histograms of this stage.
     #[serde(skip)]
     pub latency: LatencySet,
@@ -121,24 +123,23 @@ impl<'a> SourceStage<'a> {
         })
     }
 
-    /// Releases frames until the source ends, the simulator ends the
-    /// session or a stop is requested.
+    /// Releases frames until the simulator ends the session or a stop is
+    /// requested; once the source is exhausted it only follows the steps.
     fn run(&mut self) -> Result<()> {
-        while !self.h.stop_requested() {
+        while self.h.proceed()? {
             let Some(ticked) = self.follow_steps()? else {
                 return Ok(());
             };
-            if !self.started {
+            if !self.started || self.report.exhausted {
                 self.steps.wait(STEP_WAIT)?;
                 continue;
             }
             let Some(now_s) = self.session_now() else {
                 continue;
             };
-            if self.release_due_frames(now_s)? == Flow::End {
-                return Ok(());
+            if self.release_due_frames(now_s)? == Flow::Continue {
+                self.pace(ticked, now_s)?;
             }
-            self.pace(ticked, now_s)?;
         }
         Ok(())
     }
@@ -256,6 +257,7 @@ impl<'a> SourceStage<'a> {
     fn finish(mut self) -> SourceReport {
         self.report.frames = *self.validator.stats();
         self.report.skipped_by_source = self.src.decode_drops();
+        self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();
         self.report
     }

@@ -1,0 +1,221 @@
+//! A teleop session under faults: hostile messages published into its
+//! shared-memory topics by another process, a stage process killed or
+//! stopped mid-session, and a recorder that cannot write.
+
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::common::bin;
+use dexbridge_bridge::shm::{CommandFlags, CommandMsg, FrameMsg, HandMsg, ShmNode, Topic};
+use dexbridge_datasets::Dataset;
+use serde_json::Value;
+
+/// A session name no other test (or run) uses.
+fn session(name: &str) -> String {
+    format!("test-fault-{name}-{}", std::process::id())
+}
+
+/// The hostile frames: each fails one check of the stage reading it.
+fn hostile_frames() -> Vec<FrameMsg> {
+    let eye: [f32; 16] = std::array::from_fn(|i| if i % 5 == 0 { 1.0 } else { 0.0 });
+    let live = FrameMsg {
+        capture_time_s: 1.0,
+        session_time_s: 0.5,
+        hand: HandMsg {
+            present: 1,
+            status: 1,
+            wrist: eye,
+            joints: [eye; 24],
+            ..HandMsg::ABSENT
+        },
+        ..FrameMsg::EMPTY
+    };
+    let mut nan_time = live;
+    nan_time.capture_time_s = f64::NAN;
+    let mut nan_wrist = live;
+    nan_wrist.hand.wrist[13] = f32::NAN;
+    let mut unknown = live;
+    unknown.flags = 1 << 20;
+    let mut future = live;
+    future.session_time_s = 1e6;
+    vec![nan_time, nan_wrist, unknown, future]
+}
+
+/// The hostile commands: targets that are not numbers, and targets stamped
+/// far ahead of the simulator's clock (both calibrated for episode 0).
+fn hostile_commands() -> Vec<CommandMsg> {
+    let calibrated = CommandMsg {
+        flags: CommandFlags::CALIBRATED.bits(),
+        targets: [0.3; 21],
+        ..CommandMsg::EMPTY
+    };
+    let mut nan = calibrated;
+    nan.targets[2] = f32::NAN;
+    let mut future = calibrated;
+    future.frame.session_time_s = 1e6;
+    vec![nan, future]
+}
+
+#[test]
+fn hostile_shared_memory_messages_are_dropped_and_counted_and_the_session_goes_on() {
+    let s = session("hostile");
+    let node = ShmNode::new(&s, "intruder").expect("node");
+    let frames = node.publisher::<FrameMsg>(Topic::Frames).expect("frames");
+    let commands = node
+        .publisher::<CommandMsg>(Topic::Commands)
+        .expect("commands");
+    let child = bin()
+        .args(["teleop", "--task", "lift", "--episodes", "1", "--seed", "2"])
+        .args(["--fast", "--session", &s, "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn teleop");
+    let (bad_frames, bad_commands) = (hostile_frames(), hostile_commands());
+    let out = feed_until_exit(child, Duration::from_secs(120), |i| {
+        frames
+            .send(bad_frames[i % bad_frames.len()])
+            .expect("send a frame");
+        commands
+            .send(bad_commands[i % bad_commands.len()])
+            .expect("send a command");
+    });
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let r: Value = serde_json::from_slice(&out.stdout).expect("json report");
+    let rejected = &r["messages_rejected"];
+    for fault in ["non_finite", "unknown", "future"] {
+        assert!(rejected[fault].as_u64() > Some(10), "{fault}: {r}");
+    }
+    // The intruder's messages changed nothing: the episode is solved.
+    assert_eq!(r["successes"], 1, "{r}");
+    assert!(stderr.contains("dropped a message on `frames`"), "{stderr}");
+}
+
+/// Calls `feed(i)` every 2 ms while `child` runs (at most `limit`), then
+/// returns its output.
+fn feed_until_exit(mut child: Child, limit: Duration, mut feed: impl FnMut(usize)) -> Output {
+    let t0 = Instant::now();
+    let mut i = 0;
+    while child.try_wait().expect("try_wait").is_none() {
+        assert!(t0.elapsed() < limit, "the session did not end");
+        feed(i);
+        i += 1;
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.wait_with_output().expect("output")
+}
+
+fn node(stage: &str, s: &str, extra: &[&str]) -> Command {
+    let mut c = bin();
+    c.args(["node", stage, "--task", "lift", "--episodes", "50"])
+        .args(["--seed", "3", "--fast", "--session", s])
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    c
+}
+
+/// How a stage leaves a running multi-process session.
+#[derive(Debug, Clone, Copy)]
+enum Leave {
+    /// `kill -9`.
+    Killed,
+    /// Ctrl-C: it stops alone and leaves.
+    Interrupted,
+}
+
+/// Runs a four-process session until the recorder wrote an episode, makes
+/// `victim` leave as `how`, and returns the other three stages' exit
+/// statuses with their stderr and how long each took to end (s).
+fn session_losing(victim: &str, how: Leave) -> Vec<(String, bool, String, f64)> {
+    let s = session(&format!("{victim}-{how:?}"));
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("episodes.h5");
+    let out_s = out.to_str().expect("path").to_string();
+    let mut children: Vec<(String, Child)> = [
+        ("recorder", vec!["--out", out_s.as_str()]),
+        ("retarget", vec![]),
+        ("source", vec![]),
+        ("sim", vec![]),
+    ]
+    .into_iter()
+    .map(|(stage, extra)| {
+        let child = node(stage, &s, &extra).spawn().expect("spawn");
+        (stage.to_string(), child)
+    })
+    .collect();
+    let t0 = Instant::now();
+    while Dataset::open(&out).map_or(true, |d| d.demos().is_empty()) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no episode recorded"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let at = children
+        .iter()
+        .position(|(n, _)| n == victim)
+        .expect("victim");
+    let (_, mut v) = children.remove(at);
+    match how {
+        Leave::Killed => v.kill().expect("kill"),
+        // SAFETY: signals a child process this test started.
+        Leave::Interrupted => unsafe {
+            libc::kill(v.id() as i32, libc::SIGINT);
+        },
+    }
+    v.wait().expect("wait");
+    let left = Instant::now();
+    let mut ended = Vec::new();
+    for (stage, mut child) in children {
+        while child.try_wait().expect("try_wait").is_none() {
+            if left.elapsed() > Duration::from_secs(20) {
+                child.kill().ok();
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let took = left.elapsed().as_secs_f64();
+        let o = child.wait_with_output().expect("output");
+        let stderr = String::from_utf8_lossy(&o.stderr).trim().to_string();
+        ended.push((stage, o.status.success(), stderr, took));
+    }
+    // Every episode finished before the loss is in the dataset, whole.
+    let ds = Dataset::open(&out).expect("the dataset opens");
+    assert!(!ds.demos().is_empty());
+    for d in ds.demos() {
+        assert_eq!(
+            ds.read_u8(&d.name, "dones").expect("dones").last(),
+            Some(&1)
+        );
+    }
+    ended
+}
+
+#[test]
+fn a_stage_process_that_dies_or_leaves_ends_the_session_within_a_second_naming_it() {
+    for (victim, how) in [
+        ("retarget", Leave::Killed),
+        ("sim", Leave::Killed),
+        ("recorder", Leave::Interrupted),
+    ] {
+        let ended = session_losing(victim, how);
+        for (stage, _, stderr, took) in &ended {
+            assert!(
+                *took < 1.5,
+                "{victim} {how:?}: {stage} took {took:.2} s to end: {stderr}"
+            );
+        }
+        // The stage that noticed says which one is gone, in one line.
+        let noticed: Vec<_> = ended.iter().filter(|(_, ok, _, _)| !ok).collect();
+        assert!(!noticed.is_empty(), "{victim} {how:?}: {ended:?}");
+        for (stage, _, stderr, _) in noticed {
+            let last = stderr.lines().last().unwrap_or("");
+            assert!(
+                last.starts_with("error: ") && last.contains(&format!("the {victim} stage")),
+                "{victim} {how:?}: {stage}: {stderr}"
+            );
+        }
+    }
+}
