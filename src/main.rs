@@ -70,13 +70,19 @@ fn end_quietly_on_a_closed_pipe(command: &cli::Command) {
 #[cfg(not(unix))]
 fn end_quietly_on_a_closed_pipe(_: &cli::Command) {}
 
-/// An error and its causes joined by ": ", leaving out a cause whose text
-/// the message before it already ends with (errors that print their source
-/// themselves).
+/// An error and its causes joined by ": ", each on one line, leaving out a
+/// cause whose text the message before it already ends with (errors that
+/// print their source themselves).
 fn one_line(err: &anyhow::Error) -> String {
     let mut line = String::new();
     for cause in err.chain() {
         let text = cause.to_string();
+        let text = text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .collect::<Vec<_>>()
+            .join(" ");
         if !line.ends_with(&text) {
             if !line.is_empty() {
                 line.push_str(": ");

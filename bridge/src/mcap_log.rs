@@ -277,7 +277,11 @@ impl McapLog {
     fn merr(&self) -> impl FnOnce(mcap::McapError) -> McapLogError + '_ {
         move |e| McapLogError::Mcap {
             path: self.partial.display().to_string(),
-            message: e.to_string(),
+            message: match std::error::Error::source(&e) {
+                // Say why a write failed (a full disk), not only that it did.
+                Some(cause) => format!("{e}: {cause}"),
+                None => e.to_string(),
+            },
         }
     }
 
@@ -362,8 +366,9 @@ impl McapLog {
         Ok(())
     }
 
-    /// Writes the summary, closes the file and renames it from
-    /// `PATH.partial` to `PATH` (refusing if `PATH` appeared meanwhile).
+    /// Writes the summary, closes and fsyncs the file and renames it from
+    /// `PATH.partial` to `PATH` (refusing if `PATH` appeared meanwhile),
+    /// then fsyncs the folder so the rename survives a power cut.
     pub fn finish(mut self) -> Result<McapSummary, McapLogError> {
         let result = self.writer.finish();
         result.map_err(self.merr())?;
@@ -419,6 +424,14 @@ impl McapLog {
                 std::fs::rename(&partial, &path).map_err(ioerr(&path))?;
             }
         }
+        // The new name is durable only once its folder is.
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        std::fs::File::open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(ioerr(dir))?;
         let bytes = std::fs::metadata(&path).map_err(ioerr(&path))?.len();
         Ok(McapSummary {
             path,

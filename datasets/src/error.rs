@@ -171,8 +171,8 @@ pub enum DatasetError {
         /// The feature.
         what: &'static str,
     },
-    /// An HDF5 call failed.
-    #[error("{}: {context}: {source}", path.display())]
+    /// An HDF5 call failed (HDF5's message, which can span lines, on one line).
+    #[error("{}: {context}: {}", path.display(), one_line(&source.to_string()))]
     Hdf5 {
         /// The file being accessed.
         path: PathBuf,
@@ -194,6 +194,16 @@ pub enum DatasetError {
 }
 
 /// Attaches a path and context to HDF5 and I/O results.
+/// `text` with its lines joined by spaces.
+fn one_line(text: &str) -> String {
+    let lines: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    lines.join(" ")
+}
+
 pub(crate) trait Ctx<T> {
     /// Wraps the error with the file and a short description.
     fn ctx(self, path: &std::path::Path, context: &str) -> Result<T, DatasetError>;

@@ -68,6 +68,9 @@ pub struct SessionReport {
     pub dataset: Option<String>,
     /// MCAP log written, if any.
     pub mcap: Option<String>,
+    /// Why the MCAP log stopped early, if it did (its `.partial` file keeps
+    /// what was written).
+    pub mcap_error: Option<String>,
     #[serde(skip)]
     latency_set: LatencySet,
 }
@@ -122,6 +125,7 @@ impl SessionReport {
             latency: latency.summaries(),
             dataset: cfg.out.as_ref().map(|p| p.display().to_string()),
             mcap: cfg.mcap.as_ref().map(|p| p.display().to_string()),
+            mcap_error: recorder.mcap_error.clone(),
             latency_set: latency,
         }
     }
@@ -186,8 +190,12 @@ wrist jump {}, duplicate {}, out of order {}, oversized {}, future {}, time-base
         if let Some(p) = &self.dataset {
             s.push_str(&format!("dataset: {p}\n"));
         }
-        if let Some(p) = &self.mcap {
-            s.push_str(&format!("mcap log: {p}\n"));
+        match (&self.mcap, &self.mcap_error) {
+            (Some(p), None) => s.push_str(&format!("mcap log: {p}\n")),
+            (Some(p), Some(e)) => s.push_str(&format!(
+                "mcap log: {p} stopped early ({e}); {p}.partial keeps what was written\n"
+            )),
+            _ => {}
         }
         s
     }

@@ -213,9 +213,177 @@ fn a_stage_process_that_dies_or_leaves_ends_the_session_within_a_second_naming_i
         for (stage, _, stderr, _) in noticed {
             let last = stderr.lines().last().unwrap_or("");
             assert!(
-                last.starts_with("error: ") && last.contains(&format!("the {victim} stage")),
+                last.starts_with("error: ") && last.contains(victim) && last.contains("stage"),
                 "{victim} {how:?}: {stage}: {stderr}"
             );
         }
     }
+}
+
+/// A running `dexbridge -v teleop ARGS` whose stderr lines arrive on a
+/// channel as they are printed (and all together from the reader thread).
+struct Watched {
+    child: Child,
+    lines: std::sync::mpsc::Receiver<String>,
+    reader: std::thread::JoinHandle<String>,
+    deadline: Instant,
+}
+
+impl Watched {
+    fn start(args: &[&str]) -> Watched {
+        use std::io::BufRead;
+        use std::os::unix::process::CommandExt;
+
+        let mut cmd = bin();
+        cmd.arg("-v")
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        // A file grown past the size limit is an error to the writer, not a signal.
+        // SAFETY: only an async-signal-safe call between fork and exec.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().expect("spawn dexbridge");
+        let stderr = child.stderr.take().expect("stderr");
+        let (tx, lines) = std::sync::mpsc::channel();
+        let reader = std::thread::spawn(move || {
+            let mut all = String::new();
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
+                let _ = tx.send(line.clone());
+                all.push_str(&line);
+                all.push('\n');
+            }
+            all
+        });
+        Watched {
+            child,
+            lines,
+            reader,
+            deadline: Instant::now() + Duration::from_secs(120),
+        }
+    }
+
+    /// Waits for a stderr line containing `text`.
+    fn await_line(&self, text: &str) {
+        loop {
+            let line = self
+                .lines
+                .recv_timeout(self.deadline.saturating_duration_since(Instant::now()))
+                .unwrap_or_else(|e| panic!("no line with `{text}` ({e})"));
+            if line.contains(text) {
+                return;
+            }
+        }
+    }
+
+    /// Sets the process's file size limit (bytes): a "full disk" for the
+    /// files it writes from now on (the shared memory the stages mapped at
+    /// the start is not affected).
+    fn limit_file_size(&self, bytes: libc::rlim_t) {
+        let limit = libc::rlimit {
+            rlim_cur: bytes,
+            rlim_max: libc::RLIM_INFINITY,
+        };
+        // SAFETY: sets a resource limit of a child process this test started.
+        let rc = unsafe {
+            libc::prlimit(
+                self.child.id() as libc::pid_t,
+                libc::RLIMIT_FSIZE,
+                &limit,
+                std::ptr::null_mut(),
+            )
+        };
+        assert_eq!(rc, 0, "prlimit: {}", std::io::Error::last_os_error());
+    }
+
+    /// Waits for the end; returns its JSON report and stderr.
+    fn finish(self) -> (Value, String) {
+        let o = self.child.wait_with_output().expect("output");
+        let stderr = self.reader.join().expect("stderr reader");
+        assert!(o.status.success(), "{stderr}");
+        let r = serde_json::from_slice(&o.stdout).expect("json report");
+        (r, stderr)
+    }
+}
+
+#[test]
+fn a_recorder_that_cannot_write_keeps_its_episodes_and_writes_them_once_it_can() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("episodes.h5");
+    let out_s = out.to_str().expect("path");
+    let s = session("full-disk");
+    let run = Watched::start(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--episodes",
+        "3",
+        "--seed",
+        "4",
+        "--fast",
+        "--session",
+        &s,
+        "--json",
+        "--out",
+        out_s,
+    ]);
+    // Once an episode ended, no file may grow past 64 KiB (an episode file is ~250 KB).
+    run.await_line("episode 0:");
+    run.limit_file_size(64 << 10);
+    run.await_line("kept in memory");
+    // Room again: the kept episodes are written on the next retry.
+    run.limit_file_size(libc::RLIM_INFINITY);
+    let (r, stderr) = run.finish();
+    assert!(stderr.contains("kept episodes"), "{stderr}");
+    let episodes = r["per_episode"].as_array().expect("episodes");
+    let demos: Vec<_> = episodes.iter().map(|e| e["demo"].as_u64()).collect();
+    assert_eq!(demos, [Some(0), Some(1), Some(2)], "{r}");
+    let ds = Dataset::open(&out).expect("the dataset opens");
+    assert_eq!(ds.demos().len(), 3);
+    for d in ds.demos() {
+        assert_eq!(
+            ds.read_u8(&d.name, "dones").expect("dones").last(),
+            Some(&1)
+        );
+    }
+}
+
+#[test]
+fn an_mcap_log_that_cannot_be_written_stops_and_the_session_goes_on() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let mcap = dir.path().join("session.mcap");
+    let mcap_s = mcap.to_str().expect("path");
+    let s = session("full-log");
+    let run = Watched::start(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--episodes",
+        "2",
+        "--seed",
+        "4",
+        "--fast",
+        "--session",
+        &s,
+        "--json",
+        "--mcap",
+        mcap_s,
+    ]);
+    run.await_line("episode 0:");
+    run.limit_file_size(64 << 10);
+    let (r, stderr) = run.finish();
+    assert_eq!(r["successes"], 2, "{r}");
+    let e = r["mcap_error"].as_str().unwrap_or_else(|| panic!("{r}"));
+    assert!(e.contains("File too large"), "{e}");
+    let errors: Vec<_> = stderr.lines().filter(|l| l.contains("ERROR")).collect();
+    assert_eq!(errors.len(), 1, "{stderr}");
+    assert!(!mcap.exists());
+    assert!(dir.path().join("session.mcap.partial").exists());
 }

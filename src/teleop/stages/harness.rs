@@ -33,8 +33,8 @@ pub enum PeerLost {
     /// Its process was killed without leaving the session.
     #[error("the {0} stage's process died")]
     Died(String),
-    /// It (`the retarget stage`, ...) left the session before the
-    /// simulator ended it: it failed.
+    /// It (`the retarget stage`, or several: `the retarget and sim
+    /// stages`) left the session before the simulator ended it: it failed.
     #[error("{0} left the session")]
     Left(String),
 }
@@ -146,14 +146,23 @@ impl<'a> Harness<'a> {
             }
             alive.insert(stage);
         }
-        let missing = self.peers_seen.difference(&alive).next().cloned();
+        let missing: Vec<&str> = self
+            .peers_seen
+            .difference(&alive)
+            .map(String::as_str)
+            .collect();
+        let gone = match missing.as_slice() {
+            [] => None,
+            [one] => Some(format!("the {one} stage")),
+            [first @ .., last] => Some(format!("the {} and {last} stages", first.join(", "))),
+        };
         self.peers_seen.extend(alive);
-        match missing {
+        match gone {
             None => self.peer_missing_since = None,
-            Some(stage) => {
+            Some(gone) => {
                 let since = *self.peer_missing_since.get_or_insert_with(Instant::now);
                 if since.elapsed() > MISSING_FOR {
-                    return Err(PeerLost::Left(format!("the {stage} stage")));
+                    return Err(PeerLost::Left(gone));
                 }
             }
         }

@@ -2,14 +2,19 @@
 //! dataset and every message to the session's MCAP log ([`super::log`]).
 //! An episode is written only once its last step arrived, through the
 //! datasets crate's crash-safe append, so a dataset never holds half an
-//! episode; an episode with a missed step message is discarded.
+//! episode; an episode with a missed step message is discarded. An episode
+//! that cannot be written (a full disk) is kept in memory and retried
+//! ([`pending`]); a log that cannot be written is closed where it stands
+//! and the session goes on.
+
+mod pending;
 
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::shm::{FaultCounts, StepFlags, StepKind, StepMsg, Topic};
-use dexbridge_datasets::{Recorder, Source};
+use dexbridge_datasets::{Episode, Recorder, Source};
 use serde::Serialize;
 
 use super::harness::{Flow, Harness, Inbox, Scheduling};
@@ -18,6 +23,7 @@ use crate::record::{env_args, EpisodeCollector};
 use crate::sim::FailureMode;
 use crate::sim::{Env, URDF};
 use crate::teleop::{SessionConfig, SessionControl};
+use pending::{Attempt, PendingEpisodes, RETRY_EVERY, RETRY_FOR};
 
 /// How long the stage sleeps for step messages.
 const STEP_WAIT: Duration = Duration::from_millis(20);
@@ -54,8 +60,12 @@ pub struct RecorderReport {
     /// Step messages read from shared memory and dropped, by fault (each
     /// counts as missed too).
     pub rejected: FaultCounts,
-    /// Messages written to the MCAP log, when one was asked for.
+    /// Messages written to the MCAP log, when one was asked for and it
+    /// could be written to the end.
     pub mcap_messages: Option<u64>,
+    /// Why the MCAP log stopped early, if it did (its `.partial` file keeps
+    /// what was written).
+    pub mcap_error: Option<String>,
     /// Latency histograms of this stage.
     #[serde(skip)]
     pub latency: LatencySet,
@@ -71,7 +81,7 @@ pub fn run_recorder(cfg: &SessionConfig, control: &SessionControl) -> Result<Rec
     let run = stage.run();
     // The MCAP log is closed whatever ended the session.
     let report = stage.finish();
-    run.and(report)
+    run.map(|()| report)
 }
 
 /// The episode being collected.
@@ -91,6 +101,8 @@ struct RecorderStage<'a> {
     operator: String,
     report: RecorderReport,
     current: Option<Recording>,
+    /// Finished episodes not written yet.
+    pending: PendingEpisodes<Episode>,
     /// Sequence number of the newest step message (0 before the first).
     last_seq: u64,
     stop_seen: Option<Instant>,
@@ -135,6 +147,7 @@ impl<'a> RecorderStage<'a> {
             operator: cfg.source.operator_name(),
             report: RecorderReport::default(),
             current: None,
+            pending: PendingEpisodes::default(),
             last_seq: 0,
             stop_seen: None,
             h,
@@ -142,17 +155,16 @@ impl<'a> RecorderStage<'a> {
     }
 
     /// Records step messages until the simulator ends the session, or a
-    /// while after a stop request.
+    /// while after a stop request, then writes the episodes still kept.
     fn run(&mut self) -> Result<()> {
         while !self.stop_grace_over()? {
             self.steps.wait(STEP_WAIT)?;
+            self.write_pending()?;
             while let Some(s) = self.h.receive(&self.steps)? {
-                if let Some(l) = self.log.as_mut() {
-                    l.step(&s)?;
-                }
+                self.log_step(&s);
                 self.check_sequence(&s);
                 match s.kind() {
-                    Some(StepKind::End) => return Ok(()),
+                    Some(StepKind::End) => return self.drain_pending(),
                     Some(StepKind::Reset) => self.start_episode(&s),
                     _ => {
                         if self.collect_step(&s) == Flow::End {
@@ -161,6 +173,71 @@ impl<'a> RecorderStage<'a> {
                     }
                 }
             }
+        }
+        self.drain_pending()
+    }
+
+    /// Writes `s` to the MCAP log; on a write error the log is closed where
+    /// it stands, with one error line, and the session goes on.
+    fn log_step(&mut self, s: &StepMsg) {
+        let Some(l) = self.log.as_mut() else {
+            return;
+        };
+        if let Err(e) = l.step(s) {
+            self.log = None;
+            self.log_failed(e);
+        }
+    }
+
+    /// Reports that the MCAP log could not be written.
+    fn log_failed(&mut self, e: anyhow::Error) {
+        tracing::error!(
+            "mcap log: {e:#}; the log stops here (its .partial file keeps what was written), the session goes on"
+        );
+        self.report.mcap_error = Some(format!("{e:#}"));
+    }
+
+    /// Writes the kept episodes when a write is due; an error once writes
+    /// failed for [`RETRY_FOR`].
+    fn write_pending(&mut self) -> Result<()> {
+        let Some(d) = self.dataset.as_mut() else {
+            return Ok(());
+        };
+        let was_failing = self.pending.next_try().is_some();
+        let kept = self.pending.len();
+        match self.pending.write_due(Instant::now(), |ep| d.append(ep)) {
+            Attempt::Idle | Attempt::StillFailing => {}
+            Attempt::Written(written) => {
+                for (i, demo) in written {
+                    self.report.episodes[i].demo = Some(demo);
+                }
+                if was_failing {
+                    tracing::warn!("recorder: wrote the {kept} kept episodes");
+                }
+            }
+            Attempt::FirstFailure(e) => tracing::error!(
+                "recorder: cannot write to the dataset: {e}; {} finished episodes are kept in memory and retried every {} s for up to {} s",
+                self.pending.len(),
+                RETRY_EVERY.as_secs(),
+                RETRY_FOR.as_secs()
+            ),
+            Attempt::GiveUp(e) => bail!(
+                "could not write {} finished episodes to the dataset for {} s: {e}",
+                self.pending.len(),
+                RETRY_FOR.as_secs()
+            ),
+        }
+        Ok(())
+    }
+
+    /// Writes every kept episode, retrying until the writes succeed or fail
+    /// for [`RETRY_FOR`].
+    fn drain_pending(&mut self) -> Result<()> {
+        while !self.pending.is_empty() {
+            if let Some(t) = self.pending.next_try() {
+                std::thread::sleep(t.saturating_duration_since(Instant::now()));
+            }
+            self.write_pending()?;
         }
         Ok(())
     }
@@ -258,10 +335,6 @@ impl<'a> RecorderStage<'a> {
         let ep = r
             .steps
             .finish(success, Source::Teleop, r.seed, &self.operator);
-        let demo = match (self.dataset.as_mut(), ep) {
-            (Some(d), Some(ep)) => Some(d.append(&ep).context("recording an episode")?),
-            _ => None,
-        };
         tracing::info!(
             "episode {}: {} in {steps_n} steps ({} held)",
             r.episode,
@@ -279,22 +352,27 @@ impl<'a> RecorderStage<'a> {
             diverged,
             steps: steps_n,
             hold_steps: r.holds,
-            demo,
+            demo: None,
         });
-        Ok(())
+        if let (Some(_), Some(ep)) = (&self.dataset, ep) {
+            self.pending.push(self.report.episodes.len() - 1, ep);
+        }
+        self.write_pending()
     }
 
     /// Closes the MCAP log; an unfinished episode is not recorded.
-    fn finish(mut self) -> Result<RecorderReport> {
+    fn finish(mut self) -> RecorderReport {
         if let Some(r) = &self.current {
             tracing::warn!("episode {} was not finished; it is not recorded", r.episode);
         }
         if let Some(l) = self.log.take() {
-            let summary = l.finish()?;
-            self.report.mcap_messages = Some(summary.messages.values().sum());
+            match l.finish() {
+                Ok(summary) => self.report.mcap_messages = Some(summary.messages.values().sum()),
+                Err(e) => self.log_failed(e),
+            }
         }
         self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();
-        Ok(self.report)
+        self.report
     }
 }
