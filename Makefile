@@ -8,7 +8,7 @@ VENV := build/venv
 PY := $(VENV)/bin/python
 CARGO ?= cargo
 
-.PHONY: demo test deps sysdeps pydeps fmt lint
+.PHONY: demo test deps sysdeps pydeps fmt lint reliability
 
 demo: sysdeps
 	$(CARGO) build --release --bin dexbridge
@@ -20,6 +20,10 @@ test: sysdeps pydeps
 	$(CARGO) fmt --all -- --check
 
 deps: sysdeps pydeps
+
+# Refreshes BENCHMARKS.md's Reliability section: the fault tests with larger loops.
+reliability: sysdeps pydeps
+	python3 bench/reliability.py 200
 
 # C libraries for the -sys crates (HDF5), installed through apt when missing.
 sysdeps:

@@ -74,7 +74,8 @@ fn dataset_kill9_recorder_never_loses_completed_episodes() {
     let mut confirmed = 0u64; // episodes whose commit the recorder printed
     let mut verified = 0u64; // episodes compared against the generator
     let mut kills_mid_run = 0;
-    for round in 0..25 {
+    let rounds = crate::common::figures::cases(25);
+    for round in 0..rounds {
         let mut child = spawn_recorder(&p, 100_000);
         // Kill anywhere from process start-up to well into recording.
         std::thread::sleep(Duration::from_micros(rng.below(250_000)));
@@ -155,6 +156,16 @@ fn dataset_kill9_recorder_never_loses_completed_episodes() {
         .filter(|n| n.contains(".tmp-"))
         .collect();
     assert!(stray.is_empty(), "temporaries left behind: {stray:?}");
+    crate::common::figures::report(
+        "kill9_dataset_recorder",
+        serde_json::json!({
+            "kills": rounds,
+            "kills_while_recording": kills_mid_run,
+            "episodes_verified_byte_for_byte": n,
+            "episodes_lost": 0,
+            "temporaries_left": stray.len(),
+        }),
+    );
 }
 
 #[test]

@@ -3,12 +3,14 @@
 //! file and the problem, no panic, and the files unchanged.
 #[path = "../../datasets/tests/integration/corpus/mod.rs"]
 mod corpus;
+use crate::common::figures;
 
 #[test]
 fn dataset_info_refuses_every_crafted_file_in_one_line() {
     let dir = tempfile::tempdir().unwrap();
     let cases = corpus::build(dir.path());
     assert!(cases.iter().filter(|c| c.via_info).count() >= 10);
+    let mut outcomes = serde_json::Map::new();
     for case in cases.iter().filter(|c| c.via_info) {
         for json in [false, true] {
             let before = corpus::snapshot(dir.path());
@@ -30,6 +32,12 @@ fn dataset_info_refuses_every_crafted_file_in_one_line() {
                 "{}: info changed a file",
                 case.name
             );
+            let file = case.path.display().to_string();
+            outcomes.insert(
+                case.name.to_string(),
+                err.trim().replace(&file, "FILE").into(),
+            );
         }
     }
+    figures::report("crafted_datasets", outcomes.into());
 }

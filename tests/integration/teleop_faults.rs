@@ -72,7 +72,9 @@ fn hostile_shared_memory_messages_are_dropped_and_counted_and_the_session_goes_o
         .spawn()
         .expect("spawn teleop");
     let (bad_frames, bad_commands) = (hostile_frames(), hostile_commands());
+    let sent = std::cell::Cell::new(0u64);
     let out = feed_until_exit(child, Duration::from_secs(120), |i| {
+        sent.set(sent.get() + 2);
         frames
             .send(bad_frames[i % bad_frames.len()])
             .expect("send a frame");
@@ -91,6 +93,14 @@ fn hostile_shared_memory_messages_are_dropped_and_counted_and_the_session_goes_o
     // The intruder's messages changed nothing: the episode is solved.
     assert_eq!(r["successes"], 1, "{r}");
     assert!(stderr.contains("dropped a message on `frames`"), "{stderr}");
+    crate::common::figures::report(
+        "hostile_shm",
+        serde_json::json!({
+            "sent": sent.get(),
+            "messages_rejected": rejected,
+            "solved": r["successes"] == 1,
+        }),
+    );
 }
 
 /// Calls `feed(i)` every 2 ms while `child` runs (at most `limit`), then
@@ -195,6 +205,7 @@ fn session_losing(victim: &str, how: Leave) -> Vec<(String, bool, String, f64)> 
 
 #[test]
 fn a_stage_process_that_dies_or_leaves_ends_the_session_within_a_second_naming_it() {
+    let mut figures = serde_json::Map::new();
     for (victim, how) in [
         ("retarget", Leave::Killed),
         ("sim", Leave::Killed),
@@ -217,7 +228,20 @@ fn a_stage_process_that_dies_or_leaves_ends_the_session_within_a_second_naming_i
                 "{victim} {how:?}: {stage}: {stderr}"
             );
         }
+        let slowest = ended.iter().map(|e| e.3).fold(0.0, f64::max);
+        let first = ended
+            .iter()
+            .find(|e| !e.1)
+            .map(|e| e.2.lines().last().unwrap_or(""));
+        figures.insert(
+            format!("{victim} {how:?}"),
+            serde_json::json!({
+                "others_ended_within_s": (slowest * 100.0).round() / 100.0,
+                "error": first,
+            }),
+        );
     }
+    crate::common::figures::report("stage_loss", figures.into());
 }
 
 /// A running `dexbridge -v teleop ARGS` whose stderr lines arrive on a
@@ -353,6 +377,18 @@ fn a_recorder_that_cannot_write_keeps_its_episodes_and_writes_them_once_it_can()
             Some(&1)
         );
     }
+    let kept = stderr.lines().find_map(|l| {
+        let n = l.split("wrote the ").nth(1)?.split(' ').next()?;
+        n.parse::<u64>().ok()
+    });
+    crate::common::figures::report(
+        "full_disk",
+        serde_json::json!({
+            "episodes": 3,
+            "kept_then_written": kept,
+            "in_dataset": ds.demos().len(),
+        }),
+    );
 }
 
 #[test]

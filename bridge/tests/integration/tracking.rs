@@ -550,9 +550,7 @@ fn joint_table_matches_the_design_order() {
     assert_eq!(JOINT_NAMES[24], "littleFingerTip");
 }
 
-#[path = "support/app_recording.rs"]
-mod app_recording;
-use app_recording::{app_line, AppFrame, AppHand, Missing, APP_FINGER_KEYS};
+use crate::app_recording::{app_line, AppFrame, AppHand, Missing, APP_FINGER_KEYS};
 
 /// `f` as the Tracking Streamer app records it.
 fn app_frame(f: &TrackingFrame) -> AppFrame {
@@ -976,11 +974,18 @@ fn a_crafted_mcap_record_length_is_a_one_line_error_not_an_abort() {
     let dir = tempfile::tempdir().expect("tempdir");
     // A message (0x05), a schema (0x03) and a channel (0x04) record each
     // claiming about 4.6e18 bytes.
-    for opcode in [0x05u8, 0x03, 0x04] {
+    let mut outcomes = serde_json::Map::new();
+    for (opcode, record) in [(0x05u8, "message"), (0x03, "schema"), (0x04, "channel")] {
         let path = dir.path().join(format!("crafted-{opcode}.mcap"));
         std::fs::write(&path, crafted_mcap(opcode, u64::MAX / 4)).expect("write");
         let e = McapSource::open(&path).err().expect("refused").to_string();
         assert_eq!(e.lines().count(), 1, "{e}");
         assert!(e.contains("exceeds limit"), "{e}");
+        let file = path.display().to_string();
+        outcomes.insert(
+            format!("{record} record claiming 4.6e18 bytes"),
+            e.replace(&file, "FILE").into(),
+        );
     }
+    crate::figures::report("crafted_mcap", outcomes.into());
 }

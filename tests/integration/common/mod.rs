@@ -3,6 +3,9 @@
 
 use std::process::{Command, Output};
 
+#[path = "../../../bridge/tests/integration/support/figures.rs"]
+pub mod figures;
+
 /// The `dexbridge` binary under test.
 pub fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_dexbridge"))
