@@ -39,6 +39,28 @@ impl ActionSpec {
         }
     }
 
+    /// Checks a sidecar's `action`: as many names as lower and upper
+    /// limits, at least one joint, each lower limit finite and below its
+    /// upper. The error names the field.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let n = self.lower.len();
+        if n == 0 || self.upper.len() != n || self.names.len() != n {
+            return Err(format!(
+                "action has {} names, {n} lower and {} upper limits (must be as many, at least 1)",
+                self.names.len(),
+                self.upper.len()
+            ));
+        }
+        for (i, (lo, hi)) in self.lower.iter().zip(&self.upper).enumerate() {
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(format!(
+                    "action.lower[{i}] / action.upper[{i}] are {lo} / {hi} (must be finite, lower < upper)"
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Limits as pairs.
     pub fn limits(&self) -> Vec<[f32; 2]> {
         self.lower
@@ -82,6 +104,32 @@ impl ActionNorm {
             mean: mean.iter().map(|m| *m as f32).collect(),
             std: var.iter().map(|v| v.sqrt().max(min_std) as f32).collect(),
         }
+    }
+
+    /// Checks a sidecar's `action_norm` for `dim` action values: `mean`
+    /// and `std` `dim` long, finite, `std` > 0. The error names the field.
+    pub fn check(&self, dim: usize) -> std::result::Result<(), String> {
+        for (field, v) in [("mean", &self.mean), ("std", &self.std)] {
+            if v.len() != dim {
+                return Err(format!(
+                    "action_norm.{field} has {} values, the network outputs {dim}",
+                    v.len()
+                ));
+            }
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(format!(
+                    "action_norm.{field}[{i}] is {} (must be finite)",
+                    v[i]
+                ));
+            }
+        }
+        if let Some(i) = self.std.iter().position(|x| *x <= 0.0) {
+            return Err(format!(
+                "action_norm.std[{i}] is {} (must be > 0)",
+                self.std[i]
+            ));
+        }
+        Ok(())
     }
 
     /// Standardises rows in place.

@@ -4,6 +4,15 @@
 //! hyper-parameters, observation keys, normalisation statistics, action
 //! layout, dataset and filter keys, code version and progress; saving,
 //! resolving and loading them.
+//!
+//! Nothing read from disk is trusted: every sidecar field is checked
+//! ([`CheckpointMeta::check`], within [`MAX_CHUNK`], [`MAX_SIDECAR_BYTES`]
+//! and the model's bounds in [`super::model`]) and every safetensors header
+//! against the shapes the sidecar implies and the file's size before
+//! anything is allocated or built; each failure is one
+//! [`TrainError::Checkpoint`] naming the file and the field. Saves are
+//! durable and all-or-nothing: after a crash at any moment a checkpoint is
+//! the complete old one or the complete new one (see `files`).
 
 use std::path::{Path, PathBuf};
 
@@ -17,6 +26,23 @@ use super::error::{io_err, Result, TrainError};
 use super::model::{ActorCritic, Arch};
 use super::nn::ObsNorm;
 use super::optim::AdamW;
+
+mod files;
+mod header;
+
+pub use files::{DataFiles, FileDigest};
+
+/// Most actions one prediction may hold ([`CheckpointMeta::chunk`],
+/// [`super::config::BcConfig::chunk`]).
+pub const MAX_CHUNK: usize = 512;
+
+/// Largest sidecar read (bytes): the observation statistics of a
+/// [`super::model::MAX_WIDTH`]-wide observation and the hyper-parameters fit many times.
+pub const MAX_SIDECAR_BYTES: u64 = 16 << 20;
+
+/// Largest safetensors header read (bytes); a checkpoint's names a few
+/// dozen tensors in a few KiB.
+pub const MAX_HEADER_BYTES: u64 = 1 << 20;
 
 /// Version of the code that wrote a checkpoint (the crate's version).
 pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
@@ -83,6 +109,48 @@ fn one_action() -> usize {
 }
 
 impl CheckpointMeta {
+    /// Checks every field a model, normaliser or action transform is built
+    /// from, before anything is: the [`Arch`] within its bounds, `chunk` 1
+    /// to [`MAX_CHUNK`], the action layout consistent with the arch
+    /// (`arch.act_dim` = joints x `chunk`), the normalisation statistics
+    /// as wide as the observation and the action, finite, and in range,
+    /// and the progress's rates finite. The error names the field.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        self.arch.check()?;
+        if !(1..=MAX_CHUNK).contains(&self.chunk) {
+            return Err(format!(
+                "chunk is {} (must be 1 to {MAX_CHUNK})",
+                self.chunk
+            ));
+        }
+        self.action.check()?;
+        let joints = self.action.lower.len();
+        if joints.checked_mul(self.chunk) != Some(self.arch.act_dim) {
+            return Err(format!(
+                "arch.act_dim is {}, but action has {joints} joints in chunks of {} \
+                 (must be joints x chunk)",
+                self.arch.act_dim, self.chunk
+            ));
+        }
+        self.obs_norm.check(self.arch.obs_dim)?;
+        if let Some(an) = &self.action_norm {
+            an.check(self.arch.act_dim)?;
+        }
+        let p = &self.progress;
+        if !(p.lr.is_finite() && p.lr >= 0.0) {
+            return Err(format!("progress.lr is {} (must be finite and >= 0)", p.lr));
+        }
+        for (field, v) in [("best_success", p.best_success), ("success", p.success)] {
+            if let Some(v) = v.filter(|v| !(0.0..=1.0).contains(v)) {
+                return Err(format!("progress.{field} is {v} (must be in [0, 1])"));
+            }
+        }
+        if let Some(c) = p.bc_coef.filter(|c| !(c.is_finite() && *c >= 0.0)) {
+            return Err(format!("progress.bc_coef is {c} (must be finite and >= 0)"));
+        }
+        Ok(())
+    }
+
     /// The transform a BC checkpoint was trained through, from its sidecar
     /// (the `residual` hyper-parameter and the action standardisation), for
     /// a task with joint `limits`.
@@ -109,9 +177,14 @@ pub fn checkpoint_paths(dir: &Path, name: &str) -> (PathBuf, PathBuf, PathBuf) {
     )
 }
 
-/// Writes weights, sidecar and (if given) optimiser moments; each file is
-/// written to a temporary name and renamed, so a crash never leaves half a
-/// checkpoint under the final name.
+/// Writes checkpoint `name` in `dir`: weights, sidecar and (if given)
+/// optimiser moments, durably and all-or-nothing: each file goes to a
+/// temporary name and is synced, then they are renamed into place with the
+/// sidecar last (it records the others' digests) and the folder synced, so
+/// a crash at any moment leaves the old checkpoint or the new one (see the
+/// `files` module). A save first finishes or discards what an earlier,
+/// interrupted one left. `meta` must pass [`CheckpointMeta::check`] and
+/// `model` have the tensors of its arch.
 pub fn save(
     dir: &Path,
     name: &str,
@@ -119,27 +192,68 @@ pub fn save(
     meta: &CheckpointMeta,
     opt: Option<&AdamW>,
 ) -> Result<PathBuf> {
-    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    let (w, j, o) = checkpoint_paths(dir, name);
-    let tmp = |p: &Path| PathBuf::from(format!("{}.tmp", p.display()));
-    model.store.save(&tmp(&w))?;
-    std::fs::rename(tmp(&w), &w).map_err(io_err(&w))?;
-    if let Some(opt) = opt {
-        candle_core::safetensors::save(&opt.state_map(), tmp(&o))?;
-        std::fs::rename(tmp(&o), &o).map_err(io_err(&o))?;
+    let p = files::Paths::new(dir, name);
+    let refuse = |detail: String| TrainError::Checkpoint {
+        path: p.sidecar.clone(),
+        detail: format!("refusing to write an invalid checkpoint: {detail}"),
+    };
+    meta.check().map_err(refuse)?;
+    let tensors: Vec<(String, Vec<usize>)> = model
+        .store
+        .entries()
+        .iter()
+        .map(|(n, v)| (n.clone(), v.dims().to_vec()))
+        .collect();
+    if tensors != meta.arch.tensors() {
+        return Err(refuse(
+            "the model's tensors are not the shapes of the sidecar's arch".into(),
+        ));
     }
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    files::settle(&p)?;
+    let w = files::tmp(&p.weights);
+    model.store.save(&w)?;
+    let weights = files::sync_and_digest(&w)?;
+    let optimizer = match opt {
+        Some(opt) => {
+            let o = files::tmp(&p.optimizer);
+            candle_core::safetensors::save(&opt.state_map(), &o)?;
+            Some((o.clone(), files::sync_and_digest(&o)?))
+        }
+        None => None,
+    };
     let mut meta = meta.clone();
     meta.created_unix = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    let text = serde_json::to_string_pretty(&meta).map_err(|e| TrainError::Parse {
-        path: j.clone(),
+    let perr = |e: serde_json::Error| TrainError::Parse {
+        path: p.sidecar.clone(),
         detail: e.to_string(),
-    })?;
-    std::fs::write(tmp(&j), text).map_err(io_err(&j))?;
-    std::fs::rename(tmp(&j), &j).map_err(io_err(&j))?;
-    Ok(w)
+    };
+    let mut value = serde_json::to_value(&meta).map_err(perr)?;
+    let record = DataFiles {
+        weights,
+        optimizer: optimizer.as_ref().map(|(_, d)| d.clone()),
+    };
+    if let serde_json::Value::Object(m) = &mut value {
+        m.insert("files".into(), serde_json::to_value(&record).map_err(perr)?);
+    }
+    let text = serde_json::to_string_pretty(&value).map_err(perr)?;
+    let j = files::tmp(&p.sidecar);
+    files::write_synced(&j, text.as_bytes())?;
+    // The commit point: the new checkpoint is complete on disk.
+    files::sync_dir(dir)?;
+    files::install(
+        &p,
+        &files::Found {
+            meta,
+            sidecar: j,
+            weights: w,
+            optimizer: optimizer.map(|(o, _)| o),
+        },
+    )?;
+    Ok(p.weights)
 }
 
 /// Resolves a checkpoint argument: `X.safetensors`, `X.json`, or a run
@@ -175,41 +289,33 @@ pub fn resolve(path: &Path) -> Result<(PathBuf, String)> {
     Ok((dir, name.to_string()))
 }
 
-/// Reads a checkpoint's sidecar.
+/// Reads and checks a checkpoint's sidecar: the committed one, or after a
+/// save cut short the one of the complete checkpoint on disk (see
+/// [`save`]). Its data files are verified against it, not read.
 pub fn load_meta(dir: &Path, name: &str) -> Result<CheckpointMeta> {
-    let (_, j, _) = checkpoint_paths(dir, name);
-    let text = std::fs::read_to_string(&j).map_err(io_err(&j))?;
-    let mut meta: CheckpointMeta =
-        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
-            path: j,
-            detail: e.to_string(),
-        })?;
-    // A chunk of 0 means one action per step, as an absent one does.
-    meta.chunk = meta.chunk.max(1);
-    Ok(meta)
+    Ok(files::find(&files::Paths::new(dir, name))?.meta)
 }
 
-/// Loads a checkpoint: its sidecar and the model with its weights.
+/// Loads a checkpoint: its sidecar and the model with its weights, the
+/// weights file's tensors checked against the sidecar's arch first.
 pub fn load(path: &Path, device: &Device) -> Result<(CheckpointMeta, ActorCritic)> {
     let (dir, name) = resolve(path)?;
-    let meta = load_meta(&dir, &name)?;
-    let (w, _, _) = checkpoint_paths(&dir, &name);
-    if !w.is_file() {
-        return Err(TrainError::Checkpoint {
-            path: w,
-            detail: "weights file is missing".into(),
-        });
-    }
-    let model = ActorCritic::new(&meta.arch, 0, device)?;
-    let map = candle_core::safetensors::load(&w, device).map_err(|e| TrainError::Checkpoint {
-        path: w.clone(),
-        detail: e.to_string(),
+    let found = files::find(&files::Paths::new(&dir, &name))?;
+    let w = &found.weights;
+    let bytes = header::read_checked(w, &found.meta.arch.tensors(), false)?;
+    let map = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
+        TrainError::Checkpoint {
+            path: w.clone(),
+            detail: e.to_string(),
+        }
     })?;
-    model.store.load_from(&map, "", &w)?;
-    Ok((meta, model))
+    let model = ActorCritic::new(&found.meta.arch, 0, device)?;
+    model.store.load_from(&map, "", w)?;
+    Ok((found.meta, model))
 }
 
-/// Restores optimiser moments saved with a checkpoint (if any).
+/// Restores optimiser moments saved with a checkpoint (if it has any); the
+/// file's tensors are checked against `opt`'s moments first.
 pub fn load_optimizer(
     dir: &Path,
     name: &str,
@@ -217,14 +323,136 @@ pub fn load_optimizer(
     steps: u64,
     device: &Device,
 ) -> Result<bool> {
-    let (_, _, o) = checkpoint_paths(dir, name);
-    if !o.is_file() {
+    let found = files::find(&files::Paths::new(dir, name))?;
+    let Some(o) = found.optimizer else {
         return Ok(false);
-    }
-    let map = candle_core::safetensors::load(&o, device).map_err(|e| TrainError::Checkpoint {
-        path: o.clone(),
-        detail: e.to_string(),
+    };
+    let mut expected: Vec<(String, Vec<usize>)> = opt
+        .state_map()
+        .into_iter()
+        .map(|(k, t)| (k, t.dims().to_vec()))
+        .collect();
+    expected.sort();
+    let bytes = header::read_checked(&o, &expected, true)?;
+    let map = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
+        TrainError::Checkpoint {
+            path: o.clone(),
+            detail: e.to_string(),
+        }
     })?;
     opt.load_state(&map, steps, &o)?;
     Ok(true)
+}
+
+/// The path of the value at byte position (`line`, `column`, 1-based) of
+/// JSON `text`, as `obs_norm.clip` or `arch.actor_hidden[1]`: where a
+/// parse error points, so its message can name the field. Empty at the top
+/// level or when the position is not in `text`.
+fn json_path_at(text: &str, line: usize, column: usize) -> String {
+    enum Frame {
+        Object { key: Option<String>, want_key: bool },
+        Array(usize),
+    }
+    let offset = text
+        .split_inclusive('\n')
+        .take(line.saturating_sub(1))
+        .map(str::len)
+        .sum::<usize>()
+        + column.saturating_sub(1);
+    let bytes = text.as_bytes();
+    let end = offset.min(bytes.len());
+    let mut stack: Vec<Frame> = Vec::new();
+    let mut i = 0;
+    while i < end {
+        match bytes[i] {
+            b'{' => stack.push(Frame::Object {
+                key: None,
+                want_key: true,
+            }),
+            b'[' => stack.push(Frame::Array(0)),
+            b'}' | b']' => {
+                stack.pop();
+            }
+            b',' => match stack.last_mut() {
+                Some(Frame::Array(n)) => *n += 1,
+                Some(Frame::Object { want_key, .. }) => *want_key = true,
+                None => {}
+            },
+            b':' => {
+                if let Some(Frame::Object { want_key, .. }) = stack.last_mut() {
+                    *want_key = false;
+                }
+            }
+            b'"' => {
+                let start = i + 1;
+                i += 1;
+                while i < bytes.len() && bytes[i] != b'"' {
+                    i += if bytes[i] == b'\\' { 2 } else { 1 };
+                }
+                if let Some(Frame::Object {
+                    key,
+                    want_key: true,
+                }) = stack.last_mut()
+                {
+                    *key = text.get(start..i.min(bytes.len())).map(String::from);
+                }
+            }
+            _ => {}
+        }
+        i += 1;
+    }
+    let mut out = String::new();
+    for f in &stack {
+        match f {
+            Frame::Object { key: Some(k), .. } => {
+                if !out.is_empty() {
+                    out.push('.');
+                }
+                out.push_str(k);
+            }
+            Frame::Object { key: None, .. } => {}
+            Frame::Array(n) => out.push_str(&format!("[{n}]")),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::json_path_at;
+
+    #[derive(Debug, serde::Deserialize)]
+    #[allow(dead_code)]
+    struct Outer {
+        a: Inner,
+        c: bool,
+    }
+
+    #[derive(Debug, serde::Deserialize)]
+    #[allow(dead_code)]
+    struct Inner {
+        b: Vec<u32>,
+    }
+
+    #[test]
+    fn a_parse_error_names_the_field_it_is_in() {
+        for (text, want) in [
+            ("{\"a\": {\"b\": [1, \"x\"]}, \"c\": true}", "a.b[1]"),
+            ("{\n  \"a\": {\n    \"b\": [1, 2}\n}", "a.b[1]"),
+            ("{\"a\": {\"b\": []}, \"c\": 3}", "c"),
+            ("{\"a\": 5, \"c\": true}", "a"),
+            (
+                "{\"a\": {\"b\\\"q\": 1, \"b\": [-1]}, \"c\": true}",
+                "a.b[0]",
+            ),
+            ("[1]", "[0]"),
+        ] {
+            let e = serde_json::from_str::<Outer>(text).unwrap_err();
+            assert_eq!(
+                json_path_at(text, e.line(), e.column()),
+                want,
+                "{text}: {e}"
+            );
+        }
+    }
 }

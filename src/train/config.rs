@@ -1,13 +1,56 @@
 //! Hyper-parameters of the trainers, with the thesis' defaults (sections
 //! 3.2.4, 3.3.5, 3.4.4), read from TOML or JSON files where every field is
-//! optional, and the default observation keys.
+//! optional, their bounds, and the default observation keys.
 
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::checkpoint::MAX_CHUNK;
 use super::error::{io_err, Result, TrainError};
+use super::model::check_hidden;
 use super::nn::{Activation, STD_EPS};
+
+/// Largest mini-batch (pairs) a config may ask for.
+pub const MAX_BATCH: usize = 1 << 20;
+
+/// Most evaluation episodes (run side by side, each its own simulator).
+pub const MAX_EVAL_EPISODES: usize = 1_000;
+
+/// Most parallel PPO environments.
+pub const MAX_ENVS: usize = 1_024;
+
+/// Most transitions one PPO iteration may collect (`num_envs` x
+/// `steps_per_env`), each kept in memory for the update.
+pub const MAX_TRANSITIONS: usize = 1 << 20;
+
+/// Most threads (simulator or gradient shards) a config may ask for.
+pub const MAX_THREADS: usize = 1_024;
+
+/// `Ok` when `x` is finite and at least `min` (above it with `strict`),
+/// else the message naming `field`.
+fn finite_at_least(field: &str, x: f64, min: f64, strict: bool) -> Result<()> {
+    let ok = x.is_finite() && if strict { x > min } else { x >= min };
+    if ok {
+        Ok(())
+    } else {
+        let rel = if strict { ">" } else { ">=" };
+        Err(TrainError::Config(format!(
+            "{field} is {x} (must be finite and {rel} {min})"
+        )))
+    }
+}
+
+/// `Ok` when `n` lies in `lo..=hi`, else the message naming `field`.
+fn within(field: &str, n: usize, lo: usize, hi: usize) -> Result<()> {
+    if (lo..=hi).contains(&n) {
+        Ok(())
+    } else {
+        Err(TrainError::Config(format!(
+            "{field} is {n} (must be {lo} to {hi})"
+        )))
+    }
+}
 
 /// The thesis' 24-dimensional observation: arm joints, hand joints, cube position.
 pub const DEFAULT_OBS_KEYS: [&str; 3] = ["arm_joint_pos", "hand_joint_pos", "object_pos"];
@@ -382,9 +425,39 @@ impl PpoConfig {
         }
     }
 
-    /// Checks ranges.
+    /// Checks ranges (the bounds above, finite rates); the error names the
+    /// field.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(TrainError::Config(m.to_string()));
+        within("num_envs", self.num_envs, 1, MAX_ENVS)?;
+        within("steps_per_env", self.steps_per_env, 1, MAX_TRANSITIONS)?;
+        if self.num_envs * self.steps_per_env > MAX_TRANSITIONS {
+            return Err(TrainError::Config(format!(
+                "num_envs x steps_per_env is {} transitions per iteration (at most {MAX_TRANSITIONS})",
+                self.num_envs * self.steps_per_env
+            )));
+        }
+        check_hidden("actor_hidden", &self.actor_hidden).map_err(TrainError::Config)?;
+        check_hidden("critic_hidden", &self.critic_hidden).map_err(TrainError::Config)?;
+        if self.critic_hidden.is_empty() {
+            return bad("critic_hidden is empty (PPO needs a critic)");
+        }
+        finite_at_least("lr", self.lr, 0.0, true)?;
+        finite_at_least("init_std", self.init_std, 0.0, true)?;
+        finite_at_least("clip", self.clip, 0.0, true)?;
+        finite_at_least("value_coef", self.value_coef, 0.0, false)?;
+        finite_at_least("entropy_coef", self.entropy_coef, f64::MIN, false)?;
+        finite_at_least("desired_kl", self.desired_kl, 0.0, true)?;
+        finite_at_least("max_grad_norm", self.max_grad_norm, 0.0, false)?;
+        finite_at_least("weight_decay", self.weight_decay, 0.0, false)?;
+        finite_at_least("bc_coef", self.bc_coef, 0.0, false)?;
+        finite_at_least("anchor_coef", self.anchor_coef, 0.0, false)?;
+        within("bc_batch_size", self.bc_batch_size, 1, MAX_BATCH)?;
+        if let Some(p) = self.bc_passes_per_iteration {
+            finite_at_least("bc_passes_per_iteration", p, 0.0, true)?;
+        }
+        within("eval_episodes", self.eval_episodes, 0, MAX_EVAL_EPISODES)?;
+        within("threads", self.threads, 0, MAX_THREADS)?;
         if self.num_envs == 0 || self.steps_per_env == 0 {
             return bad("num_envs and steps_per_env must be at least 1");
         }
@@ -417,9 +490,20 @@ impl PpoConfig {
 }
 
 impl BcConfig {
-    /// Checks ranges.
+    /// Checks ranges (the bounds above, finite rates); the error names the
+    /// field.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(TrainError::Config(m.to_string()));
+        check_hidden("hidden", &self.hidden).map_err(TrainError::Config)?;
+        within("batch_size", self.batch_size, 1, MAX_BATCH)?;
+        within("valid_batch_size", self.valid_batch_size, 1, MAX_BATCH)?;
+        finite_at_least("lr", self.lr, 0.0, true)?;
+        finite_at_least("weight_decay", self.weight_decay, 0.0, false)?;
+        finite_at_least("max_grad_norm", self.max_grad_norm, 0.0, false)?;
+        within("chunk", self.chunk, 1, MAX_CHUNK)?;
+        within("grad_shards", self.grad_shards, 1, MAX_THREADS)?;
+        within("eval_episodes", self.eval_episodes, 0, MAX_EVAL_EPISODES)?;
+        within("threads", self.threads, 0, MAX_THREADS)?;
         if self.batch_size == 0 || self.valid_batch_size == 0 {
             return bad("batch sizes must be at least 1");
         }
@@ -524,6 +608,55 @@ mod tests {
         assert!((c.at(1e-3, 1e-5, 11, 11) - 1e-5).abs() < 1e-12);
         assert!((c.at(1e-3, 1e-5, 1, 1) - 1e-3).abs() < 1e-12);
         assert_eq!(LrSchedule::Constant.at(1e-3, 1e-5, 9, 11), 1e-3);
+    }
+
+    #[test]
+    fn out_of_range_settings_are_errors_naming_the_field() {
+        assert!(BcConfig::default().validate().is_ok());
+        assert!(BcConfig::thesis().validate().is_ok());
+        assert!(PpoConfig::default().validate().is_ok());
+        assert!(PpoConfig::bc_ppo().validate().is_ok());
+        let bc = |f: fn(&mut BcConfig)| {
+            let mut c = BcConfig::default();
+            f(&mut c);
+            c.validate().unwrap_err().to_string()
+        };
+        for (e, field) in [
+            (bc(|c| c.hidden = vec![512, 0]), "hidden[1]"),
+            (bc(|c| c.hidden = vec![1_000_000_000]), "hidden[0]"),
+            (bc(|c| c.hidden = vec![8; 100]), "hidden has 100 layers"),
+            (bc(|c| c.lr = -1e-3), "lr is -0.001"),
+            (bc(|c| c.lr = f64::INFINITY), "lr is inf"),
+            (bc(|c| c.batch_size = 0), "batch_size is 0"),
+            (bc(|c| c.batch_size = usize::MAX), "batch_size is"),
+            (bc(|c| c.chunk = 1_000_000), "chunk is 1000000"),
+            (bc(|c| c.weight_decay = f64::NAN), "weight_decay is NaN"),
+            (bc(|c| c.eval_episodes = 1 << 40), "eval_episodes"),
+            (bc(|c| c.threads = 1 << 40), "threads"),
+        ] {
+            assert!(e.contains(field), "{field}: {e}");
+            assert!(!e.contains('\n'), "{e}");
+        }
+        let ppo = |f: fn(&mut PpoConfig)| {
+            let mut c = PpoConfig::default();
+            f(&mut c);
+            c.validate().unwrap_err().to_string()
+        };
+        for (e, field) in [
+            (ppo(|c| c.actor_hidden = vec![0]), "actor_hidden[0]"),
+            (ppo(|c| c.critic_hidden = vec![]), "critic_hidden is empty"),
+            (ppo(|c| c.num_envs = 1 << 30), "num_envs"),
+            (ppo(|c| c.steps_per_env = 1 << 19), "transitions"),
+            (ppo(|c| c.lr = -1.0), "lr is -1"),
+            (ppo(|c| c.desired_kl = f64::NAN), "desired_kl"),
+            (ppo(|c| c.bc_batch_size = 0), "bc_batch_size is 0"),
+            (
+                ppo(|c| c.bc_passes_per_iteration = Some(-1.0)),
+                "bc_passes_per_iteration",
+            ),
+        ] {
+            assert!(e.contains(field), "{field}: {e}");
+        }
     }
 
     #[test]

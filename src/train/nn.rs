@@ -418,6 +418,46 @@ impl ObsNorm {
         self.mean.len()
     }
 
+    /// Checks the statistics of a sidecar's `obs_norm` for `dim`
+    /// observation values: `mean` and `var` `dim` long and finite, `var` at
+    /// least 0, `count` finite and at least 0, `clip` and `std_eps` finite
+    /// and above 0 (a negative or NaN clip would make [`ObsNorm::apply`]
+    /// panic). The error names the field.
+    pub fn check(&self, dim: usize) -> std::result::Result<(), String> {
+        for (field, v) in [("mean", &self.mean), ("var", &self.var)] {
+            if v.len() != dim {
+                return Err(format!(
+                    "obs_norm.{field} has {} values, the observation {dim}",
+                    v.len()
+                ));
+            }
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(format!(
+                    "obs_norm.{field}[{i}] is {} (must be finite)",
+                    v[i]
+                ));
+            }
+        }
+        if let Some(i) = self.var.iter().position(|x| *x < 0.0) {
+            return Err(format!(
+                "obs_norm.var[{i}] is {} (must be >= 0)",
+                self.var[i]
+            ));
+        }
+        if !(self.count.is_finite() && self.count >= 0.0) {
+            return Err(format!(
+                "obs_norm.count is {} (must be finite and >= 0)",
+                self.count
+            ));
+        }
+        for (field, x) in [("clip", self.clip), ("std_eps", self.std_eps)] {
+            if !(x.is_finite() && x > 0.0) {
+                return Err(format!("obs_norm.{field} is {x} (must be finite and > 0)"));
+            }
+        }
+        Ok(())
+    }
+
     /// Folds a batch of rows (row-major, `dim` wide) into the statistics.
     pub fn update(&mut self, rows: &[f32]) {
         let d = self.dim();
@@ -652,5 +692,57 @@ mod tests {
         let mut x = vec![3.0, 20.0];
         n.apply(&mut x);
         assert!(x[0].abs() < 1e-6 && x[1].abs() < 1e-6);
+        assert_eq!(n.check(2), Ok(()));
+        assert!(n
+            .check(3)
+            .unwrap_err()
+            .contains("obs_norm.mean has 2 values"));
+        for (field, bad) in [
+            (
+                "obs_norm.clip",
+                ObsNorm {
+                    clip: -1.0,
+                    ..n.clone()
+                },
+            ),
+            (
+                "obs_norm.clip",
+                ObsNorm {
+                    clip: f64::NAN,
+                    ..n.clone()
+                },
+            ),
+            (
+                "obs_norm.std_eps",
+                ObsNorm {
+                    std_eps: 0.0,
+                    ..n.clone()
+                },
+            ),
+            (
+                "obs_norm.var[1]",
+                ObsNorm {
+                    var: vec![1.0, -1.0],
+                    ..n.clone()
+                },
+            ),
+            (
+                "obs_norm.mean[0]",
+                ObsNorm {
+                    mean: vec![f64::NAN, 0.0],
+                    ..n.clone()
+                },
+            ),
+            (
+                "obs_norm.count",
+                ObsNorm {
+                    count: -1.0,
+                    ..n.clone()
+                },
+            ),
+        ] {
+            let e = bad.check(2).unwrap_err();
+            assert!(e.starts_with(field), "{field}: {e}");
+        }
     }
 }

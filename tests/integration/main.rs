@@ -4,6 +4,7 @@
 mod app_recordings;
 mod architecture;
 mod bench_sim;
+mod checkpoint_hostile;
 mod common;
 mod dataset_cli;
 mod dataset_crash;

@@ -788,11 +788,7 @@ fn bad_input_gives_clear_errors() {
         obs_keys: default_obs_keys(),
         arch,
         obs_norm: dexbridge::train::nn::ObsNorm::new(10, false),
-        action: ActionSpec {
-            names: vec![],
-            lower: vec![-1.0; 21],
-            upper: vec![1.0; 21],
-        },
+        action: ActionSpec::from_limits(&[[-1.0, 1.0]; 21]),
         dataset: None,
         hyper_parameters: serde_json::Value::Null,
         seed: 0,
