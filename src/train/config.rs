@@ -27,6 +27,9 @@ pub const MAX_TRANSITIONS: usize = 1 << 20;
 /// Most threads (simulator or gradient shards) a config may ask for.
 pub const MAX_THREADS: usize = 1_024;
 
+/// Largest config file read (bytes); a full one is a few KiB.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
 /// `Ok` when `x` is finite and at least `min` (above it with `strict`),
 /// else the message naming `field`.
 fn finite_at_least(field: &str, x: f64, min: f64, strict: bool) -> Result<()> {
@@ -551,11 +554,17 @@ pub fn load_config_over<T: Serialize + serde::de::DeserializeOwned>(
     path: &Path,
     base: T,
 ) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
     let perr = |detail: String| TrainError::Parse {
         path: path.to_path_buf(),
         detail,
     };
+    let len = std::fs::metadata(path).map_err(io_err(path))?.len();
+    if len > MAX_CONFIG_BYTES {
+        return Err(perr(format!(
+            "a config of {len} bytes (at most {MAX_CONFIG_BYTES})"
+        )));
+    }
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
     let is_toml = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("toml"));
@@ -670,6 +679,11 @@ mod tests {
         assert_eq!(c.actor_hidden, vec![512, 512]);
         let e = load_config::<BcConfig>(&p).unwrap_err();
         assert!(e.to_string().contains("iterations"), "{e}");
+        let huge = dir.path().join("huge.toml");
+        let f = std::fs::File::create(&huge).unwrap();
+        f.set_len(MAX_CONFIG_BYTES + 1).unwrap();
+        let e = load_config::<BcConfig>(&huge).unwrap_err().to_string();
+        assert!(e.contains("huge.toml") && e.contains("bytes"), "{e}");
         let j = dir.path().join("c.json");
         std::fs::write(&j, "{\"loss\": \"mse\", \"hidden\": [64]}").unwrap();
         let b: BcConfig = load_config(&j).unwrap();

@@ -780,4 +780,53 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
     );
     let m = checkpoint::load_meta(&ck, "last").unwrap();
     assert_eq!(m.progress.completed, target);
+
+    // A resume from a damaged `last`, and a config out of range: one line
+    // naming the file and the field.
+    let mut v: Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.join("last.json")).unwrap()).unwrap();
+    set(&mut v, "/arch/actor_hidden/0", json!(0));
+    std::fs::write(ck.join("last.json"), v.to_string()).unwrap();
+    let e = one_line_failure(train(&data, &cfg, &out, target + 1));
+    assert!(
+        e.contains("last.json") && e.contains("arch.actor_hidden[0]"),
+        "{e}"
+    );
+    std::fs::write(&cfg, "hidden = [0]\n").unwrap();
+    let e = one_line_failure(train(&data, &cfg, &out, target + 1));
+    assert!(e.contains("hidden[0]"), "{e}");
+}
+
+/// Runs `cmd`, which must fail with one line `error: ...`; returns it.
+fn one_line_failure(mut cmd: Command) -> String {
+    let o = cmd.output().unwrap();
+    assert!(!o.status.success(), "it succeeded");
+    let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+    assert_eq!(e.lines().count(), 1, "not one line: {e}");
+    assert!(e.starts_with("error: "), "{e}");
+    e
+}
+
+#[test]
+fn checkpoint_hostile_eval_is_a_one_line_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    real(d, 1, 3);
+    let good = sidecar(d);
+    let eval = || {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_dexbridge"));
+        c.arg("eval")
+            .arg(d.join("ck.json"))
+            .args(["--task", "lift", "--episodes", "1"]);
+        one_line_failure(c)
+    };
+    let mut v = good.clone();
+    set(&mut v, "/obs_norm/clip", json!(-1.0));
+    write_sidecar(d, &v);
+    let e = eval();
+    assert!(e.contains("ck.json") && e.contains("obs_norm.clip"), "{e}");
+    write_sidecar(d, &good);
+    std::fs::write(d.join("ck.safetensors"), b"not weights").unwrap();
+    let e = eval();
+    assert!(e.contains("ck.safetensors"), "{e}");
 }
