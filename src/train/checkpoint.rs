@@ -14,13 +14,14 @@
 //! durable and all-or-nothing: after a crash at any moment a checkpoint is
 //! the complete old one or the complete new one (see `files`).
 
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use super::action::{ActionNorm, ActionSpec, ActionTransform, ResidualBase};
-use super::config::Residual;
+use super::config::{Residual, MAX_CHUNK};
 use super::demos::DemoSource;
 use super::error::{io_err, Result, TrainError};
 use super::model::{ActorCritic, Arch};
@@ -31,18 +32,11 @@ mod files;
 mod header;
 
 pub use files::{DataFiles, FileDigest};
-
-/// Most actions one prediction may hold ([`CheckpointMeta::chunk`],
-/// [`super::config::BcConfig::chunk`]).
-pub const MAX_CHUNK: usize = 512;
+pub use header::MAX_HEADER_BYTES;
 
 /// Largest sidecar read (bytes): the observation statistics of a
 /// [`super::model::MAX_WIDTH`]-wide observation and the hyper-parameters fit many times.
 pub const MAX_SIDECAR_BYTES: u64 = 16 << 20;
-
-/// Largest safetensors header read (bytes); a checkpoint's names a few
-/// dozen tensors in a few KiB.
-pub const MAX_HEADER_BYTES: u64 = 1 << 20;
 
 /// Version of the code that wrote a checkpoint (the crate's version).
 pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");
@@ -168,13 +162,49 @@ impl CheckpointMeta {
     }
 }
 
-/// Paths of a checkpoint called `name` in `dir`.
+/// Paths of a checkpoint called `name` in `dir`: weights, sidecar,
+/// optimiser moments.
 pub fn checkpoint_paths(dir: &Path, name: &str) -> (PathBuf, PathBuf, PathBuf) {
-    (
-        dir.join(format!("{name}.safetensors")),
-        dir.join(format!("{name}.json")),
-        dir.join(format!("{name}.optim.safetensors")),
-    )
+    let p = files::Paths::new(dir, name);
+    (p.weights, p.sidecar, p.optimizer)
+}
+
+/// Reads and checks the sidecar at `path`: at most [`MAX_SIDECAR_BYTES`],
+/// JSON, every field in range ([`CheckpointMeta::check`]); errors name the
+/// file and the field.
+fn read_sidecar(path: &Path) -> Result<(CheckpointMeta, Option<DataFiles>)> {
+    let bad = |detail: String| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let f = std::fs::File::open(path).map_err(io_err(path))?;
+    let len = f.metadata().map_err(io_err(path))?.len();
+    if len > MAX_SIDECAR_BYTES {
+        return Err(bad(format!(
+            "sidecar of {len} bytes (at most {MAX_SIDECAR_BYTES})"
+        )));
+    }
+    let mut text = String::new();
+    f.take(MAX_SIDECAR_BYTES)
+        .read_to_string(&mut text)
+        .map_err(io_err(path))?;
+    let json_err = |e: serde_json::Error| {
+        let at = json_path_at(&text, e.line(), e.column());
+        let field = if at.is_empty() {
+            String::new()
+        } else {
+            format!(" (at {at})")
+        };
+        bad(format!("not a valid checkpoint sidecar{field}: {e}"))
+    };
+    let mut meta: CheckpointMeta = serde_json::from_str(&text).map_err(json_err)?;
+    let files = serde_json::from_str::<files::FilesField>(&text)
+        .map_err(json_err)?
+        .files;
+    // A chunk of 0 means one action per step, as an absent one does.
+    meta.chunk = meta.chunk.max(1);
+    meta.check().map_err(bad)?;
+    Ok((meta, files))
 }
 
 /// Writes checkpoint `name` in `dir`: weights, sidecar and (if given)
@@ -210,7 +240,7 @@ pub fn save(
         ));
     }
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    files::settle(&p)?;
+    files::settle(&p, &read_sidecar)?;
     let w = files::tmp(&p.weights);
     model.store.save(&w)?;
     let weights = files::sync_and_digest(&w)?;
@@ -293,14 +323,14 @@ pub fn resolve(path: &Path) -> Result<(PathBuf, String)> {
 /// save cut short the one of the complete checkpoint on disk (see
 /// [`save`]). Its data files are verified against it, not read.
 pub fn load_meta(dir: &Path, name: &str) -> Result<CheckpointMeta> {
-    Ok(files::find(&files::Paths::new(dir, name))?.meta)
+    Ok(files::find(&files::Paths::new(dir, name), &read_sidecar, false)?.meta)
 }
 
 /// Loads a checkpoint: its sidecar and the model with its weights, the
 /// weights file's tensors checked against the sidecar's arch first.
 pub fn load(path: &Path, device: &Device) -> Result<(CheckpointMeta, ActorCritic)> {
     let (dir, name) = resolve(path)?;
-    let found = files::find(&files::Paths::new(&dir, &name))?;
+    let found = files::find(&files::Paths::new(&dir, &name), &read_sidecar, false)?;
     let w = &found.weights;
     let bytes = header::read_checked(w, &found.meta.arch.tensors(), false)?;
     let map = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
@@ -315,7 +345,9 @@ pub fn load(path: &Path, device: &Device) -> Result<(CheckpointMeta, ActorCritic
 }
 
 /// Restores optimiser moments saved with a checkpoint (if it has any); the
-/// file's tensors are checked against `opt`'s moments first.
+/// file's tensors are checked against `opt`'s moments first. An optimiser
+/// file the sidecar records but that is missing or another is an error
+/// (loading for inference ignores it).
 pub fn load_optimizer(
     dir: &Path,
     name: &str,
@@ -323,7 +355,7 @@ pub fn load_optimizer(
     steps: u64,
     device: &Device,
 ) -> Result<bool> {
-    let found = files::find(&files::Paths::new(dir, name))?;
+    let found = files::find(&files::Paths::new(dir, name), &read_sidecar, true)?;
     let Some(o) = found.optimizer else {
         return Ok(false);
     };

@@ -6,10 +6,13 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::MAX_CHUNK;
 use super::error::{io_err, Result, TrainError};
 use super::model::check_hidden;
 use super::nn::{Activation, STD_EPS};
+
+/// Most actions one prediction may hold (a config's or a checkpoint's
+/// `chunk`).
+pub const MAX_CHUNK: usize = 512;
 
 /// Largest mini-batch (pairs) a config may ask for.
 pub const MAX_BATCH: usize = 1 << 20;

@@ -496,11 +496,17 @@ fn checkpoint_hostile_weights_files_are_one_line_errors() {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("does not match") && !e.contains('\n'),
+            e.contains("ck.optim.safetensors: does not match") && !e.contains('\n'),
             "{case}: {e}"
         );
+        // Inference needs only the weights.
+        checkpoint::load(&d.join("ck.json"), &Device::Cpu).unwrap();
         tried += 2;
     }
+    std::fs::remove_file(d.join("ck.optim.safetensors")).unwrap();
+    checkpoint::load(&d.join("ck.json"), &Device::Cpu).unwrap();
+    let e = checkpoint::load_optimizer(d, "ck", &mut opt, 1, &Device::Cpu).unwrap_err();
+    assert!(e.to_string().contains("ck.optim.safetensors"), "{e}");
     std::fs::write(d.join("ck.optim.safetensors"), &optim).unwrap();
     assert!(checkpoint::load_optimizer(d, "ck", &mut opt, 1, &Device::Cpu).unwrap());
     eprintln!("checkpoint corpus: {tried} crafted weights/optimiser files rejected, 0 panics");

@@ -15,7 +15,6 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::{CheckpointMeta, MAX_SIDECAR_BYTES};
 use crate::train::error::{io_err, Result, TrainError};
 
 /// Size and FNV-1a (64-bit) digest of a data file, as a sidecar records it.
@@ -37,12 +36,16 @@ pub struct DataFiles {
     pub optimizer: Option<FileDigest>,
 }
 
-/// The `files` field of a sidecar, read beside [`CheckpointMeta`].
+/// The `files` field of a sidecar, read beside the rest of it.
 #[derive(Deserialize)]
-struct FilesField {
+pub(super) struct FilesField {
+    /// The data files, when recorded.
     #[serde(default)]
-    files: Option<DataFiles>,
+    pub files: Option<DataFiles>,
 }
+
+/// Reads and checks a sidecar: its contents (`M`) and its `files` field.
+pub(super) type ReadSidecar<'a, M> = &'a dyn Fn(&Path) -> Result<(M, Option<DataFiles>)>;
 
 /// The final paths of checkpoint `name` in `dir`.
 pub(super) struct Paths {
@@ -53,13 +56,13 @@ pub(super) struct Paths {
 }
 
 impl Paths {
+    /// `NAME.safetensors`, `NAME.json` and `NAME.optim.safetensors` in `dir`.
     pub fn new(dir: &Path, name: &str) -> Self {
-        let (weights, sidecar, optimizer) = super::checkpoint_paths(dir, name);
         Paths {
             dir: dir.to_path_buf(),
-            weights,
-            sidecar,
-            optimizer,
+            weights: dir.join(format!("{name}.safetensors")),
+            sidecar: dir.join(format!("{name}.json")),
+            optimizer: dir.join(format!("{name}.optim.safetensors")),
         }
     }
 }
@@ -71,10 +74,10 @@ pub(super) fn tmp(p: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// A checkpoint as found on disk: its checked sidecar and where the data
-/// files that sidecar was written with are now.
-pub(super) struct Found {
-    pub meta: CheckpointMeta,
+/// A checkpoint as found on disk: its checked sidecar (`M`) and where the
+/// data files that sidecar was written with are now.
+pub(super) struct Found<M> {
+    pub meta: M,
     /// The sidecar it was read from (final or pending).
     pub sidecar: PathBuf,
     pub weights: PathBuf,
@@ -135,51 +138,25 @@ pub(super) fn sync_dir(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Reads and checks the sidecar at `path`: at most [`MAX_SIDECAR_BYTES`],
-/// JSON, every field in range ([`CheckpointMeta::check`]); errors name the
-/// file and the field.
-pub(super) fn read_sidecar(path: &Path) -> Result<(CheckpointMeta, Option<DataFiles>)> {
-    let bad = |detail: String| TrainError::Checkpoint {
-        path: path.to_path_buf(),
-        detail,
-    };
-    let f = std::fs::File::open(path).map_err(io_err(path))?;
-    let len = f.metadata().map_err(io_err(path))?.len();
-    if len > MAX_SIDECAR_BYTES {
-        return Err(bad(format!(
-            "sidecar of {len} bytes (at most {MAX_SIDECAR_BYTES})"
-        )));
-    }
-    let mut text = String::new();
-    f.take(MAX_SIDECAR_BYTES)
-        .read_to_string(&mut text)
-        .map_err(io_err(path))?;
-    let json_err = |e: serde_json::Error| {
-        let at = super::json_path_at(&text, e.line(), e.column());
-        let field = if at.is_empty() {
-            String::new()
-        } else {
-            format!(" (at {at})")
-        };
-        bad(format!("not a valid checkpoint sidecar{field}: {e}"))
-    };
-    let mut meta: CheckpointMeta = serde_json::from_str(&text).map_err(json_err)?;
-    let files = serde_json::from_str::<FilesField>(&text)
-        .map_err(json_err)?
-        .files;
-    // A chunk of 0 means one action per step, as an absent one does.
-    meta.chunk = meta.chunk.max(1);
-    meta.check().map_err(bad)?;
-    Ok((meta, files))
+/// How the files on disk stand to one sidecar.
+enum Check<M> {
+    /// The data files it records, with their digests.
+    Match(Found<M>),
+    /// Its weights, but not its optimiser file (missing or other): good for
+    /// inference, not for resuming.
+    WeightsOnly(Found<M>),
+    /// A sidecar without digests (written before they existed).
+    Unverifiable(M),
+    /// A data file that is not the one it records.
+    Mismatch(PathBuf, FileDigest),
 }
 
-/// The checkpoint the sidecar at `sidecar` describes, when its data files
-/// are where `p` puts them (or, with `pending`, still under their
-/// temporary names) with the recorded digests. `Ok(None)`: they are not.
-fn verified(p: &Paths, sidecar: &Path, pending: bool) -> Result<Option<Found>> {
-    let (meta, files) = read_sidecar(sidecar)?;
+/// How the data files stand to the sidecar at `sidecar`: where `p` puts
+/// them or, with `pending`, still under their temporary names.
+fn check<M>(p: &Paths, read: ReadSidecar<M>, sidecar: &Path, pending: bool) -> Result<Check<M>> {
+    let (meta, files) = read(sidecar)?;
     let Some(files) = files else {
-        return Ok(None);
+        return Ok(Check::Unverifiable(meta));
     };
     let locate = |fin: &Path, want: &FileDigest| -> Result<Option<PathBuf>> {
         if matches(fin, want)? {
@@ -189,65 +166,70 @@ fn verified(p: &Paths, sidecar: &Path, pending: bool) -> Result<Option<Found>> {
         Ok((pending && matches(&t, want)?).then_some(t))
     };
     let Some(weights) = locate(&p.weights, &files.weights)? else {
-        return Ok(None);
+        return Ok(Check::Mismatch(p.weights.clone(), files.weights));
     };
-    let optimizer = match &files.optimizer {
-        Some(want) => match locate(&p.optimizer, want)? {
-            Some(o) => Some(o),
-            None => return Ok(None),
-        },
-        None => None,
-    };
-    Ok(Some(Found {
+    let mut found = Found {
         meta,
         sidecar: sidecar.to_path_buf(),
         weights,
-        optimizer,
-    }))
+        optimizer: None,
+    };
+    if let Some(want) = &files.optimizer {
+        match locate(&p.optimizer, want)? {
+            Some(o) => found.optimizer = Some(o),
+            None => return Ok(Check::WeightsOnly(found)),
+        }
+    }
+    Ok(Check::Match(found))
 }
 
 /// Finds the checkpoint `p` names (see the module docs): the committed
 /// sidecar if its files match it, else the pending one if its files match
-/// it, else a committed sidecar without digests (older checkpoints) as it
-/// is. Anything else is an error naming the file.
-pub(super) fn find(p: &Paths) -> Result<Found> {
-    let committed = match verified(p, &p.sidecar, false) {
-        Ok(Some(found)) => return Ok(found),
+/// it, else the committed one with its weights alone (its optimiser file
+/// then counts as absent, an error with `need_optimizer`), or without
+/// digests (older checkpoints) as it is. Anything else is an error naming
+/// the file.
+pub(super) fn find<M>(p: &Paths, read: ReadSidecar<M>, need_optimizer: bool) -> Result<Found<M>> {
+    let committed = match check(p, read, &p.sidecar, false) {
+        Ok(Check::Match(found)) => return Ok(found),
         other => other,
     };
     let pending = tmp(&p.sidecar);
     if pending.is_file() {
-        if let Ok(Some(found)) = verified(p, &pending, true) {
+        if let Ok(Check::Match(found)) = check(p, read, &pending, true) {
             return Ok(found);
         }
     }
+    let mismatch = |path: PathBuf, want: FileDigest| TrainError::Checkpoint {
+        detail: format!(
+            "does not match its sidecar {} ({} bytes, fnv1a64 {} recorded): missing, \
+             replaced or damaged",
+            p.sidecar.display(),
+            want.bytes,
+            want.fnv1a64
+        ),
+        path,
+    };
     match committed {
-        Ok(_) => {
-            let (meta, files) = read_sidecar(&p.sidecar)?;
-            match files {
-                None => Ok(Found {
-                    meta,
-                    sidecar: p.sidecar.clone(),
-                    weights: p.weights.clone(),
-                    optimizer: p.optimizer.is_file().then(|| p.optimizer.clone()),
-                }),
-                Some(files) => Err(TrainError::Checkpoint {
-                    path: p.weights.clone(),
-                    detail: format!(
-                        "does not match its sidecar {} (files.weights: {} bytes, \
-                         fnv1a64 {}{}): missing, replaced or damaged",
-                        p.sidecar.display(),
-                        files.weights.bytes,
-                        files.weights.fnv1a64,
-                        if files.optimizer.is_some() {
-                            ", or its optimiser file"
-                        } else {
-                            ""
-                        }
-                    ),
-                }),
-            }
+        Ok(Check::Match(found)) => Ok(found),
+        Ok(Check::WeightsOnly(found)) if !need_optimizer => Ok(found),
+        Ok(Check::WeightsOnly(_)) => {
+            let (_, files) = read(&p.sidecar)?;
+            let want = files
+                .and_then(|f| f.optimizer)
+                .ok_or_else(|| TrainError::Checkpoint {
+                    path: p.sidecar.clone(),
+                    detail: "changed while being read".into(),
+                })?;
+            Err(mismatch(p.optimizer.clone(), want))
         }
+        Ok(Check::Unverifiable(meta)) => Ok(Found {
+            meta,
+            sidecar: p.sidecar.clone(),
+            weights: p.weights.clone(),
+            optimizer: p.optimizer.is_file().then(|| p.optimizer.clone()),
+        }),
+        Ok(Check::Mismatch(path, want)) => Err(mismatch(path, want)),
         Err(TrainError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
             Err(TrainError::Checkpoint {
                 path: p.sidecar.clone(),
@@ -261,7 +243,7 @@ pub(super) fn find(p: &Paths) -> Result<Found> {
 /// Moves `found`'s files (a pending checkpoint) into place: data files
 /// still under temporary names renamed, a stale optimiser file removed when
 /// it has none, the sidecar renamed last, the folder synced.
-pub(super) fn install(p: &Paths, found: &Found) -> Result<()> {
+pub(super) fn install<M>(p: &Paths, found: &Found<M>) -> Result<()> {
     let rename = |from: &Path, to: &Path| -> Result<()> {
         if from != to {
             std::fs::rename(from, to).map_err(io_err(to))?;
@@ -284,14 +266,14 @@ pub(super) fn install(p: &Paths, found: &Found) -> Result<()> {
 /// Finishes or discards what a save cut short left of checkpoint `p`: a
 /// pending sidecar whose files match it while the committed one's do not
 /// is installed; any other pending sidecar is removed.
-pub(super) fn settle(p: &Paths) -> Result<()> {
+pub(super) fn settle<M>(p: &Paths, read: ReadSidecar<M>) -> Result<()> {
     let pending = tmp(&p.sidecar);
     if !pending.exists() {
         return Ok(());
     }
-    let committed_ok = matches!(verified(p, &p.sidecar, false), Ok(Some(_)));
+    let committed_ok = matches!(check(p, read, &p.sidecar, false), Ok(Check::Match(_)));
     if !committed_ok {
-        if let Ok(Some(found)) = verified(p, &pending, true) {
+        if let Ok(Check::Match(found)) = check(p, read, &pending, true) {
             tracing::info!(
                 checkpoint = %p.sidecar.display(),
                 "finishing a checkpoint save that was cut short"

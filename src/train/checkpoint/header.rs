@@ -11,8 +11,11 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use super::MAX_HEADER_BYTES;
 use crate::train::error::{io_err, Result, TrainError};
+
+/// Largest safetensors header read (bytes); a checkpoint's names a few
+/// dozen tensors in a few KiB.
+pub const MAX_HEADER_BYTES: u64 = 1 << 20;
 
 /// One tensor as a safetensors header describes it.
 #[derive(Deserialize)]
