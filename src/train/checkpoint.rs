@@ -242,13 +242,12 @@ pub fn save(
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     files::settle(&p, &read_sidecar)?;
     let w = files::tmp(&p.weights);
-    model.store.save(&w)?;
-    let weights = files::sync_and_digest(&w)?;
+    let weights = files::write_synced(&w, &header::serialize(&model.store.to_map())?)?;
     let optimizer = match opt {
         Some(opt) => {
             let o = files::tmp(&p.optimizer);
-            candle_core::safetensors::save(&opt.state_map(), &o)?;
-            Some((o.clone(), files::sync_and_digest(&o)?))
+            let digest = files::write_synced(&o, &header::serialize(&opt.state_map())?)?;
+            Some((o, digest))
         }
         None => None,
     };

@@ -689,9 +689,14 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
         });
     eprintln!("checkpoint kill -9 seed {seed} (set DEXBRIDGE_CRASH_SEED to replay)");
     let mut rng = Lcg(seed);
-    let kills = 20;
+    // 20 by default, so the suite stays quick; more for a stress run.
+    let kills: usize = std::env::var("DEXBRIDGE_CRASH_KILLS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20);
     let (mut checked, mut inconsistent, mut mid_save, mut pending) = (0, 0, 0, 0);
-    let (mut absent, mut rounds_saving, mut last_completed) = (0, 0, 0usize);
+    let (mut rounds_saving, mut last_completed) = (0, 0usize);
+    let mut absent = BTreeSet::new();
     // Numbered checkpoints are written once: each is checked when it
     // first appears; `best` and `last`, rewritten every epoch, every round.
     let mut seen = BTreeSet::new();
@@ -707,7 +712,7 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
         let now = temporaries(&ck);
         mid_save += usize::from(!now.is_subset(&before));
         before = now;
-        absent += partial.iter().filter(|n| !seen.contains(*n)).count();
+        absent.extend(partial.iter().cloned());
         for name in &committed {
             let rewritten = name == "best" || name == "last";
             if !rewritten && !seen.insert(name.clone()) {
@@ -768,8 +773,9 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
     }
     eprintln!(
         "checkpoint kill -9: {kills} kills ({mid_save} mid-save), {checked} checkpoints \
-         checked, {inconsistent} inconsistent, {pending} read with a save in flight, {absent} \
-         cut short before their first commit (absent); last reached epoch {last_completed}"
+         checked, {inconsistent} inconsistent, {pending} read with a save in flight, {} \
+         cut short before their first commit (absent); last reached epoch {last_completed}",
+        absent.len()
     );
     assert_eq!(inconsistent, 0);
     assert!(
@@ -786,6 +792,15 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
     );
     let m = checkpoint::load_meta(&ck, "last").unwrap();
     assert_eq!(m.progress.completed, target);
+    // Temporaries remain only of saves cut short and never redone; none
+    // of unnamed writers, and none of `last`, which the run rewrote.
+    let stray: Vec<String> = std::fs::read_dir(&ck)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.') || (n.starts_with("last.") && n.ends_with(".tmp")))
+        .collect();
+    assert!(stray.is_empty(), "{stray:?}");
 
     // A resume from a damaged `last`, and a config out of range: one line
     // naming the file and the field.

@@ -49,9 +49,13 @@ pub(super) type ReadSidecar<'a, M> = &'a dyn Fn(&Path) -> Result<(M, Option<Data
 
 /// The final paths of checkpoint `name` in `dir`.
 pub(super) struct Paths {
+    /// The folder, synced after renames.
     pub dir: PathBuf,
+    /// `NAME.safetensors`.
     pub weights: PathBuf,
+    /// `NAME.json`.
     pub sidecar: PathBuf,
+    /// `NAME.optim.safetensors`.
     pub optimizer: PathBuf,
 }
 
@@ -77,10 +81,13 @@ pub(super) fn tmp(p: &Path) -> PathBuf {
 /// A checkpoint as found on disk: its checked sidecar (`M`) and where the
 /// data files that sidecar was written with are now.
 pub(super) struct Found<M> {
+    /// The sidecar's contents.
     pub meta: M,
     /// The sidecar it was read from (final or pending).
     pub sidecar: PathBuf,
+    /// The weights file (final or temporary name).
     pub weights: PathBuf,
+    /// The optimiser file, when the checkpoint has a usable one.
     pub optimizer: Option<PathBuf>,
 }
 
@@ -115,18 +122,12 @@ fn matches(path: &Path, want: &FileDigest) -> Result<bool> {
     Ok(digest_of(f, path)? == *want)
 }
 
-/// Syncs the file written at `path` to disk and returns its digest.
-pub(super) fn sync_and_digest(path: &Path) -> Result<FileDigest> {
-    let f = std::fs::File::open(path).map_err(io_err(path))?;
-    f.sync_all().map_err(io_err(path))?;
-    digest_of(f, path)
-}
-
-/// Writes `bytes` to `path` and syncs it to disk.
-pub(super) fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+/// Writes `bytes` to `path`, syncs it to disk and returns its digest.
+pub(super) fn write_synced(path: &Path, bytes: &[u8]) -> Result<FileDigest> {
     let mut f = std::fs::File::create(path).map_err(io_err(path))?;
     f.write_all(bytes).map_err(io_err(path))?;
-    f.sync_all().map_err(io_err(path))
+    f.sync_all().map_err(io_err(path))?;
+    digest_of(bytes, path)
 }
 
 /// Syncs folder `dir`, so the renames and creations in it are on disk.

@@ -1,14 +1,16 @@
-//! Reading a checkpoint's safetensors file safely: the header (an 8-byte
-//! little-endian length, then that much JSON naming each tensor's dtype,
-//! shape and byte range) is bounded and checked against the tensors the
-//! caller expects and the file's real size before the file is read whole,
-//! so a truncated, foreign or crafted file is a one-line error, never a
-//! huge allocation.
+//! A checkpoint's safetensors files: the header (an 8-byte little-endian
+//! length, then that much JSON naming each tensor's dtype, shape and byte
+//! range) is bounded and checked against the tensors the caller expects
+//! and the file's real size before the file is read whole, so a truncated,
+//! foreign or crafted file is a one-line error, never a huge allocation;
+//! and tensors are serialised in memory, so a save writes (and syncs) its
+//! own file rather than the safetensors crate's unnamed temporaries.
 
 use std::collections::HashMap;
 use std::io::Read;
 use std::path::Path;
 
+use candle_core::{DType, Tensor};
 use serde::Deserialize;
 
 use crate::train::error::{io_err, Result, TrainError};
@@ -33,6 +35,36 @@ fn dtype_bytes(dtype: &str) -> Option<usize> {
         "F16" | "BF16" => Some(2),
         _ => None,
     }
+}
+
+/// The safetensors bytes of `tensors` as F32, in name order, the header
+/// padded with spaces to a multiple of 8 bytes as the reference writer does.
+pub(super) fn serialize(tensors: &HashMap<String, Tensor>) -> Result<Vec<u8>> {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    let mut header = serde_json::Map::new();
+    let mut data: Vec<u8> = Vec::new();
+    for name in names {
+        let t = &tensors[name];
+        let values: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let start = data.len();
+        data.extend(values.iter().flat_map(|v| v.to_le_bytes()));
+        header.insert(
+            name.clone(),
+            serde_json::json!({
+                "dtype": "F32",
+                "shape": t.dims(),
+                "data_offsets": [start, data.len()],
+            }),
+        );
+    }
+    let mut head = serde_json::Value::Object(header).to_string().into_bytes();
+    head.resize(head.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + head.len() + data.len());
+    out.extend_from_slice(&(head.len() as u64).to_le_bytes());
+    out.extend_from_slice(&head);
+    out.extend_from_slice(&data);
+    Ok(out)
 }
 
 /// Reads the safetensors file `path` whole after checking its header: it
@@ -145,4 +177,42 @@ pub(super) fn read_checked(
         return Err(bad("changed while being read".into()));
     }
     Ok(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn serialised_tensors_read_back_through_the_check_and_candle() {
+        let dir = tempfile::tempdir().unwrap();
+        let dev = Device::Cpu;
+        let mut map = HashMap::new();
+        map.insert(
+            "b".to_string(),
+            Tensor::from_vec(vec![1.5f32, -2.0, 3.25, 0.0, 7.0, 8.0], (2, 3), &dev).unwrap(),
+        );
+        map.insert(
+            "a".to_string(),
+            Tensor::from_vec(vec![4.0f32], 1, &dev).unwrap(),
+        );
+        let bytes = serialize(&map).unwrap();
+        let p = dir.path().join("t.safetensors");
+        std::fs::write(&p, &bytes).unwrap();
+        let expected = vec![("a".to_string(), vec![1]), ("b".to_string(), vec![2, 3])];
+        assert_eq!(read_checked(&p, &expected, true).unwrap(), bytes);
+        let back = candle_core::safetensors::load(&p, &dev).unwrap();
+        for (k, t) in &map {
+            let want: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            let got: Vec<f32> = back[k].flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!((back[k].dims(), got), (t.dims(), want), "{k}");
+        }
+        // Another shape, a missing and an extra tensor are errors.
+        let wrong = vec![("a".to_string(), vec![2]), ("b".to_string(), vec![2, 3])];
+        assert!(read_checked(&p, &wrong, true).is_err());
+        assert!(read_checked(&p, &expected[..1], true).is_err());
+        let more = [expected.clone(), vec![("c".to_string(), vec![1])]].concat();
+        assert!(read_checked(&p, &more, true).is_err());
+    }
 }
