@@ -103,7 +103,7 @@ pub(super) fn read_checked(
     let mut entries: HashMap<String, serde_json::Value> =
         serde_json::from_slice(&header).map_err(|e| {
             bad(format!(
-                "not a safetensors file: its header is not JSON ({e})"
+                "not a safetensors file: its header is not a JSON table of tensors ({e})"
             ))
         })?;
     entries.remove("__metadata__");
