@@ -86,7 +86,6 @@ def render(f: dict, meta: dict) -> str:
     for key, what, outcome in [
         ("crafted_datasets", "crafted HDF5 datasets (`dataset info`)", "one-line error each, files unchanged"),
         ("crafted_mcap", "crafted MCAP logs (`--source mcap:`)", "one-line error each"),
-        ("crafted_checkpoints", "crafted checkpoints (load, eval, resume)", "one-line error each"),
     ]:
         c = f.get(key)
         if c:
@@ -94,6 +93,17 @@ def render(f: dict, meta: dict) -> str:
             out.append(
                 f"| {what} | {len(c)} files | {outcome} (listed below) | "
                 f"a one-line error, no panic | {'**met**' if one_line else '**not met**'} |"
+            )
+    for key, what in [
+        ("crafted_checkpoint_sidecars", "crafted checkpoint sidecars (load, load_meta, Policy::load)"),
+        ("crafted_checkpoint_weights", "crafted checkpoint weights and optimiser files"),
+    ]:
+        c = f.get(key)
+        if c:
+            out.append(
+                f"| {what} | {c['files']} files | {c['rejected_in_one_line']} rejected with a one-line "
+                f"error naming the file and field, {c['panics']} panics | a one-line error, no panic | "
+                f"{'**met**' if c['panics'] == 0 and c['rejected_in_one_line'] == c['files'] else '**not met**'} |"
             )
     k = f.get("kill9_dataset_recorder")
     if k:
@@ -106,8 +116,9 @@ def render(f: dict, meta: dict) -> str:
     c = f.get("kill9_checkpoint_saves")
     if c:
         out.append(
-            f"| `kill -9` during checkpoint saves | {c['kills']} kills | {c['checkpoints_checked']} "
-            f"checkpoints loaded, {c['inconsistent']} inconsistent | 0 inconsistent | "
+            f"| `kill -9` of `train bc` while it saves every epoch | {c['kills']} kills ({c['kills_mid_save']} "
+            f"mid-save) | {c['checkpoints_checked']} checkpoints loaded, {c['inconsistent']} inconsistent, "
+            f"the resumed run finishes | 0 inconsistent | "
             f"{'**met**' if c['inconsistent'] == 0 else '**not met**'} |"
         )
     s = f.get("stage_loss")
@@ -130,7 +141,6 @@ def render(f: dict, meta: dict) -> str:
     for key, what in [
         ("crafted_datasets", "Crafted datasets"),
         ("crafted_mcap", "Crafted MCAP logs"),
-        ("crafted_checkpoints", "Crafted checkpoints"),
     ]:
         c = f.get(key)
         if c:

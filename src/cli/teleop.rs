@@ -11,6 +11,7 @@ use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::teleop::session::{run_session, SessionReport};
 use dexbridge::teleop::stages;
+use dexbridge::teleop::stages::view::{ViewAddr, DEFAULT_VIEW};
 use dexbridge::teleop::{
     OperatorConfig, SessionConfig, SessionControl, SourceSpec, DEFAULT_TREMOR_M,
 };
@@ -186,6 +187,31 @@ pub struct OutputArgs {
     pub json: bool,
 }
 
+/// The live 3D view's flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ViewArgs {
+    /// Serve the live 3D view at [HOST:]PORT (Foxglove app: Open connection →
+    /// Foxglove WebSocket). A host other than 127.0.0.1 shows the session to
+    /// everyone on that network: bind one only on a network you trust.
+    #[arg(long, value_name = "[HOST:]PORT", default_value = DEFAULT_VIEW)]
+    pub view: String,
+    /// Run without the live view.
+    #[arg(long)]
+    pub no_view: bool,
+}
+
+impl ViewArgs {
+    /// Where the view listens, unless turned off.
+    pub fn addr(&self) -> Result<Option<ViewAddr>> {
+        if self.no_view {
+            return Ok(None);
+        }
+        Ok(Some(
+            ViewAddr::parse(&self.view).map_err(anyhow::Error::msg)?,
+        ))
+    }
+}
+
 /// `dexbridge teleop` arguments.
 #[derive(Debug, clap::Args)]
 pub struct TeleopArgs {
@@ -195,6 +221,9 @@ pub struct TeleopArgs {
     /// Outputs.
     #[command(flatten)]
     pub output: OutputArgs,
+    /// The live view.
+    #[command(flatten)]
+    pub view: ViewArgs,
 }
 
 /// A stage to run as its own process.
@@ -298,6 +327,7 @@ pub fn session_config(
             HoldArg::Linear => HoldMode::Linear,
             HoldArg::Zero => HoldMode::Zero,
         },
+        view: None,
     })
 }
 
@@ -334,7 +364,8 @@ fn session_control(watch_peers: bool) -> Result<Arc<SessionControl>> {
 
 /// Runs `dexbridge teleop`.
 pub fn run_teleop(args: TeleopArgs) -> Result<()> {
-    let cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
+    let mut cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
+    cfg.view = args.view.addr()?;
     let control = session_control(false)?;
     let report = run_session(&cfg, &control)?;
     if args.output.json {

@@ -145,4 +145,6 @@ pub struct SessionConfig {
     pub action_noise: ActionNoise,
     /// How the simulator's control ticks sample the command stream.
     pub hold: HoldMode,
+    /// Where the live 3D view listens, when there is one ([`stages::view`]).
+    pub view: Option<stages::view::ViewAddr>,
 }

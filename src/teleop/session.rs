@@ -71,6 +71,8 @@ pub struct SessionReport {
     /// Why the MCAP log stopped early, if it did (its `.partial` file keeps
     /// what was written).
     pub mcap_error: Option<String>,
+    /// The live view, when the session had one.
+    pub view: Option<stages::view::ViewReport>,
     #[serde(skip)]
     latency_set: LatencySet,
 }
@@ -126,6 +128,7 @@ impl SessionReport {
             dataset: cfg.out.as_ref().map(|p| p.display().to_string()),
             mcap: cfg.mcap.as_ref().map(|p| p.display().to_string()),
             mcap_error: recorder.mcap_error.clone(),
+            view: None,
             latency_set: latency,
         }
     }
@@ -190,6 +193,12 @@ wrist jump {}, duplicate {}, out of order {}, oversized {}, future {}, time-base
         if let Some(p) = &self.dataset {
             s.push_str(&format!("dataset: {p}\n"));
         }
+        if let Some(v) = &self.view {
+            s.push_str(&format!(
+                "live view: port {}, {} updates sent\n",
+                v.port, v.updates
+            ));
+        }
         match (&self.mcap, &self.mcap_error) {
             (Some(p), None) => s.push_str(&format!("mcap log: {p}\n")),
             (Some(p), Some(e)) => s.push_str(&format!(
@@ -212,7 +221,13 @@ pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<Sess
         Ok(n) => tracing::info!("cleaned the shared-memory resources of {n} dead nodes"),
         Err(e) => tracing::warn!("could not look for dead nodes: {e}"),
     }
-    let (source, retarget, sim, recorder) = std::thread::scope(|s| {
+    // The view starts first: the simulator waits for it when there is one.
+    let (viewer, cfg) = start_view(cfg);
+    let cfg = &cfg;
+    let (source, retarget, sim, recorder, view) = std::thread::scope(|s| {
+        let view = viewer.map(|v| {
+            s.spawn(move || run_stage("view", control, || stages::view::run_view(cfg, control, v)))
+        });
         let source = s.spawn(|| run_stage("source", control, || stages::run_source(cfg, control)));
         let retarget =
             s.spawn(|| run_stage("retarget", control, || stages::run_retarget(cfg, control)));
@@ -224,6 +239,7 @@ pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<Sess
             joined("retarget", retarget.join()),
             joined("sim", sim.join()),
             joined("recorder", recorder.join()),
+            view.map(|v| joined("view", v.join())),
         )
     });
     let failures = [
@@ -231,6 +247,7 @@ pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<Sess
         retarget.as_ref().err(),
         sim.as_ref().err(),
         recorder.as_ref().err(),
+        view.as_ref().and_then(|v| v.as_ref().err()),
     ];
     if let Some(e) = failures
         .iter()
@@ -240,7 +257,36 @@ pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<Sess
     {
         return Err(anyhow!("{e:#}"));
     }
-    Ok(SessionReport::new(cfg, source?, retarget?, sim?, recorder?))
+    let mut report = SessionReport::new(cfg, source?, retarget?, sim?, recorder?);
+    report.view = view.transpose()?;
+    Ok(report)
+}
+
+/// Starts the live view `cfg` asks for; a view that cannot start (its port
+/// taken by another session, say) is a warning, and the session runs
+/// without one.
+fn start_view(cfg: &SessionConfig) -> (Option<stages::view::Viewer>, SessionConfig) {
+    let mut cfg = cfg.clone();
+    let Some(addr) = cfg.view.clone() else {
+        return (None, cfg);
+    };
+    match stages::view::Viewer::start(&addr, &cfg) {
+        Ok(v) => {
+            tracing::info!(
+                "live view on ws://{}:{} (Foxglove: Open connection → Foxglove WebSocket)",
+                addr.host,
+                v.port()
+            );
+            (Some(v), cfg)
+        }
+        Err(e) => {
+            tracing::warn!(
+                "{e:#}; the session runs without the live view (--view PORT picks another port)"
+            );
+            cfg.view = None;
+            (None, cfg)
+        }
+    }
 }
 
 /// Runs one stage's loop: an error or a panic becomes an error naming the

@@ -375,6 +375,10 @@ fn checkpoint_hostile_sidecars_are_one_line_errors_naming_the_field() {
     assert_rejected(d, "missing sidecar", "ck.json", "missing", true);
     tried += 2;
     eprintln!("checkpoint corpus: {tried} crafted sidecars rejected, 0 panics");
+    crate::common::figures::report(
+        "crafted_checkpoint_sidecars",
+        serde_json::json!({ "files": tried, "rejected_in_one_line": tried, "panics": 0 }),
+    );
 }
 
 /// The safetensors file `header` describes (an 8-byte length, the JSON
@@ -510,6 +514,10 @@ fn checkpoint_hostile_weights_files_are_one_line_errors() {
     std::fs::write(d.join("ck.optim.safetensors"), &optim).unwrap();
     assert!(checkpoint::load_optimizer(d, "ck", &mut opt, 1, &Device::Cpu).unwrap());
     eprintln!("checkpoint corpus: {tried} crafted weights/optimiser files rejected, 0 panics");
+    crate::common::figures::report(
+        "crafted_checkpoint_weights",
+        serde_json::json!({ "files": tried, "rejected_in_one_line": tried, "panics": 0 }),
+    );
 }
 
 /// The weights of checkpoint `dir/ck` as loaded, and its `completed`.
@@ -693,7 +701,7 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
     let kills: usize = std::env::var("DEXBRIDGE_CRASH_KILLS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(20);
+        .unwrap_or_else(|| crate::common::figures::cases(20));
     let (mut checked, mut inconsistent, mut mid_save, mut pending) = (0, 0, 0, 0);
     let (mut rounds_saving, mut last_completed) = (0, 0usize);
     let mut absent = BTreeSet::new();
@@ -778,6 +786,16 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
         absent.len()
     );
     assert_eq!(inconsistent, 0);
+    crate::common::figures::report(
+        "kill9_checkpoint_saves",
+        serde_json::json!({
+            "kills": kills,
+            "kills_mid_save": mid_save,
+            "checkpoints_checked": checked,
+            "inconsistent": inconsistent,
+            "last_epoch": last_completed,
+        }),
+    );
     assert!(
         rounds_saving >= 5,
         "too few kills landed after training began ({rounds_saving})"

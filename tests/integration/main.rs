@@ -15,5 +15,6 @@ mod robot_cli;
 mod sim_env;
 mod teleop;
 mod teleop_faults;
+mod teleop_view;
 mod train_cli;
 mod train_core;

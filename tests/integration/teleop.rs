@@ -522,29 +522,9 @@ fn an_mcap_session_log_replays_into_the_same_episode() {
     assert!(e.contains("exists"), "{e}");
 }
 
-fn python_with_zenoh() -> Option<PathBuf> {
-    let p = std::env::var_os("DEXBRIDGE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv/bin/python"));
-    let works = Command::new(&p)
-        .args(["-c", "import zenoh"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if works {
-        return Some(p);
-    }
-    let msg = format!(
-        "no python with `zenoh` at {} (run `make pydeps`, which `make test` does)",
-        p.display()
-    );
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{msg}");
-    eprintln!("skipping: {msg}");
-    None
-}
-
 #[test]
 fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
-    let Some(py) = python_with_zenoh() else {
+    let Some(py) = crate::common::python_with("zenoh") else {
         return;
     };
     let (dir, out) = tmp("zenoh.h5");
@@ -640,6 +620,7 @@ fn lift_session(name: &str, episodes: usize) -> dexbridge::teleop::SessionConfig
         rt_priority: 0,
         action_noise: Default::default(),
         hold: Default::default(),
+        view: None,
     }
 }
 

@@ -6,6 +6,7 @@
 //! | retarget | frames, steps | commands | [`retarget`] |
 //! | sim | commands | steps | [`sim`] |
 //! | recorder | steps | dataset, MCAP log | [`recorder`] |
+//! | view (optional) | steps | the live 3D view | [`view`] |
 //!
 //! Each stage opens its own iceoryx2 node and ports through the
 //! [`harness`], so a stage runs the same as a thread of `teleop` or as its
@@ -20,8 +21,10 @@ mod harness;
 mod log;
 pub mod recorder;
 pub mod retarget;
+mod scene;
 pub mod sim;
 pub mod source;
+pub mod view;
 
 use dexbridge_robot::joints::ACTION_DIM;
 

@@ -34,7 +34,8 @@ use episode::Episode;
 /// for them at the start and ends the session when one leaves before it.
 pub const STEP_READERS: [&str; 3] = ["source", "retarget", "recorder"];
 
-/// Subscribers the simulator waits for on its steps ([`STEP_READERS`]).
+/// Subscribers the simulator waits for on its steps ([`STEP_READERS`]),
+/// besides the live view when there is one.
 pub const STEP_SUBSCRIBERS: usize = STEP_READERS.len();
 
 /// How long the simulator waits for the other stages to subscribe.
@@ -127,15 +128,18 @@ impl<'a> SimStage<'a> {
     /// [`Flow::End`] when a stop is requested first.
     fn await_readers(&mut self) -> Result<Flow> {
         let waited = Instant::now();
-        while self.steps.subscriber_count() < STEP_SUBSCRIBERS {
+        while self.steps.subscriber_count() < self.readers().len() {
             if !self.h.proceed()? {
                 return Ok(Flow::End);
             }
             if waited.elapsed() > STARTUP_TIMEOUT {
+                let readers = self.readers();
                 bail!(
-                    "session `{}`: only {} of the {STEP_SUBSCRIBERS} stages (source, retarget, recorder) started within {}s",
+                    "session `{}`: only {} of the {} stages ({}) started within {}s",
                     self.h.cfg.session,
                     self.steps.subscriber_count(),
+                    readers.len(),
+                    readers.join(", "),
                     STARTUP_TIMEOUT.as_secs()
                 );
             }
@@ -179,18 +183,29 @@ impl<'a> SimStage<'a> {
     /// [`STEP_READERS`] no longer reads the steps (it failed: the stages stay
     /// until the simulator ends the session).
     fn readers_present(&self) -> Result<()> {
-        if self.steps.subscriber_count() >= STEP_SUBSCRIBERS {
+        let readers = self.readers();
+        if self.steps.subscriber_count() >= readers.len() {
             return Ok(());
         }
         let present = ShmNode::session_stages(&self.h.cfg.session)?;
-        let gone = STEP_READERS
+        let gone = readers
             .iter()
             .find(|r| !present.iter().any(|(stage, alive)| stage == *r && *alive))
             .map_or_else(
-                || format!("one of the {} stages", STEP_READERS.join(", ")),
+                || format!("one of the {} stages", readers.join(", ")),
                 |r| format!("the {r} stage"),
             );
         Err(PeerLost::Left(gone).into())
+    }
+
+    /// The stages that read the steps: [`STEP_READERS`], and the live view
+    /// when the session has one.
+    fn readers(&self) -> Vec<&'static str> {
+        let mut r = STEP_READERS.to_vec();
+        if self.h.cfg.view.is_some() {
+            r.push("view");
+        }
+        r
     }
 
     /// Steps episode `ep` until it is done; [`Flow::End`] when a stop

@@ -1,6 +1,7 @@
 //! Helpers shared by the integration tests that drive the `dexbridge` binary.
 #![allow(dead_code)] // each test crate uses its own subset
 
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 #[path = "../../../bridge/tests/integration/support/figures.rs"]
@@ -87,4 +88,26 @@ pub fn closing_hand_angles(c: f32) -> dexbridge_bridge::retarget::HandAngles {
         f.dip = 0.6 * c;
     }
     a
+}
+
+/// The test venv's Python (`DEXBRIDGE_PYTHON` or build/venv/bin/python) if
+/// it has `module`: skipped without it, except under `CI=true`, where it fails.
+pub fn python_with(module: &str) -> Option<PathBuf> {
+    let p = std::env::var_os("DEXBRIDGE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv/bin/python"));
+    let works = Command::new(&p)
+        .args(["-c", &format!("import {module}")])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if works {
+        return Some(p);
+    }
+    let msg = format!(
+        "no python with `{module}` at {} (run `make pydeps`, which `make test` does)",
+        p.display()
+    );
+    assert!(std::env::var("CI").as_deref() != Ok("true"), "{msg}");
+    eprintln!("skipping: {msg}");
+    None
 }

@@ -1,0 +1,115 @@
+//! The live 3D view: a Foxglove WebSocket client in Python
+//! (`tests/python/foxglove_client.py`, Foxglove's ws-protocol) connects to a
+//! running `teleop`, subscribes to the view's topics, decodes their protobuf
+//! messages with the advertised schemas, and fetches the robot's URDF
+//! through the asset handler.
+
+use std::path::Path;
+use std::process::{Child, Stdio};
+use std::time::Duration;
+
+use crate::common::{bin, python_with};
+use serde_json::Value;
+
+/// A TCP port that was free a moment ago.
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    l.local_addr().expect("addr").port()
+}
+
+fn teleop(session: &str, port: u16, extra: &[&str]) -> Child {
+    bin()
+        .args(["teleop", "--task", "lift", "--seed", "1", "--json"])
+        .args([
+            "--session",
+            &format!("test-view-{session}-{}", std::process::id()),
+        ])
+        .args(["--view", &port.to_string()])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn teleop")
+}
+
+/// Runs the client against `port` for `seconds`; its JSON summary.
+fn client(py: &Path, port: u16, seconds: f64) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/foxglove_client.py");
+    // The server is up once the session has started; retry until then.
+    for _ in 0..100 {
+        let o = std::process::Command::new(py)
+            .arg(&script)
+            .arg(format!("ws://127.0.0.1:{port}"))
+            .arg(seconds.to_string())
+            .args(["/tf", "/scene", "/status", "/joints"])
+            .args(["--asset", "package://dexbridge/ur5_adapt_hand.urdf"])
+            .output()
+            .expect("run the client");
+        if o.status.success() {
+            return serde_json::from_slice(&o.stdout).expect("client JSON");
+        }
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("Connect") || err.contains("refused"), "{err}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("the view never accepted a connection on port {port}");
+}
+
+#[test]
+fn a_foxglove_client_sees_the_robot_the_scene_and_the_operators_hand_live() {
+    let Some(py) = python_with("websockets, google.protobuf") else {
+        return;
+    };
+    let port = free_port();
+    let child = teleop("live", port, &["--episodes", "3"]);
+    let v = client(&py, port, 3.0);
+    let out = child.wait_with_output().expect("teleop ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let topics = &v["topics"];
+    for t in ["/tf", "/scene", "/status", "/joints"] {
+        assert!(topics[t]["count"].as_u64() > Some(20), "{t}: {v}");
+    }
+    // Real time: 100 Hz steps, sent at up to 50 Hz.
+    let rate = topics["/tf"]["rate_hz"].as_f64().expect("rate");
+    assert!(rate > 15.0 && rate <= 55.0, "{rate} Hz");
+    let tf = &topics["/tf"]["last"];
+    assert_eq!(tf["transforms"], 36, "{tf}");
+    assert!(tf["palm_z"].as_f64() > Some(0.0), "{tf}");
+    let scene = &topics["/scene"]["last"]["entities"];
+    assert_eq!(scene["cube"]["cubes"], 1, "{scene}");
+    assert_eq!(scene["operator_hand"]["spheres"], 25, "{scene}");
+    let status = &topics["/status"]["last"];
+    assert!(status["calibrated"].as_bool().unwrap_or(false), "{status}");
+    assert_eq!(
+        topics["/joints"]["last"]["commanded"]
+            .as_array()
+            .map(Vec::len),
+        Some(21)
+    );
+    let asset = &v["asset"];
+    assert_eq!(asset["status"], 0, "{asset}");
+    assert_eq!(asset["robot"], "ur5_adapt_hand", "{asset}");
+    assert_eq!(asset["links"], 36, "{asset}");
+    let report: Value = serde_json::from_slice(&out.stdout).expect("report");
+    assert_eq!(report["view"]["port"], port, "{report}");
+    assert!(report["view"]["updates"].as_u64() > Some(50), "{report}");
+}
+
+#[test]
+fn a_taken_view_port_is_a_warning_and_the_session_runs_without_a_view() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let port = taken.local_addr().expect("addr").port();
+    let out = teleop("taken", port, &["--episodes", "1", "--fast"])
+        .wait_with_output()
+        .expect("teleop ends");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("without the live view"), "{stderr}");
+    let report: Value = serde_json::from_slice(&out.stdout).expect("report");
+    assert!(report["view"].is_null(), "{report}");
+    assert_eq!(report["successes"], 1, "{report}");
+}
