@@ -130,21 +130,59 @@ impl LatencySet {
             .collect()
     }
 
-    /// A fixed-width table: name, count, p50, p99, p99.9, max (µs).
+    /// A table: name, count, p50, p99, p99.9, max (µs), its columns as
+    /// wide as their widest cell (see [`text_table`]).
     pub fn table(&self) -> String {
-        let mut s = format!(
-            "{:<46} {:>8} {:>9} {:>9} {:>9} {:>9}\n",
-            "latency (us)", "count", "p50", "p99", "p99.9", "max"
-        );
-        for (k, v) in &self.by_name {
-            let m = v.summary();
-            s.push_str(&format!(
-                "{:<46} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1}\n",
-                k, m.count, m.p50_us, m.p99_us, m.p999_us, m.max_us
-            ));
-        }
-        s
+        let header = ["latency (us)", "count", "p50", "p99", "p99.9", "max"].map(String::from);
+        let rows: Vec<Vec<String>> = self
+            .by_name
+            .iter()
+            .map(|(k, v)| {
+                let m = v.summary();
+                vec![
+                    k.to_string(),
+                    m.count.to_string(),
+                    format!("{:.1}", m.p50_us),
+                    format!("{:.1}", m.p99_us),
+                    format!("{:.1}", m.p999_us),
+                    format!("{:.1}", m.max_us),
+                ]
+            })
+            .collect();
+        text_table(&header, &rows)
     }
+}
+
+/// Lays out a plain-text table, one line per row after the header: the
+/// first column left-aligned, the others right-aligned, each column as wide
+/// as its widest cell (in characters) and columns two spaces apart, so no
+/// figure, however wide, runs into its neighbour. Missing cells are blank.
+pub fn text_table(header: &[String], rows: &[Vec<String>]) -> String {
+    let ncol = std::iter::once(header.len())
+        .chain(rows.iter().map(Vec::len))
+        .max()
+        .unwrap_or(0);
+    let mut width = vec![0usize; ncol];
+    for row in std::iter::once(header).chain(rows.iter().map(Vec::as_slice)) {
+        for (w, cell) in width.iter_mut().zip(row) {
+            *w = (*w).max(cell.chars().count());
+        }
+    }
+    let mut s = String::new();
+    for row in std::iter::once(header).chain(rows.iter().map(Vec::as_slice)) {
+        let mut line = String::new();
+        for (j, w) in width.iter().enumerate() {
+            let cell = row.get(j).map_or("", String::as_str);
+            if j == 0 {
+                line.push_str(&format!("{cell:<w$}"));
+            } else {
+                line.push_str(&format!("  {cell:>w$}"));
+            }
+        }
+        s.push_str(line.trim_end());
+        s.push('\n');
+    }
+    s
 }
 
 #[cfg(test)]
@@ -167,5 +205,29 @@ mod tests {
         set.record_between("hop", 10, 5); // negative: 0 -> 1 ns
         assert_eq!(set.get("hop").map(|h| h.len()), Some(1));
         assert!(set.table().contains("hop"));
+    }
+
+    #[test]
+    fn table_columns_stay_apart_when_a_figure_is_wide() {
+        let mut set = LatencySet::default();
+        // 100 s max: "100000000.0" is wider than the old 9-character column.
+        set.record(
+            "a.very.long.interval.name.wider.than.the.old.forty.six",
+            100_000_000_000,
+        );
+        set.record("hop", 1_000);
+        let t = set.table();
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(lines.len(), 3, "{t}");
+        let long = lines
+            .iter()
+            .find(|l| l.starts_with("a.very"))
+            .expect("the long row");
+        let cells: Vec<&str> = long.split_whitespace().collect();
+        assert_eq!(cells.len(), 6, "every figure its own column: {t}");
+        assert!(cells[5].parse::<f64>().is_ok_and(|m| m > 9.9e7), "{t}");
+        // Right-aligned columns end at the same place on every line.
+        let ends = |l: &str| l.len();
+        assert!(lines.iter().all(|l| ends(l) == ends(lines[0])), "{t}");
     }
 }

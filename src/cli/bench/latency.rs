@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::TaskKind;
 use dexbridge_bridge::clock::{now_ns, sleep_until_ns};
-use dexbridge_bridge::latency::{LatencyHistogram, LatencySummary};
+use dexbridge_bridge::latency::{text_table, LatencyHistogram, LatencySummary};
 use dexbridge_bridge::shm::CommandMsg;
 use serde::Serialize;
 use serde_json::Value;
@@ -93,30 +93,7 @@ pub fn run(args: LatencyArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&results)?);
         return Ok(());
     }
-    println!(
-        "{:<46} {}",
-        "latency (us)",
-        results
-            .iter()
-            .map(|c| format!("{:>34}", format!("{} p50 / p99 / p99.9 / max", c.condition)))
-            .collect::<String>()
-    );
-    for row in ROWS {
-        let cells: String = results
-            .iter()
-            .map(|c| match c.latency.get(row) {
-                Some(s) => format!(
-                    "{:>34}",
-                    format!(
-                        "{:.1} / {:.1} / {:.1} / {:.1}",
-                        s.p50_us, s.p99_us, s.p999_us, s.max_us
-                    )
-                ),
-                None => format!("{:>34}", "-"),
-            })
-            .collect();
-        println!("{row:<46} {cells}");
-    }
+    print!("{}", table(&results));
     for c in &results {
         println!(
             "{}: {} steps, {} overruns",
@@ -124,6 +101,33 @@ pub fn run(args: LatencyArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The table of `results`: one row per interval of [`ROWS`], one column
+/// per condition (p50 / p99 / p99.9 / max, µs), as wide as its widest cell.
+fn table(results: &[Condition]) -> String {
+    let header: Vec<String> = std::iter::once("latency (us)".to_string())
+        .chain(
+            results
+                .iter()
+                .map(|c| format!("{} p50 / p99 / p99.9 / max", c.condition)),
+        )
+        .collect();
+    let rows: Vec<Vec<String>> = ROWS
+        .iter()
+        .map(|row| {
+            std::iter::once(row.to_string())
+                .chain(results.iter().map(|c| match c.latency.get(*row) {
+                    Some(s) => format!(
+                        "{:.1} / {:.1} / {:.1} / {:.1}",
+                        s.p50_us, s.p99_us, s.p999_us, s.max_us
+                    ),
+                    None => "-".into(),
+                }))
+                .collect()
+        })
+        .collect();
+    text_table(&header, &rows)
 }
 
 /// A busy loop on CPU 1 (the "other core" of a 2-core machine).
@@ -244,4 +248,38 @@ fn unix_socket_peer(duration: Duration) -> Result<LatencyHistogram> {
         .join()
         .map_err(|_| anyhow::anyhow!("the Unix socket reader panicked"))?
         .context("reading from the Unix socket")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_latency_table_keeps_columns_apart_for_wide_figures() {
+        let wide = LatencySummary {
+            count: 10,
+            mean_us: 1.0,
+            p50_us: 12_345_678.9,
+            p99_us: 98_765_432.1,
+            p999_us: 99_999_999.9,
+            max_us: 100_000_000.0,
+        };
+        let cond = |name: &str| Condition {
+            condition: name.into(),
+            steps: 10,
+            overruns: 0,
+            latency: [("hop.frames".to_string(), wide)].into_iter().collect(),
+        };
+        let t = table(&[cond("idle"), cond("loaded")]);
+        let line = t
+            .lines()
+            .find(|l| l.starts_with("hop.frames"))
+            .expect("row");
+        // The two conditions' cells are separated, not run together.
+        assert!(
+            line.contains("100000000.0  12345678.9"),
+            "columns run together: {t}"
+        );
+        assert_eq!(line.matches(" / ").count(), 6, "{t}");
+    }
 }
