@@ -222,18 +222,54 @@ fn register_font() -> bool {
     })
 }
 
-/// Draws every non-empty column of a CSV log (except the bookkeeping ones)
-/// against the iteration into a grid of panels in one PNG. Titles and axis
-/// labels need a system TrueType font (DejaVu Sans); without one the panels
-/// are drawn unlabelled. Returns the number of panels.
-pub fn plot_csv(csv: &Path, png: &Path) -> Result<usize> {
-    use plotters::prelude::*;
-    let cols = read_csv(csv)?;
+/// The columns of a log worth a panel, in log order: not the bookkeeping
+/// ones (iteration, env_steps, seconds), not empty, not constant over a
+/// run of two or more points (an MSE run's entropy, a fixed learning rate),
+/// and not the same points as a column already kept (BC's `eval_success`
+/// repeats `success`).
+pub fn plotted_series(cols: Vec<Column>) -> Vec<Column> {
     let skip = ["iteration", "env_steps", "seconds"];
-    let series: Vec<_> = cols
-        .into_iter()
-        .filter(|(n, p)| !skip.contains(&n.as_str()) && !p.is_empty())
-        .collect();
+    let mut kept: Vec<Column> = Vec::new();
+    for (name, pts) in cols {
+        let constant = pts.len() >= 2 && pts.iter().all(|p| p.1 == pts[0].1);
+        if skip.contains(&name.as_str())
+            || pts.is_empty()
+            || constant
+            || kept.iter().any(|(_, k)| *k == pts)
+        {
+            continue;
+        }
+        kept.push((name, pts));
+    }
+    kept
+}
+
+/// The y-axis label of a log column (its quantity and unit).
+fn y_label(name: &str) -> &'static str {
+    match name {
+        "train_loss" | "valid_loss" | "surrogate_loss" | "value_loss" | "bc_loss" => "loss",
+        "entropy" => "entropy (nats)",
+        "bc_coef" => "lambda_BC",
+        "kl" => "KL (nats)",
+        "lr" => "learning rate",
+        "mean_reward" => "reward per step",
+        "mean_return" => "return",
+        "success" | "eval_success" => "success rate",
+        "grad_norm" => "gradient norm",
+        "steps_per_s" => "per second",
+        _ => "value",
+    }
+}
+
+/// Draws the columns of a CSV log that [`plotted_series`] keeps against
+/// the iteration into a grid of panels in one PNG, the x axis labelled
+/// `x_label` (`epoch` for BC, `iteration` for PPO) and each y axis with its
+/// quantity. Titles and axis labels need a system TrueType font (DejaVu
+/// Sans); without one the panels are drawn unlabelled. Returns the number
+/// of panels.
+pub fn plot_csv(csv: &Path, png: &Path, x_label: &str) -> Result<usize> {
+    use plotters::prelude::*;
+    let series = plotted_series(read_csv(csv)?);
     if series.is_empty() {
         return Ok(0);
     }
@@ -261,14 +297,16 @@ pub fn plot_csv(csv: &Path, png: &Path) -> Result<usize> {
         if text {
             builder
                 .caption(name, ("sans-serif", 18))
-                .x_label_area_size(28)
-                .y_label_area_size(56);
+                .x_label_area_size(40)
+                .y_label_area_size(72);
         }
         let mut chart = builder
             .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
             .map_err(|e| err(e.to_string()))?;
         let mut mesh = chart.configure_mesh();
-        if !text {
+        if text {
+            mesh.x_desc(x_label).y_desc(y_label(name));
+        } else {
             mesh.x_labels(0).y_labels(0);
         }
         mesh.draw().map_err(|e| err(e.to_string()))?;
@@ -317,5 +355,56 @@ mod tests {
         .unwrap();
         drop(log);
         assert_eq!(time_to_best(&q).unwrap(), None);
+    }
+
+    #[test]
+    fn plotted_series_skip_bookkeeping_empty_constant_and_duplicate_columns() {
+        let col = |n: &str, v: &[f64]| -> Column {
+            (
+                n.to_string(),
+                v.iter()
+                    .enumerate()
+                    .map(|(i, &y)| ((i + 1) as f64, y))
+                    .collect(),
+            )
+        };
+        let cols = vec![
+            col("iteration", &[1.0, 2.0, 3.0]),
+            col("train_loss", &[0.9, 0.5, 0.3]),
+            col("entropy", &[1.4, 1.4, 1.4]),
+            col("kl", &[]),
+            col("success", &[0.0, 0.5, 1.0]),
+            col("eval_success", &[0.0, 0.5, 1.0]),
+            col("seconds", &[1.0, 2.0, 3.0]),
+        ];
+        let names: Vec<String> = plotted_series(cols).into_iter().map(|c| c.0).collect();
+        assert_eq!(names, ["train_loss", "success"]);
+        // One point is no evidence of a constant: a one-epoch run keeps it.
+        let one = plotted_series(vec![col("entropy", &[1.4])]);
+        assert_eq!(one.len(), 1);
+        assert_eq!(y_label("valid_loss"), "loss");
+    }
+
+    #[test]
+    fn plot_csv_draws_the_kept_panels() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("log.csv");
+        let mut log = CsvLog::open(&p, false).unwrap();
+        for it in 1..=3 {
+            log.write(&LogRow {
+                iteration: it,
+                train_loss: Some(1.0 / it as f64),
+                entropy: Some(1.4),
+                success: Some(0.1 * it as f64),
+                eval_success: Some(0.1 * it as f64),
+                seconds: it as f64,
+                ..Default::default()
+            })
+            .unwrap();
+        }
+        drop(log);
+        let png = dir.path().join("curves.png");
+        assert_eq!(plot_csv(&p, &png, "epoch").unwrap(), 2);
+        assert!(png.is_file());
     }
 }

@@ -317,7 +317,13 @@ pub fn run<T: Trainer + ?Sized>(
         None => trainer.save_last(&ck_dir, &trainer.saved_model()?, meta)?,
     };
     let seconds = t0.elapsed().as_secs_f64();
-    if let Err(e) = log::plot_csv(&log_path, &s.out.join("curves.png")) {
+    // BC's steps are epochs (its numbered checkpoints `epoch_NNNNN`), PPO's iterations.
+    let x_label = if s.numbered == "epoch" {
+        "epoch"
+    } else {
+        "iteration"
+    };
+    if let Err(e) = log::plot_csv(&log_path, &s.out.join("curves.png"), x_label) {
         tracing::warn!("could not draw curves: {e}");
     }
     Ok(RunOutcome {
