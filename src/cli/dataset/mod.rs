@@ -225,10 +225,11 @@ fn info(path: &std::path::Path, json: bool) -> anyhow::Result<()> {
     )?;
     writeln!(
         out,
-        "episodes: {}  steps: {}  success rate: {:.1}%  duration: {:.1} s",
+        "episodes: {}  steps: {}  success rate: {:.1}%  duration: {:.1} s simulated ({:.1} s wall)",
         i.episodes,
         i.steps,
         100.0 * i.success_rate,
+        tui::sim_seconds(i.steps, i.control_rate_hz),
         i.duration_s
     )?;
     writeln!(

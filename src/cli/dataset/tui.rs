@@ -28,6 +28,22 @@ const SIGNALS: [&str; 5] = [
     "tracking staleness",
 ];
 
+/// Control period (s) assumed when a dataset records no usable control
+/// rate: the simulator's 10 ms.
+const DEFAULT_CONTROL_DT_S: f64 = 0.01;
+
+/// Simulated duration (s) of `steps` control steps at `rate_hz`: the time
+/// the episode took in the simulator, whatever the wall time of its
+/// recording (a `--fast` one runs many times faster than real time).
+pub(crate) fn sim_seconds(steps: u64, rate_hz: f64) -> f64 {
+    let dt = if rate_hz.is_finite() && rate_hz > 0.0 {
+        1.0 / rate_hz
+    } else {
+        DEFAULT_CONTROL_DT_S
+    };
+    steps as f64 * dt
+}
+
 /// Columns the list can be sorted by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum SortKey {
@@ -137,6 +153,11 @@ impl App {
         Ok(app)
     }
 
+    /// Simulated duration of episode `d` (s), at the dataset's control rate.
+    fn sim_seconds(&self, d: &DemoInfo) -> f64 {
+        sim_seconds(d.num_samples, self.ds.env_args().env_kwargs.control_rate_hz)
+    }
+
     fn passes(&self, d: &DemoInfo) -> bool {
         if self.success_only && !d.meta.success {
             return false;
@@ -176,12 +197,15 @@ impl App {
             .filter(|&i| self.passes(&demos[i]))
             .collect();
         let key = self.sort;
+        let rate = self.ds.env_args().env_kwargs.control_rate_hz;
         view.sort_by(|&a, &b| {
             let (x, y) = (&demos[a], &demos[b]);
             let o = match key {
                 SortKey::Index => x.index.cmp(&y.index),
                 SortKey::Length => x.num_samples.cmp(&y.num_samples),
-                SortKey::Duration => x.meta.duration_s.total_cmp(&y.meta.duration_s),
+                SortKey::Duration => {
+                    sim_seconds(x.num_samples, rate).total_cmp(&sim_seconds(y.num_samples, rate))
+                }
                 SortKey::Success => x.meta.success.cmp(&y.meta.success),
                 SortKey::Source => x.meta.source.cmp(&y.meta.source),
             };
@@ -589,7 +613,7 @@ fn draw_list(f: &mut Frame, app: &mut App, area: Rect) {
                 )),
                 Cell::from(if d.meta.success { "yes" } else { "no" }),
                 Cell::from(d.num_samples.to_string()),
-                Cell::from(format!("{:.1}", d.meta.duration_s)),
+                Cell::from(format!("{:.1}", app.sim_seconds(d))),
                 Cell::from(d.meta.source.to_string()),
                 Cell::from(d.meta.tags.join(",")),
             ])
@@ -608,7 +632,7 @@ fn draw_list(f: &mut Frame, app: &mut App, area: Rect) {
         ],
     )
     .header(
-        Row::new(vec!["demo", "ok", "len", "dur s", "source", "tags"])
+        Row::new(vec!["demo", "ok", "len", "sim s", "source", "tags"])
             .style(Style::default().add_modifier(Modifier::BOLD)),
     )
     .block(Block::default().borders(Borders::ALL).title(title));
@@ -637,8 +661,13 @@ fn draw_detail(f: &mut Frame, app: &mut App, area: Rect) {
         .collect();
     let meta = vec![
         Line::from(format!(
-            "{}  success {}  {} steps  {:.1} s  source {}",
-            d.name, d.meta.success, d.num_samples, d.meta.duration_s, d.meta.source
+            "{}  success {}  {} steps  {:.1} s simulated ({:.1} s wall)  source {}",
+            d.name,
+            d.meta.success,
+            d.num_samples,
+            app.sim_seconds(&d),
+            d.meta.duration_s,
+            d.meta.source
         )),
         Line::from(format!(
             "seed {}  operator {}  created {}",
@@ -817,6 +846,30 @@ mod tests {
         assert!(render(&mut t, &mut app).contains("tracking staleness"));
         key(&mut app, KeyCode::Char('q'));
         assert!(app.should_quit());
+    }
+
+    #[test]
+    fn tui_shows_simulated_duration_not_the_wall_time_of_a_fast_recording() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("fast.h5");
+        let mut r = Recorder::create(&p, synthetic::env_args()).unwrap();
+        let mut ep = synthetic::episode(0, 256, Source::Teleop);
+        // A `--fast` recording: 256 steps of 10 ms in 0.2 s of wall time.
+        if let Some(m) = ep.meta.as_mut() {
+            m.duration_s = 0.2;
+        }
+        r.append(&ep).unwrap();
+        drop(r);
+        let mut app = App::open(&p).unwrap();
+        let mut t = Terminal::new(TestBackend::new(140, 40)).unwrap();
+        let s = render(&mut t, &mut app);
+        assert!(s.contains("sim s"), "{s}");
+        assert!(
+            s.contains(" 256    2.6 "),
+            "list shows 2.56 s simulated: {s}"
+        );
+        assert!(s.contains("2.6 s simulated (0.2 s wall)"), "{s}");
+        assert_eq!(sim_seconds(256, 0.0), 2.56, "no rate recorded: 10 ms steps");
     }
 
     #[test]
