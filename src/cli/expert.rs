@@ -94,7 +94,11 @@ pub struct Summary {
     pub successes: usize,
     /// `successes / episodes`.
     pub success_rate: f64,
-    /// 95% Wilson interval of the success rate.
+    /// 95% Wilson interval of the success rate, `[low, high]` (the name
+    /// `teleop --json` and `eval --json` use).
+    pub success_ci95: [f64; 2],
+    /// Deprecated: the same interval as `success_ci95`; still written in
+    /// this release, removed in the next.
     pub ci95: [f64; 2],
     /// Noise injected into the executed actions (all zero: none).
     pub action_noise: ActionNoise,
@@ -205,6 +209,7 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
         episodes: rate.episodes,
         successes: rate.successes,
         success_rate: rate.rate,
+        success_ci95: [rate.ci_low, rate.ci_high],
         ci95: [rate.ci_low, rate.ci_high],
         action_noise: noise,
         mean_steps: outcomes.iter().map(|o| o.steps as f64).sum::<f64>() / outcomes.len() as f64,

@@ -53,7 +53,16 @@ pub struct FailureCounts {
 }
 
 /// The result of an evaluation.
-#[derive(Debug, Clone, Serialize)]
+///
+/// As JSON (`dexbridge eval --json`, `bench table`'s `table.json`) it has
+/// the success figures at the top level under the names `teleop --json`
+/// and `expert --json` use: `successes`, `success_rate` (`successes /
+/// episodes`) and `success_ci95` (the 95% Wilson interval, `[low, high]`);
+/// `episodes` is the list of [`EpisodeResult`]s. The nested `success`
+/// object ([`SuccessRate`]: `successes`, `episodes`, `rate`, `ci_low`,
+/// `ci_high`) is deprecated: it is still written in this release and will
+/// be removed in the next.
+#[derive(Debug, Clone)]
 pub struct EvalReport {
     /// Task.
     pub task: TaskKind,
@@ -69,6 +78,40 @@ pub struct EvalReport {
     pub episodes: Vec<EpisodeResult>,
     /// Wall time (s).
     pub seconds: f64,
+}
+
+/// The JSON form of an [`EvalReport`].
+#[derive(Serialize)]
+struct EvalReportJson<'a> {
+    task: TaskKind,
+    seed: u64,
+    successes: usize,
+    success_rate: f64,
+    success_ci95: [f64; 2],
+    /// Deprecated: the same figures, nested (see [`EvalReport`]).
+    success: &'a SuccessRate,
+    mean_length: f64,
+    failures: &'a FailureCounts,
+    episodes: &'a [EpisodeResult],
+    seconds: f64,
+}
+
+impl Serialize for EvalReport {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        EvalReportJson {
+            task: self.task,
+            seed: self.seed,
+            successes: self.success.successes,
+            success_rate: self.success.rate,
+            success_ci95: [self.success.ci_low, self.success.ci_high],
+            success: &self.success,
+            mean_length: self.mean_length,
+            failures: &self.failures,
+            episodes: &self.episodes,
+            seconds: self.seconds,
+        }
+        .serialize(s)
+    }
 }
 
 /// Evaluates a policy given as `act`: the indices of the episodes still

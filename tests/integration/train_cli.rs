@@ -114,11 +114,55 @@ fn train_bc_then_eval_end_to_end() {
         v
     };
     let a = eval("7");
+    assert_success_schema(&a, 2);
     assert_eq!(a["success"]["episodes"], 2);
     assert!(a["success"]["ci_high"].as_f64().unwrap() > 0.0);
     assert!(a["failures"].is_object());
+    assert_eq!(
+        a["success_rate"], a["success"]["rate"],
+        "deprecated object kept"
+    );
     let b = eval("7");
     assert_eq!(a["episodes"], b["episodes"], "same seed, same episodes");
+}
+
+/// Asserts the success figures every `--json` report carries at its top
+/// level: `successes` of `episodes` run, `success_rate` = their ratio, and
+/// `success_ci95` = `[low, high]` around it.
+fn assert_success_schema(v: &serde_json::Value, episodes: u64) {
+    let successes = v["successes"].as_u64().expect("top-level successes");
+    let rate = v["success_rate"].as_f64().expect("top-level success_rate");
+    assert!(successes <= episodes, "{v}");
+    assert!(
+        (rate - successes as f64 / episodes as f64).abs() < 1e-12,
+        "{v}"
+    );
+    let ci = v["success_ci95"]
+        .as_array()
+        .expect("top-level success_ci95");
+    let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+    assert!(lo <= rate && rate <= hi && hi > 0.0, "{v}");
+}
+
+#[test]
+fn expert_and_teleop_json_share_evals_success_schema() {
+    // `eval --json` is checked by `train_bc_then_eval_end_to_end`.
+    let e = crate::common::json(&["expert", "--task", "lift", "--episodes", "1", "--json"]);
+    assert_success_schema(&e, 1);
+    assert_eq!(e["ci95"], e["success_ci95"], "deprecated alias kept");
+    let session = format!("test-schema-{}", std::process::id());
+    let t = crate::common::json(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--fast",
+        "--session",
+        &session,
+        "--json",
+    ]);
+    assert_success_schema(&t, 1);
 }
 
 #[test]
