@@ -12,7 +12,9 @@ use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::action::ActionSpec;
 use dexbridge::train::bc::{train_bc, BcRun};
 use dexbridge::train::config::{load_config, load_config_over};
-use dexbridge::train::demos::{from_expert, load_hdf5, DemoSet, DemoSource, Demos};
+use dexbridge::train::demos::{
+    from_expert, load_hdf5, resolve_filter_keys, DemoSet, DemoSource, Demos, FilterKeys,
+};
 use dexbridge::train::env::SimVecEnv;
 use dexbridge::train::log::LogRow;
 use dexbridge::train::ppo::{train_ppo, PpoRun};
@@ -188,6 +190,57 @@ fn bar_callback(bar: &indicatif::ProgressBar) -> impl FnMut(&LogRow, usize) + '_
     }
 }
 
+/// The command-line flags that select filter keys `train` and `valid`
+/// (empty = none asked for).
+fn key_flags(train: &str, valid: &str) -> String {
+    if valid.is_empty() {
+        format!("--train-key {train}")
+    } else {
+        format!("--train-key {train} --valid-key {valid}")
+    }
+}
+
+/// Checks the filter keys `train_key` / `valid_key` (empty = none) against
+/// those of `dataset` before loading it: when the defaults are missing and
+/// the dataset has exactly one `KEY_train`/`KEY_valid` pair, they become
+/// that pair (with a warning saying so); when a key is missing and the
+/// dataset has pairs, the error names the flags that select each.
+fn resolve_keys(
+    dataset: &std::path::Path,
+    train_key: &mut String,
+    valid_key: &mut String,
+) -> anyhow::Result<()> {
+    let ds = dexbridge_datasets::Dataset::open(dataset)
+        .with_context(|| format!("opening {}", dataset.display()))?;
+    let have: Vec<String> = ds.masks().keys().cloned().collect();
+    match resolve_filter_keys(&have, train_key, valid_key) {
+        FilterKeys::AsAsked => {}
+        FilterKeys::Only { train, valid } => {
+            tracing::warn!(
+                "{}: no filter key mask/{train_key}; using its only split ({})",
+                dataset.display(),
+                key_flags(&train, &valid)
+            );
+            *train_key = train;
+            *valid_key = valid;
+        }
+        FilterKeys::Choose { missing, pairs } => {
+            let ask_valid = !valid_key.is_empty();
+            let choices: Vec<String> = pairs
+                .iter()
+                .map(|(t, v)| key_flags(t, if ask_valid { v } else { "" }))
+                .collect();
+            anyhow::bail!(
+                "{}: no filter key mask/{missing} (have: {}); pass {}",
+                dataset.display(),
+                have.join(", "),
+                choices.join(", or ")
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Scripted-expert demos in memory: episodes 0..n, the last 20% for validation.
 fn expert_demos(task: TaskKind, keys: &[String], n: usize, seed: u64) -> anyhow::Result<Demos> {
     anyhow::ensure!(n >= 1, "--expert-episodes must be at least 1");
@@ -261,6 +314,9 @@ fn run_bc(a: BcArgs) -> anyhow::Result<()> {
         cfg.threads = v;
     }
     cfg.validate()?;
+    if let Some(d) = &a.dataset {
+        resolve_keys(d, &mut cfg.train_key, &mut cfg.valid_key)?;
+    }
     let demos = match (&a.dataset, a.expert_episodes) {
         (Some(d), _) => load_hdf5(
             d,
@@ -426,6 +482,9 @@ fn run_bc_ppo(a: BcPpoArgs) -> anyhow::Result<()> {
     }
     if let Some(v) = &a.train_key {
         cfg.train_key = v.clone();
+    }
+    if let Some(d) = &a.dataset {
+        resolve_keys(d, &mut cfg.train_key, &mut String::new())?;
     }
     let task = a.ppo.common.task;
     let mut demos = match (&a.dataset, a.expert_episodes) {

@@ -180,6 +180,84 @@ impl Demos {
 /// held the robot on.
 pub const HELD_FLAG: &str = "safety_hold";
 
+/// How the filter keys asked for fit those a dataset has: see
+/// [`resolve_filter_keys`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FilterKeys {
+    /// Use the keys asked for: they exist, or the dataset has no
+    /// `KEY_train`/`KEY_valid` pair to offer instead (loading then fails
+    /// naming the keys it has).
+    AsAsked,
+    /// The default keys were asked for, `mask/train` is missing and the
+    /// dataset has exactly one pair: use it.
+    Only {
+        /// Its training key, `KEY_train`.
+        train: String,
+        /// Its validation key, `KEY_valid` (empty when none was asked for).
+        valid: String,
+    },
+    /// A key asked for is missing; choose one of the dataset's pairs.
+    Choose {
+        /// The first key asked for that the dataset lacks.
+        missing: String,
+        /// Its `(KEY_train, KEY_valid)` pairs (`train`/`valid` included), in name order.
+        pairs: Vec<(String, String)>,
+    },
+}
+
+/// The default training filter key (`mask/train`).
+pub const DEFAULT_TRAIN_KEY: &str = "train";
+/// The default validation filter key (`mask/valid`).
+pub const DEFAULT_VALID_KEY: &str = "valid";
+
+/// Resolves the filter keys `train_key` and `valid_key` (empty = none)
+/// against the dataset's keys `available`. A pair is a `KEY_train` with
+/// its `KEY_valid` (as `dataset split --filter-key KEY` writes), or
+/// `train` with `valid`. When a key asked for is missing and the dataset
+/// has pairs, the defaults (`train`, with `valid` or none) are replaced by
+/// its only pair; any other request is answered with the pairs to choose
+/// from.
+pub fn resolve_filter_keys(available: &[String], train_key: &str, valid_key: &str) -> FilterKeys {
+    let has = |k: &str| available.iter().any(|a| a == k);
+    let missing = if !has(train_key) {
+        train_key
+    } else if !valid_key.is_empty() && !has(valid_key) {
+        valid_key
+    } else {
+        return FilterKeys::AsAsked;
+    };
+    let pairs: Vec<(String, String)> = available
+        .iter()
+        .filter_map(|k| {
+            let base = k.strip_suffix(DEFAULT_TRAIN_KEY)?;
+            if !(base.is_empty() || base.ends_with('_')) {
+                return None;
+            }
+            let valid = format!("{base}{DEFAULT_VALID_KEY}");
+            has(&valid).then(|| (k.clone(), valid))
+        })
+        .collect();
+    if pairs.is_empty() {
+        return FilterKeys::AsAsked;
+    }
+    let defaults =
+        train_key == DEFAULT_TRAIN_KEY && (valid_key == DEFAULT_VALID_KEY || valid_key.is_empty());
+    match pairs.as_slice() {
+        [(train, valid)] if defaults && missing == train_key => FilterKeys::Only {
+            train: train.clone(),
+            valid: if valid_key.is_empty() {
+                String::new()
+            } else {
+                valid.clone()
+            },
+        },
+        _ => FilterKeys::Choose {
+            missing: missing.to_string(),
+            pairs,
+        },
+    }
+}
+
 /// Loads the demos of filter keys `train_key` and `valid_key` (empty =
 /// none) from an HDF5 dataset, concatenating `obs/<key>` for `obs_keys` and
 /// reading the normalised `actions`. Steps flagged [`HELD_FLAG`] are left
@@ -376,6 +454,19 @@ pub fn write_expert_dataset(
     seed: u64,
     val_ratio: f64,
 ) -> Result<()> {
+    record_expert_dataset(path, spec, episodes, seed)?;
+    dexbridge_datasets::curation::split(path, val_ratio, seed, None)?;
+    Ok(())
+}
+
+/// Records `episodes` scripted-expert episodes into a new HDF5 dataset at
+/// `path`, as [`write_expert_dataset`] does, but writes no filter key.
+pub fn record_expert_dataset(
+    path: &Path,
+    spec: &TaskSpec,
+    episodes: usize,
+    seed: u64,
+) -> Result<()> {
     use crate::record::{env_args, EpisodeCollector};
     use dexbridge_datasets::{Recorder, Source};
     let mut env = Env::new(spec.clone(), URDF)?;
@@ -393,7 +484,74 @@ pub fn write_expert_dataset(
             rec.append(&ep)?;
         }
     }
-    drop(rec);
-    dexbridge_datasets::curation::split(path, val_ratio, seed, None)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn keys(k: &[&str]) -> Vec<String> {
+        k.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn filter_keys_resolve_to_the_only_pair_or_name_the_choices() {
+        let lift = keys(&["success", "success_train", "success_valid"]);
+        // The keys asked for exist.
+        let both = keys(&["train", "valid", "success_train", "success_valid"]);
+        assert_eq!(
+            resolve_filter_keys(&both, "train", "valid"),
+            FilterKeys::AsAsked
+        );
+        // The defaults, missing, with one pair: take it.
+        let only = FilterKeys::Only {
+            train: "success_train".into(),
+            valid: "success_valid".into(),
+        };
+        assert_eq!(resolve_filter_keys(&lift, "train", "valid"), only);
+        // BC-PPO asks for no validation key.
+        assert_eq!(
+            resolve_filter_keys(&lift, "train", ""),
+            FilterKeys::Only {
+                train: "success_train".into(),
+                valid: String::new(),
+            }
+        );
+        // A key the user named is never swapped for another.
+        let pair = vec![("success_train".to_string(), "success_valid".to_string())];
+        assert_eq!(
+            resolve_filter_keys(&lift, "mine", "valid"),
+            FilterKeys::Choose {
+                missing: "mine".into(),
+                pairs: pair.clone(),
+            }
+        );
+        assert_eq!(
+            resolve_filter_keys(&lift, "success_train", "valid"),
+            FilterKeys::Choose {
+                missing: "valid".into(),
+                pairs: pair,
+            }
+        );
+        // Several pairs: the choices, `train`/`valid` among them.
+        let many = keys(&[
+            "a_train", "a_valid", "b_train", "train", "valid", "xtrain", "xvalid",
+        ]);
+        assert_eq!(
+            resolve_filter_keys(&many, "nope", ""),
+            FilterKeys::Choose {
+                missing: "nope".into(),
+                pairs: vec![
+                    ("a_train".into(), "a_valid".into()),
+                    ("train".into(), "valid".into()),
+                ],
+            }
+        );
+        // No pair to offer: the loader's own error names what is there.
+        assert_eq!(
+            resolve_filter_keys(&keys(&["success"]), "train", "valid"),
+            FilterKeys::AsAsked
+        );
+    }
 }

@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::demos::write_expert_dataset;
+use dexbridge::train::demos::{record_expert_dataset, write_expert_dataset};
 
 use crate::common::{bin, fails, ok};
 
@@ -163,6 +163,67 @@ fn expert_and_teleop_json_share_evals_success_schema() {
         "--json",
     ]);
     assert_success_schema(&t, 1);
+}
+
+#[test]
+fn train_bc_takes_a_datasets_only_split_or_names_the_flags_to_pass() {
+    // What `make demo` writes: no mask/train, one success_train/valid pair.
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("lift.h5");
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = 80;
+    record_expert_dataset(&data, &spec, 3, 1).unwrap();
+    let masks = |pairs: &[(&str, &[&str])]| {
+        let owned: Vec<(String, Vec<String>)> = pairs
+            .iter()
+            .map(|(k, d)| (k.to_string(), d.iter().map(|s| s.to_string()).collect()))
+            .collect();
+        dexbridge_datasets::curation::write_masks(&data, &owned).unwrap();
+    };
+    masks(&[
+        ("success", &["demo_0", "demo_1", "demo_2"]),
+        ("success_train", &["demo_0", "demo_1"]),
+        ("success_valid", &["demo_2"]),
+    ]);
+    let cfg = dir.path().join("small.toml");
+    std::fs::write(&cfg, "hidden = [32, 32]\nepochs = 1\neval_every = 0\n").unwrap();
+    let run = dir.path().join("run");
+    let train = || {
+        bin()
+            .args(["train", "bc", "--task", "lift", "--dataset"])
+            .arg(&data)
+            .arg("--out")
+            .arg(&run)
+            .arg("--config")
+            .arg(&cfg)
+            .output()
+            .unwrap()
+    };
+    let out = train();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("--train-key success_train --valid-key success_valid"),
+        "says which split it took: {err}"
+    );
+    let side: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoints/last.json")).unwrap())
+            .unwrap();
+    assert_eq!(side["dataset"]["train_key"], "success_train");
+    assert_eq!(side["dataset"]["valid_key"], "success_valid");
+
+    // Two pairs: no guess, the flags for each.
+    masks(&[("other_train", &["demo_0"]), ("other_valid", &["demo_1"])]);
+    let out = train();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    for flags in [
+        "--train-key other_train --valid-key other_valid",
+        "--train-key success_train --valid-key success_valid",
+    ] {
+        assert!(err.contains(flags), "{flags}: {err}");
+    }
 }
 
 #[test]
