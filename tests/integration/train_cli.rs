@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::demos::write_expert_dataset;
+use dexbridge::train::demos::{record_expert_dataset, write_expert_dataset};
 
 use crate::common::{bin, fails, ok};
 
@@ -114,11 +114,116 @@ fn train_bc_then_eval_end_to_end() {
         v
     };
     let a = eval("7");
+    assert_success_schema(&a, 2);
     assert_eq!(a["success"]["episodes"], 2);
     assert!(a["success"]["ci_high"].as_f64().unwrap() > 0.0);
     assert!(a["failures"].is_object());
+    assert_eq!(
+        a["success_rate"], a["success"]["rate"],
+        "deprecated object kept"
+    );
     let b = eval("7");
     assert_eq!(a["episodes"], b["episodes"], "same seed, same episodes");
+}
+
+/// Asserts the success figures every `--json` report carries at its top
+/// level: `successes` of `episodes` run, `success_rate` = their ratio, and
+/// `success_ci95` = `[low, high]` around it.
+fn assert_success_schema(v: &serde_json::Value, episodes: u64) {
+    let successes = v["successes"].as_u64().expect("top-level successes");
+    let rate = v["success_rate"].as_f64().expect("top-level success_rate");
+    assert!(successes <= episodes, "{v}");
+    assert!(
+        (rate - successes as f64 / episodes as f64).abs() < 1e-12,
+        "{v}"
+    );
+    let ci = v["success_ci95"]
+        .as_array()
+        .expect("top-level success_ci95");
+    let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+    assert!(lo <= rate && rate <= hi && hi > 0.0, "{v}");
+}
+
+#[test]
+fn expert_and_teleop_json_share_evals_success_schema() {
+    // `eval --json` is checked by `train_bc_then_eval_end_to_end`.
+    let e = crate::common::json(&["expert", "--task", "lift", "--episodes", "1", "--json"]);
+    assert_success_schema(&e, 1);
+    assert_eq!(e["ci95"], e["success_ci95"], "deprecated alias kept");
+    let session = format!("test-schema-{}", std::process::id());
+    let t = crate::common::json(&[
+        "teleop",
+        "--task",
+        "lift",
+        "--episodes",
+        "1",
+        "--fast",
+        "--session",
+        &session,
+        "--json",
+    ]);
+    assert_success_schema(&t, 1);
+}
+
+#[test]
+fn train_bc_takes_a_datasets_only_split_or_names_the_flags_to_pass() {
+    // What `make demo` writes: no mask/train, one success_train/valid pair.
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("lift.h5");
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = 80;
+    record_expert_dataset(&data, &spec, 3, 1).unwrap();
+    let masks = |pairs: &[(&str, &[&str])]| {
+        let owned: Vec<(String, Vec<String>)> = pairs
+            .iter()
+            .map(|(k, d)| (k.to_string(), d.iter().map(|s| s.to_string()).collect()))
+            .collect();
+        dexbridge_datasets::curation::write_masks(&data, &owned).unwrap();
+    };
+    masks(&[
+        ("success", &["demo_0", "demo_1", "demo_2"]),
+        ("success_train", &["demo_0", "demo_1"]),
+        ("success_valid", &["demo_2"]),
+    ]);
+    let cfg = dir.path().join("small.toml");
+    std::fs::write(&cfg, "hidden = [32, 32]\nepochs = 1\neval_every = 0\n").unwrap();
+    let run = dir.path().join("run");
+    let train = || {
+        bin()
+            .args(["train", "bc", "--task", "lift", "--dataset"])
+            .arg(&data)
+            .arg("--out")
+            .arg(&run)
+            .arg("--config")
+            .arg(&cfg)
+            .output()
+            .unwrap()
+    };
+    let out = train();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("--train-key success_train --valid-key success_valid"),
+        "says which split it took: {err}"
+    );
+    let side: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoints/last.json")).unwrap())
+            .unwrap();
+    assert_eq!(side["dataset"]["train_key"], "success_train");
+    assert_eq!(side["dataset"]["valid_key"], "success_valid");
+
+    // Two pairs: no guess, the flags for each.
+    masks(&[("other_train", &["demo_0"]), ("other_valid", &["demo_1"])]);
+    let out = train();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    for flags in [
+        "--train-key other_train --valid-key other_valid",
+        "--train-key success_train --valid-key success_valid",
+    ] {
+        assert!(err.contains(flags), "{flags}: {err}");
+    }
 }
 
 #[test]
