@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::teleop::console;
 use dexbridge::teleop::session::{run_session, SessionReport};
 use dexbridge::teleop::stages;
 use dexbridge::teleop::{
@@ -301,10 +302,10 @@ pub fn session_config(
     })
 }
 
-/// The session's controls: Ctrl-C stops it; on a terminal, `c` + Enter
-/// re-calibrates the wrist; `watch_peers` when the stages are separate
-/// processes.
-fn session_control(watch_peers: bool) -> Result<Arc<SessionControl>> {
+/// The session's controls: Ctrl-C stops it; `watch_peers` when the stages
+/// are separate processes. Without the operator console (`line_keys`), on a
+/// terminal `c` + Enter re-calibrates the wrist.
+fn session_control(watch_peers: bool, line_keys: bool) -> Result<Arc<SessionControl>> {
     let control = Arc::new(SessionControl {
         watch_peers,
         ..SessionControl::default()
@@ -317,7 +318,7 @@ fn session_control(watch_peers: bool) -> Result<Arc<SessionControl>> {
         eprintln!("stopping: finishing the session (Ctrl-C again to abort)");
     })
     .context("installing the Ctrl-C handler")?;
-    if std::io::stdin().is_terminal() {
+    if line_keys && std::io::stdin().is_terminal() {
         eprintln!("type c + Enter to re-calibrate the wrist (hand still, where the robot is)");
         let c = control.clone();
         std::thread::spawn(move || {
@@ -332,11 +333,18 @@ fn session_control(watch_peers: bool) -> Result<Arc<SessionControl>> {
     Ok(control)
 }
 
-/// Runs `dexbridge teleop`.
+/// Runs `dexbridge teleop`: on a live session's terminal, under the
+/// operator console.
 pub fn run_teleop(args: TeleopArgs) -> Result<()> {
     let cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
-    let control = session_control(false)?;
-    let report = run_session(&cfg, &control)?;
+    // The console is for a person at a live session's terminal; piped or
+    // JSON output and --fast runs keep plain lines.
+    let show_console = !args.output.json && !cfg.fast && console::on_a_terminal();
+    let control = session_control(false, !show_console)?;
+    let report = match show_console {
+        true => console::run(&cfg, &control, || run_session(&cfg, &control))??,
+        false => run_session(&cfg, &control)?,
+    };
     if args.output.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -352,7 +360,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
         bail!("--out and --mcap belong to the recorder stage");
     }
     let cfg = session_config(&args.session, out.out, out.mcap)?;
-    let control = session_control(true)?;
+    let control = session_control(true, true)?;
     let stop = &*control;
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {
         tracing::info!("cleaned the shared-memory resources of {n} dead nodes");

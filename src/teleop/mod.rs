@@ -2,7 +2,9 @@
 //! recorder, each stage a loop on iceoryx2 services ([`stages`]), run as
 //! threads of one process ([`session::run_session`], `dexbridge teleop`) or
 //! as separate processes (`dexbridge node <stage>`), plus the virtual
-//! operator that stands in for a person ([`operator`]).
+//! operator that stands in for a person ([`operator`]), the status the
+//! stages share while they run ([`live`]) and the operator console that
+//! shows it in the terminal ([`console`]).
 //!
 //! Two clocks: in a live session every stage runs on the monotonic clock and
 //! the simulator keeps 100 Hz on absolute deadlines, using the newest
@@ -12,6 +14,8 @@
 //! tick, and the simulator steps once the tick has come through the
 //! retargeter, so a session is deterministic for a seed.
 
+pub mod console;
+pub mod live;
 pub mod operator;
 pub mod session;
 pub mod stages;
@@ -29,7 +33,7 @@ use dexbridge_bridge::hold::HoldMode;
 pub use operator::{OperatorConfig, VirtualOperator, DEFAULT_TREMOR_M};
 
 /// Requests to a running session, shared by its stage threads (and set
-/// from a signal handler or the terminal).
+/// from a signal handler or the terminal), and the status they report back.
 #[derive(Debug, Default)]
 pub struct SessionControl {
     /// End the session: the episode in progress is discarded.
@@ -37,6 +41,14 @@ pub struct SessionControl {
     /// Re-calibrate the wrist on the next live frame: the operator's hand
     /// then maps to the robot's current pose.
     pub recalibrate: AtomicBool,
+    /// Paused while set: the safety gate holds the robot and the simulator
+    /// keeps stepping (the episode's time runs on).
+    pub pause: AtomicBool,
+    /// Abandon the episode in progress (it is not recorded) and start it
+    /// again: same scene (seed), the next episode number.
+    pub restart_episode: AtomicBool,
+    /// What the stages report while the session runs (the console shows it).
+    pub live: live::LiveStatus,
     /// The stages are separate processes (`dexbridge node`): each watches
     /// for another's process dying.
     pub watch_peers: bool,

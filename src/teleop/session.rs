@@ -54,6 +54,8 @@ pub struct SessionReport {
     pub recovering_steps: u64,
     /// Steps more than a period late.
     pub overruns: u64,
+    /// Episodes the operator abandoned and started again (not recorded).
+    pub restarts: u64,
     /// Tool poses IK could not reach.
     pub ik_failures: u64,
     /// Wrist calibrations taken (one per episode, plus re-calibrations).
@@ -118,6 +120,7 @@ impl SessionReport {
             hold_steps: sim.hold_steps,
             recovering_steps: sim.recovering_steps,
             overruns: sim.overruns,
+            restarts: sim.restarts,
             ik_failures: retarget.retarget.ik_failures,
             calibrations: retarget.retarget.calibrations,
             ended_early: sim.ended_early,
@@ -181,6 +184,12 @@ wrist jump {}, duplicate {}, out of order {}, oversized {}, future {}, time-base
             s.push_str(&format!(
                 "physics diverged in {} episodes (recorded as failures, tagged failure:diverged)\n",
                 self.diverged
+            ));
+        }
+        if self.restarts > 0 {
+            s.push_str(&format!(
+                "{} episodes restarted by the operator (not recorded)\n",
+                self.restarts
             ));
         }
         if let Some(why) = &self.ended_early {

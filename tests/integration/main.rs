@@ -13,6 +13,7 @@ mod dataset_tui_tmux;
 mod robot_cli;
 mod sim_env;
 mod teleop;
+mod teleop_console;
 mod teleop_faults;
 mod train_cli;
 mod train_core;

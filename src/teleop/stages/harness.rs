@@ -1,5 +1,6 @@
 //! What every stage loop shares: its iceoryx2 node, the thread's scheduling,
-//! the session's stop and re-calibration requests, typed ports that number,
+//! the session's requests (stop, re-calibrate, pause, restart) and live
+//! status, typed ports that number,
 //! stamp, time and check the messages crossing them (a message that fails
 //! [`dexbridge_bridge::shm::check`] is dropped and counted), the watch on
 //! the other stages' processes, and the stage's latency histograms.
@@ -15,6 +16,7 @@ use dexbridge_bridge::shm::{
     Fault, FaultCounts, PipelineMsg, Publisher, ShmNode, Subscriber, Topic,
 };
 
+use crate::teleop::live::LiveStatus;
 use crate::teleop::{SessionConfig, SessionControl};
 
 /// How often a stage of a multi-process session looks at the other stages'
@@ -56,6 +58,8 @@ pub(super) enum Flow {
     Continue,
     /// The session ended.
     End,
+    /// Start the episode in progress again (the operator asked).
+    Restart,
 }
 
 /// One stage's share of a session: its configuration, node and requests,
@@ -173,6 +177,22 @@ impl<'a> Harness<'a> {
     /// the request).
     pub fn take_recalibration_request(&self) -> bool {
         self.control.recalibrate.swap(false, Ordering::Relaxed)
+    }
+
+    /// Whether the operator paused the session (the robot holds).
+    pub fn paused(&self) -> bool {
+        self.control.pause.load(Ordering::Relaxed)
+    }
+
+    /// Whether a restart of the episode was asked for since the last call
+    /// (taking the request).
+    pub fn take_restart_request(&self) -> bool {
+        self.control.restart_episode.swap(false, Ordering::Relaxed)
+    }
+
+    /// The session's live status, which the stage keeps up to date.
+    pub fn live(&self) -> &'a LiveStatus {
+        &self.control.live
     }
 
     /// A subscription to `topic`; `hop` names the latency interval from a

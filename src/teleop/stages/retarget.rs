@@ -131,6 +131,7 @@ impl<'a> RetargetStage<'a> {
                 continue;
             };
             let flags = self.command_flags(&f);
+            self.share_calibration();
             source_ended = self.publish_command(f, flags)? == Flow::End;
         }
         Ok(())
@@ -235,10 +236,19 @@ impl<'a> RetargetStage<'a> {
     fn recalibrate_if_asked(&mut self, hand: &Hand, f: &FrameMsg) {
         if self.calibrated() && self.h.take_recalibration_request() {
             match self.rt.calibrate(hand, &self.robot, f.capture_time_s) {
-                Ok(()) => tracing::info!("re-calibrated on frame {}", f.source_seq),
+                Ok(()) => {
+                    tracing::info!("re-calibrated on frame {}", f.source_seq);
+                    self.h.live().recalibrated();
+                }
                 Err(e) => tracing::warn!("no re-calibration on frame {}: {e}", f.source_seq),
             }
         }
+    }
+
+    /// Shares the wrist calibration's status with the console.
+    fn share_calibration(&self) {
+        let calibrations = self.rt.stats().calibrations;
+        self.h.live().calibration(self.calibrated(), calibrations);
     }
 
     /// Retargets `hand`, keeping the previous targets when it fails.
@@ -268,6 +278,10 @@ impl<'a> RetargetStage<'a> {
                 f.received_ns,
                 sent.published_ns,
             );
+            self.h
+                .live()
+                .frame_to_command
+                .push(f.received_ns, sent.published_ns);
         }
         Ok(if flags.contains(CommandFlags::END) {
             Flow::End

@@ -4,7 +4,10 @@
 //! newest command it has; in paced replay (`--fast`) it steps once the
 //! source's tick for the previous step came through the retargeter. Every
 //! command passes the first-order hold and the safety gate before the
-//! simulator applies it.
+//! simulator applies it. While the operator pauses the session the gate
+//! holds the robot; an episode the operator restarts is abandoned (a reset
+//! interrupts it, so it is not recorded) and reset again with the same seed
+//! under the next episode number.
 
 mod clock;
 mod commands;
@@ -67,6 +70,8 @@ pub struct SimReport {
     pub recovering_steps: u64,
     /// Steps that started more than a period late.
     pub overruns: u64,
+    /// Episodes the operator abandoned and started again (not recorded).
+    pub restarts: u64,
     /// An episode in progress when the session ended, discarded.
     pub discarded_episode: bool,
     /// Why the session ended early, if it did.
@@ -148,9 +153,18 @@ impl<'a> SimStage<'a> {
     /// publishes the end of the session.
     fn run(&mut self) -> Result<()> {
         self.clock.start();
-        for index in 0..self.h.cfg.episodes as u64 {
-            let mut episode = self.reset_episode(index)?;
-            if self.run_episode(&mut episode)? == Flow::End {
+        let mut index = 0;
+        for slot in 0..self.h.cfg.episodes as u64 {
+            let flow = loop {
+                let mut episode = self.reset_episode(index, slot)?;
+                index += 1;
+                let flow = self.run_episode(&mut episode)?;
+                if flow != Flow::Restart || self.stream.source_ended {
+                    break flow;
+                }
+                self.abandon(&episode);
+            };
+            if flow == Flow::End {
                 self.report.ended_early = Some("interrupted".into());
                 self.report.discarded_episode = true;
                 break;
@@ -164,6 +178,18 @@ impl<'a> SimStage<'a> {
             }
         }
         self.publish_end()
+    }
+
+    /// Abandons episode `ep`, which the operator restarts: the reset that
+    /// follows interrupts it, so the recorder drops it.
+    fn abandon(&mut self, ep: &Episode) {
+        tracing::info!(
+            "episode {}: abandoned by the operator, starting it again",
+            ep.index
+        );
+        self.stream.forget_episode();
+        self.report.restarts += 1;
+        self.h.live().episode_restarted();
     }
 
     /// Publishes the end of the session.
@@ -194,11 +220,14 @@ impl<'a> SimStage<'a> {
     }
 
     /// Steps episode `ep` until it is done; [`Flow::End`] when a stop
-    /// interrupted it.
+    /// interrupted it, [`Flow::Restart`] when the operator restarts it.
     fn run_episode(&mut self, ep: &mut Episode) -> Result<Flow> {
         loop {
             if self.await_step_moment(ep.index)? == Flow::End {
                 return Ok(Flow::End);
+            }
+            if self.h.take_restart_request() {
+                return Ok(Flow::Restart);
             }
             let start = self.start_step();
             let action = self.safe_action(ep);
@@ -219,15 +248,18 @@ impl<'a> SimStage<'a> {
                 }
                 Err(e) => return Err(e).context("stepping the simulator"),
             };
+            self.share_progress(ep);
             if done {
                 return Ok(Flow::Continue);
             }
         }
     }
 
-    /// Resets the simulator for episode `index` and publishes the reset.
-    fn reset_episode(&mut self, index: u64) -> Result<Episode> {
-        let (episode, reset) = Episode::reset(&mut self.env, self.h.cfg, self.limits, index)?;
+    /// Resets the simulator for episode number `index`, the session's
+    /// episode `slot`, and publishes the reset.
+    fn reset_episode(&mut self, index: u64, slot: u64) -> Result<Episode> {
+        let (episode, reset) = Episode::reset(&mut self.env, self.h.cfg, self.limits, index, slot)?;
+        self.h.live().episode_started(slot);
         self.steps.send(StepMsg {
             sim_time_s: self.clock.sim_time,
             session_time_s: self.clock.session_time(),
@@ -285,17 +317,20 @@ impl<'a> SimStage<'a> {
         }
         let start = self.clock.sleep_to_deadline();
         self.h.record("loop.jitter", self.clock.deadline, start);
+        self.h.live().loop_jitter.push(self.clock.deadline, start);
         if self.clock.overran(start) {
             self.report.overruns += 1;
         }
         start
     }
 
-    /// The joint targets to apply now: the held command through the safety gate.
+    /// The joint targets to apply now: the held command through the safety
+    /// gate (none while the operator paused the session: the gate holds).
     fn safe_action(&mut self, ep: &mut Episode) -> [f32; ACTION_DIM] {
         let held = self
             .stream
-            .held(ep.index, self.clock.session_time(), self.h.cfg.hold);
+            .held(ep.index, self.clock.session_time(), self.h.cfg.hold)
+            .filter(|_| !self.h.paused());
         ep.safe_action(held.as_ref().map(|(targets, age_s, stale)| CommandView {
             targets,
             age_s: *age_s,
@@ -357,6 +392,13 @@ impl<'a> SimStage<'a> {
             );
         }
         self.h.record("sim.step_compute", start, applied_ns);
+    }
+
+    /// Shares the session's progress after a step of `ep` with the console.
+    fn share_progress(&self, ep: &Episode) {
+        let (r, live) = (&self.report, self.h.live());
+        live.step_taken(ep.gate_state(), r.hold_steps, r.recovering_steps);
+        live.episodes_finished(r.episodes, r.successes);
     }
 
     fn finish(mut self) -> SimReport {

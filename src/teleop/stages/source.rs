@@ -224,7 +224,16 @@ impl<'a> SourceStage<'a> {
                 }
             }
         }
+        self.share_counts();
         Ok(())
+    }
+
+    /// Shares the frames accepted and dropped so far with the console.
+    fn share_counts(&self) {
+        let stats = self.validator.stats();
+        let mut dropped = stats.dropped;
+        dropped.merge(&self.src.decode_drops());
+        self.h.live().frames(stats.accepted, &dropped);
     }
 
     /// Publishes a clock signal (a tick or the end) at session time `now_s`.

@@ -25,15 +25,18 @@ pub(super) struct Episode {
 }
 
 impl Episode {
-    /// Resets `env` for episode `index` of the session; returns the episode
-    /// and its reset message.
+    /// Resets `env` for episode number `index` of the session, in its
+    /// episode `slot` (the seed derives from the slot: an episode started
+    /// again keeps its scene under a new number); returns the episode and
+    /// its reset message.
     pub fn reset(
         env: &mut Env,
         cfg: &SessionConfig,
         limits: [(f32, f32); ACTION_DIM],
         index: u64,
+        slot: u64,
     ) -> Result<(Episode, StepMsg)> {
-        let seed = episode_seed(cfg.seed, index as usize);
+        let seed = episode_seed(cfg.seed, slot as usize);
         let obs = env.reset(seed)?;
         let episode = Episode {
             index,
@@ -51,6 +54,11 @@ impl Episode {
     /// gate: the joint targets to apply now.
     pub fn safe_action(&mut self, command: Option<CommandView<'_>>) -> [f32; ACTION_DIM] {
         self.gate.step(command, CONTROL_DT)
+    }
+
+    /// The safety gate's state after the last [`Episode::safe_action`].
+    pub fn gate_state(&self) -> GateState {
+        self.gate.state()
     }
 
     /// Applies `action` to `env` (with the episode's DART noise); returns
