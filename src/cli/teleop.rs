@@ -12,7 +12,7 @@ use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::teleop::console;
 use dexbridge::teleop::session::{run_session, SessionReport};
 use dexbridge::teleop::stages;
-use dexbridge::teleop::stages::view::{ViewAddr, DEFAULT_VIEW};
+use dexbridge::teleop::stages::view::ViewAddr;
 use dexbridge::teleop::{
     OperatorConfig, SessionConfig, SessionControl, SourceSpec, DEFAULT_TREMOR_M,
 };
@@ -192,10 +192,12 @@ pub struct OutputArgs {
 #[derive(Debug, Clone, clap::Args)]
 pub struct ViewArgs {
     /// Serve the live 3D view at [HOST:]PORT (Foxglove app: Open connection →
-    /// Foxglove WebSocket). A host other than 127.0.0.1 shows the session to
-    /// everyone on that network: bind one only on a network you trust.
-    #[arg(long, value_name = "[HOST:]PORT", default_value = DEFAULT_VIEW)]
-    pub view: String,
+    /// Foxglove WebSocket); by default at 127.0.0.1:8765, or the next free
+    /// port of the following ones when another session holds it. A host
+    /// other than 127.0.0.1 shows the session to everyone on that network:
+    /// bind one only on a network you trust.
+    #[arg(long, value_name = "[HOST:]PORT")]
+    pub view: Option<String>,
     /// Run without the live view.
     #[arg(long)]
     pub no_view: bool,
@@ -207,9 +209,10 @@ impl ViewArgs {
         if self.no_view {
             return Ok(None);
         }
-        Ok(Some(
-            ViewAddr::parse(&self.view).map_err(anyhow::Error::msg)?,
-        ))
+        Ok(Some(match &self.view {
+            Some(v) => ViewAddr::parse(v).map_err(anyhow::Error::msg)?,
+            None => ViewAddr::default_local(),
+        }))
     }
 }
 

@@ -41,6 +41,10 @@ use crate::teleop::{SessionConfig, SessionControl};
 /// Where the view listens by default: this machine only.
 pub const DEFAULT_VIEW: &str = "127.0.0.1:8765";
 
+/// By default, how many ports after [`DEFAULT_VIEW`]'s are tried when it is
+/// taken (several sessions side by side).
+pub const DEFAULT_VIEW_FALLBACKS: u16 = 19;
+
 /// The most updates a second the view sends.
 pub const MAX_RATE_HZ: f64 = 50.0;
 
@@ -70,10 +74,21 @@ pub struct ViewAddr {
     pub host: String,
     /// TCP port (0: any free port).
     pub port: u16,
+    /// How many of the following ports are tried when `port` is taken.
+    pub fallbacks: u16,
 }
 
 impl ViewAddr {
-    /// Parses `PORT` or `HOST:PORT`.
+    /// [`DEFAULT_VIEW`], with [`DEFAULT_VIEW_FALLBACKS`].
+    pub fn default_local() -> Self {
+        ViewAddr {
+            host: "127.0.0.1".into(),
+            port: 8765,
+            fallbacks: DEFAULT_VIEW_FALLBACKS,
+        }
+    }
+
+    /// Parses `PORT` or `HOST:PORT` (no fallback port).
     pub fn parse(s: &str) -> Result<Self, String> {
         let (host, port) = match s.rsplit_once(':') {
             Some((h, p)) => (h.to_string(), p),
@@ -85,7 +100,11 @@ impl ViewAddr {
         if host.is_empty() {
             return Err(format!("--view `{s}`: empty host"));
         }
-        Ok(ViewAddr { host, port })
+        Ok(ViewAddr {
+            host,
+            port,
+            fallbacks: 0,
+        })
     }
 }
 
@@ -142,19 +161,35 @@ impl Viewer {
         let link_names: Vec<String> = model.links().iter().map(|l| l.name.clone()).collect();
         let palm = link_names.iter().position(|n| n == "palm").unwrap_or(0);
         let context = Context::new();
-        let server = WebSocketServer::new()
-            .name("dexbridge")
-            .context(&context)
-            .bind(addr.host.clone(), addr.port)
-            .fetch_asset_handler_blocking_fn(|_client, uri: String| {
-                if uri == URDF_URI {
-                    Ok(URDF.as_bytes())
-                } else {
-                    Err(format!("no asset `{uri}` (the robot is at {URDF_URI})"))
+        let last = addr.port.saturating_add(addr.fallbacks);
+        let mut port = addr.port;
+        let server = loop {
+            let started = WebSocketServer::new()
+                .name("dexbridge")
+                .context(&context)
+                .bind(addr.host.clone(), port)
+                .fetch_asset_handler_blocking_fn(|_client, uri: String| {
+                    if uri == URDF_URI {
+                        Ok(URDF.as_bytes())
+                    } else {
+                        Err(format!("no asset `{uri}` (the robot is at {URDF_URI})"))
+                    }
+                })
+                .start_blocking();
+            match started {
+                Ok(s) => break s,
+                Err(_) if port < last => port += 1,
+                Err(e) => {
+                    let ports = match addr.fallbacks {
+                        0 => format!("{}", addr.port),
+                        _ => format!("{}-{last}", addr.port),
+                    };
+                    return Err(e).with_context(|| {
+                        format!("live view: cannot listen on {}:{ports}", addr.host)
+                    });
                 }
-            })
-            .start_blocking()
-            .with_context(|| format!("live view: cannot listen on {}:{}", addr.host, addr.port))?;
+            }
+        };
         Ok(Viewer {
             tf: context.channel_builder("/tf").build(),
             scene: context.channel_builder("/scene").build(),
@@ -469,12 +504,11 @@ mod tests {
         assert_eq!((a.host.as_str(), a.port), ("0.0.0.0", 8765));
         assert!(ViewAddr::parse("x").is_err());
         assert!(ViewAddr::parse(":80").is_err());
+        let d = ViewAddr::default_local();
         assert_eq!(
-            ViewAddr::parse(DEFAULT_VIEW).expect("default"),
-            ViewAddr {
-                host: "127.0.0.1".into(),
-                port: 8765
-            }
+            ViewAddr::parse(DEFAULT_VIEW).map(|a| (a.host, a.port)),
+            Ok((d.host, d.port))
         );
+        assert_eq!(d.fallbacks, DEFAULT_VIEW_FALLBACKS);
     }
 }
