@@ -80,7 +80,7 @@ def render(f: dict, meta: dict) -> str:
             "| hostile shared-memory messages (another process publishing NaN, unknown-flag and "
             f"future-stamped frames and commands into a session) | {h['sent']:,} sent | "
             f"{r['non_finite']:,} non-finite, {r['unknown']:,} unknown, {r['future']:,} future dropped; "
-            f"episode solved: {h['solved']} | no panic, the session unaffected | "
+            f"episode solved: {'yes' if h['solved'] else 'no'} | no panic, the session unaffected | "
             f"{'**met**' if h['solved'] else '**not met**'} |"
         )
     for key, what, outcome in [

@@ -482,33 +482,14 @@ impl Write for LogWriter {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{TaskKind, TaskSpec};
-    use crate::teleop::{OperatorConfig, SourceSpec};
-    use dexbridge_bridge::tracking::{DropCounts, Side};
+    use crate::sim::TaskKind;
+    use dexbridge_bridge::tracking::DropCounts;
     use ratatui::backend::TestBackend;
     use ratatui::Terminal;
 
     fn config(episodes: usize) -> SessionConfig {
-        SessionConfig {
-            session: "console-test".into(),
-            spec: TaskSpec::new(TaskKind::Lift),
-            episodes,
-            seed: 0,
-            fast: false,
-            source: SourceSpec::Synthetic,
-            side: Side::Right,
-            operator: OperatorConfig::default(),
-            retarget: dexbridge_bridge::retarget::RetargetConfig::embedded().expect("map"),
-            method: dexbridge_bridge::retarget::FingerMethod::Linear,
-            validator: Default::default(),
-            safety: Default::default(),
-            out: None,
-            mcap: None,
-            rt_priority: 0,
-            action_noise: Default::default(),
-            hold: Default::default(),
-            view: None,
-        }
+        SessionConfig::virtual_operator("console-test", TaskKind::Lift, episodes, 0)
+            .expect("the embedded retargeting map")
     }
 
     fn screen(console: &Console, s: &LiveSnapshot, logs: &[String]) -> String {

@@ -160,3 +160,36 @@ pub struct SessionConfig {
     /// Where the live 3D view listens, when there is one ([`stages::view`]).
     pub view: Option<stages::view::ViewAddr>,
 }
+
+impl SessionConfig {
+    /// A live session of the virtual operator on `task` in shared-memory
+    /// session `session`, every other setting at its default: the right
+    /// hand, the embedded retargeting map, no dataset, log or view.
+    pub fn virtual_operator(
+        session: &str,
+        task: crate::sim::TaskKind,
+        episodes: usize,
+        seed: u64,
+    ) -> Result<Self, dexbridge_bridge::retarget::RetargetError> {
+        Ok(SessionConfig {
+            session: session.to_string(),
+            spec: TaskSpec::new(task),
+            episodes,
+            seed,
+            fast: false,
+            source: SourceSpec::Synthetic,
+            side: Side::Right,
+            operator: OperatorConfig::default(),
+            retarget: RetargetConfig::embedded()?,
+            method: FingerMethod::Linear,
+            validator: ValidatorConfig::default(),
+            safety: SafetyConfig::default(),
+            out: None,
+            mcap: None,
+            rt_priority: 0,
+            action_noise: ActionNoise::default(),
+            hold: HoldMode::default(),
+            view: None,
+        })
+    }
+}

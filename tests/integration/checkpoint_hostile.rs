@@ -601,19 +601,6 @@ fn checkpoint_every_state_a_crashed_save_leaves_loads_as_old_or_new() {
     assert_eq!(loaded(d), (new.clone(), 2));
 }
 
-/// A tiny LCG, so a failing run replays from its printed seed.
-struct Lcg(u64);
-
-impl Lcg {
-    fn below(&mut self, n: u64) -> u64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 33) % n
-    }
-}
-
 /// Names of the checkpoints in `dir` with a committed sidecar, and of
 /// those with only temporaries or data files (a first save cut short).
 fn checkpoint_names(dir: &Path) -> (BTreeSet<String>, BTreeSet<String>) {
@@ -686,17 +673,9 @@ fn checkpoint_kill9_during_saves_leaves_loadable_checkpoints_and_resumes() {
     .unwrap();
     let out = dir.path().join("run");
     let ck = out.join("checkpoints");
-    let seed = std::env::var("DEXBRIDGE_CRASH_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_nanos() as u64)
-                .unwrap_or(1)
-        });
+    let seed = crate::common::crash_seed();
     eprintln!("checkpoint kill -9 seed {seed} (set DEXBRIDGE_CRASH_SEED to replay)");
-    let mut rng = Lcg(seed);
+    let mut rng = crate::common::Lcg(seed);
     // 20 by default, so the suite stays quick; more for a stress run.
     let kills: usize = std::env::var("DEXBRIDGE_CRASH_KILLS")
         .ok()

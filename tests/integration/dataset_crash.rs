@@ -44,33 +44,13 @@ fn info_episodes(p: &Path) -> u64 {
     j["episodes"].as_u64().unwrap()
 }
 
-/// Tiny LCG so that a failure can be replayed from the printed seed.
-struct Lcg(u64);
-impl Lcg {
-    fn below(&mut self, n: u64) -> u64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 33) % n
-    }
-}
-
 #[test]
 fn dataset_kill9_recorder_never_loses_completed_episodes() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("rec.h5");
-    let seed = std::env::var("DEXBRIDGE_CRASH_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_nanos() as u64)
-                .unwrap_or(1)
-        });
+    let seed = crate::common::crash_seed();
     eprintln!("crash test seed {seed} (set DEXBRIDGE_CRASH_SEED to replay)");
-    let mut rng = Lcg(seed);
+    let mut rng = crate::common::Lcg(seed);
     let mut confirmed = 0u64; // episodes whose commit the recorder printed
     let mut verified = 0u64; // episodes compared against the generator
     let mut kills_mid_run = 0;

@@ -598,37 +598,11 @@ fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
     assert!(ds.has_key(demo, "tracking"));
 }
 
-/// An in-process `--fast` lift session of the virtual operator.
-fn lift_session(name: &str, episodes: usize) -> dexbridge::teleop::SessionConfig {
-    use dexbridge::sim::{TaskKind, TaskSpec};
-    use dexbridge::teleop::{OperatorConfig, SessionConfig, SourceSpec};
-    SessionConfig {
-        session: session(name),
-        spec: TaskSpec::new(TaskKind::Lift),
-        episodes,
-        seed: 1,
-        fast: true,
-        source: SourceSpec::Synthetic,
-        side: Side::Right,
-        operator: OperatorConfig::default(),
-        retarget: dexbridge_bridge::retarget::RetargetConfig::embedded().expect("map"),
-        method: dexbridge_bridge::retarget::FingerMethod::Linear,
-        validator: Default::default(),
-        safety: Default::default(),
-        out: None,
-        mcap: None,
-        rt_priority: 0,
-        action_noise: Default::default(),
-        hold: Default::default(),
-        view: None,
-    }
-}
-
 #[test]
 fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
     use dexbridge::teleop::{session::run_session, SessionControl};
     use std::sync::atomic::Ordering;
-    let cfg = lift_session("recal", 2);
+    let cfg = crate::common::lift_session("recal", 2);
     let control = SessionControl::default();
     // Asked before the session starts: taken on the first live frame after
     // the first calibration, then never again.
@@ -643,7 +617,7 @@ fn a_recalibration_request_recalibrates_once_and_the_task_still_succeeds() {
 fn an_episode_whose_physics_diverges_is_recorded_as_a_failure_and_the_session_goes_on() {
     use dexbridge::teleop::{session::run_session, SessionControl};
     let (_d, out) = tmp("diverged.h5");
-    let mut cfg = lift_session("diverged", 2);
+    let mut cfg = crate::common::lift_session("diverged", 2);
     // Any joint moving faster than 1 mrad/s counts as diverged: the first
     // motion of each episode ends it.
     cfg.spec.max_joint_speed = 1e-3;

@@ -8,41 +8,16 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use dexbridge::teleop::session::run_session;
-use dexbridge::teleop::{OperatorConfig, SessionConfig, SessionControl, SourceSpec};
+use dexbridge::teleop::SessionControl;
 
 /// A session name no other test (or run) uses.
 fn session(name: &str) -> String {
     format!("test-console-{name}-{}", std::process::id())
 }
 
-/// An in-process `--fast` lift session of the virtual operator.
-fn lift_session(name: &str, episodes: usize) -> SessionConfig {
-    use dexbridge::sim::{TaskKind, TaskSpec};
-    SessionConfig {
-        session: session(name),
-        spec: TaskSpec::new(TaskKind::Lift),
-        episodes,
-        seed: 1,
-        fast: true,
-        source: SourceSpec::Synthetic,
-        side: dexbridge_bridge::tracking::Side::Right,
-        operator: OperatorConfig::default(),
-        retarget: dexbridge_bridge::retarget::RetargetConfig::embedded().expect("map"),
-        method: dexbridge_bridge::retarget::FingerMethod::Linear,
-        validator: Default::default(),
-        safety: Default::default(),
-        out: None,
-        mcap: None,
-        rt_priority: 0,
-        action_noise: Default::default(),
-        hold: Default::default(),
-        view: None,
-    }
-}
-
 #[test]
 fn a_restarted_episode_is_not_recorded_and_runs_again_on_the_same_seed() {
-    let cfg = lift_session("restart", 2);
+    let cfg = crate::common::lift_session("restart", 2);
     let control = SessionControl::default();
     // Taken on the first step of the first episode.
     control.restart_episode.store(true, Ordering::Relaxed);
@@ -67,7 +42,7 @@ fn a_restarted_episode_is_not_recorded_and_runs_again_on_the_same_seed() {
 
 #[test]
 fn a_paused_session_holds_the_robot_on_every_step() {
-    let cfg = lift_session("pause", 1);
+    let cfg = crate::common::lift_session("pause", 1);
     let control = SessionControl::default();
     control.pause.store(true, Ordering::Relaxed);
     let r = run_session(&cfg, &control).expect("session");

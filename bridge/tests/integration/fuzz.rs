@@ -20,6 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 use crate::app_recording::{app_line, AppFrame, AppHand, Missing};
+use crate::common::mutate;
 
 /// Payloads per fuzzed stream.
 const STREAM_LEN: usize = 400;
@@ -102,21 +103,6 @@ fn app_json(f: &TrackingFrame) -> String {
     )
 }
 
-fn mutate(rng: &mut ChaCha8Rng, text: String) -> Vec<u8> {
-    let mut b = text.into_bytes();
-    for _ in 0..rng.random_range(1..6) {
-        let at = rng.random_range(0..b.len());
-        match rng.random_range(0..3) {
-            0 => b[at] = b"0123456789.-e,:[]{}\"x "[rng.random_range(0..22)],
-            1 => {
-                b.remove(at);
-            }
-            _ => b.insert(at, rng.random()),
-        }
-    }
-    b
-}
-
 /// What one fuzzed stream did.
 #[derive(Default)]
 struct Tally {
@@ -164,8 +150,8 @@ fn stream(seed: u64, v: &mut FrameValidator, tally: &mut Tally) {
                     let n = rng.random_range(0..2000);
                     (0..n).map(|_| rng.random()).collect()
                 }
-                Hostile::MutatedForwarderJson => mutate(&mut rng, write_frame(&good)),
-                Hostile::MutatedAppJson => mutate(&mut rng, app_json(&good)),
+                Hostile::MutatedForwarderJson => mutate(&mut rng, write_frame(&good).into_bytes()),
+                Hostile::MutatedAppJson => mutate(&mut rng, app_json(&good).into_bytes()),
                 Hostile::Oversized => {
                     let mut v: serde_json::Value =
                         serde_json::from_str(&write_frame(&good)).expect("own JSON");

@@ -164,17 +164,7 @@ fn mutated_json_never_panics_and_every_frame_is_accounted_for() {
     let mut validator = FrameValidator::default();
     let n = 3000;
     for i in 0..n {
-        let mut b = text.clone();
-        for _ in 0..rng.random_range(1..6) {
-            let at = rng.random_range(0..b.len());
-            match rng.random_range(0..3) {
-                0 => b[at] = b"0123456789.-e,:[]{}\"x "[rng.random_range(0..22)],
-                1 => {
-                    b.remove(at);
-                }
-                _ => b.insert(at, rng.random()),
-            }
-        }
+        let b = crate::common::mutate(&mut rng, text.clone());
         let s = String::from_utf8_lossy(&b);
         let _ = validator.push_decoded(parse_frame(&s, i));
     }

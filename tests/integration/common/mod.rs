@@ -111,3 +111,47 @@ pub fn python_with(module: &str) -> Option<PathBuf> {
     eprintln!("skipping: {msg}");
     None
 }
+
+/// An in-process `--fast` lift session of the virtual operator, seed 1,
+/// in a shared-memory session no other test uses.
+pub fn lift_session(name: &str, episodes: usize) -> dexbridge::teleop::SessionConfig {
+    let session = format!("test-{name}-{}", std::process::id());
+    dexbridge::teleop::SessionConfig {
+        fast: true,
+        ..dexbridge::teleop::SessionConfig::virtual_operator(
+            &session,
+            dexbridge::sim::TaskKind::Lift,
+            episodes,
+            1,
+        )
+        .expect("the embedded retargeting map")
+    }
+}
+
+/// The seed of a kill -9 test: `DEXBRIDGE_CRASH_SEED` to replay a run,
+/// else a new one from the clock (the test prints it).
+pub fn crash_seed() -> u64 {
+    std::env::var("DEXBRIDGE_CRASH_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(1)
+        })
+}
+
+/// A tiny seeded generator, so that a kill -9 run can be replayed from its seed.
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    /// The next number below `n`.
+    pub fn below(&mut self, n: u64) -> u64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 33) % n
+    }
+}

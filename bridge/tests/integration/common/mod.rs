@@ -27,3 +27,20 @@ pub fn python_with(module: &str) -> Option<PathBuf> {
     eprintln!("skipping: {msg}");
     None
 }
+
+/// `bytes` with 1 to 5 random edits: a byte replaced by one of JSON's
+/// characters, removed, or a random byte inserted.
+pub fn mutate(rng: &mut rand_chacha::ChaCha8Rng, mut b: Vec<u8>) -> Vec<u8> {
+    use rand::Rng;
+    for _ in 0..rng.random_range(1..6) {
+        let at = rng.random_range(0..b.len());
+        match rng.random_range(0..3) {
+            0 => b[at] = b"0123456789.-e,:[]{}\"x "[rng.random_range(0..22)],
+            1 => {
+                b.remove(at);
+            }
+            _ => b.insert(at, rng.random()),
+        }
+    }
+    b
+}
