@@ -70,6 +70,20 @@ fn end_quietly_on_a_closed_pipe(command: &cli::Command) {
 #[cfg(not(unix))]
 fn end_quietly_on_a_closed_pipe(_: &cli::Command) {}
 
+/// A file grown past the process's size limit (`ulimit -f`) is an error the
+/// writer reports and the recorder retries, as a full disk is, instead of
+/// SIGXFSZ killing the process with its unwritten episodes.
+#[cfg(unix)]
+fn report_file_size_limits_as_errors() {
+    // SAFETY: sets the disposition of one signal before any other thread exists.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
+}
+
+#[cfg(not(unix))]
+fn report_file_size_limits_as_errors() {}
+
 /// An error and its causes joined by ": ", each on one line, leaving out a
 /// cause whose text the message before it already ends with (errors that
 /// print their source themselves).
@@ -95,6 +109,7 @@ fn one_line(err: &anyhow::Error) -> String {
 
 fn main() -> std::process::ExitCode {
     keep_freed_memory_for_reuse();
+    report_file_size_limits_as_errors();
     leave_candle_elementwise_to_the_caller();
     let args = cli::Cli::parse();
     end_quietly_on_a_closed_pipe(&args.command);

@@ -256,22 +256,15 @@ struct Watched {
 impl Watched {
     fn start(args: &[&str]) -> Watched {
         use std::io::BufRead;
-        use std::os::unix::process::CommandExt;
 
-        let mut cmd = bin();
-        cmd.arg("-v")
+        // dexbridge itself turns SIGXFSZ into write errors.
+        let mut child = bin()
+            .arg("-v")
             .args(args)
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        // A file grown past the size limit is an error to the writer, not a signal.
-        // SAFETY: only an async-signal-safe call between fork and exec.
-        unsafe {
-            cmd.pre_exec(|| {
-                libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
-                Ok(())
-            });
-        }
-        let mut child = cmd.spawn().expect("spawn dexbridge");
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn dexbridge");
         let stderr = child.stderr.take().expect("stderr");
         let (tx, lines) = std::sync::mpsc::channel();
         let reader = std::thread::spawn(move || {
