@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result};
 use dexbridge_bridge::mcap_log::SceneSpec;
-use dexbridge_bridge::shm::{HandMsg, StepFlags, StepKind, StepMsg, Topic};
+use dexbridge_bridge::shm::{CommandFlags, HandMsg, StepFlags, StepKind, StepMsg, Topic};
 use dexbridge_bridge::tracking::y_up_to_z_up;
 use dexbridge_robot::joints::ACTION_DIM;
 use dexbridge_robot::kinematics::RobotModel;
@@ -336,14 +336,13 @@ pub fn run_view(
 fn status(s: &StepMsg) -> Status {
     let flags = s.flags();
     let cflags = s.command.flags();
-    let hand =
-        if s.command.seq == 0 || cflags.contains(dexbridge_bridge::shm::CommandFlags::HAND_LOST) {
-            "lost"
-        } else if cflags.hand_live() {
-            "live"
-        } else {
-            "frozen"
-        };
+    let hand = if s.command.seq == 0 || cflags.contains(CommandFlags::HAND_LOST) {
+        "lost"
+    } else if cflags.hand_live() {
+        "live"
+    } else {
+        "frozen"
+    };
     Status {
         episode: s.episode,
         step: s.step,
@@ -356,7 +355,7 @@ fn status(s: &StepMsg) -> Status {
         }
         .into(),
         hand: hand.into(),
-        calibrated: cflags.contains(dexbridge_bridge::shm::CommandFlags::CALIBRATED),
+        calibrated: cflags.contains(CommandFlags::CALIBRATED),
         done: flags.contains(StepFlags::DONE),
         success: flags.contains(StepFlags::SUCCESS),
         sim_time_s: s.sim_time_s,
