@@ -108,6 +108,9 @@ struct SimStage<'a> {
     report: SimReport,
     stream: CommandStream,
     clock: StepClock,
+    /// The stages that read the steps: [`STEP_READERS`], and the live view
+    /// when the session has one.
+    readers: Vec<&'static str>,
     /// Last, so the node outlives the ports.
     h: Harness<'a>,
 }
@@ -125,6 +128,10 @@ impl<'a> SimStage<'a> {
             report: SimReport::default(),
             stream: CommandStream::default(),
             clock: StepClock::new(h.cfg.fast),
+            readers: STEP_READERS
+                .into_iter()
+                .chain(h.cfg.view.is_some().then_some("view"))
+                .collect(),
             h,
         })
     }
@@ -133,12 +140,12 @@ impl<'a> SimStage<'a> {
     /// [`Flow::End`] when a stop is requested first.
     fn await_readers(&mut self) -> Result<Flow> {
         let waited = Instant::now();
-        while self.steps.subscriber_count() < self.readers().len() {
+        while self.steps.subscriber_count() < self.readers.len() {
             if !self.h.proceed()? {
                 return Ok(Flow::End);
             }
             if waited.elapsed() > STARTUP_TIMEOUT {
-                let readers = self.readers();
+                let readers = &self.readers;
                 bail!(
                     "session `{}`: only {} of the {} stages ({}) started within {}s",
                     self.h.cfg.session,
@@ -209,7 +216,7 @@ impl<'a> SimStage<'a> {
     /// [`STEP_READERS`] no longer reads the steps (it failed: the stages stay
     /// until the simulator ends the session).
     fn readers_present(&self) -> Result<()> {
-        let readers = self.readers();
+        let readers = &self.readers;
         if self.steps.subscriber_count() >= readers.len() {
             return Ok(());
         }
@@ -222,16 +229,6 @@ impl<'a> SimStage<'a> {
                 |r| format!("the {r} stage"),
             );
         Err(PeerLost::Left(gone).into())
-    }
-
-    /// The stages that read the steps: [`STEP_READERS`], and the live view
-    /// when the session has one.
-    fn readers(&self) -> Vec<&'static str> {
-        let mut r = STEP_READERS.to_vec();
-        if self.h.cfg.view.is_some() {
-            r.push("view");
-        }
-        r
     }
 
     /// Steps episode `ep` until it is done; [`Flow::End`] when a stop
