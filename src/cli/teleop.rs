@@ -10,7 +10,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::teleop::console;
-use dexbridge::teleop::session::{run_session, SessionReport};
+use dexbridge::teleop::session::{run_session, start_view, SessionReport};
 use dexbridge::teleop::stages;
 use dexbridge::teleop::stages::view::ViewAddr;
 use dexbridge::teleop::{
@@ -255,6 +255,10 @@ pub struct NodeArgs {
     /// Outputs (`--out` and `--mcap` belong to the recorder).
     #[command(flatten)]
     pub output: OutputArgs,
+    /// The sim stage only: serve the live 3D view at [HOST:]PORT (as
+    /// `teleop --view`; off unless asked for).
+    #[arg(long, value_name = "[HOST:]PORT")]
+    pub view: Option<String>,
 }
 
 /// The session configuration from the flags.
@@ -393,7 +397,14 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
     if (out.out.is_some() || out.mcap.is_some()) && args.stage != StageArg::Recorder {
         bail!("--out and --mcap belong to the recorder stage");
     }
-    let cfg = session_config(&args.session, out.out, out.mcap)?;
+    if args.view.is_some() && args.stage != StageArg::Sim {
+        bail!("--view belongs to the sim stage");
+    }
+    let mut cfg = session_config(&args.session, out.out, out.mcap)?;
+    cfg.view = match &args.view {
+        Some(v) => Some(ViewAddr::parse(v).map_err(anyhow::Error::msg)?),
+        None => None,
+    };
     let control = session_control(true, true)?;
     let stop = &*control;
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {
@@ -417,7 +428,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
             )
         }
         StageArg::Sim => {
-            let r = stages::run_sim(&cfg, stop).context("sim stage")?;
+            let r = run_sim_with_view(&cfg, stop)?;
             let text = format!(
                 "{} episodes, {} solved, {} steps",
                 r.episodes, r.successes, r.steps
@@ -439,4 +450,22 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
         print!("{text}");
     }
     Ok(())
+}
+
+/// The sim stage of `dexbridge node sim`, with the live view beside it in
+/// this process when `cfg` asks for one.
+fn run_sim_with_view(cfg: &SessionConfig, control: &SessionControl) -> Result<stages::SimReport> {
+    let (viewer, cfg) = start_view(cfg);
+    std::thread::scope(|s| {
+        let view = viewer.map(|v| s.spawn(|| stages::view::run_view(&cfg, control, v)));
+        let sim = stages::run_sim(&cfg, control).context("sim stage");
+        // The session is over whatever ended it: the view stops too.
+        control.stop.store(true, Ordering::Relaxed);
+        match view.map(|v| v.join()) {
+            Some(Ok(Err(e))) => tracing::warn!("view stage: {e:#}"),
+            Some(Err(_)) => tracing::warn!("view stage: its thread panicked"),
+            _ => {}
+        }
+        sim
+    })
 }

@@ -274,7 +274,7 @@ pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<Sess
 /// Starts the live view `cfg` asks for; a view that cannot start (its port
 /// taken by another session, say) is a warning, and the session runs
 /// without one.
-fn start_view(cfg: &SessionConfig) -> (Option<stages::view::Viewer>, SessionConfig) {
+pub fn start_view(cfg: &SessionConfig) -> (Option<stages::view::Viewer>, SessionConfig) {
     let mut cfg = cfg.clone();
     let Some(addr) = cfg.view.clone() else {
         return (None, cfg);

@@ -113,3 +113,48 @@ fn a_taken_view_port_is_a_warning_and_the_session_runs_without_a_view() {
     assert!(report["view"].is_null(), "{report}");
     assert_eq!(report["successes"], 1, "{report}");
 }
+
+#[test]
+fn node_sim_serves_the_view_of_a_multi_process_session() {
+    let Some(py) = python_with("websockets, google.protobuf") else {
+        return;
+    };
+    let port = free_port();
+    let session = format!("test-view-nodes-{}", std::process::id());
+    let node = |stage: &str, extra: &[&str]| {
+        bin()
+            .args([
+                "node",
+                stage,
+                "--task",
+                "lift",
+                "--episodes",
+                "2",
+                "--seed",
+                "3",
+            ])
+            .args(["--session", &session])
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn a node")
+    };
+    let port_s = port.to_string();
+    let children = [
+        node("recorder", &[]),
+        node("retarget", &[]),
+        node("source", &[]),
+        node("sim", &["--view", &port_s]),
+    ];
+    let v = client(&py, port, 2.0);
+    for c in children {
+        let o = c.wait_with_output().expect("a node ends");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert!(v["topics"]["/tf"]["count"].as_u64() > Some(20), "{v}");
+    assert_eq!(v["topics"]["/tf"]["last"]["transforms"], 36, "{v}");
+    assert_eq!(v["asset"]["links"], 36, "{v}");
+    let e = crate::common::fails_one_line(&["node", "source", "--task", "lift", "--view", "9"]);
+    assert!(e.contains("--view belongs to the sim stage"), "{e}");
+}
