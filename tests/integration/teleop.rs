@@ -329,26 +329,13 @@ fn a_tracking_stall_holds_the_robot_and_recovery_is_rate_limited() {
     }
 }
 
+/// A `--fast --json` node of a two-episode lift session `s`.
 fn node(stage: &str, s: &str, extra: &[&str]) -> Command {
-    let mut c = bin();
-    c.args([
-        "node",
-        stage,
-        "--task",
-        "lift",
-        "--episodes",
-        "2",
-        "--seed",
-        "3",
-        "--fast",
-        "--session",
-        s,
-        "--json",
-    ])
-    .args(extra)
-    .stdout(Stdio::piped())
-    .stderr(Stdio::piped());
-    c
+    let flags: Vec<&str> = ["--fast", "--json"]
+        .into_iter()
+        .chain(extra.iter().copied())
+        .collect();
+    crate::common::lift_node(stage, s, 2, &flags, true)
 }
 
 #[test]

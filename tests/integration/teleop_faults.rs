@@ -2,7 +2,7 @@
 //! shared-memory topics by another process, a stage process killed or
 //! stopped mid-session, and a recorder that cannot write.
 
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::common::bin;
@@ -117,16 +117,6 @@ fn feed_until_exit(mut child: Child, limit: Duration, mut feed: impl FnMut(usize
     child.wait_with_output().expect("output")
 }
 
-fn node(stage: &str, s: &str, extra: &[&str]) -> Command {
-    let mut c = bin();
-    c.args(["node", stage, "--task", "lift", "--episodes", "50"])
-        .args(["--seed", "3", "--fast", "--session", s])
-        .args(extra)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    c
-}
-
 /// How a stage leaves a running multi-process session.
 #[derive(Debug, Clone, Copy)]
 enum Leave {
@@ -152,7 +142,10 @@ fn session_losing(victim: &str, how: Leave) -> Vec<(String, bool, String, f64)> 
     ]
     .into_iter()
     .map(|(stage, extra)| {
-        let child = node(stage, &s, &extra).spawn().expect("spawn");
+        let flags: Vec<&str> = ["--fast"].into_iter().chain(extra).collect();
+        let child = crate::common::lift_node(stage, &s, 50, &flags, false)
+            .spawn()
+            .expect("spawn");
         (stage.to_string(), child)
     })
     .collect();

@@ -122,21 +122,7 @@ fn node_sim_serves_the_view_of_a_multi_process_session() {
     let port = free_port();
     let session = format!("test-view-nodes-{}", std::process::id());
     let node = |stage: &str, extra: &[&str]| {
-        bin()
-            .args([
-                "node",
-                stage,
-                "--task",
-                "lift",
-                "--episodes",
-                "2",
-                "--seed",
-                "3",
-            ])
-            .args(["--session", &session])
-            .args(extra)
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
+        crate::common::lift_node(stage, &session, 2, extra, false)
             .spawn()
             .expect("spawn a node")
     };

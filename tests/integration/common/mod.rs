@@ -155,3 +155,35 @@ impl Lcg {
         (self.0 >> 33) % n
     }
 }
+
+/// `dexbridge node STAGE` of a lift session (seed 3) in shared-memory
+/// session `session`, with `episodes` episodes and `extra` flags; stderr
+/// piped, stdout piped when `report` (the stage's JSON report), else dropped.
+pub fn lift_node(
+    stage: &str,
+    session: &str,
+    episodes: usize,
+    extra: &[&str],
+    report: bool,
+) -> Command {
+    let mut c = bin();
+    c.args([
+        "node",
+        stage,
+        "--task",
+        "lift",
+        "--seed",
+        "3",
+        "--session",
+        session,
+    ])
+    .args(["--episodes", &episodes.to_string()])
+    .args(extra)
+    .stdout(if report {
+        std::process::Stdio::piped()
+    } else {
+        std::process::Stdio::null()
+    })
+    .stderr(std::process::Stdio::piped());
+    c
+}
