@@ -4,9 +4,11 @@
 //! Tracking frames, their wire encodings and validation are in [`tracking`];
 //! where frames come from in [`source`]; retargeting onto the robot in
 //! [`retarget`]; the shared-memory services in [`shm`]; the safety hold in
-//! [`safety`]; latency statistics in [`latency`]; MCAP session logs in
+//! [`safety`]; latency statistics in [`latency`]; the channels a
+//! session publishes (Foxglove SDK) in [`channels`], its MCAP log in
 //! [`mcap_log`]; the monotonic clock in [`clock`].
 
+pub mod channels;
 pub mod clock;
 pub mod hold;
 pub mod latency;

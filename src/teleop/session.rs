@@ -279,7 +279,7 @@ pub fn start_view(cfg: &SessionConfig) -> (Option<stages::view::Viewer>, Session
     let Some(addr) = cfg.view.clone() else {
         return (None, cfg);
     };
-    match stages::view::Viewer::start(&addr, &cfg) {
+    match stages::view::Viewer::start(&addr, &cfg.spec, cfg.side) {
         Ok(v) => {
             tracing::info!(
                 "live view on ws://{}:{} (Foxglove: Open connection → Foxglove WebSocket)",

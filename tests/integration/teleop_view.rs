@@ -77,13 +77,19 @@ fn a_foxglove_client_sees_the_robot_the_scene_and_the_operators_hand_live() {
     let rate = topics["/tf"]["rate_hz"].as_f64().expect("rate");
     assert!(rate > 15.0 && rate <= 55.0, "{rate} Hz");
     let tf = &topics["/tf"]["last"];
-    assert_eq!(tf["transforms"], 36, "{tf}");
+    // 36 links and the cube.
+    assert_eq!(tf["transforms"], 37, "{tf}");
     assert!(tf["palm_z"].as_f64() > Some(0.0), "{tf}");
-    let scene = &topics["/scene"]["last"]["entities"];
+    let scene = &topics["/scene"]["entities"];
     assert_eq!(scene["cube"]["cubes"], 1, "{scene}");
+    assert_eq!(scene["box0"]["cubes"], 1, "{scene}");
     assert_eq!(scene["operator_hand"]["spheres"], 25, "{scene}");
     let status = &topics["/status"]["last"];
     assert!(status["calibrated"].as_bool().unwrap_or(false), "{status}");
+    assert!(
+        ["following", "holding", "recovering"].contains(&status["safety"].as_str().unwrap_or("")),
+        "{status}"
+    );
     assert_eq!(
         topics["/joints"]["last"]["commanded"]
             .as_array()
@@ -97,6 +103,29 @@ fn a_foxglove_client_sees_the_robot_the_scene_and_the_operators_hand_live() {
     let report: Value = serde_json::from_slice(&out.stdout).expect("report");
     assert_eq!(report["view"]["port"], port, "{report}");
     assert!(report["view"]["updates"].as_u64() > Some(50), "{report}");
+}
+
+#[test]
+fn a_fast_session_serves_the_view_at_a_bounded_rate() {
+    let Some(py) = python_with("websockets, google.protobuf") else {
+        return;
+    };
+    let port = free_port();
+    let child = teleop("fast", port, &["--episodes", "20", "--fast"]);
+    let v = client(&py, port, 1.0);
+    let out = child.wait_with_output().expect("teleop ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tf = &v["topics"]["/tf"];
+    assert!(tf["count"].as_u64() > Some(10), "{v}");
+    // Steps run far faster than real time; the view still sends at most 50 Hz.
+    let rate = tf["rate_hz"].as_f64().expect("rate");
+    assert!(rate <= 55.0, "{rate} Hz");
+    let report: Value = serde_json::from_slice(&out.stdout).expect("report");
+    assert_eq!(report["episodes"], 20, "{report}");
 }
 
 #[test]
@@ -139,7 +168,7 @@ fn node_sim_serves_the_view_of_a_multi_process_session() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
     assert!(v["topics"]["/tf"]["count"].as_u64() > Some(20), "{v}");
-    assert_eq!(v["topics"]["/tf"]["last"]["transforms"], 36, "{v}");
+    assert_eq!(v["topics"]["/tf"]["last"]["transforms"], 37, "{v}");
     assert_eq!(v["asset"]["links"], 36, "{v}");
     let e = crate::common::fails_one_line(&["node", "source", "--task", "lift", "--view", "9"]);
     assert!(e.contains("--view belongs to the sim stage"), "{e}");

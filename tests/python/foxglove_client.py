@@ -67,6 +67,9 @@ async def run(url, seconds, topics, asset):
                 t["count"] += 1
                 first.setdefault(topic, time.monotonic())
                 t["last"] = summarize(topic, m)
+                if topic == "/scene":
+                    # Static entities come only now and then: keep all seen.
+                    t.setdefault("entities", {}).update(t["last"]["entities"])
                 t["span_s"] = time.monotonic() - first[topic]
             elif op == FETCH_ASSET_RESPONSE:
                 request, status, err_len = struct.unpack_from("<IBI", raw, 1)

@@ -194,6 +194,8 @@ wire_flags! {
         /// The physics diverged on this step, which ends the episode (with
         /// [`StepFlags::DONE`]) as a failure; its observation is the step's start.
         DIVERGED = 64, "diverged";
+        /// The operator paused the session (the robot holds, [`StepFlags::HOLD`]).
+        PAUSED = 128, "paused";
     }
 }
 
@@ -250,6 +252,7 @@ mod tests {
                 (16, "timed_out"),
                 (32, "overrun"),
                 (64, "diverged"),
+                (128, "paused"),
             ]
         );
         let commands: Vec<(u32, &str)> = CommandFlags::NAMES

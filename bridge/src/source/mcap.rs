@@ -10,8 +10,10 @@
 //! The file is streamed, not loaded. A log cut short (the session was
 //! killed, so there is no summary section, perhaps half a record at the
 //! end) replays its readable prefix and logs one warning when the cut is
-//! reached. A file that is not MCAP, or an MCAP without a readable
-//! `/tracking/frames` message, fails [`McapSource::open`] with one line.
+//! reached. A file that is not MCAP, an MCAP without a readable
+//! `/tracking/frames` message, or one whose frames are not
+//! `dexbridge.TrackingFrame` JSON (every session log format so far,
+//! [`LOG_FORMAT`]), fails [`McapSource::open`] with one line.
 //!
 //! Record lengths come from the file and are not trusted: no record or
 //! chunk over [`MAX_RECORD_BYTES`] is read (the reader stops there with an
@@ -26,8 +28,9 @@ use mcap::io::MessageReader;
 use mcap::sans_io::LinearReaderOptions;
 
 use super::{decode_payload, FrameSource, Incoming, Pacer, Poll, SourceError};
+use crate::channels::{FRAMES_TOPIC, FRAME_SCHEMA};
 use crate::clock::now_ns;
-use crate::mcap_log::FRAMES_TOPIC;
+use crate::mcap_log::LOG_FORMAT;
 
 /// The largest MCAP record, or chunk (compressed or not), a replay reads
 /// (bytes): 64 MiB, far above what the session log writes (a frame is at
@@ -55,6 +58,8 @@ pub struct McapSource {
     replayed: u64,
     ended: bool,
     truncated: Option<String>,
+    /// Why the frames channel cannot be replayed (not this format).
+    foreign: Option<String>,
 }
 
 impl McapSource {
@@ -84,8 +89,12 @@ impl McapSource {
             replayed: 0,
             ended: false,
             truncated: None,
+            foreign: None,
         };
         src.advance();
+        if let Some(e) = src.foreign.take() {
+            return Err(io(e));
+        }
         if src.pending.is_none() {
             return Err(io(match &src.truncated {
                 Some(e) => {
@@ -113,6 +122,16 @@ impl McapSource {
             match self.reader.next() {
                 Some(Ok(m)) => {
                     if m.channel.topic == FRAMES_TOPIC {
+                        let schema = m.channel.schema.as_ref().map(|s| s.name.as_str());
+                        if m.channel.message_encoding != "json" || schema != Some(FRAME_SCHEMA) {
+                            self.ended = true;
+                            self.foreign = Some(format!(
+                                "{FRAMES_TOPIC} is `{}` encoded as {}; this dexbridge replays {FRAME_SCHEMA} JSON (session log formats 1 to {LOG_FORMAT})",
+                                schema.unwrap_or("schemaless"),
+                                m.channel.message_encoding
+                            ));
+                            return;
+                        }
                         let data = m.data.into_owned();
                         let capture_s = decode_payload(&data, 0).ok().map(|f| f.capture_time_s);
                         self.pending = Some(Pending {

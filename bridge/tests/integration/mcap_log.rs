@@ -1,28 +1,34 @@
-//! MCAP session logs: written by `McapLog`, read back with the mcap crate
-//! (channels, schemas, counts, JSON content, Foxglove transforms), replayed
-//! through `McapSource` into the same frames, truncated logs replaying their
-//! prefix, foreign files refused; and, when the test venv has the `mcap`
-//! package, read by Python (tests/python/check_mcap.py).
+//! MCAP session logs: written by `McapLog` through the session's channels,
+//! read back with the mcap crate (channels, schemas, counts, JSON content,
+//! the SDK's Foxglove messages), replayed through `McapSource` into the
+//! same frames, truncated logs replaying their prefix, foreign files
+//! refused, a log of the previous format replayed; and, when the test venv
+//! has the `mcap` package, read by Python (tests/python/check_mcap.py).
 
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use dexbridge_bridge::mcap_log::{
-    self, McapLog, McapLogError, SceneSpec, COMMANDS_TOPIC, FRAMES_TOPIC, SCENE_TOPIC,
-    SIM_STATE_TOPIC, TF_TOPIC,
+use dexbridge_bridge::channels::{
+    RobotView, SceneSpec, COMMANDS_TOPIC, FRAMES_TOPIC, JOINTS_TOPIC, SCENE_TOPIC, SIM_STATE_TOPIC,
+    STATUS_TOPIC, TF_TOPIC, TOOL_LINK,
 };
+use dexbridge_bridge::mcap_log::{self, McapLog, McapLogError, LOG_FORMAT};
 use dexbridge_bridge::shm::payload::{
     CommandFlags, CommandMsg, FrameMsg, HandMsg, StepFlags, StepKind, StepMsg,
 };
 use dexbridge_bridge::source::mcap::McapSource;
 use dexbridge_bridge::source::{FrameSource, Poll};
 use dexbridge_bridge::tracking::{Hand, HandStatus, Side, TrackingFrame};
+use dexbridge_robot::joints::ACTION_DIM;
+use foxglove::messages::{FrameTransforms, SceneUpdate};
+use foxglove::Decode;
 use nalgebra::{Isometry3, Matrix4, Vector3};
 
+/// Frames (and commands, and step messages: a reset and FRAMES - 1 steps,
+/// step k driven by frame k).
 const FRAMES: usize = 6;
-const STEPS: usize = 4;
 const T0: u64 = 5_000_000_000;
 
 fn hand(k: usize) -> Hand {
@@ -70,23 +76,21 @@ fn scene() -> SceneSpec {
     }
 }
 
-/// Writes a log of FRAMES frames, FRAMES commands and a reset + STEPS steps.
+/// Writes a log of FRAMES step messages, the k-th driven by command k + 1
+/// and frame k, the last one ending the episode with a success.
 fn write_log(path: &Path) -> mcap_log::McapSummary {
     let mut log = McapLog::create(path, scene(), Side::Right).expect("create");
+    let model = log.channels().model().clone();
     for k in 0..FRAMES {
         let f = frame_msg(k);
-        log.frame(&f).expect("frame");
         let mut c = CommandMsg::EMPTY;
         c.seq = k as u64 + 1;
         c.published_ns = f.published_ns + 1_000_000;
         let mut flags = CommandFlags::CALIBRATED;
         flags.set_if(CommandFlags::HAND_STALE, k == 3);
         c.flags = flags.bits();
-        c.targets = std::array::from_fn(|i| i as f32 * 0.01 + k as f32);
+        c.targets = std::array::from_fn(|i| i as f32 * 0.01 + k as f32 * 0.001);
         c.frame = f;
-        log.command(&c).expect("command");
-    }
-    for k in 0..=STEPS {
         let mut s = StepMsg::EMPTY;
         s.seq = k as u64 + 1;
         s.step = k as u64;
@@ -96,22 +100,24 @@ fn write_log(path: &Path) -> mcap_log::McapSummary {
             StepKind::Step
         }
         .wire();
-        if k == STEPS {
+        if k == FRAMES - 1 {
             s.flags = (StepFlags::DONE | StepFlags::SUCCESS).bits();
         }
-        s.published_ns = T0 + k as u64 * 10_000_000;
+        s.published_ns = c.published_ns + 1_000_000;
         s.reward = k as f32 * 0.5;
         s.obs_len = 3;
         s.obs[..3].copy_from_slice(&[1.0, 2.0, k as f32]);
-        let links = [
-            ("base_link", Isometry3::identity()),
-            (
-                "tool0",
-                Isometry3::new(Vector3::new(0.5, 0.1, 0.3), Vector3::new(0.0, 0.0, 0.5)),
-            ),
-        ];
-        let cube = Isometry3::translation(0.6, 0.0, 0.28 + 0.01 * k as f64);
-        log.step(&s, &links, cube).expect("step");
+        s.command = c;
+        let measured = [0.1 * k as f32; ACTION_DIM];
+        let q: [f64; ACTION_DIM] = measured.map(f64::from);
+        let robot = RobotView {
+            links: model
+                .link_poses(&model.full_joint_positions(&q))
+                .expect("link poses"),
+            cube: Isometry3::translation(0.6, 0.0, 0.28 + 0.01 * k as f64),
+            measured,
+        };
+        log.step(&s, Some(&robot)).expect("step");
     }
     log.finish().expect("finish")
 }
@@ -136,35 +142,44 @@ fn mcap_log_channels_schemas_and_content() {
     let path = dir.path().join("session.mcap");
     let summary = write_log(&path);
     assert!(path.exists() && !mcap_log::partial_path(&path).exists());
-    assert_eq!(summary.count(FRAMES_TOPIC), FRAMES as u64);
-    assert_eq!(summary.count(COMMANDS_TOPIC), FRAMES as u64);
-    assert_eq!(summary.count(SIM_STATE_TOPIC), STEPS as u64 + 1);
-    assert_eq!(summary.count(TF_TOPIC), STEPS as u64 + 1);
-    // First step (the reset) only: the steps are 10 ms apart.
-    assert_eq!(summary.count(SCENE_TOPIC), 1);
+    let n = FRAMES as u64;
+    for topic in [
+        FRAMES_TOPIC,
+        COMMANDS_TOPIC,
+        SIM_STATE_TOPIC,
+        TF_TOPIC,
+        STATUS_TOPIC,
+        JOINTS_TOPIC,
+    ] {
+        assert_eq!(summary.count(topic), n, "{topic}");
+    }
+    // The hand on every step; the static scene on the first (the steps are
+    // milliseconds apart).
+    assert_eq!(summary.count(SCENE_TOPIC), n);
 
     let by_topic = messages(&path);
     let schema = |topic: &str| {
         let m = &by_topic[topic][0];
         let s = m.channel.schema.as_ref().expect("schema");
-        assert_eq!(m.channel.message_encoding, "json");
-        assert_eq!(s.encoding, "jsonschema");
-        let _: serde_json::Value = serde_json::from_slice(&s.data).expect("schema is JSON");
-        s.name.clone()
+        (
+            s.name.clone(),
+            s.encoding.clone(),
+            m.channel.message_encoding.clone(),
+        )
     };
-    assert_eq!(schema(FRAMES_TOPIC), "dexbridge.TrackingFrame");
-    assert_eq!(schema(COMMANDS_TOPIC), "dexbridge.Command");
-    assert_eq!(schema(SIM_STATE_TOPIC), "dexbridge.SimState");
-    assert_eq!(schema(TF_TOPIC), "foxglove.FrameTransforms");
-    assert_eq!(schema(SCENE_TOPIC), "foxglove.SceneUpdate");
-    for (topic, n) in [
-        (FRAMES_TOPIC, FRAMES),
-        (COMMANDS_TOPIC, FRAMES),
-        (SIM_STATE_TOPIC, STEPS + 1),
-        (TF_TOPIC, STEPS + 1),
-        (SCENE_TOPIC, 1),
-    ] {
-        assert_eq!(by_topic[topic].len(), n, "{topic}");
+    let json_channel = |name: &str| (name.to_string(), "jsonschema".into(), "json".into());
+    let proto_channel = |name: &str| (name.to_string(), "protobuf".into(), "protobuf".into());
+    assert_eq!(
+        schema(FRAMES_TOPIC),
+        json_channel("dexbridge.TrackingFrame")
+    );
+    assert_eq!(schema(COMMANDS_TOPIC), json_channel("dexbridge.Command"));
+    assert_eq!(schema(SIM_STATE_TOPIC), json_channel("dexbridge.SimState"));
+    assert_eq!(schema(TF_TOPIC), proto_channel("foxglove.FrameTransforms"));
+    assert_eq!(schema(SCENE_TOPIC), proto_channel("foxglove.SceneUpdate"));
+    for topic in [FRAMES_TOPIC, COMMANDS_TOPIC, SIM_STATE_TOPIC] {
+        let s = by_topic[topic][0].channel.schema.as_ref().unwrap();
+        let _: serde_json::Value = serde_json::from_slice(&s.data).expect("schema is JSON");
     }
 
     // One time base: log time - monotonic stamp is the same on every channel.
@@ -181,52 +196,81 @@ fn mcap_log_channels_schemas_and_content() {
         assert_eq!(parsed, expected_frame(k));
     }
     let steps = &by_topic[SIM_STATE_TOPIC];
-    assert_eq!(steps[2].log_time as i128 - offset, T0 as i128 + 20_000_000);
+    assert_eq!(
+        steps[2].log_time as i128 - offset,
+        frame_msg(2).published_ns as i128 + 2_000_000
+    );
 
     let c = json(&by_topic[COMMANDS_TOPIC][3]);
     assert_eq!(c["flags"], serde_json::json!(["calibrated", "hand_stale"]));
     assert_eq!(c["targets"].as_array().unwrap().len(), 21);
     assert_eq!(c["source_seq"], 103);
 
-    let s = json(&steps[STEPS]);
+    let last = FRAMES - 1;
+    let s = json(&steps[last]);
     assert_eq!(s["kind"], "step");
     assert_eq!(s["flags"], serde_json::json!(["done", "success"]));
-    assert_eq!(s["obs"], serde_json::json!([1.0, 2.0, STEPS as f64]));
-    assert_eq!(s["reward"], 2.0);
+    assert_eq!(s["obs"], serde_json::json!([1.0, 2.0, last as f64]));
+    assert_eq!(s["reward"], 2.5);
     assert_eq!(json(&steps[0])["kind"], "reset");
 
-    let tf = json(&by_topic[TF_TOPIC][1]);
-    let t = tf["transforms"].as_array().unwrap();
-    assert_eq!(t.len(), 3);
-    assert_eq!(t[1]["parent_frame_id"], "world");
-    assert_eq!(t[1]["child_frame_id"], "tool0");
-    assert_eq!(t[1]["translation"]["x"], 0.5);
-    let q = &t[1]["rotation"];
-    let half = 0.25f64;
-    assert!((q["z"].as_f64().unwrap() - half.sin()).abs() < 1e-12, "{q}");
-    assert!((q["w"].as_f64().unwrap() - half.cos()).abs() < 1e-12, "{q}");
-    assert_eq!(t[2]["child_frame_id"], "cube");
-    assert!((t[2]["translation"]["z"].as_f64().unwrap() - 0.29).abs() < 1e-12);
-    let ns = by_topic[TF_TOPIC][1].log_time;
-    assert_eq!(t[0]["timestamp"]["sec"], ns / 1_000_000_000);
-    assert_eq!(t[0]["timestamp"]["nsec"], ns % 1_000_000_000);
+    let tf_msg = &by_topic[TF_TOPIC][1];
+    let tf = FrameTransforms::decode(&tf_msg.data[..]).expect("FrameTransforms");
+    let model = dexbridge_robot::kinematics::RobotModel::embedded().unwrap();
+    assert_eq!(tf.transforms.len(), model.links().len() + 1);
+    let tool = model
+        .links()
+        .iter()
+        .position(|l| l.name == TOOL_LINK)
+        .unwrap();
+    let q = [0.1f64 as f32 as f64; ACTION_DIM];
+    let expected = model.link_poses(&model.full_joint_positions(&q)).unwrap()[tool];
+    let t = &tf.transforms[tool];
+    assert_eq!(
+        (t.parent_frame_id.as_str(), t.child_frame_id.as_str()),
+        ("world", TOOL_LINK)
+    );
+    let tr = t.translation.as_ref().unwrap();
+    assert!((tr.x - expected.translation.x).abs() < 1e-12, "{tr:?}");
+    let cube = tf.transforms.last().unwrap();
+    assert_eq!(cube.child_frame_id, "cube");
+    assert!((cube.translation.as_ref().unwrap().z - 0.29).abs() < 1e-12);
+    let ts = t.timestamp.unwrap();
+    assert_eq!(ts.total_nanos(), tf_msg.log_time);
 
-    let scene = json(&by_topic[SCENE_TOPIC][0]);
-    let ents = scene["entities"].as_array().unwrap();
-    let ids: Vec<&str> = ents.iter().map(|e| e["id"].as_str().unwrap()).collect();
-    assert_eq!(ids, ["box0", "target", "cube"]);
-    assert!(ents[1]["cubes"][0]["color"]["a"].as_f64().unwrap() < 1.0);
-    assert_eq!(ents[2]["frame_id"], "cube");
-    assert_eq!(ents[2]["frame_locked"], true);
-    assert_eq!(ents[0]["cubes"][0]["size"]["z"], 0.25);
+    let scene = SceneUpdate::decode(&by_topic[SCENE_TOPIC][0].data[..]).expect("SceneUpdate");
+    let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids, ["box0", "target", "cube", "operator_hand"]);
+    let e = &scene.entities;
+    assert!(e[1].cubes[0].color.unwrap().a < 1.0);
+    assert_eq!((e[2].frame_id.as_str(), e[2].frame_locked), ("cube", true));
+    assert_eq!(e[0].cubes[0].size.unwrap().z, 0.25);
+    // The hand: 25 joints, 24 bones; its wrist 25 cm beside the commanded tool.
+    assert_eq!(e[3].spheres.len(), 25);
+    assert_eq!(e[3].lines[0].points.len(), 48);
+    let q0: [f64; ACTION_DIM] = std::array::from_fn(|i| (i as f32 * 0.01) as f64);
+    let commanded = model.link_poses(&model.full_joint_positions(&q0)).unwrap()[tool];
+    let w = e[3].spheres[0].pose.unwrap().position.unwrap();
+    assert!((w.y - commanded.translation.y - 0.25).abs() < 1e-6, "{w:?}");
+    let later = SceneUpdate::decode(&by_topic[SCENE_TOPIC][1].data[..]).unwrap();
+    let ids: Vec<&str> = later.entities.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids, ["operator_hand"]);
 
-    // The summary section is there and agrees.
+    // The metadata record names the format.
     let bytes = std::fs::read(&path).unwrap();
     let sum = mcap::Summary::read(&bytes).unwrap().expect("summary");
     assert_eq!(
         sum.stats.unwrap().message_count,
         summary.messages.values().sum::<u64>()
     );
+    let index = sum
+        .metadata_indexes
+        .iter()
+        .find(|m| m.name == mcap_log::SESSION_METADATA)
+        .expect("session metadata");
+    let meta = mcap::read::metadata(&bytes, index).expect("metadata");
+    assert_eq!(meta.metadata["log_format"], LOG_FORMAT.to_string());
+    assert_eq!(meta.metadata["side"], "rightHand");
 }
 
 #[test]
@@ -306,6 +350,19 @@ fn mcap_source_replays_the_same_frames_at_recorded_timing() {
 }
 
 #[test]
+fn a_log_of_the_first_format_replays() {
+    // Written by the previous version (hand-written JSON `/tf` and `/scene`,
+    // no `log_format` key), trimmed to its first 30 frames.
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/session-format1.mcap");
+    let mut src = McapSource::open(&path).expect("open a format-1 log");
+    let frames = replay_all(&mut src);
+    assert_eq!(frames.len(), 30);
+    assert!(frames.windows(2).all(|w| w[1].seq > w[0].seq));
+    assert!(frames.iter().all(|f| f.right.is_some()));
+    assert!(src.truncated().is_none());
+}
+
+#[test]
 fn mcap_source_replays_the_readable_prefix_of_a_truncated_log() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("session.mcap");
@@ -355,6 +412,37 @@ fn mcap_source_refuses_foreign_and_non_mcap_files() {
     let e = McapSource::open(&foreign).err().expect("foreign");
     assert!(e.to_string().contains("no /tracking/frames channel"), "{e}");
 
+    // Frames in an encoding this version does not replay: one line naming it.
+    let other = dir.path().join("other-format.mcap");
+    {
+        let f = std::io::BufWriter::new(std::fs::File::create(&other).unwrap());
+        let mut w = mcap::Writer::new(f).unwrap();
+        let schema = w
+            .add_schema("dexbridge.TrackingFrameV9", "protobuf", b"")
+            .unwrap();
+        let ch = w
+            .add_channel(schema, FRAMES_TOPIC, "protobuf", &BTreeMap::new())
+            .unwrap();
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: 1,
+            log_time: 1,
+            publish_time: 1,
+        };
+        w.write_to_known_channel(&header, b"\x08\x01").unwrap();
+        w.finish().unwrap();
+    }
+    let e = McapSource::open(&other)
+        .err()
+        .expect("other format")
+        .to_string();
+    assert!(
+        e.contains("`dexbridge.TrackingFrameV9` encoded as protobuf"),
+        "{e}"
+    );
+    assert!(e.contains("session log formats 1 to"), "{e}");
+    assert!(!e.contains('\n'));
+
     let text = dir.path().join("frames.jsonl");
     std::fs::write(&text, b"{\"timestamp\": 1}\n").unwrap();
     let e = McapSource::open(&text).err().expect("not mcap");
@@ -385,11 +473,12 @@ fn mcap_log_reads_in_python() {
     );
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("check prints JSON");
     assert_eq!(v["counts"][FRAMES_TOPIC], FRAMES);
-    assert_eq!(v["counts"][TF_TOPIC], STEPS + 1);
+    assert_eq!(v["counts"][TF_TOPIC], FRAMES);
+    assert_eq!(v["counts"][STATUS_TOPIC], FRAMES);
     assert_eq!(v["schemas"][SCENE_TOPIC], "foxglove.SceneUpdate");
     assert_eq!(v["first_frame_seq"], 100);
-    assert_eq!(
-        v["tf_children"],
-        serde_json::json!(["base_link", "tool0", "cube"])
-    );
+    let children = v["tf_children"].as_array().expect("tf children");
+    assert_eq!(children.last(), Some(&serde_json::json!("cube")));
+    assert!(children.contains(&serde_json::json!(TOOL_LINK)));
+    assert_eq!(v["first_status"]["safety"], "following");
 }

@@ -1,9 +1,10 @@
-//! What a session looks like, for its MCAP log and its live view: the
-//! scene of the task (boxes, cube size, target region) and, for each step
-//! message, the robot's link poses and the cube's pose.
+//! What a session looks like, for its channels ([`dexbridge_bridge::channels`]):
+//! the scene of the task (boxes, cube size, target region) and, for each
+//! step message, the robot's link poses, its measured joints and the cube's
+//! pose.
 
 use anyhow::Result;
-use dexbridge_bridge::mcap_log::SceneSpec;
+use dexbridge_bridge::channels::{RobotView, SceneSpec};
 use dexbridge_bridge::shm::{StepKind, StepMsg};
 use dexbridge_robot::joints::ACTION_DIM;
 use dexbridge_robot::kinematics::RobotModel;
@@ -14,7 +15,7 @@ use crate::sim::task::{BOX_SIDE, CUBE_SIDE};
 use crate::sim::{TaskKind, TaskSpec};
 
 /// The task's scene: boxes, the cube's size and the target region.
-pub(super) fn scene_spec(spec: &TaskSpec) -> SceneSpec {
+pub(crate) fn scene_spec(spec: &TaskSpec) -> SceneSpec {
     let half = BOX_SIDE / 2.0;
     SceneSpec {
         boxes: spec.boxes.iter().map(|c| (*c, [BOX_SIDE; 3])).collect(),
@@ -27,44 +28,38 @@ pub(super) fn scene_spec(spec: &TaskSpec) -> SceneSpec {
     }
 }
 
-/// The robot's link poses and the cube's pose after a step message (the
-/// reset observation for a reset); `None` for the end of a session or a
-/// message without a joint observation.
-pub(super) struct StepPoses {
-    /// World pose of each link, in the model's link order.
-    pub links: Vec<Isometry3<f64>>,
-    /// World pose of the cube.
-    pub cube: Isometry3<f64>,
-}
-
-impl StepPoses {
-    /// The poses of step message `s` under `model`.
-    pub fn of(model: &RobotModel, s: &StepMsg) -> Result<Option<StepPoses>> {
-        let o = match s.kind() {
-            Some(StepKind::Reset) => s.obs(),
-            Some(StepKind::Step) => s.next_obs(),
-            Some(StepKind::End) | None => return Ok(None),
-        };
-        let Some(q) = joint_positions(o) else {
-            return Ok(None);
-        };
-        let a: [f64; ACTION_DIM] = q.map(f64::from);
-        let links = model.link_poses(&model.full_joint_positions(&a))?;
-        // The cube's pose follows the robot's positions and velocities in the state.
-        let st = s.state();
-        let nd = (st.len().saturating_sub(3 + 4 + 6 + ACTION_DIM)) / 2;
-        let cube = match st.get(2 * nd..2 * nd + 7) {
-            Some(c) => Isometry3::from_parts(
-                Translation3::new(c[0] as f64, c[1] as f64, c[2] as f64),
-                UnitQuaternion::from_quaternion(Quaternion::new(
-                    c[3] as f64,
-                    c[4] as f64,
-                    c[5] as f64,
-                    c[6] as f64,
-                )),
-            ),
-            None => Isometry3::identity(),
-        };
-        Ok(Some(StepPoses { links, cube }))
-    }
+/// The robot and the cube of step message `s` under `model` (after the
+/// step; the reset's start for a reset); `None` for the end of a session or
+/// a message without a joint observation.
+pub(crate) fn robot_view(model: &RobotModel, s: &StepMsg) -> Result<Option<RobotView>> {
+    let o = match s.kind() {
+        Some(StepKind::Reset) => s.obs(),
+        Some(StepKind::Step) => s.next_obs(),
+        Some(StepKind::End) | None => return Ok(None),
+    };
+    let Some(measured) = joint_positions(o) else {
+        return Ok(None);
+    };
+    let a: [f64; ACTION_DIM] = measured.map(f64::from);
+    let links = model.link_poses(&model.full_joint_positions(&a))?;
+    // The cube's pose follows the robot's positions and velocities in the state.
+    let st = s.state();
+    let nd = (st.len().saturating_sub(3 + 4 + 6 + ACTION_DIM)) / 2;
+    let cube = match st.get(2 * nd..2 * nd + 7) {
+        Some(c) => Isometry3::from_parts(
+            Translation3::new(c[0] as f64, c[1] as f64, c[2] as f64),
+            UnitQuaternion::from_quaternion(Quaternion::new(
+                c[3] as f64,
+                c[4] as f64,
+                c[5] as f64,
+                c[6] as f64,
+            )),
+        ),
+        None => Isometry3::identity(),
+    };
+    Ok(Some(RobotView {
+        links,
+        cube,
+        measured,
+    }))
 }

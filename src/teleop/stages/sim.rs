@@ -351,9 +351,13 @@ impl<'a> SimStage<'a> {
     }
 
     /// Stamps a step message with its deadline, its application time
-    /// `applied_ns`, the session's times and the newest command.
+    /// `applied_ns`, the session's times, the newest command and whether the
+    /// operator has paused the session.
     fn stamped(&self, msg: StepMsg, applied_ns: u64) -> StepMsg {
+        let mut flags = msg.flags();
+        flags.set_if(StepFlags::PAUSED, self.h.paused());
         StepMsg {
+            flags: flags.bits(),
             deadline_ns: self.clock.deadline,
             applied_ns,
             sim_time_s: self.clock.sim_time,
