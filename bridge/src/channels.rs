@@ -7,7 +7,7 @@
 //! | `/tracking/frames` | `dexbridge.TrackingFrame` (JSON) | the Vision Pro JSON frame object ([`crate::tracking::json`]) of each frame a step used: head and the operator hand, `seq` = the source's seq, `timestamp` = capture time; what `--source mcap:` replays |
 //! | `/commands` | `dexbridge.Command` (JSON) | the retargeted joint targets, flags by name |
 //! | `/sim/state` | `dexbridge.SimState` (JSON) | each simulator step or reset: reward, observation, action, flags by name |
-//! | `/tf` | `foxglove.FrameTransforms` | `world` to each robot link, and `world` to `cube` |
+//! | `/tf` | `foxglove.FrameTransforms` | each robot link in its URDF parent link (the root, `base_link`, in `world`), and `world` to `cube` |
 //! | `/scene` | `foxglove.SceneUpdate` | the task boxes, the target region and the cube (locked to the `cube` frame) when due; the operator's hand on every step |
 //! | `/status` | `dexbridge.Status` | episode, step, safety state and its reason, hand tracking, calibration, success |
 //! | `/joints` | `dexbridge.Joints` | commanded, applied and measured joint positions (rad), in [`action_joints`] order |
@@ -180,6 +180,8 @@ pub struct SessionChannels {
     joints: Channel<Joints>,
     model: RobotModel,
     link_names: Vec<String>,
+    /// Index of each link's parent link (none for the root).
+    parents: Vec<Option<usize>>,
     tool: Option<usize>,
     spec: SceneSpec,
     side: Side,
@@ -234,6 +236,14 @@ impl SessionChannels {
         })?;
         let link_names: Vec<String> = model.links().iter().map(|l| l.name.clone()).collect();
         let tool = link_names.iter().position(|n| n == TOOL_LINK);
+        let parents = model
+            .links()
+            .iter()
+            .map(|l| {
+                let joint = model.joints().get(l.parent_joint?)?;
+                link_names.iter().position(|n| *n == joint.parent)
+            })
+            .collect();
         Ok(SessionChannels {
             frames: raw(ctx, FRAMES_TOPIC, FRAME_SCHEMA, schemas::tracking_frame())?,
             commands: raw(ctx, COMMANDS_TOPIC, COMMAND_SCHEMA, schemas::command())?,
@@ -244,6 +254,7 @@ impl SessionChannels {
             joints: ChannelBuilder::new(JOINTS_TOPIC).context(ctx).build(),
             model,
             link_names,
+            parents,
             tool,
             spec,
             side,
@@ -329,20 +340,26 @@ impl SessionChannels {
         let Some(robot) = robot else {
             return t;
         };
-        let transforms = self
-            .link_names
-            .iter()
-            .map(String::as_str)
-            .zip(&robot.links)
-            .chain(std::iter::once((CUBE_FRAME, &robot.cube)))
-            .map(|(child, p)| FrameTransform {
-                timestamp: Some(ts),
-                parent_frame_id: WORLD_FRAME.into(),
-                child_frame_id: child.into(),
-                translation: Some(vector(p)),
-                rotation: Some(rotation(p)),
-            })
-            .collect();
+        // Each link in its URDF parent (the root in `world`), as
+        // robot_state_publisher does, so the URDF layer's tree is the same.
+        let edge = |parent: &str, child: &str, p: &Isometry3<f64>| FrameTransform {
+            timestamp: Some(ts),
+            parent_frame_id: parent.into(),
+            child_frame_id: child.into(),
+            translation: Some(vector(p)),
+            rotation: Some(rotation(p)),
+        };
+        let mut transforms: Vec<FrameTransform> = Vec::with_capacity(robot.links.len() + 1);
+        for (i, (name, pose)) in self.link_names.iter().zip(&robot.links).enumerate() {
+            let parent = self.parents.get(i).copied().flatten();
+            transforms.push(match parent.and_then(|p| Some((p, robot.links.get(p)?))) {
+                Some((p, parent_pose)) => {
+                    edge(&self.link_names[p], name, &(parent_pose.inverse() * pose))
+                }
+                None => edge(WORLD_FRAME, name, pose),
+            });
+        }
+        transforms.push(edge(WORLD_FRAME, CUBE_FRAME, &robot.cube));
         self.tf.log_with_time(&FrameTransforms { transforms }, t);
         self.count(TF_TOPIC);
         let scene_due = match self.last_scene_ns {

@@ -1,14 +1,18 @@
 //! `dexbridge eval CHECKPOINT --task T --episodes N --seed S [--json]
-//! [--out ROLLOUTS.h5]`: success rate with its 95% Wilson interval, mean
+//! [--out ROLLOUTS.h5] [--view [HOST:]PORT]`: success rate with its 95% Wilson interval, mean
 //! episode length and the failure modes of a trained policy in the
 //! simulator; optionally its rollouts recorded for `dataset info/tui`.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
+use dexbridge::sim::watch::EpisodeWatch;
 use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::teleop::stages::view::{EpisodeView, DEFAULT_VIEW};
 use dexbridge::train::eval::evaluate_policy;
 use dexbridge::train::policy::Policy;
+
+use super::teleop::optional_view;
 
 /// `dexbridge eval` arguments.
 #[derive(Debug, clap::Args)]
@@ -34,6 +38,11 @@ pub struct EvalArgs {
     /// episodes tagged `failure:MODE`); an existing file is refused.
     #[arg(long, value_name = "ROLLOUTS.h5")]
     pub out: Option<PathBuf>,
+    /// Show the episodes in the live 3D view at [HOST:]PORT (127.0.0.1:8765
+    /// when no address is given; Foxglove app: Open connection → Foxglove
+    /// WebSocket). The view follows one episode at a time, at real time.
+    #[arg(long, value_name = "[HOST:]PORT", num_args = 0..=1, default_missing_value = DEFAULT_VIEW)]
+    pub view: Option<String>,
 }
 
 /// Runs `dexbridge eval`.
@@ -50,6 +59,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         );
     }
     let spec = TaskSpec::new(args.task);
+    let mut view = match optional_view(&args.view)? {
+        Some(addr) => Some(EpisodeView::start(&addr, &spec)?),
+        None => None,
+    };
     let spinner = super::progress_bar(0, "episodes", args.json);
     spinner.set_message(format!("evaluating {} episodes", args.episodes));
     let rep = evaluate_policy(
@@ -59,6 +72,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         args.seed,
         args.threads,
         args.out.as_deref(),
+        view.as_mut().map(|v| v as &mut dyn EpisodeWatch),
     )
     .with_context(|| format!("evaluating on {}", args.task))?;
     spinner.finish_and_clear();

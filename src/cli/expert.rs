@@ -3,14 +3,19 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 
 use anyhow::Context;
 use dexbridge::expert::{episode_seed, run_episode_with, ActionNoise, EpisodeOutcome};
 use dexbridge::metrics::SuccessRate;
 use dexbridge::record::{env_args, EpisodeCollector};
+use dexbridge::sim::watch::EpisodeWatch;
 use dexbridge::sim::{par_episodes, Env, FailureMode, TaskKind, TaskSpec, URDF};
+use dexbridge::teleop::stages::view::{EpisodeView, DEFAULT_VIEW};
 use dexbridge_datasets::{Recorder, Source};
 use serde::Serialize;
+
+use super::teleop::optional_view;
 
 /// `dexbridge expert` arguments.
 #[derive(Debug, clap::Args)]
@@ -37,6 +42,11 @@ pub struct ExpertArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Show the episodes in the live 3D view at [HOST:]PORT (127.0.0.1:8765
+    /// when no address is given; Foxglove app: Open connection → Foxglove
+    /// WebSocket). The episodes then run one at a time, at real time.
+    #[arg(long, value_name = "[HOST:]PORT", num_args = 0..=1, default_missing_value = DEFAULT_VIEW)]
+    pub view: Option<String>,
 }
 
 /// DART noise injection flags, shared by `expert` and `teleop`: the
@@ -143,8 +153,14 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     let noise = args.noise.noise()?;
     let spec = TaskSpec::new(args.task);
+    let view = match optional_view(&args.view)? {
+        Some(addr) => Some(Mutex::new(EpisodeView::start(&addr, &spec)?)),
+        None => None,
+    };
+    // One thread while viewing: the view shows the episodes in turn.
+    let threads = if view.is_some() { 1 } else { args.threads };
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads)
+        .num_threads(threads)
         .build()
         .context("starting worker threads")?;
     let bar = super::progress_bar(args.episodes as u64, "episodes", args.json);
@@ -171,9 +187,16 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
             par_episodes(&pool, &spec, first..last, |env, i| {
                 let seed = episode_seed(args.seed, i);
                 let mut collector = EpisodeCollector::new();
+                let mut watch = view.as_ref().and_then(|v| v.lock().ok());
                 let out = run_episode_with(env, seed, &noise, |obs, state, step, label| {
                     if record {
                         collector.push_labelled(obs, state, step, label);
+                    }
+                    if let Some(w) = watch.as_deref_mut() {
+                        if step.info.step == 1 {
+                            w.reset(i, seed, obs, state);
+                        }
+                        w.step(i, seed, obs, state, step);
                     }
                 })
                 .with_context(|| format!("episode {i}"))?;

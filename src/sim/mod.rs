@@ -8,6 +8,7 @@ pub mod home;
 mod robot;
 pub mod task;
 mod vec_env;
+pub mod watch;
 
 pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
 pub use failure::FailureMode;

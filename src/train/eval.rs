@@ -15,6 +15,7 @@ use super::policy::Policy;
 use crate::expert::episode_seed;
 use crate::metrics::SuccessRate;
 use crate::record::{env_args, EpisodeCollector};
+use crate::sim::watch::EpisodeWatch;
 use crate::sim::{Env, FailureMode, Observation, TaskKind, TaskSpec, VecEnv, URDF};
 use dexbridge_datasets::Source;
 
@@ -120,7 +121,8 @@ impl Serialize for EvalReport {
 /// the joint limits. Episode `i` uses seed `episode_seed(seed, i)`; the result only
 /// depends on `seed` (not on `threads`). With `record`, the rollouts are
 /// written into that new dataset (source `policy`, tagged
-/// `failure:MODE` when they failed), in episode order.
+/// `failure:MODE` when they failed), in episode order. With `watch`, every
+/// reset and step is handed to it as it happens.
 pub fn evaluate(
     spec: &TaskSpec,
     obs_keys: &[String],
@@ -128,6 +130,7 @@ pub fn evaluate(
     seed: u64,
     threads: usize,
     record: Option<&Path>,
+    mut watch: Option<&mut dyn EpisodeWatch>,
     mut act: impl FnMut(&[usize], Vec<f32>) -> Result<Vec<f32>>,
 ) -> Result<EvalReport> {
     if episodes == 0 {
@@ -144,6 +147,11 @@ pub fn evaluate(
     let seeds: Vec<u64> = (0..episodes).map(|i| episode_seed(seed, i)).collect();
     let resets = venv.map(|i, e| e.reset(seeds[i]));
     let mut obs: Vec<Observation> = resets.into_iter().collect::<Result<_, _>>()?;
+    if let Some(w) = watch.as_deref_mut() {
+        for (i, (o, env)) in obs.iter().zip(venv.envs()).enumerate() {
+            w.reset(i, seeds[i], o, &env.state());
+        }
+    }
     let mut results: Vec<Option<EpisodeResult>> = vec![None; episodes];
     let mut max_h = vec![f32::MIN; episodes];
     let mut touched = vec![false; episodes];
@@ -182,7 +190,7 @@ pub fn evaluate(
         for (k, &i) in active.iter().enumerate() {
             actions[i] = Some(denormalise_action(&a[k * ad..(k + 1) * ad], &limits));
         }
-        let recording = recorder.is_some();
+        let recording = recorder.is_some() || watch.is_some();
         let out = venv.map(|i, env| {
             actions[i].as_ref().map(|a| {
                 let state = recording.then(|| env.state());
@@ -203,6 +211,9 @@ pub fn evaluate(
                     max_h[i] = max_h[i].max(step.info.cube_height);
                     if let (Some(c), Some(state)) = (collectors[i].as_mut(), &state) {
                         c.push(&obs[i], state, &step);
+                    }
+                    if let (Some(w), Some(state)) = (watch.as_deref_mut(), &state) {
+                        w.step(i, seeds[i], &obs[i], state, &step);
                     }
                     if step.done {
                         let p = step.info.progress;
@@ -277,6 +288,7 @@ pub fn evaluate_policy(
     seed: u64,
     threads: usize,
     record: Option<&Path>,
+    watch: Option<&mut dyn EpisodeWatch>,
 ) -> Result<EvalReport> {
     let mut probe = Env::new(spec.clone(), URDF)?;
     let o = probe.reset(0)?;
@@ -289,6 +301,7 @@ pub fn evaluate_policy(
         seed,
         threads,
         record,
+        watch,
         |active, rows| ensemble.step(active, &policy.mean_actions(rows)?),
     )
 }

@@ -79,7 +79,9 @@ fn a_foxglove_client_sees_the_robot_the_scene_and_the_operators_hand_live() {
     let tf = &topics["/tf"]["last"];
     // 36 links and the cube.
     assert_eq!(tf["transforms"], 37, "{tf}");
-    assert!(tf["palm_z"].as_f64() > Some(0.0), "{tf}");
+    assert_eq!(tf["parents"]["base_link"], "world", "{tf}");
+    assert_eq!(tf["parents"]["palm"], "wrist_pitch_link", "{tf}");
+    assert_eq!(tf["parents"]["cube"], "world", "{tf}");
     let scene = &topics["/scene"]["entities"];
     assert_eq!(scene["cube"]["cubes"], 1, "{scene}");
     assert_eq!(scene["box0"]["cubes"], 1, "{scene}");
@@ -172,4 +174,106 @@ fn node_sim_serves_the_view_of_a_multi_process_session() {
     assert_eq!(v["asset"]["links"], 36, "{v}");
     let e = crate::common::fails_one_line(&["node", "source", "--task", "lift", "--view", "9"]);
     assert!(e.contains("--view belongs to the sim stage"), "{e}");
+}
+
+#[test]
+fn the_saved_layout_shows_the_robot_and_plots_only_what_the_session_publishes() {
+    use dexbridge_bridge::channels::TOPICS;
+    use dexbridge_robot::joints::action_joints;
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/foxglove/teleop-layout.json");
+    let text = std::fs::read_to_string(&path).expect("the layout");
+    let layout: Value = serde_json::from_str(&text).expect("the layout is JSON");
+    let panels = layout["configById"].as_object().expect("configById");
+    // The 3D panel draws the URDF the view's asset handler serves.
+    let three_d = panels
+        .iter()
+        .find(|(id, _)| id.starts_with("3D!"))
+        .map(|(_, c)| c)
+        .expect("a 3D panel");
+    let urdf = three_d["layers"]
+        .as_object()
+        .and_then(|l| l.values().find(|l| l["layerId"] == "foxglove.Urdf"))
+        .expect("a URDF layer");
+    assert_eq!(urdf["url"], dexbridge::teleop::stages::view::URDF_URI);
+    assert_eq!(three_d["followTf"], "world");
+    // Every message path names a published topic; joint plots index the
+    // action joints their labels name.
+    let mut paths = Vec::new();
+    for c in panels.values() {
+        if let Some(p) = c["topicPath"].as_str() {
+            paths.push((p.to_string(), None));
+        }
+        for p in c["paths"].as_array().into_iter().flatten() {
+            let label = p["label"].as_str().map(str::to_string);
+            paths.push((p["value"].as_str().expect("path").to_string(), label));
+        }
+    }
+    assert!(paths.len() >= 10, "{paths:?}");
+    let joints: Vec<&str> = action_joints().collect();
+    for (p, label) in &paths {
+        let topic = p.split('.').next().unwrap_or_default();
+        assert!(TOPICS.contains(&topic), "{p}: not a published topic");
+        if let Some(i) = p.strip_suffix(']').and_then(|s| s.rsplit_once('[')) {
+            let i: usize = i.1.parse().expect("an index");
+            let name = label
+                .as_deref()
+                .and_then(|l| l.split(' ').next())
+                .expect("a label");
+            assert_eq!(joints[i], format!("{name}_joint"), "{p}");
+        }
+    }
+    // The layout tree names only panels it configures.
+    fn leaves(v: &Value, out: &mut Vec<String>) {
+        match v {
+            Value::String(s) => out.push(s.clone()),
+            Value::Object(o) => {
+                for k in ["first", "second"] {
+                    if let Some(c) = o.get(k) {
+                        leaves(c, out);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut ids = Vec::new();
+    leaves(&layout["layout"], &mut ids);
+    assert_eq!(ids.len(), panels.len());
+    assert!(ids.iter().all(|id| panels.contains_key(id)), "{ids:?}");
+}
+
+#[test]
+fn expert_episodes_show_in_the_view_at_real_time() {
+    let Some(py) = python_with("websockets, google.protobuf") else {
+        return;
+    };
+    let port = free_port();
+    let child = bin()
+        .args(["expert", "--task", "lift", "--episodes", "1", "--json"])
+        .args(["--view", &format!("127.0.0.1:{port}")])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn expert");
+    let v = client(&py, port, 1.5);
+    let out = child.wait_with_output().expect("expert ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tf = &v["topics"]["/tf"];
+    assert!(tf["count"].as_u64() > Some(20), "{v}");
+    let rate = tf["rate_hz"].as_f64().expect("rate");
+    assert!(rate > 15.0 && rate <= 55.0, "{rate} Hz");
+    assert_eq!(v["topics"]["/scene"]["entities"]["cube"]["cubes"], 1, "{v}");
+    let summary: Value = serde_json::from_slice(&out.stdout).expect("summary");
+    assert_eq!(summary["successes"], 1, "{summary}");
+    // Real time: the episode's steps took at least their 10 ms each.
+    let steps = summary["mean_steps"].as_f64().expect("steps");
+    let seconds = summary["seconds"].as_f64().expect("seconds");
+    assert!(
+        seconds >= steps * 0.01 * 0.95,
+        "{seconds} s for {steps} steps"
+    );
 }

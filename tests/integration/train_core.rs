@@ -7,7 +7,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use candle_core::Device;
-use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::sim::{Observation, TaskKind, TaskSpec};
 use dexbridge::train::action::ActionSpec;
 use dexbridge::train::bc::{env_actions, loss_and_grads, mean_actions, train_bc, BcRun};
 use dexbridge::train::checkpoint;
@@ -247,7 +247,7 @@ fn a_chunking_bc_checkpoint_predicts_next_actions_and_acts_one_step_at_a_time() 
     // Evaluated, it takes one (ensembled) action per step.
     let mut spec = TaskSpec::new(TaskKind::Lift);
     spec.max_steps = 30;
-    let r = evaluate_policy(&p, &spec, 2, 5, 1, None).unwrap();
+    let r = evaluate_policy(&p, &spec, 2, 5, 1, None, None).unwrap();
     assert_eq!(r.success.episodes, 2);
     assert!(r.episodes.iter().all(|e| e.steps == 30), "{:?}", r.episodes);
 }
@@ -265,8 +265,8 @@ fn eval_is_deterministic_for_a_seed() {
     let p = Policy::load(dir.path()).unwrap();
     let mut spec = TaskSpec::new(TaskKind::Lift);
     spec.max_steps = 120;
-    let a = evaluate_policy(&p, &spec, 3, 9, 1, None).unwrap();
-    let b = evaluate_policy(&p, &spec, 3, 9, 2, None).unwrap();
+    let a = evaluate_policy(&p, &spec, 3, 9, 1, None, None).unwrap();
+    let b = evaluate_policy(&p, &spec, 3, 9, 2, None, None).unwrap();
     assert_eq!(a.success, b.success);
     assert_eq!(a.failures, b.failures);
     for (x, y) in a.episodes.iter().zip(&b.episodes) {
@@ -280,7 +280,7 @@ fn eval_is_deterministic_for_a_seed() {
     // Recorded, the same rollouts land in a new dataset, failures tagged;
     // an existing file is refused.
     let out = dir.path().join("rollouts.h5");
-    let c = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out)).unwrap();
+    let c = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out), None).unwrap();
     assert_eq!(c.failures, a.failures);
     let ds = dexbridge_datasets::Dataset::open(&out).unwrap();
     let info = dexbridge_datasets::curation::info(&ds).unwrap();
@@ -295,8 +295,67 @@ fn eval_is_deterministic_for_a_seed() {
         .map(|(_, n)| *n)
         .sum();
     assert_eq!(tagged, failed, "{:?}", info.tags);
-    let again = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out)).unwrap_err();
+    let again = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out), None).unwrap_err();
     assert!(again.to_string().contains("already exists"), "{again}");
+}
+
+/// Counts what `evaluate` hands a watcher.
+#[derive(Default)]
+struct Watched {
+    resets: Vec<(usize, u64)>,
+    steps: Vec<usize>,
+    ends: usize,
+}
+
+impl dexbridge::sim::watch::EpisodeWatch for Watched {
+    fn reset(&mut self, episode: usize, seed: u64, _obs: &Observation, state: &[f32]) {
+        assert!(!state.is_empty());
+        self.resets.push((episode, seed));
+    }
+    fn step(
+        &mut self,
+        episode: usize,
+        _seed: u64,
+        _obs: &Observation,
+        state: &[f32],
+        step: &dexbridge::sim::Step,
+    ) {
+        assert!(!state.is_empty());
+        self.steps.resize(self.steps.len().max(episode + 1), 0);
+        self.steps[episode] += 1;
+        self.ends += usize::from(step.done);
+    }
+}
+
+#[test]
+fn a_watched_evaluation_hands_over_every_reset_and_step_and_ends_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small_bc(BcLoss::Mse);
+    cfg.epochs = 2;
+    train_bc(
+        bc_run(cfg, demos_of(expert_demos(1)), dir.path()),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let p = Policy::load(dir.path()).unwrap();
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = 40;
+    let plain = evaluate_policy(&p, &spec, 3, 4, 1, None, None).unwrap();
+    let mut w = Watched::default();
+    let watched = evaluate_policy(&p, &spec, 3, 4, 1, None, Some(&mut w)).unwrap();
+    let seeds: Vec<u64> = (0..3)
+        .map(|i| dexbridge::expert::episode_seed(4, i))
+        .collect();
+    assert_eq!(
+        w.resets,
+        seeds.iter().copied().enumerate().collect::<Vec<_>>()
+    );
+    let steps: Vec<usize> = watched.episodes.iter().map(|e| e.steps).collect();
+    assert_eq!(w.steps, steps);
+    assert_eq!(w.ends, 3);
+    for (x, y) in plain.episodes.iter().zip(&watched.episodes) {
+        assert_eq!((x.steps, x.success), (y.steps, y.success));
+    }
 }
 
 fn toy_cfg() -> PpoConfig {
@@ -798,7 +857,7 @@ fn bad_input_gives_clear_errors() {
     };
     checkpoint::save(dir.path(), "odd", &model, &meta, None).unwrap();
     let p = Policy::load(&dir.path().join("odd.json")).unwrap();
-    let e = evaluate_policy(&p, &TaskSpec::new(TaskKind::Lift), 1, 0, 1, None).unwrap_err();
+    let e = evaluate_policy(&p, &TaskSpec::new(TaskKind::Lift), 1, 0, 1, None, None).unwrap_err();
     assert!(
         e.to_string().contains("expects 10 observation values"),
         "{e}"

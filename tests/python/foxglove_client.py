@@ -93,7 +93,7 @@ def summarize(topic, m):
         return {
             "transforms": len(m.transforms),
             "children": [t.child_frame_id for t in m.transforms][:40],
-            "palm_z": next((t.translation.z for t in m.transforms if t.child_frame_id == "palm"), None),
+            "parents": {t.child_frame_id: t.parent_frame_id for t in m.transforms},
         }
     if topic == "/scene":
         return {

@@ -225,13 +225,40 @@ fn mcap_log_channels_schemas_and_content() {
         .unwrap();
     let q = [0.1f64 as f32 as f64; ACTION_DIM];
     let expected = model.link_poses(&model.full_joint_positions(&q)).unwrap()[tool];
+    // A tree as in the URDF: base_link in the world, tool0 in wrist_3_link.
+    let root = &tf.transforms[0];
+    assert_eq!(
+        (root.parent_frame_id.as_str(), root.child_frame_id.as_str()),
+        ("world", "base_link")
+    );
     let t = &tf.transforms[tool];
     assert_eq!(
         (t.parent_frame_id.as_str(), t.child_frame_id.as_str()),
-        ("world", TOOL_LINK)
+        ("wrist_3_link", TOOL_LINK)
     );
-    let tr = t.translation.as_ref().unwrap();
-    assert!((tr.x - expected.translation.x).abs() < 1e-12, "{tr:?}");
+    // Composing the chain from the world gives the link's world pose.
+    let pose = |t: &foxglove::messages::FrameTransform| {
+        let (p, q) = (t.translation.unwrap(), t.rotation.unwrap());
+        Isometry3::from_parts(
+            nalgebra::Translation3::new(p.x, p.y, p.z),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                q.w, q.x, q.y, q.z,
+            )),
+        )
+    };
+    let mut world = Isometry3::identity();
+    let mut frame = TOOL_LINK.to_string();
+    while frame != "world" {
+        let t = tf
+            .transforms
+            .iter()
+            .find(|t| t.child_frame_id == frame)
+            .expect("in the tree");
+        world = pose(t) * world;
+        frame = t.parent_frame_id.clone();
+    }
+    let d = (world.translation.vector - expected.translation.vector).norm();
+    assert!(d < 1e-9, "tool0 {world:?} vs {expected:?}");
     let cube = tf.transforms.last().unwrap();
     assert_eq!(cube.child_frame_id, "cube");
     assert!((cube.translation.as_ref().unwrap().z - 0.29).abs() < 1e-12);

@@ -510,6 +510,7 @@ fn train_and_score(
         cfg.eval_seed,
         0,
         None,
+        None,
     )
     .with_context(|| format!("evaluating {}", checkpoint.display()))?;
     Ok(TableRow {

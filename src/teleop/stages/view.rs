@@ -15,14 +15,16 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result};
 use dexbridge_bridge::channels::{unix_minus_monotonic_ns, SessionChannels};
-use dexbridge_bridge::shm::{StepKind, StepMsg, Topic};
+use dexbridge_bridge::clock::now_ns;
+use dexbridge_bridge::shm::{StepFlags, StepKind, StepMsg, Topic};
 use dexbridge_bridge::tracking::Side;
 use foxglove::{Context, WebSocketServer, WebSocketServerHandle};
 use serde::Serialize;
 
 use super::harness::{Harness, Scheduling};
 use super::scene::{robot_view, scene_spec};
-use crate::sim::{TaskSpec, URDF};
+use crate::sim::watch::EpisodeWatch;
+use crate::sim::{Observation, Step, TaskSpec, CONTROL_DT, URDF};
 use crate::teleop::{SessionConfig, SessionControl};
 
 /// Where the view listens by default: this machine only.
@@ -160,6 +162,118 @@ impl Drop for Viewer {
         if let Some(s) = self.server.take() {
             // Stops accepting clients; the server winds down on its own runtime.
             drop(s.stop());
+        }
+    }
+}
+
+/// The live view of episodes run outside a teleop session (`eval`,
+/// `expert`): it follows one episode at a time (the first to reset or step
+/// while none is followed) and paces it to real time, so the view shows the
+/// robot at its own speed; the other episodes run unpaced.
+pub struct EpisodeView {
+    viewer: Viewer,
+    following: Option<usize>,
+    last_sent: Option<Instant>,
+    due: Option<Instant>,
+    seq: u64,
+}
+
+impl EpisodeView {
+    /// Starts the view at `addr` for episodes of the task `spec`.
+    pub fn start(addr: &ViewAddr, spec: &TaskSpec) -> Result<Self> {
+        let viewer = Viewer::start(addr, spec, Side::Right)?;
+        tracing::info!(
+            "live view on ws://{}:{} (Foxglove: Open connection → Foxglove WebSocket); the episode shown runs at real time",
+            addr.host,
+            viewer.port()
+        );
+        Ok(EpisodeView {
+            viewer,
+            following: None,
+            last_sent: None,
+            due: None,
+            seq: 0,
+        })
+    }
+
+    /// The port the server listens on.
+    pub fn port(&self) -> u16 {
+        self.viewer.port()
+    }
+
+    /// Sends `msg` when a reset or an episode's end (`force`), or when the
+    /// last update is older than the view's period.
+    fn show(&mut self, mut msg: StepMsg, force: bool) {
+        self.seq += 1;
+        msg.seq = self.seq;
+        msg.published_ns = now_ns();
+        let period = Duration::from_secs_f64(1.0 / MAX_RATE_HZ);
+        if force || self.last_sent.is_none_or(|t| t.elapsed() >= period) {
+            if let Err(e) = self.viewer.publish(&msg) {
+                tracing::debug!("live view: {e:#}");
+            }
+            self.last_sent = Some(Instant::now());
+        }
+    }
+
+    /// Waits until the followed episode's next step is due on the wall clock.
+    fn pace(&mut self) {
+        let now = Instant::now();
+        let dt = Duration::from_secs_f32(CONTROL_DT);
+        let due = match self.due {
+            // Far behind (a slow step): start over from now rather than rush.
+            Some(d) if d + Duration::from_millis(100) > now => d + dt,
+            _ => now + dt,
+        };
+        self.due = Some(due);
+        if let Some(wait) = due.checked_duration_since(now) {
+            std::thread::sleep(wait);
+        }
+    }
+}
+
+impl EpisodeWatch for EpisodeView {
+    fn reset(&mut self, episode: usize, seed: u64, obs: &Observation, state: &[f32]) {
+        if self.following.is_some() {
+            return;
+        }
+        self.following = Some(episode);
+        self.due = None;
+        let flat = obs.flat_all();
+        let mut msg = StepMsg {
+            episode: episode as u64,
+            episode_seed: seed,
+            kind: StepKind::Reset.wire(),
+            ..StepMsg::EMPTY
+        };
+        msg.set_vectors(&flat, &flat, state);
+        self.show(msg, true);
+    }
+
+    fn step(&mut self, episode: usize, seed: u64, obs: &Observation, state: &[f32], step: &Step) {
+        if *self.following.get_or_insert(episode) != episode {
+            return;
+        }
+        let mut flags = StepFlags::EMPTY;
+        flags.set_if(StepFlags::DONE, step.done);
+        flags.set_if(StepFlags::SUCCESS, step.info.progress.success);
+        flags.set_if(StepFlags::TIMED_OUT, step.info.timed_out);
+        let mut msg = StepMsg {
+            episode: episode as u64,
+            episode_seed: seed,
+            step: step.info.step as u64,
+            kind: StepKind::Step.wire(),
+            flags: flags.bits(),
+            reward: step.reward,
+            cube_height: step.info.cube_height,
+            action: step.applied,
+            ..StepMsg::EMPTY
+        };
+        msg.set_vectors(&obs.flat_all(), &step.obs.flat_all(), state);
+        self.pace();
+        self.show(msg, step.done);
+        if step.done {
+            self.following = None;
         }
     }
 }
