@@ -208,7 +208,7 @@ impl<'a> Console<'a> {
     /// Draws the screen: the status, the newest key's effect, `logs`, the keys.
     pub fn draw(&self, f: &mut Frame, s: &LiveSnapshot, logs: &[String]) {
         let [status, message, log, keys, _] = Layout::vertical([
-            Constraint::Length(10),
+            Constraint::Length(11),
             Constraint::Length(1),
             Constraint::Length(LOG_LINES_SHOWN as u16 + 2),
             Constraint::Length(1),
@@ -284,6 +284,15 @@ impl<'a> Console<'a> {
             (true, true) => "re-calibrating on the next live frame",
             (true, false) => "calibrated",
         };
+        let view = match (&self.cfg.view, s.view_port) {
+            (None, _) => "off".to_string(),
+            (Some(addr), Some(port)) => format!(
+                "ws://{}:{port}   (Foxglove: Open connection → Foxglove WebSocket)",
+                addr.host
+            ),
+            (Some(_), None) if s.view_failed => "could not start (see the log)".into(),
+            (Some(_), None) => "starting".into(),
+        };
         let us = |v: Option<u64>| v.map_or("-".into(), |v| format!("{v} us"));
         vec![
             row("episode", episode),
@@ -318,6 +327,7 @@ impl<'a> Console<'a> {
                 "frame->command",
                 format!("p99 {} (last second)", us(s.frame_to_command_p99_us)),
             ),
+            row("live view", view),
         ]
     }
 }
@@ -509,9 +519,11 @@ mod tests {
 
     #[test]
     fn the_console_shows_every_field_of_the_live_status() {
-        let cfg = config(5);
+        let mut cfg = config(5);
+        cfg.view = Some(crate::teleop::stages::view::ViewAddr::default_local());
         let control = SessionControl::default();
         let live = &control.live;
+        live.view_started(Some(8766));
         live.episode_started(2);
         for _ in 0..150 {
             live.step_taken(GateState::Following, 52, 7);
@@ -543,6 +555,7 @@ mod tests {
             "calibrated   calibrations 3, re-calibrations 0",
             "loop jitter     p99 66 us (last second)",
             "frame->command  p99 1500 us (last second)",
+            "live view       ws://127.0.0.1:8766   (Foxglove: Open connection",
             "a warning",
             "q end session",
         ] {

@@ -4,7 +4,9 @@
 //! a reader. The operator console ([`super::console`]) reads a
 //! [`LiveSnapshot`] of them several times a second.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, AtomicUsize, Ordering::Relaxed};
+use std::sync::atomic::{
+    AtomicBool, AtomicU32, AtomicU64, AtomicU8, AtomicUsize, Ordering::Relaxed,
+};
 use std::time::Duration;
 
 use dexbridge_bridge::safety::GateState;
@@ -127,6 +129,9 @@ pub struct LiveStatus {
     calibrations: AtomicU64,
     /// Of those, re-calibrations the operator asked for.
     recalibrations: AtomicU64,
+    /// The live view's port; 0 before it started, [`VIEW_FAILED`] when it
+    /// could not.
+    view_port: AtomicU32,
     /// Lateness of the 100 Hz loop's steps against their deadlines.
     pub loop_jitter: RecentSamples,
     /// From a frame's receipt to its command's publication.
@@ -164,11 +169,18 @@ pub struct LiveSnapshot {
     pub calibrations: u64,
     /// Of those, re-calibrations the operator asked for.
     pub recalibrations: u64,
+    /// The port the live view listens on, once it does.
+    pub view_port: Option<u16>,
+    /// Whether the live view could not start.
+    pub view_failed: bool,
     /// p99 of the loop's jitter over the window asked for (µs).
     pub loop_jitter_p99_us: Option<u64>,
     /// p99 from frame receipt to command publication over the window (µs).
     pub frame_to_command_p99_us: Option<u64>,
 }
+
+/// [`LiveStatus`]'s view port when the view could not start.
+const VIEW_FAILED: u32 = u32::MAX;
 
 /// The wire code of a gate state in [`LiveStatus`] (0 is none yet).
 fn gate_code(s: GateState) -> u8 {
@@ -228,6 +240,12 @@ impl LiveStatus {
         self.recalibrations.fetch_add(1, Relaxed);
     }
 
+    /// The live view listens on `port`, or (`None`) could not start.
+    pub fn view_started(&self, port: Option<u16>) {
+        self.view_port
+            .store(port.map_or(VIEW_FAILED, u32::from), Relaxed);
+    }
+
     /// The re-calibrations taken so far.
     pub fn recalibrations(&self) -> u64 {
         self.recalibrations.load(Relaxed)
@@ -256,6 +274,10 @@ impl LiveStatus {
             calibrated: self.calibrated.load(Relaxed),
             calibrations: self.calibrations.load(Relaxed),
             recalibrations: self.recalibrations.load(Relaxed),
+            view_port: u16::try_from(self.view_port.load(Relaxed))
+                .ok()
+                .filter(|p| *p != 0),
+            view_failed: self.view_port.load(Relaxed) == VIEW_FAILED,
             loop_jitter_p99_us: self.loop_jitter.p99_us(now_ns, window),
             frame_to_command_p99_us: self.frame_to_command.p99_us(now_ns, window),
         }

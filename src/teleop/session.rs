@@ -231,7 +231,11 @@ pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<Sess
         Err(e) => tracing::warn!("could not look for dead nodes: {e}"),
     }
     // The view starts first: the simulator waits for it when there is one.
+    let asked = cfg.view.is_some();
     let (viewer, cfg) = start_view(cfg);
+    if asked {
+        control.live.view_started(viewer.as_ref().map(|v| v.port()));
+    }
     let cfg = &cfg;
     let (source, retarget, sim, recorder, view) = std::thread::scope(|s| {
         let view = viewer.map(|v| {
