@@ -9,7 +9,7 @@ use anyhow::Context;
 use dexbridge::sim::watch::EpisodeWatch;
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::teleop::stages::view::{EpisodeView, DEFAULT_VIEW};
-use dexbridge::train::eval::evaluate_policy;
+use dexbridge::train::eval::{evaluate_policy, EvalOutput};
 use dexbridge::train::policy::Policy;
 
 use super::teleop::optional_view;
@@ -71,8 +71,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         args.episodes,
         args.seed,
         args.threads,
-        args.out.as_deref(),
-        view.as_mut().map(|v| v as &mut dyn EpisodeWatch),
+        EvalOutput {
+            record: args.out.as_deref(),
+            watch: view.as_mut().map(|v| v as &mut dyn EpisodeWatch),
+        },
     )
     .with_context(|| format!("evaluating on {}", args.task))?;
     spinner.finish_and_clear();

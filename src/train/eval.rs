@@ -115,24 +115,43 @@ impl Serialize for EvalReport {
     }
 }
 
+/// Where an evaluation's episodes go besides its report.
+#[derive(Default)]
+pub struct EvalOutput<'a> {
+    /// Record the rollouts into this new dataset.
+    pub record: Option<&'a Path>,
+    /// Hand every reset and step to this watcher as it happens.
+    pub watch: Option<&'a mut dyn EpisodeWatch>,
+}
+
+impl<'a> EvalOutput<'a> {
+    /// Rollouts recorded into the new dataset at `path`.
+    pub fn record(path: &'a Path) -> Self {
+        EvalOutput {
+            record: Some(path),
+            watch: None,
+        }
+    }
+}
+
 /// Evaluates a policy given as `act`: the indices of the episodes still
 /// running and their raw flattened observations (row-major, keys
 /// `obs_keys`, in that order) to normalised actions, which are mapped by
 /// the joint limits. Episode `i` uses seed `episode_seed(seed, i)`; the result only
-/// depends on `seed` (not on `threads`). With `record`, the rollouts are
-/// written into that new dataset (source `policy`, tagged
-/// `failure:MODE` when they failed), in episode order. With `watch`, every
-/// reset and step is handed to it as it happens.
+/// depends on `seed` (not on `threads`). With `output.record`, the
+/// rollouts are written into that new dataset (source `policy`, tagged
+/// `failure:MODE` when they failed), in episode order; with
+/// `output.watch`, every reset and step is handed to it as it happens.
 pub fn evaluate(
     spec: &TaskSpec,
     obs_keys: &[String],
     episodes: usize,
     seed: u64,
     threads: usize,
-    record: Option<&Path>,
-    mut watch: Option<&mut dyn EpisodeWatch>,
+    output: EvalOutput<'_>,
     mut act: impl FnMut(&[usize], Vec<f32>) -> Result<Vec<f32>>,
 ) -> Result<EvalReport> {
+    let EvalOutput { record, mut watch } = output;
     if episodes == 0 {
         return Err(TrainError::Config(
             "evaluation needs at least one episode".into(),
@@ -287,8 +306,7 @@ pub fn evaluate_policy(
     episodes: usize,
     seed: u64,
     threads: usize,
-    record: Option<&Path>,
-    watch: Option<&mut dyn EpisodeWatch>,
+    output: EvalOutput<'_>,
 ) -> Result<EvalReport> {
     let mut probe = Env::new(spec.clone(), URDF)?;
     let o = probe.reset(0)?;
@@ -300,8 +318,7 @@ pub fn evaluate_policy(
         episodes,
         seed,
         threads,
-        record,
-        watch,
+        output,
         |active, rows| ensemble.step(active, &policy.mean_actions(rows)?),
     )
 }

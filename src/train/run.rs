@@ -190,8 +190,7 @@ fn success_rate<T: Trainer + ?Sized>(trainer: &T, ev: &Evaluation) -> Result<f64
         ev.episodes,
         ev.seed ^ EVAL_SEED_MIX,
         ev.threads,
-        None,
-        None,
+        eval::EvalOutput::default(),
         |active, rows| ensemble.step(active, &trainer.eval_actions(rows)?),
     )?;
     Ok(report.success.rate)

@@ -15,7 +15,7 @@ use dexbridge::train::demos::{
     from_expert, load_hdf5, write_expert_dataset, DemoSet, DemoSource, Demos,
 };
 use dexbridge::train::env::{SimVecEnv, ToyEnv};
-use dexbridge::train::eval::evaluate_policy;
+use dexbridge::train::eval::{evaluate_policy, EvalOutput};
 use dexbridge::train::model::{ActorCritic, Arch};
 use dexbridge::train::policy::Policy;
 use dexbridge::train::ppo::{train_ppo, PpoRun};
@@ -247,7 +247,7 @@ fn a_chunking_bc_checkpoint_predicts_next_actions_and_acts_one_step_at_a_time() 
     // Evaluated, it takes one (ensembled) action per step.
     let mut spec = TaskSpec::new(TaskKind::Lift);
     spec.max_steps = 30;
-    let r = evaluate_policy(&p, &spec, 2, 5, 1, None, None).unwrap();
+    let r = evaluate_policy(&p, &spec, 2, 5, 1, EvalOutput::default()).unwrap();
     assert_eq!(r.success.episodes, 2);
     assert!(r.episodes.iter().all(|e| e.steps == 30), "{:?}", r.episodes);
 }
@@ -265,8 +265,8 @@ fn eval_is_deterministic_for_a_seed() {
     let p = Policy::load(dir.path()).unwrap();
     let mut spec = TaskSpec::new(TaskKind::Lift);
     spec.max_steps = 120;
-    let a = evaluate_policy(&p, &spec, 3, 9, 1, None, None).unwrap();
-    let b = evaluate_policy(&p, &spec, 3, 9, 2, None, None).unwrap();
+    let a = evaluate_policy(&p, &spec, 3, 9, 1, EvalOutput::default()).unwrap();
+    let b = evaluate_policy(&p, &spec, 3, 9, 2, EvalOutput::default()).unwrap();
     assert_eq!(a.success, b.success);
     assert_eq!(a.failures, b.failures);
     for (x, y) in a.episodes.iter().zip(&b.episodes) {
@@ -280,7 +280,7 @@ fn eval_is_deterministic_for_a_seed() {
     // Recorded, the same rollouts land in a new dataset, failures tagged;
     // an existing file is refused.
     let out = dir.path().join("rollouts.h5");
-    let c = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out), None).unwrap();
+    let c = evaluate_policy(&p, &spec, 3, 9, 1, EvalOutput::record(&out)).unwrap();
     assert_eq!(c.failures, a.failures);
     let ds = dexbridge_datasets::Dataset::open(&out).unwrap();
     let info = dexbridge_datasets::curation::info(&ds).unwrap();
@@ -295,7 +295,7 @@ fn eval_is_deterministic_for_a_seed() {
         .map(|(_, n)| *n)
         .sum();
     assert_eq!(tagged, failed, "{:?}", info.tags);
-    let again = evaluate_policy(&p, &spec, 3, 9, 1, Some(&out), None).unwrap_err();
+    let again = evaluate_policy(&p, &spec, 3, 9, 1, EvalOutput::record(&out)).unwrap_err();
     assert!(again.to_string().contains("already exists"), "{again}");
 }
 
@@ -340,9 +340,20 @@ fn a_watched_evaluation_hands_over_every_reset_and_step_and_ends_the_same() {
     let p = Policy::load(dir.path()).unwrap();
     let mut spec = TaskSpec::new(TaskKind::Lift);
     spec.max_steps = 40;
-    let plain = evaluate_policy(&p, &spec, 3, 4, 1, None, None).unwrap();
+    let plain = evaluate_policy(&p, &spec, 3, 4, 1, EvalOutput::default()).unwrap();
     let mut w = Watched::default();
-    let watched = evaluate_policy(&p, &spec, 3, 4, 1, None, Some(&mut w)).unwrap();
+    let watched = evaluate_policy(
+        &p,
+        &spec,
+        3,
+        4,
+        1,
+        EvalOutput {
+            record: None,
+            watch: Some(&mut w),
+        },
+    )
+    .unwrap();
     let seeds: Vec<u64> = (0..3)
         .map(|i| dexbridge::expert::episode_seed(4, i))
         .collect();
@@ -857,7 +868,15 @@ fn bad_input_gives_clear_errors() {
     };
     checkpoint::save(dir.path(), "odd", &model, &meta, None).unwrap();
     let p = Policy::load(&dir.path().join("odd.json")).unwrap();
-    let e = evaluate_policy(&p, &TaskSpec::new(TaskKind::Lift), 1, 0, 1, None, None).unwrap_err();
+    let e = evaluate_policy(
+        &p,
+        &TaskSpec::new(TaskKind::Lift),
+        1,
+        0,
+        1,
+        EvalOutput::default(),
+    )
+    .unwrap_err();
     assert!(
         e.to_string().contains("expects 10 observation values"),
         "{e}"

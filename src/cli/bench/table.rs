@@ -18,7 +18,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::config::load_config_over;
-use dexbridge::train::eval::{evaluate_policy, EvalReport};
+use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::log::time_to_best;
 use dexbridge::train::policy::Policy;
 use dexbridge::train::{BcConfig, BcLoss, PpoConfig, TrainError};
@@ -509,8 +509,7 @@ fn train_and_score(
         cfg.eval_episodes,
         cfg.eval_seed,
         0,
-        None,
-        None,
+        EvalOutput::default(),
     )
     .with_context(|| format!("evaluating {}", checkpoint.display()))?;
     Ok(TableRow {
