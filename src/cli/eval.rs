@@ -8,11 +8,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use dexbridge::sim::watch::EpisodeWatch;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::teleop::stages::view::{EpisodeView, DEFAULT_VIEW};
+use dexbridge::teleop::stages::view::{EpisodeView, ViewAddr, DEFAULT_VIEW};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput};
 use dexbridge::train::policy::Policy;
-
-use super::teleop::optional_view;
 
 /// `dexbridge eval` arguments.
 #[derive(Debug, clap::Args)]
@@ -59,7 +57,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         );
     }
     let spec = TaskSpec::new(args.task);
-    let mut view = match optional_view(&args.view)? {
+    let mut view = match ViewAddr::optional(args.view.as_deref()).map_err(anyhow::Error::msg)? {
         Some(addr) => Some(EpisodeView::start(&addr, &spec)?),
         None => None,
     };

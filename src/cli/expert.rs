@@ -11,11 +11,9 @@ use dexbridge::metrics::SuccessRate;
 use dexbridge::record::{env_args, EpisodeCollector};
 use dexbridge::sim::watch::EpisodeWatch;
 use dexbridge::sim::{par_episodes, Env, FailureMode, TaskKind, TaskSpec, URDF};
-use dexbridge::teleop::stages::view::{EpisodeView, DEFAULT_VIEW};
+use dexbridge::teleop::stages::view::{EpisodeView, ViewAddr, DEFAULT_VIEW};
 use dexbridge_datasets::{Recorder, Source};
 use serde::Serialize;
-
-use super::teleop::optional_view;
 
 /// `dexbridge expert` arguments.
 #[derive(Debug, clap::Args)]
@@ -153,7 +151,7 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     let noise = args.noise.noise()?;
     let spec = TaskSpec::new(args.task);
-    let view = match optional_view(&args.view)? {
+    let view = match ViewAddr::optional(args.view.as_deref()).map_err(anyhow::Error::msg)? {
         Some(addr) => Some(Mutex::new(EpisodeView::start(&addr, &spec)?)),
         None => None,
     };

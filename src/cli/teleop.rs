@@ -12,7 +12,7 @@ use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::teleop::console;
 use dexbridge::teleop::session::{run_session, start_view, SessionReport};
 use dexbridge::teleop::stages;
-use dexbridge::teleop::stages::view::{ViewAddr, DEFAULT_VIEW};
+use dexbridge::teleop::stages::view::ViewAddr;
 use dexbridge::teleop::{
     OperatorConfig, SessionConfig, SessionControl, SourceSpec, DEFAULT_TREMOR_M,
 };
@@ -216,17 +216,6 @@ impl ViewArgs {
     }
 }
 
-/// The address of an optional `--view [HOST:]PORT` (`eval`, `expert`,
-/// `node sim`): none unless given; the default address tries the following
-/// ports too, as `teleop` does.
-pub fn optional_view(view: &Option<String>) -> Result<Option<ViewAddr>> {
-    match view.as_deref() {
-        None => Ok(None),
-        Some(DEFAULT_VIEW) => Ok(Some(ViewAddr::default_local())),
-        Some(v) => Ok(Some(ViewAddr::parse(v).map_err(anyhow::Error::msg)?)),
-    }
-}
-
 /// `dexbridge teleop` arguments.
 #[derive(Debug, clap::Args)]
 pub struct TeleopArgs {
@@ -412,7 +401,7 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
         bail!("--view belongs to the sim stage");
     }
     let mut cfg = session_config(&args.session, out.out, out.mcap)?;
-    cfg.view = optional_view(&args.view)?;
+    cfg.view = ViewAddr::optional(args.view.as_deref()).map_err(anyhow::Error::msg)?;
     let control = session_control(true, true)?;
     let stop = &*control;
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {

@@ -300,15 +300,18 @@ fn frames_are_stamped_on_arrival_and_a_stale_backlog_is_dropped_as_late() {
         .put(DEFAULT_KEY, write_frame(&closing_frame(11)))
         .wait()
         .expect("put");
-    std::thread::sleep(Duration::from_millis(30));
+    // Polled 70 ms after it was sent: within the 100 ms queue age, and long
+    // enough that delivery delayed by a loaded machine still leaves 35 ms.
+    std::thread::sleep(Duration::from_millis(70));
     let inc = next_frame(&mut source);
     let polled_ns = now_ns();
     assert_eq!(inc.decoded.expect("decodes"), closing_frame(11));
-    // Stamped when it arrived, before it was polled 50 ms later.
+    // Stamped when it arrived, well before it was polled.
     assert!(inc.received_ns >= sent_ns, "stamped before it was sent");
     assert!(
-        polled_ns - inc.received_ns >= 25_000_000,
-        "stamped at the poll, not on arrival"
+        polled_ns - inc.received_ns >= 35_000_000,
+        "stamped at the poll, not on arrival ({} ms before the poll)",
+        (polled_ns - inc.received_ns) / 1_000_000
     );
     assert_eq!(source.decode_drops().late - late_before, 10);
 }

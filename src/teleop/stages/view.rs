@@ -64,6 +64,17 @@ impl ViewAddr {
         }
     }
 
+    /// The address of an optional `--view [HOST:]PORT` (`eval`, `expert`,
+    /// `node sim`): none unless given; [`DEFAULT_VIEW`] tries the following
+    /// ports too, as `teleop` does.
+    pub fn optional(view: Option<&str>) -> Result<Option<Self>, String> {
+        match view {
+            None => Ok(None),
+            Some(DEFAULT_VIEW) => Ok(Some(ViewAddr::default_local())),
+            Some(v) => ViewAddr::parse(v).map(Some),
+        }
+    }
+
     /// Parses `PORT` or `HOST:PORT` (no fallback port).
     pub fn parse(s: &str) -> Result<Self, String> {
         let (host, port) = match s.rsplit_once(':') {
@@ -334,5 +345,14 @@ mod tests {
             Ok((d.host, d.port))
         );
         assert_eq!(d.fallbacks, DEFAULT_VIEW_FALLBACKS);
+        assert_eq!(ViewAddr::optional(None), Ok(None));
+        assert_eq!(
+            ViewAddr::optional(Some(DEFAULT_VIEW)),
+            Ok(Some(ViewAddr::default_local()))
+        );
+        assert_eq!(
+            ViewAddr::optional(Some("9001")).map(|a| a.map(|a| (a.port, a.fallbacks))),
+            Ok(Some((9001, 0)))
+        );
     }
 }
