@@ -60,7 +60,7 @@ pub struct SessionArgs {
     /// Task.
     #[arg(long, value_enum)]
     pub task: TaskKind,
-    /// Frame source: synthetic (the virtual operator), zenoh[:KEY], jsonl:PATH or mcap:PATH.
+    /// Frame source: synthetic (the virtual operator), zenoh[:KEY], avp:HOST[:PORT] (the Vision Pro app, native), jsonl:PATH or mcap:PATH.
     #[arg(long, default_value = "synthetic")]
     pub source: String,
     /// zenoh config file (JSON5) for other endpoints, TLS/mTLS or access control;

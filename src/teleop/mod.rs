@@ -66,6 +66,8 @@ pub enum SourceSpec {
         /// `--zenoh-config FILE`.
         config: Option<PathBuf>,
     },
+    /// The Vision Pro app's gRPC stream at `HOST[:PORT]`.
+    Avp(String),
     /// A Vision Pro JSONL recording.
     Jsonl(PathBuf),
     /// A bridge MCAP log.
@@ -73,7 +75,8 @@ pub enum SourceSpec {
 }
 
 impl SourceSpec {
-    /// Parses `synthetic`, `zenoh[:KEY]`, `jsonl:PATH` or `mcap:PATH`.
+    /// Parses `synthetic`, `zenoh[:KEY]`, `avp:HOST[:PORT]`, `jsonl:PATH` or
+    /// `mcap:PATH`.
     pub fn parse(s: &str, zenoh_config: Option<PathBuf>) -> Result<Self, String> {
         let (kind, arg) = match s.split_once(':') {
             Some((k, a)) => (k, Some(a)),
@@ -94,17 +97,24 @@ impl SourceSpec {
                     .to_string(),
                 config: zenoh_config,
             }),
+            "avp" => match arg {
+                Some(a) => {
+                    dexbridge_bridge::source::avp::parse_addr(a).map_err(|e| e.to_string())?;
+                    Ok(SourceSpec::Avp(a.to_string()))
+                }
+                None => Err("--source avp: needs the headset's address, as in `avp:HOST[:PORT]`".into()),
+            },
             "jsonl" => Ok(SourceSpec::Jsonl(path(arg)?)),
             "mcap" => Ok(SourceSpec::Mcap(path(arg)?)),
             _ => Err(format!(
-                "unknown --source `{s}`: use synthetic, zenoh[:KEY], jsonl:PATH or mcap:PATH"
+                "unknown --source `{s}`: use synthetic, zenoh[:KEY], avp:HOST[:PORT], jsonl:PATH or mcap:PATH"
             )),
         }
     }
 
     /// Whether the source can be paced by simulated time (`--fast`).
     pub fn is_replay(&self) -> bool {
-        !matches!(self, SourceSpec::Zenoh { .. })
+        !matches!(self, SourceSpec::Zenoh { .. } | SourceSpec::Avp(_))
     }
 
     /// The operator name written into recorded episodes.
@@ -112,6 +122,7 @@ impl SourceSpec {
         match self {
             SourceSpec::Synthetic => "virtual-operator".into(),
             SourceSpec::Zenoh { key, .. } => format!("zenoh:{key}"),
+            SourceSpec::Avp(addr) => format!("avp:{addr}"),
             SourceSpec::Jsonl(p) => format!("jsonl:{}", p.display()),
             SourceSpec::Mcap(p) => format!("mcap:{}", p.display()),
         }

@@ -43,6 +43,8 @@ pub struct SessionReport {
     pub frames_dropped: DropCounts,
     /// Accepted frames whose operator hand was frozen.
     pub frames_stale: u64,
+    /// Times a live stream (`avp:`) was lost and reconnected.
+    pub source_reconnects: u64,
     /// Messages the stages read from shared memory and dropped (not
     /// finite, out of range, unknown or stamped ahead), by fault.
     pub messages_rejected: FaultCounts,
@@ -117,6 +119,7 @@ impl SessionReport {
             frames_accepted: source.frames.accepted,
             frames_dropped: dropped,
             frames_stale: source.frames.stale_left + source.frames.stale_right,
+            source_reconnects: source.reconnects,
             messages_rejected: rejected,
             steps: sim.steps,
             hold_steps: sim.hold_steps,

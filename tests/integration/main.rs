@@ -14,6 +14,7 @@ mod dataset_tui_tmux;
 mod robot_cli;
 mod sim_env;
 mod teleop;
+mod teleop_avp;
 mod teleop_console;
 mod teleop_faults;
 mod teleop_view;

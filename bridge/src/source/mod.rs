@@ -1,5 +1,5 @@
 //! Where tracking frames come from (`--source`): a zenoh subscriber
-//! ([`zenoh`]), a JSONL recording ([`jsonl`]), an MCAP session log
+//! ([`zenoh`]), the Vision Pro app's gRPC stream ([`avp`]), a JSONL recording ([`jsonl`]), an MCAP session log
 //! ([`mcap`]), or the virtual operator (in the application, since it plans
 //! from the task). Every source hands the pipeline *decode results* so that
 //! all frames, real or synthetic, go through the same decoding and
@@ -17,8 +17,10 @@
 //! [`MAX_FRAME_BYTES`](crate::tracking::MAX_FRAME_BYTES); such frames count
 //! as `oversized`.
 
+pub mod avp;
 pub mod jsonl;
 pub mod mcap;
+mod queue;
 pub mod zenoh;
 
 use std::time::Duration;
@@ -44,6 +46,9 @@ pub enum SourceError {
     /// The zenoh session failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The Vision Pro stream could not be set up.
+    #[error("avp: {0}")]
+    Avp(String),
     /// The source's argument is wrong.
     #[error("{0}")]
     Usage(String),
@@ -138,6 +143,12 @@ pub trait FrameSource: Send {
     /// example malformed lines a recording reader skipped), by reason.
     fn decode_drops(&self) -> DropCounts {
         DropCounts::default()
+    }
+
+    /// Times a live stream was lost and reconnected (or is being
+    /// reconnected); 0 for sources that cannot lose one.
+    fn reconnects(&self) -> u64 {
+        0
     }
 
     /// A short description for logs and summaries.

@@ -17,14 +17,12 @@
 //! finds the queue full: a backlog of old frames is not passed on as fresh.
 
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
-use std::sync::Arc;
 use std::time::Duration;
 
 use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
+use super::queue::{arrival_queue, ArrivalQueue};
 use super::{decode_payload, FrameSource, Incoming, Poll, SourceError};
 use crate::clock::now_ns;
 use crate::tracking::{DropCounts, FrameError, MAX_FRAME_BYTES};
@@ -81,23 +79,11 @@ pub fn session_config(file: Option<&Path>) -> Result<zenoh::Config, SourceError>
     }
 }
 
-/// A sample as the subscriber callback queued it.
-struct Arrival {
-    /// When the callback ran (monotonic ns).
-    received_ns: u64,
-    /// The payload, or the length of one over [`MAX_FRAME_BYTES`].
-    payload: Result<ZBytes, usize>,
-}
-
 /// A zenoh subscriber delivering frames.
 pub struct ZenohSource {
     key: String,
-    queue: Receiver<Arrival>,
-    /// Frames that found the queue full.
-    overflowed: Arc<AtomicU64>,
-    max_age_ns: u64,
-    /// Frames taken out of the queue too old.
-    late: u64,
+    /// Payloads, or the length of one over [`MAX_FRAME_BYTES`].
+    queue: ArrivalQueue<Result<ZBytes, usize>>,
     // Declared before the session so it is dropped first.
     _subscriber: zenoh::pubsub::Subscriber<()>,
     _session: zenoh::Session,
@@ -110,9 +96,7 @@ impl ZenohSource {
         let session = zenoh::open(config)
             .wait()
             .map_err(zerr("opening session"))?;
-        let (tx, queue): (SyncSender<Arrival>, _) = std::sync::mpsc::sync_channel(QUEUE_CAPACITY);
-        let overflowed = Arc::new(AtomicU64::new(0));
-        let full = Arc::clone(&overflowed);
+        let (tx, queue) = arrival_queue(QUEUE_CAPACITY, DEFAULT_MAX_QUEUE_AGE);
         let subscriber = session
             .declare_subscriber(key.to_string())
             .callback(move |sample| {
@@ -123,15 +107,7 @@ impl ZenohSource {
                 } else {
                     Ok(sample.payload().clone())
                 };
-                match tx.try_send(Arrival {
-                    received_ns,
-                    payload,
-                }) {
-                    Ok(()) | Err(TrySendError::Disconnected(_)) => {}
-                    Err(TrySendError::Full(_)) => {
-                        full.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
+                tx.push(received_ns, payload);
             })
             .wait()
             .map_err(zerr("declaring subscriber"))?;
@@ -139,9 +115,6 @@ impl ZenohSource {
         Ok(ZenohSource {
             key: key.to_string(),
             queue,
-            overflowed,
-            max_age_ns: DEFAULT_MAX_QUEUE_AGE.as_nanos() as u64,
-            late: 0,
             _subscriber: subscriber,
             _session: session,
             received: 0,
@@ -151,44 +124,22 @@ impl ZenohSource {
     /// Sets how long a frame may wait in the receive queue before it is
     /// dropped as `late` (default [`DEFAULT_MAX_QUEUE_AGE`]).
     pub fn with_max_queue_age(mut self, age: Duration) -> Self {
-        self.max_age_ns = u64::try_from(age.as_nanos()).unwrap_or(u64::MAX);
+        self.queue.set_max_age(age);
         self
-    }
-
-    /// The next queued arrival that is not too old, waiting at most
-    /// `timeout` for the first one.
-    fn next_fresh(&mut self, timeout: Duration) -> Result<Option<Arrival>, SourceError> {
-        let mut next = match self.queue.recv_timeout(timeout) {
-            Ok(a) => Some(a),
-            Err(RecvTimeoutError::Timeout) => None,
-            Err(RecvTimeoutError::Disconnected) => {
-                return Err(SourceError::Zenoh("the subscriber stopped".into()))
-            }
-        };
-        while let Some(a) = next {
-            if now_ns().saturating_sub(a.received_ns) <= self.max_age_ns {
-                return Ok(Some(a));
-            }
-            self.late += 1;
-            next = match self.queue.try_recv() {
-                Ok(a) => Some(a),
-                Err(TryRecvError::Empty) => None,
-                Err(TryRecvError::Disconnected) => {
-                    return Err(SourceError::Zenoh("the subscriber stopped".into()))
-                }
-            };
-        }
-        Ok(None)
     }
 }
 
 impl FrameSource for ZenohSource {
     fn poll(&mut self, _now_s: f64, timeout: Duration) -> Result<Poll, SourceError> {
-        let Some(arrival) = self.next_fresh(timeout)? else {
+        let next = self
+            .queue
+            .next_fresh(timeout)
+            .map_err(|_| SourceError::Zenoh("the subscriber stopped".into()))?;
+        let Some(arrival) = next else {
             return Ok(Poll::Idle);
         };
         self.received += 1;
-        let decoded = match &arrival.payload {
+        let decoded = match &arrival.item {
             Ok(payload) => decode_payload(&payload.to_bytes(), self.received),
             Err(bytes) => Err(FrameError::Oversized {
                 bytes: *bytes,
@@ -204,7 +155,7 @@ impl FrameSource for ZenohSource {
 
     fn decode_drops(&self) -> DropCounts {
         DropCounts {
-            late: self.late + self.overflowed.load(Ordering::Relaxed),
+            late: self.queue.late(),
             ..DropCounts::default()
         }
     }

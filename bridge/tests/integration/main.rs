@@ -3,6 +3,7 @@
 
 #[path = "support/app_recording.rs"]
 mod app_recording;
+mod avp_interop;
 mod common;
 #[path = "support/figures.rs"]
 mod figures;

@@ -29,12 +29,13 @@ use dexbridge_robot::joints::{action_index, ACTION_DIM};
 use dexbridge_robot::kinematics::RobotModel;
 use nalgebra::{Matrix4, Vector3};
 
-const FRAMES: usize = 40;
+/// Frames of the closing hand.
+pub(crate) const FRAMES: usize = 40;
 
 use crate::common::python_with;
 
 /// Frame `k` of a right hand closing from open (k = 0) to a fist.
-fn closing_frame(k: usize) -> TrackingFrame {
+pub(crate) fn closing_frame(k: usize) -> TrackingFrame {
     let s = k as f32 / (FRAMES - 1) as f32;
     let mut a = HandAngles::default();
     for f in &mut a.fingers {
@@ -53,7 +54,7 @@ fn closing_frame(k: usize) -> TrackingFrame {
     f
 }
 
-fn free_port() -> u16 {
+pub(crate) fn free_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
     l.local_addr().expect("local addr").port()
 }

@@ -50,6 +50,7 @@ pub fn open_source(cfg: &SessionConfig) -> Result<Box<dyn FrameSource>> {
         )),
         SourceSpec::Jsonl(p) => Box::new(source::jsonl::JsonlSource::open(p)?),
         SourceSpec::Mcap(p) => Box::new(source::mcap::McapSource::open(p)?),
+        SourceSpec::Avp(addr) => Box::new(source::avp::AvpSource::open(addr)?),
         SourceSpec::Zenoh { key, config } => {
             let c = source::zenoh::session_config(config.as_deref())?;
             Box::new(source::zenoh::ZenohSource::open(key, c)?)
@@ -68,6 +69,8 @@ pub struct SourceReport {
     pub skipped_by_source: DropCounts,
     /// Whether the source ran out.
     pub exhausted: bool,
+    /// Times a live stream was lost and reconnected.
+    pub reconnects: u64,
     /// Step messages read from shared memory and dropped, by fault.
     pub rejected: FaultCounts,
     /// Latency histograms of this stage.
@@ -257,7 +260,7 @@ impl<'a> SourceStage<'a> {
                 self.publish_signal(FrameFlags::TICK, self.last_step_seq, now_s)?;
             }
             self.steps.wait(STEP_WAIT)?;
-        } else if !matches!(self.h.cfg.source, SourceSpec::Zenoh { .. }) {
+        } else if self.h.cfg.source.is_replay() {
             std::thread::sleep(LIVE_PAUSE);
         }
         Ok(())
@@ -266,6 +269,7 @@ impl<'a> SourceStage<'a> {
     fn finish(mut self) -> SourceReport {
         self.report.frames = *self.validator.stats();
         self.report.skipped_by_source = self.src.decode_drops();
+        self.report.reconnects = self.src.reconnects();
         self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();
         self.report
