@@ -1,4 +1,4 @@
-//! The error type shared by the URDF model and the UR5 solver.
+//! The error type shared by the URDF model and the arm solvers.
 
 /// What went wrong loading the robot model or solving its kinematics.
 ///
@@ -56,5 +56,21 @@ pub enum KinematicsError {
         reach: f64,
         /// Why the solver gave up.
         reason: &'static str,
+    },
+    /// The Panda's differential IK found no configuration within the limits
+    /// that reaches the pose.
+    #[error(
+        "pose not reached by the {robot} ({reason}): the best try ends {position_error:.3e} m, \
+         {rotation_error:.3e} rad from it"
+    )]
+    NotConverged {
+        /// The arm (`franka`).
+        robot: &'static str,
+        /// Why the solver gave up.
+        reason: String,
+        /// Position residual of the best configuration tried, m.
+        position_error: f64,
+        /// Rotation residual of the best configuration tried, rad.
+        rotation_error: f64,
     },
 }

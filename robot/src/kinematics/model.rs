@@ -1,15 +1,24 @@
-//! The UR5 + Adapt Hand URDF as a kinematic tree.
+//! A robot's URDF as a kinematic tree.
 //!
-//! [`RobotModel`] parses the URDF (urdf-rs), checks it against the joint
-//! table in [`crate::joints`] (every action joint present and revolute, every
-//! coupled joint carrying the matching `mimic` tag), and evaluates link poses
-//! in `base_link`.
+//! [`RobotModel`] parses the URDF (urdf-rs), checks it against a joint table
+//! of [`crate::joints`] (a [`RobotTable`]: every action joint present, arm
+//! joints revolute, every coupled joint carrying the matching `mimic` tag),
+//! and evaluates link poses in the table's base link. The UR5 + Adapt Hand
+//! ([`UR5_ADAPT_HAND`]) is the default; [`RobotModel::embedded_robot`] loads
+//! the Franka Panda variants.
 //!
 //! Joint positions come in two shapes:
-//! - the **action** vector `[f64; 21]` (6 arm + 15 hand, [`joints::action_joints`]
-//!   order); couplings are applied to get the followers;
-//! - the **full** vector over [`RobotModel::movable_joints`] (28 entries): the
-//!   21 action joints first, in action order, then the 7 followers.
+//! - the **action** vector (the table's arm then hand joints; for the UR5 +
+//!   Adapt Hand `[f64; 21]`, [`crate::joints::action_joints`] order); couplings are
+//!   applied to get the followers;
+//! - the **full** vector over [`RobotModel::movable_joints`] (28 entries for
+//!   the UR5 + Adapt Hand): the action joints first, in action order, then
+//!   the followers.
+//!
+//! The fixed-size methods (`[f64; ACTION_DIM]`) are the UR5 + Adapt Hand
+//! layout; the slice methods ([`Chain::pose_actions`],
+//! [`RobotModel::action_ranges`], [`RobotModel::full_positions`]) check the
+//! length against any table.
 //!
 //! For repeated evaluation build a [`Chain`] once per link
 //! ([`RobotModel::chain`]); it folds fixed joints together and needs no
@@ -20,12 +29,32 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use super::KinematicsError;
-use crate::joints::{self, ACTION_DIM, COUPLINGS, FINGERTIPS};
+use crate::joints::{RobotTable, ACTION_DIM, FRANKA, FRANKA_ADAPT_HAND, UR5_ADAPT_HAND};
 
 /// The repository's `assets/ur5_adapt_hand.urdf`, compiled in.
 pub const EMBEDDED_URDF: &str = include_str!("../../../assets/ur5_adapt_hand.urdf");
 /// Source label used in errors about [`EMBEDDED_URDF`].
 pub const EMBEDDED_URDF_NAME: &str = "assets/ur5_adapt_hand.urdf (embedded)";
+/// The repository's `assets/franka.urdf` (Panda + Franka Hand), compiled in.
+pub const EMBEDDED_FRANKA_URDF: &str = include_str!("../../../assets/franka.urdf");
+/// The repository's `assets/franka_adapt_hand.urdf`, compiled in.
+pub const EMBEDDED_FRANKA_ADAPT_HAND_URDF: &str =
+    include_str!("../../../assets/franka_adapt_hand.urdf");
+
+/// The compiled-in URDF of each robot table: (table name, text, error label).
+const EMBEDDED: [(&str, &str, &str); 3] = [
+    (UR5_ADAPT_HAND.name, EMBEDDED_URDF, EMBEDDED_URDF_NAME),
+    (
+        FRANKA.name,
+        EMBEDDED_FRANKA_URDF,
+        "assets/franka.urdf (embedded)",
+    ),
+    (
+        FRANKA_ADAPT_HAND.name,
+        EMBEDDED_FRANKA_ADAPT_HAND_URDF,
+        "assets/franka_adapt_hand.urdf (embedded)",
+    ),
+];
 
 /// Tolerance for comparing mimic multipliers and limits with the joint table.
 const TABLE_EPS: f64 = 1e-9;
@@ -161,11 +190,12 @@ fn urdf_pose(p: &urdf_rs::Pose) -> Isometry3<f64> {
     )
 }
 
-/// A serial chain from base_link to one link, with fixed joints folded in.
+/// A serial chain from the base link to one link, with fixed joints folded in.
 #[derive(Debug, Clone)]
 pub struct Chain {
     link: String,
     n_movable: usize,
+    n_action: usize,
     steps: Vec<ChainStep>,
     tail: Isometry3<f64>,
 }
@@ -191,7 +221,7 @@ impl Chain {
         self.steps.iter().map(|s| s.movable)
     }
 
-    /// Pose of the link in base_link from the full joint vector.
+    /// Pose of the link in the base link from the full joint vector.
     pub fn pose(&self, q: &[f64]) -> Result<Isometry3<f64>, KinematicsError> {
         if q.len() != self.n_movable {
             return Err(KinematicsError::WrongLength {
@@ -202,9 +232,24 @@ impl Chain {
         Ok(self.eval(|s| q[s.movable]))
     }
 
-    /// Pose of the link in base_link from the action vector (couplings applied).
+    /// Pose of the link in the base link from a UR5 + Adapt Hand layout action
+    /// vector (couplings applied). For a model of another table, entries past
+    /// its action length are ignored and missing ones read as 0: use
+    /// [`Chain::pose_actions`] there.
     pub fn pose_action(&self, action: &[f64; ACTION_DIM]) -> Isometry3<f64> {
-        self.eval(|s| s.ratio * action[s.action])
+        self.eval(|s| s.ratio * action.get(s.action).copied().unwrap_or(0.0))
+    }
+
+    /// Pose of the link in the base link from the model's action vector
+    /// (couplings applied); its length must be the table's action length.
+    pub fn pose_actions(&self, action: &[f64]) -> Result<Isometry3<f64>, KinematicsError> {
+        if action.len() != self.n_action {
+            return Err(KinematicsError::WrongLength {
+                expected: self.n_action,
+                got: action.len(),
+            });
+        }
+        Ok(self.eval(|s| s.ratio * action[s.action]))
     }
 
     fn eval(&self, q_of: impl Fn(&ChainStep) -> f64) -> Isometry3<f64> {
@@ -216,10 +261,11 @@ impl Chain {
     }
 }
 
-/// The robot's kinematic tree, validated against [`crate::joints`].
+/// A robot's kinematic tree, validated against its [`RobotTable`].
 #[derive(Debug, Clone)]
 pub struct RobotModel {
     name: String,
+    table: &'static RobotTable,
     links: Vec<Link>,
     joints: Vec<Joint>,
     link_index: HashMap<String, usize>,
@@ -228,18 +274,37 @@ pub struct RobotModel {
     order: Vec<usize>,
     /// Joint index of each movable index.
     movable: Vec<usize>,
-    fingertips: [Chain; 5],
+    fingertips: Vec<Chain>,
 }
 
 impl RobotModel {
-    /// Reads and validates a URDF file.
+    /// Reads a URDF file and validates it as the UR5 + Adapt Hand.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, KinematicsError> {
+        Self::load_robot(path, &UR5_ADAPT_HAND)
+    }
+
+    /// Reads a URDF file and validates it against `table`.
+    pub fn load_robot(
+        path: impl AsRef<Path>,
+        table: &'static RobotTable,
+    ) -> Result<Self, KinematicsError> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|e| KinematicsError::Io {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
-        Self::from_urdf_named(&text, &path.display().to_string())
+        Self::from_urdf_robot(&text, &path.display().to_string(), table)
+    }
+
+    /// The model of the URDF compiled in for `table` (`assets/<robot>.urdf`).
+    pub fn embedded_robot(table: &'static RobotTable) -> Result<Self, KinematicsError> {
+        let Some((_, text, label)) = EMBEDDED.iter().find(|(name, ..)| *name == table.name) else {
+            return Err(KinematicsError::Invalid {
+                source_name: table.name.to_string(),
+                message: "no URDF is compiled in for this robot".to_string(),
+            });
+        };
+        Self::from_urdf_robot(text, label, table)
     }
 
     /// Parses and validates URDF text (errors name it `<string>`).
@@ -252,18 +317,39 @@ impl RobotModel {
         Self::from_urdf_named(EMBEDDED_URDF, EMBEDDED_URDF_NAME)
     }
 
-    /// Parses and validates URDF text, naming it `source_name` in errors.
+    /// Parses and validates URDF text as the UR5 + Adapt Hand, naming it
+    /// `source_name` in errors.
     pub fn from_urdf_named(s: &str, source_name: &str) -> Result<Self, KinematicsError> {
+        Self::from_urdf_robot(s, source_name, &UR5_ADAPT_HAND)
+    }
+
+    /// Parses URDF text and validates it against `table`, naming it
+    /// `source_name` in errors.
+    pub fn from_urdf_robot(
+        s: &str,
+        source_name: &str,
+        table: &'static RobotTable,
+    ) -> Result<Self, KinematicsError> {
         let urdf = urdf_rs::read_from_string(s).map_err(|e| KinematicsError::Parse {
             source_name: source_name.to_string(),
             message: one_line(&e.to_string()),
         })?;
-        build(&urdf, source_name)
+        build(&urdf, source_name, table)
     }
 
     /// The URDF robot name.
     pub fn name(&self) -> &str {
         &self.name
+    }
+
+    /// The joint table the model was validated against.
+    pub fn table(&self) -> &'static RobotTable {
+        self.table
+    }
+
+    /// Length of the action vector ([`RobotTable::action_dim`]).
+    pub fn action_dim(&self) -> usize {
+        self.table.action_dim()
     }
 
     /// All links, URDF order.
@@ -286,7 +372,7 @@ impl RobotModel {
         self.joint_index.get(name).map(|&i| &self.joints[i])
     }
 
-    /// The movable joints in full-vector order: the 21 action joints, then the
+    /// The movable joints in full-vector order: the action joints, then the
     /// coupled followers.
     pub fn movable_joints(&self) -> impl ExactSizeIterator<Item = &Joint> + '_ {
         self.movable.iter().map(|&j| &self.joints[j])
@@ -297,28 +383,54 @@ impl RobotModel {
         self.movable.len()
     }
 
-    /// `(lower, upper)` of each action joint, action order.
+    /// `(lower, upper)` of each action joint in the UR5 + Adapt Hand layout
+    /// ([`ACTION_DIM`] entries); a model of another table fills its own
+    /// action entries first and `(0, 0)` after them ([`RobotModel::action_ranges`]
+    /// has the model's length).
     pub fn action_limits(&self) -> [(f64, f64); ACTION_DIM] {
-        let mut out = [(0.0, 0.0); ACTION_DIM];
-        for (i, j) in self.movable_joints().take(ACTION_DIM).enumerate() {
-            // Validation guarantees action joints are revolute with limits.
-            out[i] = j.limits.unwrap_or((f64::NEG_INFINITY, f64::INFINITY));
-        }
-        out
+        let ranges = self.action_ranges();
+        std::array::from_fn(|i| ranges.get(i).copied().unwrap_or((0.0, 0.0)))
     }
 
-    /// The full joint vector (see [`RobotModel::movable_joints`]) for an action.
+    /// `(lower, upper)` of each action joint (rad, or m for a prismatic
+    /// finger), action order, [`RobotModel::action_dim`] entries.
+    pub fn action_ranges(&self) -> Vec<(f64, f64)> {
+        self.movable_joints()
+            .take(self.action_dim())
+            // Validation guarantees action joints are revolute/prismatic with limits.
+            .map(|j| j.limits.unwrap_or((f64::NEG_INFINITY, f64::INFINITY)))
+            .collect()
+    }
+
+    /// The full joint vector (see [`RobotModel::movable_joints`]) for a UR5 +
+    /// Adapt Hand layout action (see [`Chain::pose_action`] for other tables).
     pub fn full_joint_positions(&self, action: &[f64; ACTION_DIM]) -> Vec<f64> {
+        self.expand(|i| action.get(i).copied().unwrap_or(0.0))
+    }
+
+    /// The full joint vector for the model's action vector, whose length must
+    /// be [`RobotModel::action_dim`].
+    pub fn full_positions(&self, action: &[f64]) -> Result<Vec<f64>, KinematicsError> {
+        if action.len() != self.action_dim() {
+            return Err(KinematicsError::WrongLength {
+                expected: self.action_dim(),
+                got: action.len(),
+            });
+        }
+        Ok(self.expand(|i| action[i]))
+    }
+
+    fn expand(&self, action: impl Fn(usize) -> f64) -> Vec<f64> {
         self.movable_joints()
             .map(|j| match j.role {
-                JointRole::Action(i) => action[i],
-                JointRole::Coupled { leader, ratio } => ratio * action[leader],
+                JointRole::Action(i) => action(i),
+                JointRole::Coupled { leader, ratio } => ratio * action(leader),
                 JointRole::Fixed => 0.0,
             })
             .collect()
     }
 
-    /// A reusable chain from base_link to `link`.
+    /// A reusable chain from the base link to `link`.
     pub fn chain(&self, link: &str) -> Result<Chain, KinematicsError> {
         let &li = self
             .link_index
@@ -361,13 +473,14 @@ impl RobotModel {
         Chain {
             link: self.links[li].name.clone(),
             n_movable: self.movable.len(),
+            n_action: self.action_dim(),
             steps,
             tail: acc,
         }
     }
 
-    /// Poses of every link (indexed like [`RobotModel::links`]) in base_link
-    /// from the full joint vector.
+    /// Poses of every link (indexed like [`RobotModel::links`]) in the base
+    /// link from the full joint vector.
     pub fn link_poses(&self, q: &[f64]) -> Result<Vec<Isometry3<f64>>, KinematicsError> {
         if q.len() != self.movable.len() {
             return Err(KinematicsError::WrongLength {
@@ -384,12 +497,12 @@ impl RobotModel {
         Ok(poses)
     }
 
-    /// Pose of `link` in base_link from the full joint vector.
+    /// Pose of `link` in the base link from the full joint vector.
     pub fn link_pose(&self, link: &str, q: &[f64]) -> Result<Isometry3<f64>, KinematicsError> {
         self.chain(link)?.pose(q)
     }
 
-    /// Pose of `link` in base_link from the action vector.
+    /// Pose of `link` in the base link from a UR5 + Adapt Hand layout action.
     pub fn link_pose_action(
         &self,
         link: &str,
@@ -398,9 +511,15 @@ impl RobotModel {
         Ok(self.chain(link)?.pose_action(action))
     }
 
-    /// Fingertip poses in base_link, [`FINGERTIPS`] order (thumb first).
+    /// Fingertip poses in the base link from a UR5 + Adapt Hand layout
+    /// action, [`crate::joints::FINGERTIPS`] order (thumb first); identity for a
+    /// table without fingertips.
     pub fn fingertip_poses(&self, action: &[f64; ACTION_DIM]) -> [Isometry3<f64>; 5] {
-        std::array::from_fn(|i| self.fingertips[i].pose_action(action))
+        std::array::from_fn(|i| {
+            self.fingertips
+                .get(i)
+                .map_or_else(Isometry3::identity, |c| c.pose_action(action))
+        })
     }
 
     /// Total mass of `link` and everything below it, kg.
@@ -420,10 +539,11 @@ impl RobotModel {
         Ok(total)
     }
 
-    /// Mass carried on tool0 (the Adapt Hand with its mount), kg.
+    /// Mass carried on the flange (tool0, panda_link8: the hand with its
+    /// mount), kg.
     pub fn hand_mass(&self) -> f64 {
-        // tool0 exists (validated).
-        self.subtree_mass("tool0").unwrap_or(0.0)
+        // The flange exists (validated).
+        self.subtree_mass(self.table.flange).unwrap_or(0.0)
     }
 }
 
@@ -431,7 +551,11 @@ fn one_line(s: &str) -> String {
     s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
-fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsError> {
+fn build(
+    urdf: &urdf_rs::Robot,
+    source: &str,
+    table: &'static RobotTable,
+) -> Result<RobotModel, KinematicsError> {
     let invalid = |message: String| KinematicsError::Invalid {
         source_name: source.to_string(),
         message,
@@ -455,7 +579,7 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
         });
     }
 
-    let coupling = |name: &str| COUPLINGS.iter().find(|c| c.follower == name);
+    let coupling = |name: &str| table.couplings.iter().find(|c| c.follower == name);
     let mut joints = Vec::with_capacity(urdf.joints.len());
     let mut joint_index = HashMap::new();
     for (ji, j) in urdf.joints.iter().enumerate() {
@@ -522,12 +646,18 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
                 return Err(invalid(format!("fixed joint `{}` has a mimic tag", j.name)));
             }
             JointRole::Fixed
-        } else if let Some(i) = joints::action_index(&j.name) {
-            if kind != JointKind::Revolute {
+        } else if let Some(i) = table.action_index(&j.name) {
+            let want = if table.prismatic.contains(&j.name.as_str()) {
+                JointKind::Prismatic
+            } else {
+                JointKind::Revolute
+            };
+            if kind != want {
                 return Err(invalid(format!(
-                    "action joint `{}` is {}, not revolute",
+                    "action joint `{}` is {}, not {}",
                     j.name,
-                    kind.as_str()
+                    kind.as_str(),
+                    want.as_str()
                 )));
             }
             if let Some(m) = &mimic {
@@ -546,8 +676,8 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
         } else if let Some(c) = coupling(&j.name) {
             let Some(m) = &mimic else {
                 return Err(invalid(format!(
-                    "joint `{}` should follow `{}` x {} (joints::COUPLINGS) but has no mimic tag",
-                    j.name, c.leader, c.ratio
+                    "joint `{}` should follow `{}` x {} (the {} couplings) but has no mimic tag",
+                    j.name, c.leader, c.ratio, table.name
                 )));
             };
             if m.leader != c.leader
@@ -555,19 +685,19 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
                 || m.offset.abs() > TABLE_EPS
             {
                 return Err(invalid(format!(
-                    "joint `{}` mimics `{}` x {} + {} but joints::COUPLINGS says `{}` x {}",
-                    j.name, m.leader, m.multiplier, m.offset, c.leader, c.ratio
+                    "joint `{}` mimics `{}` x {} + {} but the {} couplings say `{}` x {}",
+                    j.name, m.leader, m.multiplier, m.offset, table.name, c.leader, c.ratio
                 )));
             }
-            let leader = joints::action_index(c.leader).unwrap_or(0);
+            let leader = table.action_index(c.leader).unwrap_or(0);
             JointRole::Coupled {
                 leader,
                 ratio: c.ratio,
             }
         } else {
             return Err(invalid(format!(
-                "movable joint `{}` is neither an action joint nor in joints::COUPLINGS",
-                j.name
+                "movable joint `{}` is neither an action joint nor coupled in the {} table",
+                j.name, table.name
             )));
         };
 
@@ -590,7 +720,10 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
     }
 
     // Every action joint and coupled joint must be present.
-    for name in joints::action_joints().chain(COUPLINGS.iter().map(|c| c.follower)) {
+    for name in table
+        .action_joints()
+        .chain(table.couplings.iter().map(|c| c.follower))
+    {
         if !joint_index.contains_key(name) {
             return Err(invalid(format!(
                 "joint `{name}` from the robot table is missing"
@@ -598,7 +731,7 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
         }
     }
     // Follower ranges must hold ratio x leader range.
-    for c in &COUPLINGS {
+    for c in table.couplings {
         let lead = joints[joint_index[c.leader]].limits;
         let fol = joints[joint_index[c.follower]].limits;
         if let (Some((llo, lhi)), Some((flo, fhi))) = (lead, fol) {
@@ -613,7 +746,7 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
         }
     }
 
-    // Tree: one root, base_link, reaching every link.
+    // Tree: one root, the table's base link, reaching every link.
     let roots: Vec<usize> = (0..links.len())
         .filter(|&l| links[l].parent_joint.is_none())
         .collect();
@@ -625,10 +758,10 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
             return Err(invalid(format!("several root links: {}", names.join(", "))));
         }
     };
-    if links[root].name != "base_link" {
+    if links[root].name != table.base_link {
         return Err(invalid(format!(
-            "the root link is `{}`, expected `base_link`",
-            links[root].name
+            "the root link is `{}`, expected `{}`",
+            links[root].name, table.base_link
         )));
     }
     let mut order = Vec::with_capacity(joints.len());
@@ -645,17 +778,17 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
     }
     if order.len() != joints.len() {
         return Err(invalid(
-            "some links are not connected to base_link (a cycle)".to_string(),
+            "some links are not connected to the root link (a cycle)".to_string(),
         ));
     }
-    for name in FINGERTIPS.iter().chain(["tool0"].iter()) {
+    for name in table.fingertips.iter().chain([table.flange].iter()) {
         if !link_index.contains_key(*name) {
             return Err(invalid(format!("link `{name}` is missing")));
         }
     }
 
     // Movable order: action joints (action order), then followers (URDF order).
-    let mut movable: Vec<usize> = joints::action_joints().map(|n| joint_index[n]).collect();
+    let mut movable: Vec<usize> = table.action_joints().map(|n| joint_index[n]).collect();
     movable
         .extend((0..joints.len()).filter(|&j| matches!(joints[j].role, JointRole::Coupled { .. })));
     for (m, &j) in movable.iter().enumerate() {
@@ -664,26 +797,27 @@ fn build(urdf: &urdf_rs::Robot, source: &str) -> Result<RobotModel, KinematicsEr
 
     let mut model = RobotModel {
         name: urdf.name.clone(),
+        table,
         links,
         joints,
         link_index,
         joint_index,
         order,
         movable,
-        fingertips: std::array::from_fn(|_| Chain {
-            link: String::new(),
-            n_movable: 0,
-            steps: Vec::new(),
-            tail: Isometry3::identity(),
-        }),
+        fingertips: Vec::new(),
     };
-    model.fingertips = std::array::from_fn(|i| model.chain_of(model.link_index[FINGERTIPS[i]]));
+    model.fingertips = table
+        .fingertips
+        .iter()
+        .map(|f| model.chain_of(model.link_index[*f]))
+        .collect();
     Ok(model)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::joints;
 
     #[test]
     fn rpy_is_fixed_axis_roll_pitch_yaw() {

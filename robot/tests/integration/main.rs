@@ -2,3 +2,4 @@
 //! test binary (one link of the dependency set instead of one per file).
 
 mod kinematics;
+mod panda;
