@@ -1,12 +1,18 @@
-//! `dexbridge robot`: the UR5 + Adapt Hand's kinematics at the command line.
+//! `dexbridge robot`: the robots' kinematics at the command line.
 //!
-//! - `fk`: tool0 pose in base_link for six arm joint positions (URDF chain);
-//! - `ik`: the arm configuration nearest a reference that reaches a tool0
-//!   pose (analytic UR5 IK, damped least squares near singularities);
-//! - `info`: joints, limits, couplings and masses of the model.
+//! `--robot` picks the robot: `ur5-adapt-hand` (the default), `franka` (the
+//! Panda with the Franka Hand) or `franka-adapt-hand`.
 //!
-//! Every command reads the URDF compiled into the binary unless `--urdf`
-//! names another file; `--json` prints one JSON object instead of text.
+//! - `fk`: the flange pose (tool0 in base_link, panda_link8 in panda_link0)
+//!   for the arm joint positions (URDF chain);
+//! - `ik`: arm joint positions that reach a flange pose: for the UR5 the
+//!   analytic solution nearest a reference (damped least squares near
+//!   singularities), for the Panda differential IK with null-space joint
+//!   centring from a start;
+//! - `info`: joints, limits, couplings (mimics) and masses of the model.
+//!
+//! Every command reads the robot's URDF compiled into the binary unless
+//! `--urdf` names another file; `--json` prints one JSON object instead of text.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -14,7 +20,8 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use dexbridge_robot::joints::{self, ACTION_DIM, ARM_DOF, ARM_JOINTS};
+use dexbridge_robot::joints::{RobotTable, ARM_DOF, FRANKA, FRANKA_ADAPT_HAND, UR5_ADAPT_HAND};
+use dexbridge_robot::kinematics::panda::{self, IkOptions};
 use dexbridge_robot::kinematics::ur5::{self, IkSolution};
 use dexbridge_robot::kinematics::{JointRole, RobotModel};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
@@ -31,10 +38,35 @@ const HOME: [f64; ARM_DOF] = [
     0.0,
 ];
 
+/// The robots `--robot` names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Robot {
+    /// UR5 with the Adapt Hand on tool0 (6 arm + 15 hand actions).
+    Ur5AdaptHand,
+    /// Franka Panda with the Franka Hand (7 arm + 1 finger actions).
+    Franka,
+    /// Franka Panda with the Adapt Hand on panda_link8 (7 + 15 actions).
+    FrankaAdaptHand,
+}
+
+impl Robot {
+    /// The robot's joint table.
+    pub fn table(self) -> &'static RobotTable {
+        match self {
+            Robot::Ur5AdaptHand => &UR5_ADAPT_HAND,
+            Robot::Franka => &FRANKA,
+            Robot::FrankaAdaptHand => &FRANKA_ADAPT_HAND,
+        }
+    }
+}
+
 /// The model source shared by every subcommand.
 #[derive(Debug, Args)]
 pub struct ModelArgs {
-    /// URDF to use instead of the built-in assets/ur5_adapt_hand.urdf.
+    /// The robot.
+    #[arg(long, value_enum, default_value_t = Robot::Ur5AdaptHand)]
+    pub robot: Robot,
+    /// URDF to use instead of the robot's built-in one (assets/<robot>.urdf).
     #[arg(long, value_name = "PATH")]
     pub urdf: Option<PathBuf>,
     /// Print one JSON object instead of text.
@@ -45,26 +77,37 @@ pub struct ModelArgs {
 /// `dexbridge robot` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum RobotCommand {
-    /// Pose of tool0 in base_link (position m, quaternion w x y z).
+    /// Pose of the flange (tool0 in base_link; panda_link8 in panda_link0 for
+    /// the Panda): position m, quaternion w x y z.
     Fk {
-        /// The six arm joint positions, rad (shoulder pan .. wrist 3).
+        /// The arm joint positions, rad: six for the UR5 (shoulder pan ..
+        /// wrist 3), seven for the Panda (panda_joint1 .. panda_joint7).
         #[arg(long, num_args = 6, required = true, allow_hyphen_values = true,
               value_names = ["Q1", "Q2", "Q3", "Q4", "Q5", "Q6"])]
         joints: Vec<f64>,
+        /// The Panda's seventh joint position, after the six of --joints.
+        #[arg(hide = true, allow_hyphen_values = true, value_name = "Q7")]
+        joint7: Option<f64>,
         #[command(flatten)]
         model: ModelArgs,
     },
-    /// Arm joint positions that put tool0 at a pose in base_link.
+    /// Arm joint positions that put the flange at a pose (tool0 in base_link;
+    /// panda_link8 in panda_link0 for the Panda).
     Ik {
         /// Target position (m) and orientation quaternion (w x y z, normalised here).
         #[arg(long, num_args = 7, required = true, allow_hyphen_values = true,
               value_names = ["X", "Y", "Z", "QW", "QX", "QY", "QZ"])]
         pose: Vec<f64>,
-        /// Reference configuration, rad; the nearest solution wins
-        /// [default: 0 -pi/2 pi/2 -pi/2 -pi/2 0].
+        /// Reference configuration, rad; for the UR5 the nearest solution wins
+        /// [default: 0 -pi/2 pi/2 -pi/2 -pi/2 0]; for the Panda (seven
+        /// values) the differential IK starts there [default: the ready pose
+        /// 0 -pi/4 0 -3pi/4 0 pi/2 pi/4].
         #[arg(long, num_args = 6, allow_hyphen_values = true,
               value_names = ["Q1", "Q2", "Q3", "Q4", "Q5", "Q6"])]
         near: Option<Vec<f64>>,
+        /// The Panda's seventh reference joint position, after the six of --near.
+        #[arg(hide = true, allow_hyphen_values = true, value_name = "Q7")]
+        near7: Option<f64>,
         #[command(flatten)]
         model: ModelArgs,
     },
@@ -78,39 +121,99 @@ pub enum RobotCommand {
 /// Runs a `dexbridge robot` subcommand.
 pub fn run(cmd: RobotCommand) -> anyhow::Result<()> {
     match cmd {
-        RobotCommand::Fk { joints, model } => fk(&joints, &model),
-        RobotCommand::Ik { pose, near, model } => ik(&pose, near.as_deref(), &model),
+        RobotCommand::Fk {
+            mut joints,
+            joint7,
+            model,
+        } => {
+            joints.extend(joint7);
+            fk(&joints, &model)
+        }
+        RobotCommand::Ik {
+            pose,
+            near,
+            near7,
+            model,
+        } => {
+            let near = match (near, near7) {
+                (Some(mut v), q7) => {
+                    v.extend(q7);
+                    Some(v)
+                }
+                (None, Some(q7)) => {
+                    bail!("unexpected value {q7}: give joint positions with --near")
+                }
+                (None, None) => None,
+            };
+            ik(&pose, near.as_deref(), &model)
+        }
         RobotCommand::Info { model } => info(&model),
     }
 }
 
 fn load_model(args: &ModelArgs) -> anyhow::Result<RobotModel> {
+    let table = args.robot.table();
     let model = match &args.urdf {
-        Some(path) => RobotModel::load(path),
-        None => RobotModel::embedded(),
+        Some(path) => RobotModel::load_robot(path, table),
+        None => RobotModel::embedded_robot(table),
     };
     model.context("loading the robot model")
 }
 
-/// Six finite joint values (clap already checked the count).
-fn arm_joints(values: &[f64], what: &str) -> anyhow::Result<[f64; ARM_DOF]> {
-    let q: [f64; ARM_DOF] = values
-        .try_into()
-        .with_context(|| format!("{what} needs {ARM_DOF} values, got {}", values.len()))?;
-    if let Some(i) = q.iter().position(|v| !v.is_finite()) {
+/// One finite value per arm joint of the robot.
+fn arm_values(values: &[f64], what: &str, table: &RobotTable) -> anyhow::Result<Vec<f64>> {
+    let n = table.arm_dof();
+    if values.len() != n {
         bail!(
-            "{what}: {} = {} is not a finite number",
-            ARM_JOINTS[i],
-            q[i]
+            "{what}: the {} needs {n} joint positions ({} .. {}), got {}",
+            table.name,
+            table.arm_joints[0],
+            table.arm_joints[n - 1],
+            values.len()
         );
     }
-    Ok(q)
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "{what}: {} = {} is not a finite number",
+            table.arm_joints[i],
+            values[i]
+        );
+    }
+    Ok(values.to_vec())
 }
 
-fn arm_action(q: &[f64; ARM_DOF]) -> [f64; ACTION_DIM] {
-    let mut a = [0.0; ACTION_DIM];
-    a[..ARM_DOF].copy_from_slice(q);
+/// [`arm_values`] as the array an `N`-joint solver takes.
+fn arm_joints<const N: usize>(
+    values: &[f64],
+    what: &str,
+    table: &RobotTable,
+) -> anyhow::Result<[f64; N]> {
+    let q = arm_values(values, what, table)?;
+    q.as_slice()
+        .try_into()
+        .with_context(|| format!("{what}: {} joint positions, the solver takes {N}", q.len()))
+}
+
+/// The action vector with the arm at `q` and the hand at zero.
+fn arm_action(q: &[f64], table: &RobotTable) -> Vec<f64> {
+    let mut a = vec![0.0; table.action_dim()];
+    a[..q.len()].copy_from_slice(q);
     a
+}
+
+/// Refuses a reference configuration outside the model's joint limits.
+fn check_within_limits(q: &[f64], what: &str, model: &RobotModel) -> anyhow::Result<()> {
+    let limits = model.action_ranges();
+    for (i, v) in q.iter().enumerate() {
+        let (lo, hi) = limits[i];
+        if *v < lo || *v > hi {
+            bail!(
+                "{what}: {} = {v} is outside its limits [{lo}, {hi}]",
+                model.table().arm_joints[i]
+            );
+        }
+    }
+    Ok(())
 }
 
 fn pose_json(p: &Isometry3<f64>) -> serde_json::Value {
@@ -140,34 +243,34 @@ fn emit(text: &str) -> anyhow::Result<()> {
 }
 
 fn fk(joints: &[f64], args: &ModelArgs) -> anyhow::Result<()> {
-    let q = arm_joints(joints, "--joints")?;
+    let table = args.robot.table();
+    let q = arm_values(joints, "--joints", table)?;
     let model = load_model(args)?;
-    let limits = model.action_limits();
-    for i in 0..ARM_DOF {
+    let limits = model.action_ranges();
+    for (i, v) in q.iter().enumerate() {
         let (lo, hi) = limits[i];
-        if q[i] < lo || q[i] > hi {
+        if *v < lo || *v > hi {
             tracing::warn!(
-                "{} = {} is outside its limits [{lo}, {hi}]",
-                ARM_JOINTS[i],
-                q[i]
+                "{} = {v} is outside its limits [{lo}, {hi}]",
+                table.arm_joints[i]
             );
         }
     }
     let pose = model
-        .chain("tool0")
-        .context("tool0")?
-        .pose_action(&arm_action(&q));
+        .chain(table.flange)
+        .context(table.flange)?
+        .pose_actions(&arm_action(&q, table))?;
     let mut out = String::new();
     if args.json {
         let mut v = pose_json(&pose);
-        v["link"] = json!("tool0");
-        v["frame"] = json!("base_link");
+        v["link"] = json!(table.flange);
+        v["frame"] = json!(table.base_link);
         v["joints"] = json!(q);
         writeln!(out, "{v}")?;
     } else {
         let t = pose.translation.vector;
         let r = pose.rotation;
-        writeln!(out, "tool0 in base_link")?;
+        writeln!(out, "{} in {}", table.flange, table.base_link)?;
         writeln!(out, "position (m):         {}", fmt_list(&[t.x, t.y, t.z]))?;
         writeln!(
             out,
@@ -198,31 +301,25 @@ fn parse_pose(v: &[f64]) -> anyhow::Result<Isometry3<f64>> {
 }
 
 fn ik(pose: &[f64], near: Option<&[f64]>, args: &ModelArgs) -> anyhow::Result<()> {
+    if args.robot != Robot::Ur5AdaptHand {
+        return ik_panda(pose, near, args);
+    }
+    let table = args.robot.table();
     let target = parse_pose(pose)?;
     let near = match near {
-        Some(v) => arm_joints(v, "--near")?,
+        Some(v) => arm_joints::<ARM_DOF>(v, "--near", table)?,
         None => HOME,
     };
     let model = load_model(args)?;
-    let limits = model.action_limits();
-    for i in 0..ARM_DOF {
-        let (lo, hi) = limits[i];
-        if near[i] < lo || near[i] > hi {
-            bail!(
-                "--near: {} = {} is outside its limits [{lo}, {hi}]",
-                ARM_JOINTS[i],
-                near[i]
-            );
-        }
-    }
+    check_within_limits(&near, "--near", &model)?;
     let best: IkSolution = ur5::ik_nearest_weighted(&target, &near, &ur5::DEFAULT_WEIGHTS)?;
     let all = ur5::ik(&target).unwrap_or_default();
 
     // The solver is the DH model; check it against the URDF in use.
     let urdf_pose = model
-        .chain("tool0")
-        .context("tool0")?
-        .pose_action(&arm_action(&best.q));
+        .chain(table.flange)
+        .context(table.flange)?
+        .pose_actions(&arm_action(&best.q, table))?;
     let (dp, dr) = ur5::pose_error(&urdf_pose, &target);
     if dp > ur5::POSITION_TOLERANCE || dr > ur5::ROTATION_TOLERANCE {
         bail!(
@@ -256,9 +353,65 @@ fn ik(pose: &[f64], near: Option<&[f64]>, args: &ModelArgs) -> anyhow::Result<()
     emit(&out)
 }
 
+/// `ik` for the Panda: differential IK with null-space centring from `near`.
+fn ik_panda(pose: &[f64], near: Option<&[f64]>, args: &ModelArgs) -> anyhow::Result<()> {
+    let table = args.robot.table();
+    let target = parse_pose(pose)?;
+    let start = match near {
+        Some(v) => arm_joints::<{ panda::DOF }>(v, "--near", table)?,
+        None => panda::READY,
+    };
+    let model = load_model(args)?;
+    check_within_limits(&start, "--near", &model)?;
+    let best = panda::ik(&target, &start, &IkOptions::default())?;
+
+    // The solver is the DH model; check it against the URDF in use.
+    let urdf_pose = model
+        .chain(table.flange)
+        .context(table.flange)?
+        .pose_actions(&arm_action(&best.q, table))?;
+    let (dp, dr) = panda::pose_error(&urdf_pose, &target);
+    let opts = IkOptions::default();
+    if dp > opts.position_tolerance || dr > opts.rotation_tolerance {
+        bail!(
+            "the URDF's arm does not match the Panda DH model: its {} misses the target by {dp:.3e} m, {dr:.3e} rad",
+            table.flange
+        );
+    }
+
+    let mut out = String::new();
+    if args.json {
+        let v = json!({
+            "joints": best.q,
+            "method": "differential",
+            "position_error": best.position_error,
+            "rotation_error": best.rotation_error,
+            "near": start,
+            "target": pose_json(&target),
+            "iterations": best.iterations,
+            "starts": best.starts,
+        });
+        writeln!(out, "{v}")?;
+    } else {
+        writeln!(out, "joints (rad):   {}", fmt_list(&best.q))?;
+        writeln!(
+            out,
+            "method:         differential, null-space centring (residual {:.1e} m, {:.1e} rad; {} iterations from {} start{})",
+            best.position_error,
+            best.rotation_error,
+            best.iterations,
+            best.starts,
+            if best.starts == 1 { "" } else { "s" }
+        )?;
+    }
+    emit(&out)
+}
+
 fn info(args: &ModelArgs) -> anyhow::Result<()> {
     let model = load_model(args)?;
-    let action_name = |i: usize| joints::action_joints().nth(i).unwrap_or("?");
+    let table = model.table();
+    let action_dim = model.action_dim();
+    let action_name = |i: usize| table.action_joints().nth(i).unwrap_or("?");
     let hand_mass = model.hand_mass();
     let total_mass: f64 = model.links().iter().map(|l| l.mass).sum();
     let n_coupled = model
@@ -302,7 +455,7 @@ fn info(args: &ModelArgs) -> anyhow::Result<()> {
         let v = json!({
             "name": model.name(),
             "movable": model.num_movable(),
-            "action": ACTION_DIM,
+            "action": action_dim,
             "coupled": n_coupled,
             "joints": joints,
             "links": links,
@@ -315,7 +468,7 @@ fn info(args: &ModelArgs) -> anyhow::Result<()> {
 
     writeln!(
         out,
-        "{}: {} joints, {} movable ({ACTION_DIM} action, {n_coupled} coupled), {} links",
+        "{}: {} joints, {} movable ({action_dim} action, {n_coupled} coupled), {} links",
         model.name(),
         model.joints().len(),
         model.num_movable(),
@@ -349,7 +502,8 @@ fn info(args: &ModelArgs) -> anyhow::Result<()> {
     }
     writeln!(
         out,
-        "hand mass (below tool0): {hand_mass:.4} kg; total: {total_mass:.4} kg"
+        "hand mass (below {}): {hand_mass:.4} kg; total: {total_mass:.4} kg",
+        table.flange
     )?;
     emit(&out)
 }
