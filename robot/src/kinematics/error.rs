@@ -59,18 +59,17 @@ pub enum KinematicsError {
     },
     /// The Panda's differential IK found no configuration within the limits
     /// that reaches the pose.
-    #[error(
-        "pose not reached by the {robot} ({reason}): the best try ends {position_error:.3e} m, \
-         {rotation_error:.3e} rad from it"
-    )]
+    #[error("pose not reached by the {robot}: {reason}")]
     NotConverged {
         /// The arm (`franka`).
         robot: &'static str,
-        /// Why the solver gave up.
+        /// Why the solver gave up, with the residuals where it tried.
         reason: String,
-        /// Position residual of the best configuration tried, m.
+        /// Position residual of the best configuration tried (for a target
+        /// beyond reach: how far beyond), m.
         position_error: f64,
-        /// Rotation residual of the best configuration tried, rad.
+        /// Rotation residual of the best configuration tried (0 for a target
+        /// beyond reach), rad.
         rotation_error: f64,
     },
 }

@@ -423,7 +423,8 @@ pub fn ik(
     Err(KinematicsError::NotConverged {
         robot: "franka",
         reason: format!(
-            "no configuration within the joint limits found from {} starts",
+            "no configuration within the joint limits found from {} starts; the best ends \
+             {position_error:.3e} m, {rotation_error:.3e} rad from it",
             opts.restarts + 1
         ),
         position_error,

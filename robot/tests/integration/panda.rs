@@ -88,7 +88,9 @@ fn franka_adapt_hand_urdf_has_the_ur5_hand_and_couplings() {
     assert_eq!((m.num_movable(), m.action_dim()), (29, 22));
     let ur5 = RobotModel::embedded().unwrap();
     // Same hand: the joints below the mount match the UR5's one by one.
-    let hand = |m: &RobotModel| -> Vec<(String, JointKind, Option<(f64, f64)>, String)> {
+    // (name, type, limits, parent) of each joint.
+    type HandJoint = (String, JointKind, Option<(f64, f64)>, String);
+    let hand = |m: &RobotModel| -> Vec<HandJoint> {
         m.joints()
             .iter()
             .skip_while(|j| j.child != "hand_mount")
