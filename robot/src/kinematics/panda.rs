@@ -367,8 +367,10 @@ fn centre(target: &Isometry3<f64>, mut at: Local, opts: &IkOptions) -> Local {
 /// Joint positions inside [`LIMITS`] that put the flange (panda_link8) at
 /// `target` in panda_link0, by differential IK with null-space centring
 /// from `start` (clamped into the limits), then from up to
-/// [`IkOptions::restarts`] fixed seeds while a start stalls. Errors when no
-/// start reaches [`IkOptions::position_tolerance`] and
+/// [`IkOptions::restarts`] fixed seeds while a start stalls; once the pose
+/// is reached the configuration moves along the self-motion toward
+/// [`IkOptions::centre`] (with a positive [`IkOptions::gain`]). Errors when
+/// no start reaches [`IkOptions::position_tolerance`] and
 /// [`IkOptions::rotation_tolerance`], or at once when the target is beyond
 /// [`reach`].
 pub fn ik(

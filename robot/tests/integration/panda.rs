@@ -425,3 +425,30 @@ fn wrong_length_actions_and_bad_franka_urdfs_are_errors() {
     );
     assert_eq!(joints::ROBOTS[0], &joints::UR5_ADAPT_HAND);
 }
+
+#[test]
+fn committed_urdfs_are_what_the_generator_writes() {
+    // The generator writes assets/*.urdf under its working directory.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = std::env::temp_dir().join(format!("dexbridge-urdf-gen-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("assets")).unwrap();
+    let status = std::process::Command::new("python3")
+        .arg(root.join("assets/gen/make_urdf.py"))
+        .current_dir(&dir)
+        .status()
+        .expect("python3 runs the URDF generator");
+    assert!(status.success());
+    for name in [
+        "ur5_adapt_hand.urdf",
+        "franka.urdf",
+        "franka_adapt_hand.urdf",
+    ] {
+        let generated = std::fs::read_to_string(dir.join("assets").join(name)).unwrap();
+        let committed = std::fs::read_to_string(root.join("assets").join(name)).unwrap();
+        assert!(
+            generated == committed,
+            "assets/{name} differs from make_urdf.py's output"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
