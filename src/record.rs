@@ -7,13 +7,16 @@ use std::time::Instant;
 use dexbridge_datasets::{ActionLayout, EnvArgs, Episode, EpisodeBuffer, EpisodeMeta, Source};
 use dexbridge_robot::joints;
 
-use crate::sim::{Env, Observation, Step, TaskKind, CONTROL_RATE_HZ, OBS_KEYS, STATE_LAYOUT};
+use crate::sim::{
+    Env, Observation, Step, TaskKind, CONTROL_RATE_HZ, OBS_KEYS, SIM_REVISION, STATE_LAYOUT,
+};
 
 /// Robot name written into datasets.
 pub const ROBOT: &str = "ur5_adapt_hand";
 
 /// The dataset description of `env`'s task: observation keys, the 21-joint
-/// action layout with the joint limits that normalise it, and the state layout.
+/// action layout with the joint limits that normalise it, the state layout
+/// and the simulator revision.
 pub fn env_args(env: &Env) -> EnvArgs {
     let limits = env.action_limits();
     let layout = ActionLayout {
@@ -33,6 +36,7 @@ pub fn env_args(env: &Env) -> EnvArgs {
     let extra = &mut args.env_kwargs.extra;
     extra.insert("state_layout".into(), STATE_LAYOUT.into());
     extra.insert("max_steps".into(), env.spec().max_steps.into());
+    extra.insert("sim_revision".into(), SIM_REVISION.into());
     extra.insert(
         "reward".into(),
         serde_json::to_value(env.spec().reward).unwrap_or_default(),

@@ -1,8 +1,8 @@
 //! The environment API over the rapier3d scene: `reset(seed)`,
 //! `step(action)`, observations per key and exact state snapshots.
 //!
-//! One environment is one world: the UR5 + Adapt Hand multibody, the support
-//! boxes and the cube. Control runs at 100 Hz; actions are the 21 joint
+//! One environment is one world: the kinematic UR5 arm with the Adapt Hand's
+//! finger multibodies, the support boxes and the cube. Control runs at 100 Hz; actions are the 21 joint
 //! targets (radians), clamped to the joint limits and rate-limited to the
 //! joint velocity limit before they reach the motors.
 
@@ -37,11 +37,11 @@ fn check_joint_speeds(qd: &[f32], step: usize, bound: f32) -> Result<(), SimErro
         None => Ok(()),
     }
 }
-/// Physics substeps (solver iterations) per 10 ms control step, 2: each
-/// substep rebuilds rapier's dense multibody mass matrix, and 2 is nearly
-/// twice as fast as 4 with the scripted expert still succeeding (see
-/// docs/notes/sim-rapier-settings.md).
-pub const SOLVER_ITERATIONS: usize = 2;
+/// Physics substeps (solver iterations) per 10 ms control step, 1: each
+/// substep rebuilds the finger multibodies' mass matrices, and with the
+/// kinematic arm one is enough for the scripted expert (see
+/// docs/notes/sim-kinematic-arm.md).
+pub const SOLVER_ITERATIONS: usize = 1;
 /// Speculative contact margin (m).
 pub const PREDICTION_DISTANCE: f32 = 0.005;
 /// Friction of the cube, boxes and robot links.
@@ -71,7 +71,8 @@ pub const OBS_KEYS: [(&str, usize); 7] = [
 pub struct Observation {
     /// UR5 joint positions (rad).
     pub arm_joint_pos: [f32; ARM_DOF],
-    /// UR5 joint velocities (rad/s).
+    /// UR5 joint velocities (rad/s): the kinematic arm's, which are the rate
+    /// of change of its rate-limited targets.
     pub arm_joint_vel: [f32; ARM_DOF],
     /// The 15 actuated hand and wrist joint positions (rad).
     pub hand_joint_pos: [f32; HAND_DOF],
@@ -165,10 +166,7 @@ impl Env {
     pub fn new(spec: TaskSpec, urdf: &'static str) -> Result<Self, SimError> {
         let cube = Vector::new(spec.boxes[0][0], spec.boxes[0][1], spec.rest_height());
         let (world, robot, cube_handle) = build_world(&spec, urdf, cube)?;
-        let mut limits = [[0.0; 2]; ACTION_DIM];
-        for (l, j) in limits.iter_mut().zip(&robot.action) {
-            *l = j.limits;
-        }
+        let limits = robot.action_limits();
         Ok(Env {
             tracker: SuccessTracker::new(&spec),
             target: spec.home,
@@ -404,7 +402,8 @@ impl Env {
 }
 
 /// Layout of [`Env::state`], for dataset attributes.
-pub const STATE_LAYOUT: &str = "robot generalised positions (ndofs), robot generalised velocities (ndofs), \
+pub const STATE_LAYOUT: &str = "robot joint positions (28: the 8 kinematic arm and wrist joints, then the 20 finger joints \
+finger by finger in URDF order: index, middle, ring, little, thumb, each base to tip), robot joint velocities (28, same order), \
 cube position (3), cube quaternion w x y z (4), cube linear velocity (3), cube angular velocity (3), \
 commanded targets (21)";
 

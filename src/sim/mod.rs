@@ -1,5 +1,6 @@
 //! The simulator: a rapier3d scene of the UR5 + Adapt Hand built from the
-//! URDF, the lift and pick-and-place tasks, and the environment API that
+//! URDF (a kinematic arm, a multibody per finger), the lift and
+//! pick-and-place tasks, and the environment API that
 //! teleop, the expert and the trainers drive.
 
 mod env;
@@ -14,6 +15,13 @@ pub use failure::FailureMode;
 pub use robot::SERVO_SPEED_LIMIT;
 pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ, MAX_JOINT_SPEED};
 pub use vec_env::{par_episodes, VecEnv};
+
+/// Revision of the simulator's dynamics model, recorded in every dataset's
+/// `env_args` and every checkpoint's sidecar: data and policies from another
+/// revision met different physics. 1 was the single 28-DoF multibody
+/// (datasets and checkpoints without the field); 2 is the kinematic arm and
+/// wrist with one multibody per finger, at one substep.
+pub const SIM_REVISION: u32 = 2;
 
 /// The robot description shipped in the binary.
 pub const URDF: &str = include_str!("../../assets/ur5_adapt_hand.urdf");

@@ -1,86 +1,130 @@
-//! The UR5 + Adapt Hand as one rapier3d multibody, built from the URDF.
+//! The UR5 + Adapt Hand in rapier3d, built from the URDF: a kinematic arm
+//! and five short finger multibodies.
 //!
-//! Every movable joint gets a position motor; the 7 coupled hand joints are
-//! tied to their leaders by multibody DoF couplings (the URDF `mimic` tags),
-//! so they follow mechanically rather than by a motor of their own. Robot
-//! links are gravity-compensated (as the real arm's controller is) and never
-//! sleep, and contacts between links of the robot itself are off.
+//! The arm and the wrist, base to palm, are kinematic position-based bodies
+//! (the thesis' "kinematic model" of the stiff, position-controlled UR5):
+//! every step each of them is sent to its pose by forward kinematics of the
+//! rate-limited, limit-clamped joint targets, so rapier gives them the
+//! velocities that move them there and the palm pushes the cube through real
+//! contacts. Each finger and the thumb is its own multibody: a collider-less
+//! mount at its root, which every step is placed on the palm and given the
+//! palm's velocity, then the finger's joints with position motors. Within a finger the DIP follows the PIP by a
+//! multibody DoF coupling (the URDF `mimic` tag); the spread joints of the
+//! middle, ring and little fingers, which sit in other multibodies than the
+//! index spread they follow, get motors tracking the coupled target instead.
+//! Hand links are gravity-compensated (as the real hand's controller is) and
+//! never sleep, and robot links never collide with each other.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use dexbridge_robot::joints::{self, ACTION_DIM, ARM_DOF, COUPLINGS};
+use dexbridge_robot::joints::{self, ACTION_DIM, COUPLINGS};
 use rapier3d::prelude::*;
-use rapier3d_urdf::{UrdfLoaderOptions, UrdfMultibodyOptions, UrdfRobot};
+use rapier3d_urdf::{UrdfLoaderOptions, UrdfRobot};
 
 use super::SimError;
 
 /// Collision group of the robot's colliders.
 pub const ROBOT_GROUP: Group = Group::GROUP_1;
 
-/// Motor gains for one joint.
-#[derive(Debug, Clone, Copy)]
-struct Gains {
-    stiffness: f32,
-    damping: f32,
-    max_force: f32,
-    model: MotorModel,
-}
+/// Action joints moved kinematically: the 6 arm joints and the 2 wrist
+/// joints, the first entries of an action.
+pub const KINEMATIC_DOF: usize = joints::ARM_DOF + 2;
 
-/// Arm joints: acceleration-based (mass-independent) stiff position servos.
-const ARM_GAINS: Gains = Gains {
-    stiffness: 10_000.0,
-    damping: 200.0,
-    max_force: f32::MAX,
-    model: MotorModel::AccelerationBased,
-};
-/// Hand joints: force-based, so a closed hand squeezes with a bounded torque.
-const HAND_GAINS: Gains = Gains {
-    stiffness: 4.0,
-    damping: 0.08,
-    max_force: 3.0,
-    model: MotorModel::ForceBased,
-};
-/// Wrist joints carry the palm and fingers: stiffer.
-const WRIST_GAINS: Gains = Gains {
-    stiffness: 60.0,
-    damping: 1.5,
-    max_force: 20.0,
-    model: MotorModel::ForceBased,
-};
+/// Motor gains of the finger joints: force-based, so a closed hand squeezes
+/// with a bounded torque.
+const HAND_STIFFNESS: f32 = 4.0;
+/// Damping of the finger motors (N m s/rad).
+const HAND_DAMPING: f32 = 0.08;
+/// Torque bound of the finger motors (N m).
+const HAND_MAX_FORCE: f32 = 3.0;
 
-/// Rated speed of the robot's servos (rad/s), 2 pi: every joint's velocity
-/// saturates at it after each step. It is the UR5 wrist's rated 360 deg/s
-/// (its larger joints are rated 180 deg/s, which the rate-limited targets
-/// already respect); without it, jittering targets (DART noise, random
-/// exploration) drive the motors far past any real servo and the physics
-/// winds up (see docs/notes/joint-speeds.md).
+/// Rated speed of the robot's servos (rad/s), 2 pi: every finger joint's
+/// velocity saturates at it after each step. It is the UR5 wrist's rated
+/// 360 deg/s; the kinematic arm and wrist move at the rate-limited targets'
+/// speed, below it. Without it, jittering targets (DART noise, random
+/// exploration) drive the finger motors far past any real servo and the
+/// physics winds up (see docs/notes/joint-speeds.md).
 pub const SERVO_SPEED_LIMIT: f32 = 2.0 * std::f32::consts::PI;
 
 /// Armature of every hand joint (kg m^2).
 const HAND_ARMATURE: f32 = 2e-4;
 
-/// One movable joint of the multibody.
-#[derive(Debug, Clone)]
+/// Mass of a finger mount (kg): the collider-less stand-in for the palm at
+/// the root of a finger multibody. It is heavy, as the arm behind the palm
+/// is, so the contact and motor reactions of one 10 ms step barely move it
+/// (a 30 N squeeze moves it 0.15 mm) before the next step puts it back on
+/// the palm.
+const MOUNT_MASS: f32 = 10.0;
+/// Principal inertia of a finger mount (kg m^2).
+const MOUNT_INERTIA: f32 = 0.1;
+
+/// Generalised coordinates of a mount's free root joint, before the finger's own.
+const ROOT_DOF: usize = 6;
+
+/// Where a joint's coordinate lives.
+#[derive(Debug, Clone, Copy)]
+enum JointAt {
+    /// A kinematic arm or wrist joint: index into the kinematic coordinates.
+    Kinematic(usize),
+    /// A finger joint: multibody, link id and generalised coordinate index.
+    Finger {
+        multibody: MultibodyIndex,
+        link: usize,
+        dof: usize,
+    },
+}
+
+/// One movable joint of the robot.
+#[derive(Debug, Clone, Copy)]
 pub struct SimJoint {
-    /// Multibody link id whose joint this is.
-    pub link: usize,
-    /// Index of its generalised coordinate.
-    pub dof: usize,
+    at: JointAt,
     /// Lower and upper limits (rad).
     pub limits: [f32; 2],
+}
+
+/// One link of the kinematic chain, placed relative to an earlier one.
+#[derive(Debug, Clone)]
+struct KinematicLink {
+    body: RigidBodyHandle,
+    /// Index of the parent in [`RobotHandles::chain`].
+    parent: usize,
+    /// The joint frame in the parent body frame.
+    frame1: Pose,
+    /// The child body frame in the joint frame (the joint's frame2, inverted).
+    frame2_inv: Pose,
+    /// Kinematic coordinate rotating about the joint's x axis; `None` for a fixed joint.
+    coordinate: Option<usize>,
+}
+
+/// A coupled joint: `q = ratio * q_leader`.
+#[derive(Debug, Clone, Copy)]
+struct Follower {
+    joint: SimJoint,
+    /// Index of the leader in the action.
+    leader: usize,
+    ratio: f32,
+    /// In another multibody than its leader: a motor tracks the coupled
+    /// target (otherwise a multibody DoF coupling holds it).
+    motor: bool,
 }
 
 /// Handles and joint bookkeeping of the robot inside a [`PhysicsWorld`].
 #[derive(Debug, Clone)]
 pub struct RobotHandles {
-    /// The multibody holding every link.
-    pub multibody: MultibodyIndex,
+    /// The kinematic links from the fixed base (entry 0) to the palm, parents first.
+    chain: Vec<KinematicLink>,
+    /// Positions of the kinematic joints (rad): their latest targets.
+    kinematic_q: [f32; KINEMATIC_DOF],
+    /// Velocities of the kinematic joints (rad/s): their targets' rate of change.
+    kinematic_qd: [f32; KINEMATIC_DOF],
+    /// The five finger multibodies (thumb, index, middle, ring, little).
+    fingers: Vec<MultibodyIndex>,
     /// The 21 action joints, in action order.
-    pub action: Vec<SimJoint>,
-    /// The coupled joints: (joint, index of the leader in `action`, ratio).
-    pub followers: Vec<(SimJoint, usize, f32)>,
-    /// Rigid body of each URDF link that has one (fixed links are merged).
+    action: Vec<SimJoint>,
+    /// The coupled joints.
+    followers: Vec<Follower>,
+    /// Rigid body of each URDF link that has one (empty fixed links are merged).
     pub link_bodies: HashMap<String, RigidBodyHandle>,
     /// Rigid bodies of the fingertip distal links (thumb, index, middle, ring, little).
     pub distal_bodies: [RigidBodyHandle; 5],
@@ -111,89 +155,193 @@ pub fn insert_robot(
             .friction(1.0)
             .collision_groups(InteractionGroups::new(
                 ROBOT_GROUP,
-                Group::ALL,
+                Group::ALL.difference(ROBOT_GROUP),
                 InteractionTestMode::And,
             )),
         ..UrdfLoaderOptions::default()
     };
     let (urdf_robot, model) = UrdfRobot::from_str(urdf, options, Path::new("."))
         .map_err(|e| SimError::Urdf(format!("{e:#}")))?;
-    // Remember which URDF joint/link each rapier joint/link came from before
-    // the robot is consumed by the insertion.
-    let joint_names: Vec<String> = urdf_robot
-        .joints
-        .iter()
-        .map(|j| model.joints[j.source_urdf_joint_index()].name.clone())
-        .collect();
     let link_names: Vec<String> = urdf_robot
         .links
         .iter()
         .map(|l| model.links[l.urdf_link_index].name.clone())
         .collect();
-    let handles = urdf_robot.insert_using_multibody_joints(
-        &mut world.bodies,
-        &mut world.colliders,
-        &mut world.multibody_joints,
-        UrdfMultibodyOptions::DISABLE_SELF_CONTACTS,
-    );
+    let link_index = |name: &str| {
+        link_names
+            .iter()
+            .position(|n| n == name)
+            .ok_or_else(|| SimError::Urdf(format!("link {name} missing from the URDF")))
+    };
+    // The joint that carries each link, by the link's index.
+    let mut parent_joint: Vec<Option<usize>> = vec![None; urdf_robot.links.len()];
+    for (j, joint) in urdf_robot.joints.iter().enumerate() {
+        parent_joint[joint.link2] = Some(j);
+    }
+    // The kinematic links: the palm and everything between it and the base.
+    let palm = link_index("palm")?;
+    let mut kinematic_path = vec![palm];
+    while let Some(j) = parent_joint[*kinematic_path.last().unwrap_or(&palm)] {
+        kinematic_path.push(urdf_robot.joints[j].link1);
+    }
+    kinematic_path.reverse();
+    let is_kinematic = |l: usize| kinematic_path.contains(&l);
+
+    // Insert every body: the base stays fixed, the chain becomes kinematic.
+    let mut bodies = Vec::with_capacity(urdf_robot.links.len());
+    for (l, link) in urdf_robot.links.iter().enumerate() {
+        let mut body = link.body.clone();
+        if is_kinematic(l) && parent_joint[l].is_some() {
+            body.set_body_type(RigidBodyType::KinematicPositionBased, false);
+        }
+        let h = world.bodies.insert(body);
+        for c in &link.colliders {
+            world
+                .colliders
+                .insert_with_parent(c.collider.clone(), h, &mut world.bodies);
+        }
+        bodies.push(h);
+    }
     let link_bodies: HashMap<String, RigidBodyHandle> = link_names
         .iter()
         .cloned()
-        .zip(handles.links.iter().map(|l| l.body))
+        .zip(bodies.iter().copied())
         .collect();
 
-    // The multibody that holds the robot; a first forward-kinematics pass
-    // settles its fixed root, which renumbers the generalised coordinates.
-    let multibody = handles
-        .links
-        .iter()
-        .find_map(|l| world.multibody_joints.rigid_body_link(l.body))
-        .map(|l| l.multibody)
-        .ok_or_else(|| SimError::Urdf("the URDF has no movable joint".into()))?;
-    if let Some(mb) = world.multibody_joints.get_multibody_mut(multibody) {
-        mb.forward_kinematics(&world.bodies, true);
-    }
-    let mut by_name: HashMap<&str, SimJoint> = HashMap::new();
-    for (name, jh) in joint_names.iter().zip(&handles.joints) {
-        let Some(h) = jh.joint else { continue };
-        let Some((mb, link_id)) = world.multibody_joints.get(h) else {
-            continue;
-        };
-        let link = mb
-            .link(link_id)
-            .ok_or_else(|| SimError::Urdf(format!("joint {name} has no multibody link")))?;
-        if link.joint().ndofs() != 1 {
-            continue; // fixed joints merged into the multibody
-        }
-        let lim = link
-            .joint()
-            .data
+    let joint_name = |j: usize| {
+        model.joints[urdf_robot.joints[j].source_urdf_joint_index()]
+            .name
+            .as_str()
+    };
+    let is_revolute = |j: usize| {
+        !urdf_robot.joints[j]
+            .joint
+            .locked_axes
+            .contains(JointAxesMask::ANG_X)
+    };
+    let limits_of = |j: usize| {
+        urdf_robot.joints[j]
+            .joint
             .limits(JointAxis::AngX)
-            .map(|l| [l.min, l.max]);
+            .map(|l| [l.min, l.max])
+            .unwrap_or([-f32::MAX, f32::MAX])
+    };
+
+    // The kinematic chain, base first.
+    let mut by_name: HashMap<String, SimJoint> = HashMap::new();
+    let mut chain = vec![KinematicLink {
+        body: bodies[kinematic_path[0]],
+        parent: 0,
+        frame1: Pose::IDENTITY,
+        frame2_inv: Pose::IDENTITY,
+        coordinate: None,
+    }];
+    for (k, &l) in kinematic_path.iter().enumerate().skip(1) {
+        let j = parent_joint[l].ok_or_else(|| SimError::Urdf("broken kinematic chain".into()))?;
+        let data = &urdf_robot.joints[j].joint;
+        let coordinate = if is_revolute(j) {
+            let name = joint_name(j);
+            let i = joints::action_index(name)
+                .filter(|i| *i < KINEMATIC_DOF)
+                .ok_or_else(|| {
+                    SimError::Urdf(format!(
+                        "{name} is between base and palm but not an arm or wrist joint"
+                    ))
+                })?;
+            by_name.insert(
+                name.to_string(),
+                SimJoint {
+                    at: JointAt::Kinematic(i),
+                    limits: limits_of(j),
+                },
+            );
+            Some(i)
+        } else {
+            None
+        };
+        chain.push(KinematicLink {
+            body: bodies[l],
+            parent: k - 1,
+            frame1: data.local_frame1,
+            frame2_inv: data.local_frame2.inverse(),
+            coordinate,
+        });
+    }
+
+    // The hand: a multibody per joint leaving the palm, rooted on a mount.
+    let mut mounts = Vec::new();
+    let mut finger_joints = Vec::new();
+    for (j, joint) in urdf_robot.joints.iter().enumerate() {
+        if is_kinematic(joint.link2) {
+            continue;
+        }
+        let parent = if joint.link1 == palm {
+            let palm_pose = *world.bodies[bodies[palm]].position();
+            let mount = world.bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .pose(palm_pose)
+                    .gravity_scale(0.0)
+                    .can_sleep(false)
+                    .additional_mass_properties(MassProperties::new(
+                        Vector::ZERO,
+                        MOUNT_MASS,
+                        Vector::splat(MOUNT_INERTIA),
+                    )),
+            );
+            mounts.push(mount);
+            mount
+        } else {
+            bodies[joint.link1]
+        };
+        world
+            .multibody_joints
+            .insert(parent, bodies[joint.link2], joint.joint, true)
+            .ok_or_else(|| SimError::Urdf(format!("joint {} closes a loop", joint_name(j))))?;
+        if is_revolute(j) {
+            finger_joints.push((joint_name(j).to_string(), bodies[joint.link2], limits_of(j)));
+        }
+    }
+    // Multibody indices and coordinate indices settle once every finger is whole.
+    let multibody_of = |body: RigidBodyHandle| {
+        world
+            .multibody_joints
+            .rigid_body_link(body)
+            .copied()
+            .ok_or_else(|| SimError::Urdf("a finger link is in no multibody".into()))
+    };
+    let fingers = mounts
+        .iter()
+        .map(|m| multibody_of(*m).map(|l| l.multibody))
+        .collect::<Result<Vec<_>, _>>()?;
+    for (name, body, limits) in finger_joints {
+        let link = multibody_of(body)?;
+        let dof = world
+            .multibody_joints
+            .get_multibody(link.multibody)
+            .and_then(|mb| mb.link(link.id))
+            .map(|l| l.assembly_id())
+            .ok_or_else(|| SimError::Urdf(format!("joint {name} has no multibody link")))?;
         by_name.insert(
-            name.as_str(),
+            name,
             SimJoint {
-                link: link_id,
-                dof: link.assembly_id(),
-                limits: lim.unwrap_or([-f32::MAX, f32::MAX]),
+                at: JointAt::Finger {
+                    multibody: link.multibody,
+                    link: link.id,
+                    dof,
+                },
+                limits,
             },
         );
     }
     let take = |name: &str| {
         by_name
             .get(name)
-            .cloned()
+            .copied()
             .ok_or_else(|| SimError::Urdf(format!("joint {name} missing from the URDF")))
     };
     let action = joints::action_joints()
         .map(take)
         .collect::<Result<Vec<_>, _>>()?;
-    let mut followers = Vec::new();
-    for c in COUPLINGS {
-        let leader = joints::action_index(c.leader)
-            .ok_or_else(|| SimError::Urdf(format!("{} is not an action joint", c.leader)))?;
-        followers.push((take(c.follower)?, leader, c.ratio as f32));
-    }
     let body = |name: &str| {
         link_bodies
             .get(name)
@@ -228,9 +376,60 @@ pub fn insert_robot(
             )
         })
         .ok_or_else(|| SimError::Urdf("no joint carries tool0".into()))?;
+    let mut couplings = Vec::new();
+    let mut followers = Vec::new();
+    for c in COUPLINGS {
+        let leader = joints::action_index(c.leader)
+            .ok_or_else(|| SimError::Urdf(format!("{} is not an action joint", c.leader)))?;
+        let joint = take(c.follower)?;
+        let mut motor = false;
+        match (action[leader].at, joint.at) {
+            (
+                JointAt::Finger {
+                    multibody: m1,
+                    link: link1,
+                    ..
+                },
+                JointAt::Finger {
+                    multibody: m2,
+                    link: link2,
+                    ..
+                },
+            ) if m1 == m2 => couplings.push((
+                m1,
+                MultibodyDofCoupling {
+                    link1,
+                    dof1: 0,
+                    axis1: 3,
+                    link2,
+                    dof2: 0,
+                    axis2: 3,
+                    coeff: c.ratio as f32,
+                    offset: 0.0,
+                },
+            )),
+            _ => motor = true,
+        }
+        followers.push(Follower {
+            joint,
+            leader,
+            ratio: c.ratio as f32,
+            motor,
+        });
+    }
+    for (m, coupling) in couplings {
+        if let Some(mb) = world.multibody_joints.get_multibody_mut(m) {
+            mb.add_dof_coupling(coupling);
+        }
+    }
 
+    let mut kinematic_q = [0.0; KINEMATIC_DOF];
+    kinematic_q.copy_from_slice(&q[..KINEMATIC_DOF]);
     let handles = RobotHandles {
-        multibody,
+        chain,
+        kinematic_q,
+        kinematic_qd: [0.0; KINEMATIC_DOF],
+        fingers,
         action,
         followers,
         link_bodies,
@@ -243,93 +442,183 @@ pub fn insert_robot(
 }
 
 impl RobotHandles {
-    /// Sets motors and couplings, and places every link at configuration `q`.
+    /// Places every link at configuration `q`, and sets the finger motors and armatures.
     fn configure(&self, world: &mut PhysicsWorld, q: &[f32; ACTION_DIM]) -> Result<(), SimError> {
-        let mb = world
-            .multibody_joints
-            .get_multibody_mut(self.multibody)
-            .ok_or_else(|| SimError::Urdf("robot multibody vanished".into()))?;
-        let mut disp = vec![0.0; mb.ndofs()];
-        for (i, j) in self.action.iter().enumerate() {
-            disp[j.dof] = q[i];
-        }
-        for (j, leader, ratio) in &self.followers {
-            disp[j.dof] = ratio * q[*leader];
-        }
-        mb.apply_displacements(&disp);
-        // Reflected rotor inertia of the hand's geared servos: it keeps the
-        // light finger links well conditioned under stiff motors.
-        for j in &self.action[ARM_DOF..] {
-            mb.armature_mut()[j.dof] = HAND_ARMATURE;
-        }
-        for (j, _, _) in &self.followers {
-            mb.armature_mut()[j.dof] = HAND_ARMATURE;
-        }
-        for (i, j) in self.action.iter().enumerate() {
-            let gains = if i < ARM_DOF {
-                ARM_GAINS
-            } else if i < ARM_DOF + 2 {
-                WRIST_GAINS
-            } else {
-                HAND_GAINS
-            };
-            if let Some(link) = mb.link_mut(j.link) {
-                let data = &mut link.joint.data;
-                data.set_motor_model(JointAxis::AngX, gains.model);
-                data.set_motor_position(JointAxis::AngX, q[i], gains.stiffness, gains.damping);
-                data.set_motor_max_force(JointAxis::AngX, gains.max_force);
+        let poses = self.chain_poses(world);
+        for (link, pose) in self.chain.iter().zip(&poses).skip(1) {
+            if let Some(b) = world.bodies.get_mut(link.body) {
+                b.set_position(*pose, true);
             }
         }
-        for (j, leader, ratio) in &self.followers {
-            let lead = &self.action[*leader];
-            mb.add_dof_coupling(MultibodyDofCoupling {
-                link1: lead.link,
-                dof1: 0,
-                axis1: 3,
-                link2: j.link,
-                dof2: 0,
-                axis2: 3,
-                coeff: *ratio,
-                offset: 0.0,
-            });
+        let palm_pose = poses.last().copied().unwrap_or(Pose::IDENTITY);
+        // The finger joints' coordinates, leaders and followers alike.
+        let mut finger_q: Vec<(SimJoint, f32, bool)> = Vec::new();
+        for (i, j) in self.action.iter().enumerate() {
+            finger_q.push((*j, q[i], true));
         }
-        mb.forward_kinematics(&world.bodies, true);
-        mb.update_rigid_bodies(&mut world.bodies, true);
+        for f in &self.followers {
+            finger_q.push((f.joint, f.ratio * q[f.leader], f.motor));
+        }
+        for &m in &self.fingers {
+            let mb = world
+                .multibody_joints
+                .get_multibody_mut(m)
+                .ok_or_else(|| SimError::Urdf("a finger multibody vanished".into()))?;
+            let root = mb.root().rigid_body_handle();
+            if let Some(b) = world.bodies.get_mut(root) {
+                b.set_position(palm_pose, true);
+            }
+            let mut disp = vec![0.0; mb.ndofs()];
+            for (j, v, _) in &finger_q {
+                if let JointAt::Finger { multibody, dof, .. } = j.at {
+                    if multibody == m {
+                        disp[dof] = *v;
+                    }
+                }
+            }
+            mb.apply_displacements(&disp);
+            for d in ROOT_DOF..mb.ndofs() {
+                mb.armature_mut()[d] = HAND_ARMATURE;
+            }
+        }
+        for (j, v, _) in finger_q.into_iter().filter(|f| f.2) {
+            if let Some(data) = finger_joint_data(world, j) {
+                data.set_motor_model(JointAxis::AngX, MotorModel::ForceBased);
+                data.set_motor_position(JointAxis::AngX, v, HAND_STIFFNESS, HAND_DAMPING);
+                data.set_motor_max_force(JointAxis::AngX, HAND_MAX_FORCE);
+            }
+        }
+        for &m in &self.fingers {
+            if let Some(mb) = world.multibody_joints.get_multibody_mut(m) {
+                mb.forward_kinematics(&world.bodies, true);
+                mb.update_rigid_bodies(&mut world.bodies, true);
+            }
+        }
         Ok(())
     }
 
-    /// Sets the motor targets of the 21 action joints (already clamped) and
-    /// their velocities `qd` (the target's rate of change: velocity feed-forward,
-    /// so a moving target is followed without lag).
+    /// World poses of the kinematic chain's links at the current kinematic coordinates.
+    fn chain_poses(&self, world: &PhysicsWorld) -> Vec<Pose> {
+        let mut poses = Vec::with_capacity(self.chain.len());
+        let base = world
+            .bodies
+            .get(self.chain[0].body)
+            .map(|b| *b.position())
+            .unwrap_or(Pose::IDENTITY);
+        poses.push(base);
+        for link in &self.chain[1..] {
+            let rot = link
+                .coordinate
+                .map(|i| Pose::from_rotation(Rotation::from_rotation_x(self.kinematic_q[i])))
+                .unwrap_or(Pose::IDENTITY);
+            poses.push(poses[link.parent] * link.frame1 * rot * link.frame2_inv);
+        }
+        poses
+    }
+
+    /// Sets the 21 action joints' targets `q` (already clamped) and their
+    /// velocities `qd` (the targets' rate of change). The kinematic arm and
+    /// wrist are sent to the poses of `q` by the end of the next step; the
+    /// finger motors track `q` with `qd` as velocity feed-forward, so a moving
+    /// target is followed without lag.
     pub fn set_targets(
-        &self,
+        &mut self,
         world: &mut PhysicsWorld,
         q: &[f32; ACTION_DIM],
         qd: &[f32; ACTION_DIM],
     ) {
-        let Some(mb) = world.multibody_joints.get_multibody_mut(self.multibody) else {
-            return;
-        };
-        for (i, j) in self.action.iter().enumerate() {
-            if let Some(link) = mb.link_mut(j.link) {
-                let data = &mut link.joint.data;
-                let (k, d) = data
-                    .motor(JointAxis::AngX)
-                    .map(|m| (m.stiffness, m.damping))
-                    .unwrap_or((0.0, 0.0));
-                data.set_motor(JointAxis::AngX, q[i], qd[i], k, d);
+        self.kinematic_q.copy_from_slice(&q[..KINEMATIC_DOF]);
+        self.kinematic_qd.copy_from_slice(&qd[..KINEMATIC_DOF]);
+        let palm_now = self
+            .chain
+            .last()
+            .and_then(|l| world.bodies.get(l.body))
+            .map(|b| *b.position());
+        let poses = self.chain_poses(world);
+        for (link, pose) in self.chain.iter().zip(&poses).skip(1) {
+            if let Some(b) = world.bodies.get_mut(link.body) {
+                b.set_next_kinematic_position(*pose);
+            }
+        }
+        // The mounts start the step on the palm, moving as it will.
+        if let (Some(now), Some(next)) = (palm_now, poses.last().copied()) {
+            let dt = world.integration_parameters.dt;
+            let (axis, mut angle) = (next.rotation * now.rotation.inverse()).to_axis_angle();
+            if angle > std::f32::consts::PI {
+                angle -= 2.0 * std::f32::consts::PI;
+            }
+            let angvel = axis * (angle / dt);
+            let linvel = (next.translation - now.translation) / dt;
+            for &m in &self.fingers {
+                let Some(mb) = world.multibody_joints.get_multibody_mut(m) else {
+                    continue;
+                };
+                let root = mb.root().rigid_body_handle();
+                let mut v = mb.generalized_velocity_mut();
+                for k in 0..3 {
+                    v[k] = linvel[k];
+                    v[3 + k] = angvel[k];
+                }
+                if let Some(b) = world.bodies.get_mut(root) {
+                    b.set_position(now, false);
+                }
+            }
+        }
+        let targets = self
+            .action
+            .iter()
+            .enumerate()
+            .map(|(i, j)| (*j, q[i], qd[i]))
+            .chain(
+                self.followers
+                    .iter()
+                    .filter(|f| f.motor)
+                    .map(|f| (f.joint, f.ratio * q[f.leader], f.ratio * qd[f.leader])),
+            );
+        for (j, target, vel) in targets {
+            if let Some(data) = finger_joint_data(world, j) {
+                data.set_motor(JointAxis::AngX, target, vel, HAND_STIFFNESS, HAND_DAMPING);
             }
         }
     }
 
-    /// Saturates every joint of the robot at [`SERVO_SPEED_LIMIT`], as
-    /// its servos do.
+    /// Limits of the 21 action joints (rad), in action order.
+    pub fn action_limits(&self) -> [[f32; 2]; ACTION_DIM] {
+        let mut out = [[0.0; 2]; ACTION_DIM];
+        for (l, j) in out.iter_mut().zip(&self.action) {
+            *l = j.limits;
+        }
+        out
+    }
+
+    /// Saturates every finger joint at [`SERVO_SPEED_LIMIT`], as its servos do.
     pub fn saturate_speeds(&self, world: &mut PhysicsWorld) {
-        let Some(mb) = world.multibody_joints.get_multibody_mut(self.multibody) else {
-            return;
-        };
-        for v in mb.generalized_velocity_mut().iter_mut() {
-            *v = v.clamp(-SERVO_SPEED_LIMIT, SERVO_SPEED_LIMIT);
+        for &m in &self.fingers {
+            if let Some(mb) = world.multibody_joints.get_multibody_mut(m) {
+                for v in mb.generalized_velocity_mut().iter_mut().skip(ROOT_DOF) {
+                    *v = v.clamp(-SERVO_SPEED_LIMIT, SERVO_SPEED_LIMIT);
+                }
+            }
+        }
+    }
+
+    /// Position (rad) and velocity (rad/s) of one joint; a kinematic joint's
+    /// are its target's.
+    fn coordinate(&self, world: &PhysicsWorld, j: &SimJoint) -> (f32, f32) {
+        match j.at {
+            JointAt::Kinematic(i) => (self.kinematic_q[i], self.kinematic_qd[i]),
+            JointAt::Finger {
+                multibody,
+                link,
+                dof,
+            } => world
+                .multibody_joints
+                .get_multibody(multibody)
+                .and_then(|mb| {
+                    let q = mb.link(link)?.joint().coords()[3];
+                    Some((q, *mb.generalized_velocity().get(dof)?))
+                })
+                .unwrap_or((0.0, 0.0)),
         }
     }
 
@@ -337,30 +626,31 @@ impl RobotHandles {
     pub fn joint_state(&self, world: &PhysicsWorld) -> ([f32; ACTION_DIM], [f32; ACTION_DIM]) {
         let mut q = [0.0; ACTION_DIM];
         let mut v = [0.0; ACTION_DIM];
-        if let Some(mb) = world.multibody_joints.get_multibody(self.multibody) {
-            let vel = mb.generalized_velocity();
-            for (i, j) in self.action.iter().enumerate() {
-                if let Some(link) = mb.link(j.link) {
-                    q[i] = link.joint().coords()[3];
-                }
-                v[i] = vel[j.dof];
-            }
+        for (i, j) in self.action.iter().enumerate() {
+            (q[i], v[i]) = self.coordinate(world, j);
         }
         (q, v)
     }
 
-    /// Positions and velocities of every generalised coordinate (for state snapshots).
+    /// Positions and velocities of every robot joint (for state snapshots):
+    /// the kinematic arm and wrist joints, then each finger's joints in
+    /// multibody order.
     pub fn full_state(&self, world: &PhysicsWorld) -> (Vec<f32>, Vec<f32>) {
-        let Some(mb) = world.multibody_joints.get_multibody(self.multibody) else {
-            return (Vec::new(), Vec::new());
-        };
-        let mut q = vec![0.0; mb.ndofs()];
-        for link in mb.links() {
-            if link.joint().ndofs() == 1 {
-                q[link.assembly_id()] = link.joint().coords()[3];
+        let mut q: Vec<f32> = self.kinematic_q.to_vec();
+        let mut v: Vec<f32> = self.kinematic_qd.to_vec();
+        for &m in &self.fingers {
+            let Some(mb) = world.multibody_joints.get_multibody(m) else {
+                continue;
+            };
+            let vel = mb.generalized_velocity();
+            for link in mb.links().skip(1) {
+                if link.joint().ndofs() == 1 {
+                    q.push(link.joint().coords()[3]);
+                    v.push(vel[link.assembly_id()]);
+                }
             }
         }
-        (q, mb.generalized_velocity().iter().copied().collect())
+        (q, v)
     }
 
     /// Pose of tool0 in the world (= base_link) frame.
@@ -384,4 +674,16 @@ impl RobotHandles {
         }
         out
     }
+}
+
+/// The joint data of finger joint `j`; `None` for a kinematic joint.
+fn finger_joint_data(world: &mut PhysicsWorld, j: SimJoint) -> Option<&mut GenericJoint> {
+    let JointAt::Finger {
+        multibody, link, ..
+    } = j.at
+    else {
+        return None;
+    };
+    let mb = world.multibody_joints.get_multibody_mut(multibody)?;
+    Some(&mut mb.link_mut(link)?.joint.data)
 }

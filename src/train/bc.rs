@@ -467,6 +467,7 @@ pub fn train_bc(run: BcRun, progress: Progress<'_>) -> Result<BcSummary> {
         },
         action_norm: act_norm.clone(),
         chunk,
+        sim_revision: Some(crate::sim::SIM_REVISION),
     };
     // Observation noise spares the residual base's columns.
     let mut clean_columns = vec![false; obs_dim];

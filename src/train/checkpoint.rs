@@ -27,6 +27,7 @@ use super::error::{io_err, Result, TrainError};
 use super::model::{ActorCritic, Arch};
 use super::nn::ObsNorm;
 use super::optim::AdamW;
+use crate::sim::SIM_REVISION;
 
 mod files;
 mod header;
@@ -96,6 +97,11 @@ pub struct CheckpointMeta {
     /// ensembling where it is deployed.
     #[serde(default = "one_action")]
     pub chunk: usize,
+    /// [`crate::sim::SIM_REVISION`] of the simulator it was trained in;
+    /// `None` for the toy environment and for checkpoints written before
+    /// revisions were recorded (revision 1).
+    #[serde(default)]
+    pub sim_revision: Option<u32>,
 }
 
 fn one_action() -> usize {
@@ -159,6 +165,19 @@ impl CheckpointMeta {
             base: ResidualBase::new(residual, &self.obs_keys, limits)?
                 .map(|b| b.repeat(self.chunk)),
         })
+    }
+}
+
+/// Warns (one line) when `what` (a checkpoint or dataset) came from another
+/// simulator revision than [`SIM_REVISION`] (`None`: before revisions were
+/// recorded, revision 1): it met different physics.
+pub fn warn_other_sim_revision(what: &str, revision: Option<u32>) {
+    let revision = revision.unwrap_or(1);
+    if revision != SIM_REVISION {
+        tracing::warn!(
+            "{what} comes from simulator revision {revision}, this simulator is revision {SIM_REVISION}: \
+             its physics differ"
+        );
     }
 }
 

@@ -273,6 +273,11 @@ pub fn load_hdf5(
     idle_below: f32,
 ) -> Result<Demos> {
     let ds = Dataset::open(path)?;
+    let revision = ds.env_args().env_kwargs.extra.get("sim_revision");
+    super::checkpoint::warn_other_sim_revision(
+        &format!("dataset {}", path.display()),
+        revision.and_then(|v| v.as_u64()).map(|v| v as u32),
+    );
     let layout = &ds.env_args().env_kwargs.action_layout;
     let act_dim = layout.len();
     let limits: Vec<[f32; 2]> = layout

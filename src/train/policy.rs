@@ -26,6 +26,10 @@ impl Policy {
     /// Loads a checkpoint for inference on the CPU.
     pub fn load(path: &Path) -> Result<Self> {
         let (meta, model) = checkpoint::load(path, &Device::Cpu)?;
+        checkpoint::warn_other_sim_revision(
+            &format!("checkpoint {}", path.display()),
+            meta.sim_revision,
+        );
         Ok(Policy { meta, model })
     }
 

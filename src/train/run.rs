@@ -450,6 +450,7 @@ mod tests {
             progress: Default::default(),
             action_norm: None,
             chunk: 1,
+            sim_revision: None,
         }
     }
 

@@ -61,6 +61,7 @@ fn meta(arch: Arch, completed: usize) -> CheckpointMeta {
             std: vec![1.0, 0.5],
         }),
         chunk: 1,
+        sim_revision: None,
     }
 }
 

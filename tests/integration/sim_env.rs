@@ -1,13 +1,15 @@
 //! The simulator's contract: a cube at rest stays put, episodes are
-//! deterministic, bad actions are clamped or refused, many environments step
+//! deterministic, bad actions are clamped or refused, the kinematic arm
+//! follows its rate-limited targets exactly, many environments step
 //! in parallel, the scripted expert really grasps, its noise-injected
 //! episodes execute noisy actions while labelling them with clean ones, and
 //! an episode whose physics diverges ends as a failure.
 
 use dexbridge::expert::{episode_seed, run_episode, run_episode_with, ActionNoise};
 use dexbridge::sim::{
-    par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, SERVO_SPEED_LIMIT, URDF,
+    par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, CONTROL_DT, SERVO_SPEED_LIMIT, URDF,
 };
+use dexbridge_robot::kinematics::ur5;
 
 fn env(kind: TaskKind) -> Env {
     Env::new(TaskSpec::new(kind), URDF).expect("the embedded URDF builds a scene")
@@ -124,6 +126,76 @@ fn actions_are_clamped_to_limits_and_velocity_and_non_finite_ones_refused() {
     // The refused actions left the environment usable.
     let home = e.spec().home;
     assert!(e.step(&home).is_ok());
+}
+
+#[test]
+fn the_kinematic_arm_tracks_its_targets_within_the_rate_and_joint_limits() {
+    // Random targets far past every limit: the 6 arm and 2 wrist joints sit
+    // exactly on their rate-limited, clamped targets after every step, move
+    // at most pi rad/s, report that rate as their velocity, and tool0 is
+    // where the UR5's forward kinematics puts it.
+    let mut e = env(TaskKind::Lift);
+    let limits = *e.action_limits();
+    let max_step = std::f32::consts::PI * CONTROL_DT;
+    let mut bits = 0x9e37_79b9_7f4a_7c15u64;
+    let mut moved = 0f32;
+    for seed in 0..2 {
+        let mut prev = e.reset(seed).unwrap().joint_positions();
+        for _ in 0..150 {
+            let a: Vec<f32> = (0..21)
+                .map(|_| {
+                    bits ^= bits << 13;
+                    bits ^= bits >> 7;
+                    bits ^= bits << 17;
+                    (bits % 2001) as f32 / 100.0 - 10.0
+                })
+                .collect();
+            let s = e.step(&a).expect("no divergence under random targets");
+            let q = s.obs.joint_positions();
+            for i in 0..8 {
+                let [lo, hi] = limits[i];
+                assert_eq!(q[i], s.applied[i], "joint {i} is not on its target");
+                assert!(
+                    q[i] >= lo && q[i] <= hi,
+                    "joint {i} at {} past its limits",
+                    q[i]
+                );
+                let dq = q[i] - prev[i];
+                assert!(
+                    dq.abs() <= max_step + 1e-6,
+                    "joint {i} moved {dq} in one step"
+                );
+                moved = moved.max(dq.abs());
+                if i < 6 {
+                    let v = s.obs.arm_joint_vel[i];
+                    assert!(
+                        (v - dq / CONTROL_DT).abs() <= 1e-3 * (1.0 + v.abs()),
+                        "joint {i} reports {v} rad/s, moved at {}",
+                        dq / CONTROL_DT
+                    );
+                }
+            }
+            let arm: [f64; 6] = std::array::from_fn(|i| q[i] as f64);
+            let tool = ur5::fk(&arm);
+            let p = s.obs.eef_pose;
+            let gap = ((p[0] as f64 - tool.translation.x).powi(2)
+                + (p[1] as f64 - tool.translation.y).powi(2)
+                + (p[2] as f64 - tool.translation.z).powi(2))
+            .sqrt();
+            assert!(
+                gap < 1e-4,
+                "tool0 is {gap} m from the UR5's forward kinematics"
+            );
+            prev = q;
+            if s.done {
+                break;
+            }
+        }
+    }
+    assert!(
+        moved > 0.5 * max_step,
+        "the arm moved ({moved} rad per step)"
+    );
 }
 
 #[test]

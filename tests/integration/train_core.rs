@@ -428,6 +428,7 @@ fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
         progress: Default::default(),
         action_norm: None,
         chunk: 1,
+        sim_revision: None,
     };
     let ws = checkpoint::save(&dir.path().join("bc"), "best", &bc, &meta, None).unwrap();
     let mut cfg = toy_cfg();
@@ -795,6 +796,7 @@ fn bad_input_gives_clear_errors() {
         progress: Default::default(),
         action_norm: None,
         chunk: 1,
+        sim_revision: None,
     };
     checkpoint::save(dir.path(), "odd", &model, &meta, None).unwrap();
     let p = Policy::load(&dir.path().join("odd.json")).unwrap();
