@@ -245,4 +245,17 @@ mod tests {
         assert_eq!(civil_from_days(20_800), (2026, 12, 13));
         assert_eq!(civil_from_days(11_016), (2000, 2, 29));
     }
+
+    #[test]
+    fn a_recording_names_its_simulator_revision() {
+        let env = Env::new(crate::sim::TaskSpec::new(TaskKind::Lift), crate::sim::URDF).unwrap();
+        let args = env_args(&env);
+        assert_eq!(
+            args.env_kwargs
+                .extra
+                .get("sim_revision")
+                .and_then(|v| v.as_u64()),
+            Some(u64::from(SIM_REVISION))
+        );
+    }
 }

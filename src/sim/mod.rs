@@ -23,6 +23,19 @@ pub use vec_env::{par_episodes, VecEnv};
 /// wrist with one multibody per finger, at one substep.
 pub const SIM_REVISION: u32 = 2;
 
+/// Warns (one line) when `what` (a checkpoint or dataset) came from another
+/// simulator revision than [`SIM_REVISION`] (`None`: written before revisions
+/// were recorded, revision 1): it met different physics.
+pub fn warn_other_revision(what: &str, revision: Option<u32>) {
+    let revision = revision.unwrap_or(1);
+    if revision != SIM_REVISION {
+        tracing::warn!(
+            "{what} comes from simulator revision {revision}, this simulator is revision \
+             {SIM_REVISION}: its physics differ"
+        );
+    }
+}
+
 /// The robot description shipped in the binary.
 pub const URDF: &str = include_str!("../../assets/ur5_adapt_hand.urdf");
 

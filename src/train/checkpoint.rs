@@ -27,7 +27,6 @@ use super::error::{io_err, Result, TrainError};
 use super::model::{ActorCritic, Arch};
 use super::nn::ObsNorm;
 use super::optim::AdamW;
-use crate::sim::SIM_REVISION;
 
 mod files;
 mod header;
@@ -165,19 +164,6 @@ impl CheckpointMeta {
             base: ResidualBase::new(residual, &self.obs_keys, limits)?
                 .map(|b| b.repeat(self.chunk)),
         })
-    }
-}
-
-/// Warns (one line) when `what` (a checkpoint or dataset) came from another
-/// simulator revision than [`SIM_REVISION`] (`None`: before revisions were
-/// recorded, revision 1): it met different physics.
-pub fn warn_other_sim_revision(what: &str, revision: Option<u32>) {
-    let revision = revision.unwrap_or(1);
-    if revision != SIM_REVISION {
-        tracing::warn!(
-            "{what} comes from simulator revision {revision}, this simulator is revision {SIM_REVISION}: \
-             its physics differ"
-        );
     }
 }
 

@@ -274,7 +274,7 @@ pub fn load_hdf5(
 ) -> Result<Demos> {
     let ds = Dataset::open(path)?;
     let revision = ds.env_args().env_kwargs.extra.get("sim_revision");
-    super::checkpoint::warn_other_sim_revision(
+    crate::sim::warn_other_revision(
         &format!("dataset {}", path.display()),
         revision.and_then(|v| v.as_u64()).map(|v| v as u32),
     );

@@ -26,7 +26,7 @@ impl Policy {
     /// Loads a checkpoint for inference on the CPU.
     pub fn load(path: &Path) -> Result<Self> {
         let (meta, model) = checkpoint::load(path, &Device::Cpu)?;
-        checkpoint::warn_other_sim_revision(
+        crate::sim::warn_other_revision(
             &format!("checkpoint {}", path.display()),
             meta.sim_revision,
         );

@@ -633,7 +633,7 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
     let warm = match &cfg.warm_start {
         Some(ws) => {
             let (m, bc_model) = checkpoint::load(Path::new(ws), &device)?;
-            checkpoint::warn_other_sim_revision(&format!("warm start {ws}"), m.sim_revision);
+            crate::sim::warn_other_revision(&format!("warm start {ws}"), m.sim_revision);
             let chunk = m.chunk;
             if m.arch.obs_dim != od || m.arch.act_dim != ad * chunk {
                 return Err(TrainError::Dimension(format!(
