@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 use serde::Serialize;
 
-use super::robot::{insert_robot, RobotHandles};
+use super::robot::{insert_robot, RobotHandles, RobotModel};
 use super::task::{
     reward, Progress, RewardInputs, SuccessTracker, TaskSpec, BOX_SIDE, CONTROL_DT, CUBE_MASS,
     CUBE_SIDE,
@@ -146,7 +146,7 @@ pub struct Step {
 /// One simulated UR5 + Adapt Hand environment.
 pub struct Env {
     spec: TaskSpec,
-    urdf: &'static str,
+    robot_model: RobotModel,
     world: PhysicsWorld,
     robot: RobotHandles,
     cube: RigidBodyHandle,
@@ -165,13 +165,14 @@ impl Env {
     /// [`Env::reset`] to start a seeded episode.
     pub fn new(spec: TaskSpec, urdf: &'static str) -> Result<Self, SimError> {
         let cube = Vector::new(spec.boxes[0][0], spec.boxes[0][1], spec.rest_height());
-        let (world, robot, cube_handle) = build_world(&spec, urdf, cube)?;
+        let robot_model = RobotModel::parse(urdf)?;
+        let (world, robot, cube_handle) = build_world(&spec, &robot_model, cube)?;
         let limits = robot.action_limits();
         Ok(Env {
             tracker: SuccessTracker::new(&spec),
             target: spec.home,
             spec,
-            urdf,
+            robot_model,
             world,
             robot,
             cube: cube_handle,
@@ -197,7 +198,7 @@ impl Env {
     pub fn reset(&mut self, seed: u64) -> Result<Observation, SimError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let cube = self.spec.sample_cube(&mut rng);
-        let (world, robot, cube_handle) = build_world(&self.spec, self.urdf, cube)?;
+        let (world, robot, cube_handle) = build_world(&self.spec, &self.robot_model, cube)?;
         self.world = world;
         self.robot = robot;
         self.cube = cube_handle;
@@ -460,7 +461,7 @@ impl Observation {
 
 fn build_world(
     spec: &TaskSpec,
-    urdf: &str,
+    robot_model: &RobotModel,
     cube: Vector,
 ) -> Result<(PhysicsWorld, RobotHandles, RigidBodyHandle), SimError> {
     let mut world = PhysicsWorld::new();
@@ -471,7 +472,7 @@ fn build_world(
     // and a box top 1.3 cm below it drag the whole arm; 5 mm is enough at our
     // speeds (a link moves at most ~3 mm per 10 ms step) and halves the pairs.
     world.integration_parameters.normalized_prediction_distance = PREDICTION_DISTANCE;
-    let robot = insert_robot(&mut world, urdf, &spec.home)?;
+    let robot = insert_robot(&mut world, robot_model, &spec.home)?;
     let half = BOX_SIDE / 2.0;
     for c in &spec.boxes {
         let body = world

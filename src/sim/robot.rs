@@ -134,34 +134,50 @@ pub struct RobotHandles {
     pub tool0_in_wrist3: Pose,
 }
 
-/// Parses the URDF and inserts the robot into `world` at configuration `q`
+/// The robot description parsed once: rapier's bodies, colliders and joints
+/// at the zero configuration, and the URDF they came from.
+#[derive(Debug, Clone)]
+pub struct RobotModel {
+    urdf_robot: UrdfRobot,
+    model: rapier3d_urdf::urdf_rs::Robot,
+}
+
+impl RobotModel {
+    /// Parses `urdf` into rapier bodies, colliders and joints.
+    pub fn parse(urdf: &str) -> Result<Self, SimError> {
+        let options = UrdfLoaderOptions {
+            create_colliders_from_collision_shapes: true,
+            create_colliders_from_visual_shapes: false,
+            apply_imported_mass_props: true,
+            enable_joint_collisions: false,
+            make_roots_fixed: true,
+            rigid_body_blueprint: RigidBodyBuilder::dynamic()
+                .gravity_scale(0.0)
+                .can_sleep(false),
+            collider_blueprint: ColliderBuilder::default()
+                .density(0.0)
+                .friction(1.0)
+                .collision_groups(InteractionGroups::new(
+                    ROBOT_GROUP,
+                    Group::ALL.difference(ROBOT_GROUP),
+                    InteractionTestMode::And,
+                )),
+            ..UrdfLoaderOptions::default()
+        };
+        let (urdf_robot, model) = UrdfRobot::from_str(urdf, options, Path::new("."))
+            .map_err(|e| SimError::Urdf(format!("{e:#}")))?;
+        Ok(RobotModel { urdf_robot, model })
+    }
+}
+
+/// Inserts the robot of `robot_model` into `world` at configuration `q`
 /// (the 21 action joints; followers derived from their couplings).
 pub fn insert_robot(
     world: &mut PhysicsWorld,
-    urdf: &str,
+    robot_model: &RobotModel,
     q: &[f32; ACTION_DIM],
 ) -> Result<RobotHandles, SimError> {
-    let options = UrdfLoaderOptions {
-        create_colliders_from_collision_shapes: true,
-        create_colliders_from_visual_shapes: false,
-        apply_imported_mass_props: true,
-        enable_joint_collisions: false,
-        make_roots_fixed: true,
-        rigid_body_blueprint: RigidBodyBuilder::dynamic()
-            .gravity_scale(0.0)
-            .can_sleep(false),
-        collider_blueprint: ColliderBuilder::default()
-            .density(0.0)
-            .friction(1.0)
-            .collision_groups(InteractionGroups::new(
-                ROBOT_GROUP,
-                Group::ALL.difference(ROBOT_GROUP),
-                InteractionTestMode::And,
-            )),
-        ..UrdfLoaderOptions::default()
-    };
-    let (urdf_robot, model) = UrdfRobot::from_str(urdf, options, Path::new("."))
-        .map_err(|e| SimError::Urdf(format!("{e:#}")))?;
+    let RobotModel { urdf_robot, model } = robot_model;
     let link_names: Vec<String> = urdf_robot
         .links
         .iter()
