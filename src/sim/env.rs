@@ -4,7 +4,8 @@
 //! One environment is one world: the kinematic UR5 arm with the Adapt Hand's
 //! finger multibodies, the support boxes and the cube. Control runs at 100 Hz; actions are the 21 joint
 //! targets (radians), clamped to the joint limits and rate-limited to the
-//! joint velocity limit before they reach the motors.
+//! joint velocity limit before the kinematic arm and the finger motors
+//! follow them.
 
 use dexbridge_robot::joints::{action_joints, ACTION_DIM, ARM_DOF, HAND_DOF};
 use rand::SeedableRng;

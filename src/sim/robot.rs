@@ -8,10 +8,11 @@
 //! velocities that move them there and the palm pushes the cube through real
 //! contacts. Each finger and the thumb is its own multibody: a collider-less
 //! mount at its root, which every step is placed on the palm and given the
-//! palm's velocity, then the finger's joints with position motors. Within a finger the DIP follows the PIP by a
-//! multibody DoF coupling (the URDF `mimic` tag); the spread joints of the
-//! middle, ring and little fingers, which sit in other multibodies than the
-//! index spread they follow, get motors tracking the coupled target instead.
+//! palm's velocity, then the finger's joints with position motors. Within a
+//! finger the DIP follows the PIP by a multibody DoF coupling (the URDF
+//! `mimic` tag); the spread joints of the middle, ring and little fingers,
+//! which sit in other multibodies than the index spread they follow, get
+//! motors tracking the coupled target instead.
 //! Hand links are gravity-compensated (as the real hand's controller is) and
 //! never sleep, and robot links never collide with each other.
 
@@ -31,8 +32,8 @@ pub const ROBOT_GROUP: Group = Group::GROUP_1;
 /// joints, the first entries of an action.
 pub const KINEMATIC_DOF: usize = joints::ARM_DOF + 2;
 
-/// Motor gains of the finger joints: force-based, so a closed hand squeezes
-/// with a bounded torque.
+/// Stiffness of the finger motors (N m/rad). They are force-based, so a
+/// closed hand squeezes with a bounded torque.
 const HAND_STIFFNESS: f32 = 4.0;
 /// Damping of the finger motors (N m s/rad).
 const HAND_DAMPING: f32 = 0.08;
@@ -118,7 +119,7 @@ pub struct RobotHandles {
     kinematic_q: [f32; KINEMATIC_DOF],
     /// Velocities of the kinematic joints (rad/s): their targets' rate of change.
     kinematic_qd: [f32; KINEMATIC_DOF],
-    /// The five finger multibodies (thumb, index, middle, ring, little).
+    /// The five finger multibodies, in URDF order (index, middle, ring, little, thumb).
     fingers: Vec<MultibodyIndex>,
     /// The 21 action joints, in action order.
     action: Vec<SimJoint>,
