@@ -152,6 +152,11 @@ fn the_kinematic_arm_tracks_its_targets_within_the_rate_and_joint_limits() {
                 .collect();
             let s = e.step(&a).expect("no divergence under random targets");
             let q = s.obs.joint_positions();
+            // The index spread moves the finger bases kinematically too.
+            assert_eq!(
+                q[12], s.applied[12],
+                "the index spread is not on its target"
+            );
             for i in 0..8 {
                 let [lo, hi] = limits[i];
                 assert_eq!(q[i], s.applied[i], "joint {i} is not on its target");
@@ -196,6 +201,9 @@ fn the_kinematic_arm_tracks_its_targets_within_the_rate_and_joint_limits() {
         moved > 0.5 * max_step,
         "the arm moved ({moved} rad per step)"
     );
+    // A state snapshot: 28 joint positions and velocities, the cube's 13
+    // values, the 21 targets.
+    assert_eq!(e.state().len(), 2 * 28 + 13 + 21);
 }
 
 #[test]
