@@ -6,15 +6,15 @@
 //! every step each of them is sent to its pose by forward kinematics of the
 //! rate-limited, limit-clamped joint targets, so rapier gives them the
 //! velocities that move them there and the palm pushes the cube through real
-//! contacts. Each finger and the thumb is its own multibody on a free root
-//! that every step is put back on the palm and given the velocity that
-//! carries it along: for the four fingers the root is the spread link, whose
-//! joint (one linkage on one motor in the hand, coupled in the URDF) follows
-//! its target kinematically; for the thumb it is a collider-less mount under
-//! the opposition joint. The other finger joints have position motors, and
-//! each DIP follows its PIP by a multibody DoF coupling (the URDF `mimic`
-//! tag). Hand links are gravity-compensated (as the real hand's controller
-//! is) and never sleep, and robot links never collide with each other.
+//! contacts. Each finger and the thumb is its own multibody: a collider-less
+//! mount at its root, which every step is placed on the palm and given the
+//! palm's velocity, then the finger's joints with position motors. Within a
+//! finger the DIP follows the PIP by a multibody DoF coupling (the URDF
+//! `mimic` tag); the spread joints of the middle, ring and little fingers,
+//! which sit in other multibodies than the index spread they follow, get
+//! motors tracking the coupled target instead.
+//! Hand links are gravity-compensated (as the real hand's controller is) and
+//! never sleep, and robot links never collide with each other.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -51,26 +51,16 @@ pub const SERVO_SPEED_LIMIT: f32 = 2.0 * std::f32::consts::PI;
 /// Armature of every hand joint (kg m^2).
 const HAND_ARMATURE: f32 = 2e-4;
 
-/// Mass of the root of a finger multibody (kg): a spread link, or the
-/// thumb's mount. It is heavy, as the arm behind the palm is, so the contact
-/// and motor reactions of one 10 ms step barely move it (a 30 N squeeze
-/// moves it 0.15 mm) before the next step puts it back on the palm.
+/// Mass of a finger mount (kg): the collider-less stand-in for the palm at
+/// the root of a finger multibody. It is heavy, as the arm behind the palm
+/// is, so the contact and motor reactions of one 10 ms step barely move it
+/// (a 30 N squeeze moves it 0.15 mm) before the next step puts it back on
+/// the palm.
 const MOUNT_MASS: f32 = 10.0;
-/// Principal inertia of the root of a finger multibody (kg m^2).
+/// Principal inertia of a finger mount (kg m^2).
 const MOUNT_INERTIA: f32 = 0.1;
 
-/// The joints leaving the palm that move kinematically with the palm: the
-/// four finger spreads, one linkage on one motor in the hand (the URDF
-/// couples them). Their links root the finger multibodies; the thumb's
-/// opposition joint stays a motor joint on a collider-less mount.
-const KINEMATIC_BASES: [&str; 4] = [
-    "index_spread_joint",
-    "middle_spread_joint",
-    "ring_spread_joint",
-    "little_spread_joint",
-];
-
-/// Generalised coordinates of a finger root's free joint, before the finger's own.
+/// Generalised coordinates of a mount's free root joint, before the finger's own.
 const ROOT_DOF: usize = 6;
 
 /// Where a joint's coordinate lives.
@@ -78,8 +68,6 @@ const ROOT_DOF: usize = 6;
 enum JointAt {
     /// A kinematic arm or wrist joint: index into the kinematic coordinates.
     Kinematic(usize),
-    /// The kinematic joint between the palm and finger `finger`'s root link.
-    Base(usize),
     /// A finger joint: multibody, link id and generalised coordinate index.
     Finger {
         multibody: MultibodyIndex,
@@ -110,40 +98,16 @@ struct KinematicLink {
     coordinate: Option<usize>,
 }
 
-/// Where a finger multibody's root sits on the palm: a spread joint moved
-/// kinematically, or (the thumb) a mount fixed on the palm.
-#[derive(Debug, Clone)]
-struct FingerBase {
-    /// The finger's multibody, rooted on the link this joint carries.
-    multibody: MultibodyIndex,
-    /// The joint frame in the palm frame.
-    frame1: Pose,
-    /// The root link's frame in the joint frame.
-    frame2_inv: Pose,
-    /// Action index of the target the base joint follows, and the ratio;
-    /// `None` for a mount fixed on the palm.
-    coordinate: Option<(usize, f32)>,
-    /// Position (rad) and velocity (rad/s): the latest target's.
-    q: f32,
-    qd: f32,
-}
-
-impl FingerBase {
-    /// World pose of the finger's root link with the palm at `palm` and the
-    /// base joint at `q`.
-    fn pose(&self, palm: Pose, q: f32) -> Pose {
-        palm * self.frame1 * Pose::from_rotation(Rotation::from_rotation_x(q)) * self.frame2_inv
-    }
-}
-
-/// A finger joint held to its leader in the same multibody by a DoF
-/// coupling: `q = ratio * q_leader`.
+/// A coupled joint: `q = ratio * q_leader`.
 #[derive(Debug, Clone, Copy)]
 struct Follower {
     joint: SimJoint,
     /// Index of the leader in the action.
     leader: usize,
     ratio: f32,
+    /// In another multibody than its leader: a motor tracks the coupled
+    /// target (otherwise a multibody DoF coupling holds it).
+    motor: bool,
 }
 
 /// Handles and joint bookkeeping of the robot inside a [`PhysicsWorld`].
@@ -155,11 +119,11 @@ pub struct RobotHandles {
     kinematic_q: [f32; KINEMATIC_DOF],
     /// Velocities of the kinematic joints (rad/s): their targets' rate of change.
     kinematic_qd: [f32; KINEMATIC_DOF],
-    /// The five fingers' kinematic bases, in URDF order (index, middle, ring, little, thumb).
-    bases: Vec<FingerBase>,
+    /// The five finger multibodies, in URDF order (index, middle, ring, little, thumb).
+    fingers: Vec<MultibodyIndex>,
     /// The 21 action joints, in action order.
     action: Vec<SimJoint>,
-    /// The coupled finger joints (the DIPs).
+    /// The coupled joints.
     followers: Vec<Follower>,
     /// Rigid body of each URDF link that has one (empty fixed links are merged).
     pub link_bodies: HashMap<String, RigidBodyHandle>,
@@ -321,36 +285,30 @@ pub fn insert_robot(
         });
     }
 
-    // The hand: a multibody per joint leaving the palm, rooted on its link
-    // (a kinematic base) or on a mount.
-    let mut roots = Vec::new();
+    // The hand: a multibody per joint leaving the palm, rooted on a mount.
+    let mut mounts = Vec::new();
     let mut finger_joints = Vec::new();
     for (j, joint) in urdf_robot.joints.iter().enumerate() {
         if is_kinematic(joint.link2) {
             continue;
         }
-        let mount_mass =
-            MassProperties::new(Vector::ZERO, MOUNT_MASS, Vector::splat(MOUNT_INERTIA));
-        let parent = if joint.link1 != palm {
-            bodies[joint.link1]
-        } else if KINEMATIC_BASES.contains(&joint_name(j)) {
-            let root = bodies[joint.link2];
-            if let Some(b) = world.bodies.get_mut(root) {
-                b.set_additional_mass_properties(mount_mass, true);
-            }
-            roots.push((root, Some(j)));
-            continue;
-        } else {
+        let parent = if joint.link1 == palm {
             let palm_pose = *world.bodies[bodies[palm]].position();
             let mount = world.bodies.insert(
                 RigidBodyBuilder::dynamic()
                     .pose(palm_pose)
                     .gravity_scale(0.0)
                     .can_sleep(false)
-                    .additional_mass_properties(mount_mass),
+                    .additional_mass_properties(MassProperties::new(
+                        Vector::ZERO,
+                        MOUNT_MASS,
+                        Vector::splat(MOUNT_INERTIA),
+                    )),
             );
-            roots.push((mount, None));
+            mounts.push(mount);
             mount
+        } else {
+            bodies[joint.link1]
         };
         world
             .multibody_joints
@@ -368,48 +326,10 @@ pub fn insert_robot(
             .copied()
             .ok_or_else(|| SimError::Urdf("a finger link is in no multibody".into()))
     };
-    let mut bases = Vec::new();
-    for (root, j) in roots {
-        let multibody = multibody_of(root)?.multibody;
-        let Some(j) = j else {
-            bases.push(FingerBase {
-                multibody,
-                frame1: Pose::IDENTITY,
-                frame2_inv: Pose::IDENTITY,
-                coordinate: None,
-                q: 0.0,
-                qd: 0.0,
-            });
-            continue;
-        };
-        let name = joint_name(j);
-        let (leader, ratio) = match joints::action_index(name) {
-            Some(i) => (i, 1.0),
-            None => COUPLINGS
-                .iter()
-                .find(|c| c.follower == name)
-                .and_then(|c| Some((joints::action_index(c.leader)?, c.ratio as f32)))
-                .ok_or_else(|| {
-                    SimError::Urdf(format!("{name} is neither commanded nor coupled"))
-                })?,
-        };
-        let data = &urdf_robot.joints[j].joint;
-        by_name.insert(
-            name.to_string(),
-            SimJoint {
-                at: JointAt::Base(bases.len()),
-                limits: limits_of(j),
-            },
-        );
-        bases.push(FingerBase {
-            multibody,
-            frame1: data.local_frame1,
-            frame2_inv: data.local_frame2.inverse(),
-            coordinate: Some((leader, ratio)),
-            q: ratio * q[leader],
-            qd: 0.0,
-        });
-    }
+    let fingers = mounts
+        .iter()
+        .map(|m| multibody_of(*m).map(|l| l.multibody))
+        .collect::<Result<Vec<_>, _>>()?;
     for (name, body, limits) in finger_joints {
         let link = multibody_of(body)?;
         let dof = world
@@ -479,6 +399,7 @@ pub fn insert_robot(
         let leader = joints::action_index(c.leader)
             .ok_or_else(|| SimError::Urdf(format!("{} is not an action joint", c.leader)))?;
         let joint = take(c.follower)?;
+        let mut motor = false;
         match (action[leader].at, joint.at) {
             (
                 JointAt::Finger {
@@ -491,35 +412,27 @@ pub fn insert_robot(
                     link: link2,
                     ..
                 },
-            ) if m1 == m2 => {
-                couplings.push((
-                    m1,
-                    MultibodyDofCoupling {
-                        link1,
-                        dof1: 0,
-                        axis1: 3,
-                        link2,
-                        dof2: 0,
-                        axis2: 3,
-                        coeff: c.ratio as f32,
-                        offset: 0.0,
-                    },
-                ));
-                followers.push(Follower {
-                    joint,
-                    leader,
-                    ratio: c.ratio as f32,
-                });
-            }
-            // A kinematic base follows its leader's target by itself.
-            (_, JointAt::Base(_)) => {}
-            _ => {
-                return Err(SimError::Urdf(format!(
-                    "{} follows {} from another finger",
-                    c.follower, c.leader
-                )))
-            }
+            ) if m1 == m2 => couplings.push((
+                m1,
+                MultibodyDofCoupling {
+                    link1,
+                    dof1: 0,
+                    axis1: 3,
+                    link2,
+                    dof2: 0,
+                    axis2: 3,
+                    coeff: c.ratio as f32,
+                    offset: 0.0,
+                },
+            )),
+            _ => motor = true,
         }
+        followers.push(Follower {
+            joint,
+            leader,
+            ratio: c.ratio as f32,
+            motor,
+        });
     }
     for (m, coupling) in couplings {
         if let Some(mb) = world.multibody_joints.get_multibody_mut(m) {
@@ -533,7 +446,7 @@ pub fn insert_robot(
         chain,
         kinematic_q,
         kinematic_qd: [0.0; KINEMATIC_DOF],
-        bases,
+        fingers,
         action,
         followers,
         link_bodies,
@@ -555,23 +468,22 @@ impl RobotHandles {
             }
         }
         let palm_pose = poses.last().copied().unwrap_or(Pose::IDENTITY);
-        // The finger joints' coordinates, leaders (motors) and followers.
+        // The finger joints' coordinates, leaders and followers alike.
         let mut finger_q: Vec<(SimJoint, f32, bool)> = Vec::new();
         for (i, j) in self.action.iter().enumerate() {
             finger_q.push((*j, q[i], true));
         }
         for f in &self.followers {
-            finger_q.push((f.joint, f.ratio * q[f.leader], false));
+            finger_q.push((f.joint, f.ratio * q[f.leader], f.motor));
         }
-        for base in &self.bases {
-            let m = base.multibody;
+        for &m in &self.fingers {
             let mb = world
                 .multibody_joints
                 .get_multibody_mut(m)
                 .ok_or_else(|| SimError::Urdf("a finger multibody vanished".into()))?;
             let root = mb.root().rigid_body_handle();
             if let Some(b) = world.bodies.get_mut(root) {
-                b.set_position(base.pose(palm_pose, base.q), true);
+                b.set_position(palm_pose, true);
             }
             let mut disp = vec![0.0; mb.ndofs()];
             for (j, v, _) in &finger_q {
@@ -593,8 +505,8 @@ impl RobotHandles {
                 data.set_motor_max_force(JointAxis::AngX, HAND_MAX_FORCE);
             }
         }
-        for base in &self.bases {
-            if let Some(mb) = world.multibody_joints.get_multibody_mut(base.multibody) {
+        for &m in &self.fingers {
+            if let Some(mb) = world.multibody_joints.get_multibody_mut(m) {
                 mb.forward_kinematics(&world.bodies, true);
                 mb.update_rigid_bodies(&mut world.bodies, true);
             }
@@ -645,25 +557,17 @@ impl RobotHandles {
                 b.set_next_kinematic_position(*pose);
             }
         }
-        // The finger roots start the step on the palm, moving as their
-        // base joints and the palm will.
-        if let (Some(palm_now), Some(palm_next)) = (palm_now, poses.last().copied()) {
+        // The mounts start the step on the palm, moving as it will.
+        if let (Some(now), Some(next)) = (palm_now, poses.last().copied()) {
             let dt = world.integration_parameters.dt;
-            for base in &mut self.bases {
-                let (q_next, qd_next) = base
-                    .coordinate
-                    .map(|(l, r)| (r * q[l], r * qd[l]))
-                    .unwrap_or((0.0, 0.0));
-                let now = base.pose(palm_now, base.q);
-                let next = base.pose(palm_next, q_next);
-                (base.q, base.qd) = (q_next, qd_next);
-                let (axis, mut angle) = (next.rotation * now.rotation.inverse()).to_axis_angle();
-                if angle > std::f32::consts::PI {
-                    angle -= 2.0 * std::f32::consts::PI;
-                }
-                let angvel = axis * (angle / dt);
-                let linvel = (next.translation - now.translation) / dt;
-                let Some(mb) = world.multibody_joints.get_multibody_mut(base.multibody) else {
+            let (axis, mut angle) = (next.rotation * now.rotation.inverse()).to_axis_angle();
+            if angle > std::f32::consts::PI {
+                angle -= 2.0 * std::f32::consts::PI;
+            }
+            let angvel = axis * (angle / dt);
+            let linvel = (next.translation - now.translation) / dt;
+            for &m in &self.fingers {
+                let Some(mb) = world.multibody_joints.get_multibody_mut(m) else {
                     continue;
                 };
                 let root = mb.root().rigid_body_handle();
@@ -677,9 +581,20 @@ impl RobotHandles {
                 }
             }
         }
-        for (i, j) in self.action.iter().enumerate() {
-            if let Some(data) = finger_joint_data(world, *j) {
-                data.set_motor(JointAxis::AngX, q[i], qd[i], HAND_STIFFNESS, HAND_DAMPING);
+        let targets = self
+            .action
+            .iter()
+            .enumerate()
+            .map(|(i, j)| (*j, q[i], qd[i]))
+            .chain(
+                self.followers
+                    .iter()
+                    .filter(|f| f.motor)
+                    .map(|f| (f.joint, f.ratio * q[f.leader], f.ratio * qd[f.leader])),
+            );
+        for (j, target, vel) in targets {
+            if let Some(data) = finger_joint_data(world, j) {
+                data.set_motor(JointAxis::AngX, target, vel, HAND_STIFFNESS, HAND_DAMPING);
             }
         }
     }
@@ -695,8 +610,8 @@ impl RobotHandles {
 
     /// Saturates every finger joint at [`SERVO_SPEED_LIMIT`], as its servos do.
     pub fn saturate_speeds(&self, world: &mut PhysicsWorld) {
-        for base in &self.bases {
-            if let Some(mb) = world.multibody_joints.get_multibody_mut(base.multibody) {
+        for &m in &self.fingers {
+            if let Some(mb) = world.multibody_joints.get_multibody_mut(m) {
                 for v in mb.generalized_velocity_mut().iter_mut().skip(ROOT_DOF) {
                     *v = v.clamp(-SERVO_SPEED_LIMIT, SERVO_SPEED_LIMIT);
                 }
@@ -709,7 +624,6 @@ impl RobotHandles {
     fn coordinate(&self, world: &PhysicsWorld, j: &SimJoint) -> (f32, f32) {
         match j.at {
             JointAt::Kinematic(i) => (self.kinematic_q[i], self.kinematic_qd[i]),
-            JointAt::Base(f) => (self.bases[f].q, self.bases[f].qd),
             JointAt::Finger {
                 multibody,
                 link,
@@ -741,12 +655,8 @@ impl RobotHandles {
     pub fn full_state(&self, world: &PhysicsWorld) -> (Vec<f32>, Vec<f32>) {
         let mut q: Vec<f32> = self.kinematic_q.to_vec();
         let mut v: Vec<f32> = self.kinematic_qd.to_vec();
-        for base in &self.bases {
-            if base.coordinate.is_some() {
-                q.push(base.q);
-                v.push(base.qd);
-            }
-            let Some(mb) = world.multibody_joints.get_multibody(base.multibody) else {
+        for &m in &self.fingers {
+            let Some(mb) = world.multibody_joints.get_multibody(m) else {
                 continue;
             };
             let vel = mb.generalized_velocity();

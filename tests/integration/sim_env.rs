@@ -152,11 +152,6 @@ fn the_kinematic_arm_tracks_its_targets_within_the_rate_and_joint_limits() {
                 .collect();
             let s = e.step(&a).expect("no divergence under random targets");
             let q = s.obs.joint_positions();
-            // The index spread moves the finger bases kinematically too.
-            assert_eq!(
-                q[12], s.applied[12],
-                "the index spread is not on its target"
-            );
             for i in 0..8 {
                 let [lo, hi] = limits[i];
                 assert_eq!(q[i], s.applied[i], "joint {i} is not on its target");
