@@ -1,10 +1,11 @@
 //! The environment API over the rapier3d scene: `reset(seed)`,
 //! `step(action)`, observations per key and exact state snapshots.
 //!
-//! One environment is one world: the UR5 + Adapt Hand multibody, the support
-//! boxes and the cube. Control runs at 100 Hz; actions are the 21 joint
+//! One environment is one world: the kinematic UR5 arm with the Adapt Hand's
+//! finger multibodies, the support boxes and the cube. Control runs at 100 Hz; actions are the 21 joint
 //! targets (radians), clamped to the joint limits and rate-limited to the
-//! joint velocity limit before they reach the motors.
+//! joint velocity limit before the kinematic arm and the finger motors
+//! follow them.
 
 use dexbridge_robot::joints::{action_joints, ACTION_DIM, ARM_DOF, HAND_DOF};
 use rand::SeedableRng;
@@ -12,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 use serde::Serialize;
 
-use super::robot::{insert_robot, RobotHandles};
+use super::robot::{insert_robot, RobotHandles, RobotModel};
 use super::task::{
     reward, Progress, RewardInputs, SuccessTracker, TaskSpec, BOX_SIDE, CONTROL_DT, CUBE_MASS,
     CUBE_SIDE,
@@ -37,11 +38,11 @@ fn check_joint_speeds(qd: &[f32], step: usize, bound: f32) -> Result<(), SimErro
         None => Ok(()),
     }
 }
-/// Physics substeps (solver iterations) per 10 ms control step, 2: each
-/// substep rebuilds rapier's dense multibody mass matrix, and 2 is nearly
-/// twice as fast as 4 with the scripted expert still succeeding (see
-/// docs/notes/sim-rapier-settings.md).
-pub const SOLVER_ITERATIONS: usize = 2;
+/// Physics substeps (solver iterations) per 10 ms control step, 1: each
+/// substep rebuilds the finger multibodies' mass matrices, and with the
+/// kinematic arm one is enough for the scripted expert (see
+/// docs/notes/sim-kinematic-arm.md).
+pub const SOLVER_ITERATIONS: usize = 1;
 /// Speculative contact margin (m).
 pub const PREDICTION_DISTANCE: f32 = 0.005;
 /// Friction of the cube, boxes and robot links.
@@ -71,7 +72,8 @@ pub const OBS_KEYS: [(&str, usize); 7] = [
 pub struct Observation {
     /// UR5 joint positions (rad).
     pub arm_joint_pos: [f32; ARM_DOF],
-    /// UR5 joint velocities (rad/s).
+    /// UR5 joint velocities (rad/s): the kinematic arm's, which are the rate
+    /// of change of its rate-limited targets.
     pub arm_joint_vel: [f32; ARM_DOF],
     /// The 15 actuated hand and wrist joint positions (rad).
     pub hand_joint_pos: [f32; HAND_DOF],
@@ -145,7 +147,7 @@ pub struct Step {
 /// One simulated UR5 + Adapt Hand environment.
 pub struct Env {
     spec: TaskSpec,
-    urdf: &'static str,
+    robot_model: RobotModel,
     world: PhysicsWorld,
     robot: RobotHandles,
     cube: RigidBodyHandle,
@@ -164,16 +166,14 @@ impl Env {
     /// [`Env::reset`] to start a seeded episode.
     pub fn new(spec: TaskSpec, urdf: &'static str) -> Result<Self, SimError> {
         let cube = Vector::new(spec.boxes[0][0], spec.boxes[0][1], spec.rest_height());
-        let (world, robot, cube_handle) = build_world(&spec, urdf, cube)?;
-        let mut limits = [[0.0; 2]; ACTION_DIM];
-        for (l, j) in limits.iter_mut().zip(&robot.action) {
-            *l = j.limits;
-        }
+        let robot_model = RobotModel::parse(urdf)?;
+        let (world, robot, cube_handle) = build_world(&spec, &robot_model, cube)?;
+        let limits = robot.action_limits();
         Ok(Env {
             tracker: SuccessTracker::new(&spec),
             target: spec.home,
             spec,
-            urdf,
+            robot_model,
             world,
             robot,
             cube: cube_handle,
@@ -199,7 +199,7 @@ impl Env {
     pub fn reset(&mut self, seed: u64) -> Result<Observation, SimError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let cube = self.spec.sample_cube(&mut rng);
-        let (world, robot, cube_handle) = build_world(&self.spec, self.urdf, cube)?;
+        let (world, robot, cube_handle) = build_world(&self.spec, &self.robot_model, cube)?;
         self.world = world;
         self.robot = robot;
         self.cube = cube_handle;
@@ -404,7 +404,8 @@ impl Env {
 }
 
 /// Layout of [`Env::state`], for dataset attributes.
-pub const STATE_LAYOUT: &str = "robot generalised positions (ndofs), robot generalised velocities (ndofs), \
+pub const STATE_LAYOUT: &str = "robot joint positions (28: the 8 kinematic arm and wrist joints, then the 20 finger joints \
+finger by finger in URDF order: index, middle, ring, little, thumb, each base to tip), robot joint velocities (28, same order), \
 cube position (3), cube quaternion w x y z (4), cube linear velocity (3), cube angular velocity (3), \
 commanded targets (21)";
 
@@ -461,7 +462,7 @@ impl Observation {
 
 fn build_world(
     spec: &TaskSpec,
-    urdf: &str,
+    robot_model: &RobotModel,
     cube: Vector,
 ) -> Result<(PhysicsWorld, RobotHandles, RigidBodyHandle), SimError> {
     let mut world = PhysicsWorld::new();
@@ -472,7 +473,7 @@ fn build_world(
     // and a box top 1.3 cm below it drag the whole arm; 5 mm is enough at our
     // speeds (a link moves at most ~3 mm per 10 ms step) and halves the pairs.
     world.integration_parameters.normalized_prediction_distance = PREDICTION_DISTANCE;
-    let robot = insert_robot(&mut world, urdf, &spec.home)?;
+    let robot = insert_robot(&mut world, robot_model, &spec.home)?;
     let half = BOX_SIDE / 2.0;
     for c in &spec.boxes {
         let body = world

@@ -96,6 +96,11 @@ pub struct CheckpointMeta {
     /// ensembling where it is deployed.
     #[serde(default = "one_action")]
     pub chunk: usize,
+    /// [`crate::sim::SIM_REVISION`] of the simulator it was trained in;
+    /// `None` for the toy environment and for checkpoints written before
+    /// revisions were recorded (revision 1).
+    #[serde(default)]
+    pub sim_revision: Option<u32>,
 }
 
 fn one_action() -> usize {
