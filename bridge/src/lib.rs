@@ -6,10 +6,12 @@
 //! [`retarget`]; the shared-memory services in [`shm`]; the safety hold in
 //! [`safety`]; latency statistics in [`latency`]; the channels a
 //! session publishes (Foxglove SDK) in [`channels`], its MCAP log in
-//! [`mcap_log`]; the monotonic clock in [`clock`].
+//! [`mcap_log`]; the targets to the real robot in [`hardware`]; the
+//! monotonic clock in [`clock`].
 
 pub mod channels;
 pub mod clock;
+pub mod hardware;
 pub mod hold;
 pub mod latency;
 pub mod mcap_log;

@@ -16,6 +16,7 @@ use dexbridge::teleop::stages::view::ViewAddr;
 use dexbridge::teleop::{
     OperatorConfig, SessionConfig, SessionControl, SourceSpec, DEFAULT_TREMOR_M,
 };
+use dexbridge_bridge::hardware;
 use dexbridge_bridge::hold::HoldMode;
 use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
 use dexbridge_bridge::safety::SafetyConfig;
@@ -216,6 +217,47 @@ impl ViewArgs {
     }
 }
 
+/// The hardware output's flags (`teleop`, `node sim`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct HardwareArgs {
+    /// Send the joint targets the simulator applied (after the safety gate
+    /// and limits) to the real arm and hand: ROS 2 JointState messages over
+    /// zenoh for zenoh-bridge-ros2dds, with a 10 Hz heartbeat; off unless
+    /// given; not with --fast.
+    #[arg(long, value_name = "ros2[:NAMESPACE]")]
+    pub hardware: Option<String>,
+    /// The zenoh endpoint of the hardware's bridge.
+    #[arg(long, value_name = "ENDPOINT", default_value = hardware::DEFAULT_CONNECT)]
+    pub hardware_connect: String,
+    /// A zenoh config (JSON5) for the hardware output's session instead of
+    /// --hardware-connect (TLS, other endpoints).
+    #[arg(long, value_name = "FILE")]
+    pub hardware_zenoh_config: Option<PathBuf>,
+    /// The fastest a hand target may move on the hardware (rad/s).
+    #[arg(long, value_name = "RAD_S", default_value_t = hardware::DEFAULT_HAND_SPEED)]
+    pub hardware_hand_speed: f32,
+}
+
+impl HardwareArgs {
+    /// The hardware output asked for, checked against the session.
+    pub fn config(&self, fast: bool) -> Result<Option<hardware::HardwareConfig>> {
+        let Some(spec) = &self.hardware else {
+            return Ok(None);
+        };
+        if fast {
+            bail!("--hardware drives a real robot at 100 Hz: not with --fast");
+        }
+        if !(self.hardware_hand_speed.is_finite() && self.hardware_hand_speed > 0.0) {
+            bail!("--hardware-hand-speed must be a positive speed in rad/s");
+        }
+        let mut c = hardware::HardwareConfig::parse(spec).map_err(anyhow::Error::msg)?;
+        c.hand_speed = self.hardware_hand_speed;
+        c.connect = self.hardware_connect.clone();
+        c.zenoh_config = self.hardware_zenoh_config.clone();
+        Ok(Some(c))
+    }
+}
+
 /// `dexbridge teleop` arguments.
 #[derive(Debug, clap::Args)]
 pub struct TeleopArgs {
@@ -228,6 +270,9 @@ pub struct TeleopArgs {
     /// The live view.
     #[command(flatten)]
     pub view: ViewArgs,
+    /// The output to the real robot.
+    #[command(flatten)]
+    pub hardware: HardwareArgs,
 }
 
 /// A stage to run as its own process.
@@ -259,6 +304,9 @@ pub struct NodeArgs {
     /// `teleop --view`; off unless asked for).
     #[arg(long, value_name = "[HOST:]PORT")]
     pub view: Option<String>,
+    /// The sim stage only: the output to the real robot (as `teleop --hardware`).
+    #[command(flatten)]
+    pub hardware: HardwareArgs,
 }
 
 /// The session configuration from the flags.
@@ -336,6 +384,7 @@ pub fn session_config(
             HoldArg::Zero => HoldMode::Zero,
         },
         view: None,
+        hardware: None,
     })
 }
 
@@ -375,6 +424,7 @@ fn session_control(watch_peers: bool, line_keys: bool) -> Result<Arc<SessionCont
 pub fn run_teleop(args: TeleopArgs) -> Result<()> {
     let mut cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
     cfg.view = args.view.addr()?;
+    cfg.hardware = args.hardware.config(cfg.fast)?;
     // The console is for a person at a live session's terminal; piped or
     // JSON output and --fast runs keep plain lines.
     let show_console = !args.output.json && !cfg.fast && console::on_a_terminal();
@@ -400,8 +450,12 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
     if args.view.is_some() && args.stage != StageArg::Sim {
         bail!("--view belongs to the sim stage");
     }
+    if args.hardware.hardware.is_some() && args.stage != StageArg::Sim {
+        bail!("--hardware belongs to the sim stage");
+    }
     let mut cfg = session_config(&args.session, out.out, out.mcap)?;
     cfg.view = ViewAddr::optional(args.view.as_deref()).map_err(anyhow::Error::msg)?;
+    cfg.hardware = args.hardware.config(cfg.fast)?;
     let control = session_control(true, true)?;
     let stop = &*control;
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {

@@ -170,6 +170,8 @@ pub struct SessionConfig {
     pub hold: HoldMode,
     /// Where the live 3D view listens, when there is one ([`stages::view`]).
     pub view: Option<stages::view::ViewAddr>,
+    /// The joint targets to the real robot (`--hardware`), when asked for.
+    pub hardware: Option<dexbridge_bridge::hardware::HardwareConfig>,
 }
 
 impl SessionConfig {
@@ -201,6 +203,7 @@ impl SessionConfig {
             action_noise: ActionNoise::default(),
             hold: HoldMode::default(),
             view: None,
+            hardware: None,
         })
     }
 }

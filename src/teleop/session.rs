@@ -45,6 +45,8 @@ pub struct SessionReport {
     pub frames_stale: u64,
     /// Times a live stream (`avp:`) was lost and reconnected.
     pub source_reconnects: u64,
+    /// Steps whose targets went to the real robot (`--hardware`).
+    pub hardware_steps: u64,
     /// Messages the stages read from shared memory and dropped (not
     /// finite, out of range, unknown or stamped ahead), by fault.
     pub messages_rejected: FaultCounts,
@@ -120,6 +122,7 @@ impl SessionReport {
             frames_dropped: dropped,
             frames_stale: source.frames.stale_left + source.frames.stale_right,
             source_reconnects: source.reconnects,
+            hardware_steps: sim.hardware_steps,
             messages_rejected: rejected,
             steps: sim.steps,
             hold_steps: sim.hold_steps,

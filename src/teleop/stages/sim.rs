@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use dexbridge_bridge::clock::now_ns;
+use dexbridge_bridge::hardware::HardwareOut;
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::safety::CommandView;
 use dexbridge_bridge::shm::check::not_ahead;
@@ -79,6 +80,8 @@ pub struct SimReport {
     pub ended_early: Option<String>,
     /// Commands read from shared memory and dropped, by fault.
     pub rejected: FaultCounts,
+    /// Steps whose targets went to the real robot (`--hardware`).
+    pub hardware_steps: u64,
     /// Latency histograms of this stage.
     #[serde(skip)]
     pub latency: LatencySet,
@@ -111,6 +114,11 @@ struct SimStage<'a> {
     /// The stages that read the steps: [`STEP_READERS`], and the live view
     /// when the session has one.
     readers: Vec<&'static str>,
+    /// The output to the real robot, when asked for; none while an
+    /// episode's physics diverged (until the next reset).
+    hardware: Option<HardwareOut>,
+    /// The episode in progress diverged: nothing goes to the hardware.
+    hardware_paused: bool,
     /// Last, so the node outlives the ports.
     h: Harness<'a>,
 }
@@ -132,6 +140,14 @@ impl<'a> SimStage<'a> {
                 .into_iter()
                 .chain(h.cfg.view.is_some().then_some("view"))
                 .collect(),
+            hardware: match &h.cfg.hardware {
+                Some(c) => Some(
+                    HardwareOut::open(c.clone(), c.session_config()?)
+                        .context("starting the hardware output")?,
+                ),
+                None => None,
+            },
+            hardware_paused: false,
             h,
         })
     }
@@ -252,6 +268,13 @@ impl<'a> SimStage<'a> {
                         "episode {}: physics diverged at step {step}: {what}",
                         ep.index
                     );
+                    if self.hardware.is_some() && !self.hardware_paused {
+                        tracing::warn!(
+                            "hardware: episode {} diverged; no targets go to the robot until the next episode",
+                            ep.index
+                        );
+                    }
+                    self.hardware_paused = true;
                     let msg = ep.divergence_message(step as u64, action, &state);
                     self.steps.send(self.stamped(msg, now_ns()))?;
                     self.clock.next_deadline();
@@ -270,6 +293,7 @@ impl<'a> SimStage<'a> {
     /// Resets the simulator for episode number `index`, the session's
     /// episode `slot`, and publishes the reset.
     fn reset_episode(&mut self, index: u64, slot: u64) -> Result<Episode> {
+        self.hardware_paused = false;
         let (episode, reset) = Episode::reset(&mut self.env, self.h.cfg, self.limits, index, slot)?;
         self.h.live().episode_started(slot);
         self.steps.send(StepMsg {
@@ -385,6 +409,15 @@ impl<'a> SimStage<'a> {
         self.report.hold_steps += flags.contains(StepFlags::HOLD) as u64;
         self.report.recovering_steps += flags.contains(StepFlags::RECOVERING) as u64;
         let sent = self.steps.send(self.stamped(msg, applied_ns))?;
+        if let Some(hw) = self.hardware.as_mut() {
+            match self.hardware_paused {
+                false => {
+                    hw.send(&step.applied);
+                    self.report.hardware_steps += 1;
+                }
+                true => hw.beat(std::time::Instant::now()),
+            }
+        }
         self.record_step_latency(start, applied_ns, sent.published_ns);
         self.clock.next_deadline();
         if step.done {
