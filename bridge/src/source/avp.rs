@@ -38,7 +38,7 @@ use nalgebra::Matrix4;
 
 use super::queue::{arrival_queue, ArrivalQueue, QueueSender};
 use super::zenoh::{DEFAULT_MAX_QUEUE_AGE, QUEUE_CAPACITY};
-use super::{FrameSource, Incoming, Poll, SourceError};
+use super::{FrameSource, Poll, SourceError};
 use crate::clock::now_ns;
 use crate::tracking::frame::{FOREARM_JOINT_COUNT, HAND_JOINT_COUNT};
 use crate::tracking::{DropCounts, FrameError, Hand, Side, TrackingFrame};
@@ -242,7 +242,6 @@ pub struct AvpSource {
     addr: String,
     queue: ArrivalQueue<HandUpdate>,
     shared: Arc<Shared>,
-    received: u64,
 }
 
 /// Splits `HOST[:PORT]` (the port defaults to [`DEFAULT_PORT`]).
@@ -285,7 +284,6 @@ impl AvpSource {
             addr,
             queue,
             shared,
-            received: 0,
         })
     }
 
@@ -313,23 +311,11 @@ impl Drop for AvpSource {
 
 impl FrameSource for AvpSource {
     fn poll(&mut self, _now_s: f64, timeout: Duration) -> Result<Poll, SourceError> {
-        let next = self
-            .queue
-            .next_fresh(timeout)
-            .map_err(|_| SourceError::Avp("the stream's thread stopped".into()))?;
-        let Some(arrival) = next else {
-            return Ok(Poll::Idle);
-        };
-        self.received += 1;
-        Ok(Poll::Frame(Box::new(Incoming {
-            decoded: frame_of(
-                &arrival.item,
-                self.received,
-                arrival.received_ns as f64 * 1e-9,
-            ),
-            received_ns: arrival.received_ns,
-            due_s: None,
-        })))
+        self.queue
+            .poll_frame(timeout, |update, n, received_ns| {
+                frame_of(update, n, received_ns as f64 * 1e-9)
+            })
+            .map_err(|_| SourceError::Avp("the stream's thread stopped".into()))
     }
 
     fn decode_drops(&self) -> DropCounts {

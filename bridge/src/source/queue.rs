@@ -9,7 +9,9 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TryRecvError, TryS
 use std::sync::Arc;
 use std::time::Duration;
 
+use super::{Incoming, Poll};
 use crate::clock::now_ns;
+use crate::tracking::{FrameError, TrackingFrame};
 
 /// An item as the receiving thread queued it.
 pub(crate) struct Arrival<T> {
@@ -46,6 +48,8 @@ pub(crate) struct ArrivalQueue<T> {
     overflowed: Arc<AtomicU64>,
     max_age_ns: u64,
     late: u64,
+    /// Items taken out fresh so far.
+    taken: u64,
 }
 
 /// The receiving thread stopped (its end of the queue is gone).
@@ -69,6 +73,7 @@ pub(crate) fn arrival_queue<T>(
             overflowed,
             max_age_ns: u64::try_from(max_age.as_nanos()).unwrap_or(u64::MAX),
             late: 0,
+            taken: 0,
         },
     )
 }
@@ -82,6 +87,26 @@ impl<T> ArrivalQueue<T> {
     /// Items dropped as late: too old when taken out, or the queue full.
     pub fn late(&self) -> u64 {
         self.late + self.overflowed.load(Ordering::Relaxed)
+    }
+
+    /// The next fresh item (see [`ArrivalQueue::next_fresh`]) as a polled
+    /// frame: `decode(item, n, received_ns)` decodes the `n`-th item taken
+    /// out (from 1), which arrived at `received_ns`;
+    /// [`Poll::Idle`] when none came within `timeout`.
+    pub fn poll_frame(
+        &mut self,
+        timeout: Duration,
+        decode: impl FnOnce(&T, u64, u64) -> Result<TrackingFrame, FrameError>,
+    ) -> Result<Poll, Disconnected> {
+        let Some(arrival) = self.next_fresh(timeout)? else {
+            return Ok(Poll::Idle);
+        };
+        self.taken += 1;
+        Ok(Poll::Frame(Box::new(Incoming {
+            decoded: decode(&arrival.item, self.taken, arrival.received_ns),
+            received_ns: arrival.received_ns,
+            due_s: None,
+        })))
     }
 
     /// The next queued item that is not too old, waiting at most `timeout`

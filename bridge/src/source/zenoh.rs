@@ -23,7 +23,7 @@ use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 use super::queue::{arrival_queue, ArrivalQueue};
-use super::{decode_payload, FrameSource, Incoming, Poll, SourceError};
+use super::{decode_payload, FrameSource, Poll, SourceError};
 use crate::clock::now_ns;
 use crate::tracking::{DropCounts, FrameError, MAX_FRAME_BYTES};
 
@@ -87,7 +87,6 @@ pub struct ZenohSource {
     // Declared before the session so it is dropped first.
     _subscriber: zenoh::pubsub::Subscriber<()>,
     _session: zenoh::Session,
-    received: u64,
 }
 
 impl ZenohSource {
@@ -117,7 +116,6 @@ impl ZenohSource {
             queue,
             _subscriber: subscriber,
             _session: session,
-            received: 0,
         })
     }
 
@@ -131,26 +129,15 @@ impl ZenohSource {
 
 impl FrameSource for ZenohSource {
     fn poll(&mut self, _now_s: f64, timeout: Duration) -> Result<Poll, SourceError> {
-        let next = self
-            .queue
-            .next_fresh(timeout)
-            .map_err(|_| SourceError::Zenoh("the subscriber stopped".into()))?;
-        let Some(arrival) = next else {
-            return Ok(Poll::Idle);
-        };
-        self.received += 1;
-        let decoded = match &arrival.item {
-            Ok(payload) => decode_payload(&payload.to_bytes(), self.received),
-            Err(bytes) => Err(FrameError::Oversized {
-                bytes: *bytes,
-                limit: MAX_FRAME_BYTES,
-            }),
-        };
-        Ok(Poll::Frame(Box::new(Incoming {
-            decoded,
-            received_ns: arrival.received_ns,
-            due_s: None,
-        })))
+        self.queue
+            .poll_frame(timeout, |item, n, _| match item {
+                Ok(payload) => decode_payload(&payload.to_bytes(), n),
+                Err(bytes) => Err(FrameError::Oversized {
+                    bytes: *bytes,
+                    limit: MAX_FRAME_BYTES,
+                }),
+            })
+            .map_err(|_| SourceError::Zenoh("the subscriber stopped".into()))
     }
 
     fn decode_drops(&self) -> DropCounts {

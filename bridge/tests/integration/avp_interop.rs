@@ -10,21 +10,18 @@
 //! Skipped without a Python that has `grpc` and `grpc_tools`, except under
 //! `CI=true`, where it fails (`make pydeps` installs them).
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig, Retargeter};
 use dexbridge_bridge::source::avp::AvpSource;
 use dexbridge_bridge::source::{FrameSource, Poll};
-use dexbridge_bridge::tracking::json::write_frame;
-use dexbridge_bridge::tracking::{DropKind, FrameValidator, Side, ValidatorConfig};
-use dexbridge_robot::joints::{action_index, ACTION_DIM};
-use dexbridge_robot::kinematics::RobotModel;
+use dexbridge_bridge::tracking::{DropKind, FrameValidator, ValidatorConfig};
+use dexbridge_robot::joints::action_index;
 
 use crate::common::python_with;
-use crate::zenoh_interop::{closing_frame, free_port, FRAMES};
+use crate::zenoh_interop::{free_port, retargeter_at_home, write_closing_jsonl, FRAMES};
 
 /// A server process, killed when dropped (a failing test leaves none behind).
 struct Server(Child);
@@ -75,28 +72,13 @@ fn avp_source_streams_a_closing_hand_drops_repeats_and_survives_a_server_restart
     };
     let dir = tempfile::tempdir().unwrap();
     let jsonl = dir.path().join("closing.jsonl");
-    {
-        let mut f = std::fs::File::create(&jsonl).unwrap();
-        for k in 0..FRAMES {
-            writeln!(f, "{}", write_frame(&closing_frame(k))).unwrap();
-        }
-    }
+    write_closing_jsonl(&jsonl);
     let port = free_port();
     let (child, mut out) = server(&py, &jsonl, port);
     let mut source = AvpSource::open(&format!("127.0.0.1:{port}")).expect("avp source");
     assert_eq!(source.describe(), format!("avp:127.0.0.1:{port}"));
 
-    let model = RobotModel::embedded().expect("robot model");
-    let mut retargeter = Retargeter::new(
-        RetargetConfig::embedded().expect("retarget map"),
-        FingerMethod::Linear,
-        Side::Right,
-        &model,
-    )
-    .expect("retargeter");
-    let h = std::f32::consts::FRAC_PI_2;
-    let mut home = [0.0f32; ACTION_DIM];
-    home[..6].copy_from_slice(&[0.0, -h, h, -h, -h, 0.0]);
+    let (mut retargeter, home) = retargeter_at_home();
     let mut validator = FrameValidator::new(ValidatorConfig::default());
     let mut targets = Vec::new();
     // The recording lasts 40 / 90 s; 1.2 s of stream holds it and the repeats of its last frame.

@@ -54,6 +54,32 @@ pub(crate) fn closing_frame(k: usize) -> TrackingFrame {
     f
 }
 
+/// Writes the closing hand's FRAMES frames as a JSONL recording.
+pub(crate) fn write_closing_jsonl(path: &Path) {
+    let mut f = std::fs::File::create(path).unwrap();
+    for k in 0..FRAMES {
+        writeln!(f, "{}", write_frame(&closing_frame(k))).unwrap();
+    }
+}
+
+/// A right-hand retargeter (the embedded map, linear fingers) and the UR5
+/// reference pose it calibrates at (elbow up, tool down, as `dexbridge
+/// robot ik` uses).
+pub(crate) fn retargeter_at_home() -> (Retargeter, [f32; ACTION_DIM]) {
+    let model = RobotModel::embedded().expect("robot model");
+    let retargeter = Retargeter::new(
+        RetargetConfig::embedded().expect("retarget map"),
+        FingerMethod::Linear,
+        Side::Right,
+        &model,
+    )
+    .expect("retargeter");
+    let h = std::f32::consts::FRAC_PI_2;
+    let mut home = [0.0f32; ACTION_DIM];
+    home[..6].copy_from_slice(&[0.0, -h, h, -h, -h, 0.0]);
+    (retargeter, home)
+}
+
 pub(crate) fn free_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
     l.local_addr().expect("local addr").port()
@@ -66,12 +92,7 @@ fn avp_forward_to_zenoh_source_retargets_a_closing_hand() {
     };
     let dir = tempfile::tempdir().unwrap();
     let jsonl = dir.path().join("closing.jsonl");
-    {
-        let mut f = std::fs::File::create(&jsonl).unwrap();
-        for k in 0..FRAMES {
-            writeln!(f, "{}", write_frame(&closing_frame(k))).unwrap();
-        }
-    }
+    write_closing_jsonl(&jsonl);
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let conf = dir.path().join("zenoh.json5");
@@ -102,19 +123,7 @@ fn avp_forward_to_zenoh_source_retargets_a_closing_hand() {
         .spawn()
         .expect("start avp_forward.py");
 
-    let model = RobotModel::embedded().expect("robot model");
-    let mut retargeter = Retargeter::new(
-        RetargetConfig::embedded().expect("retarget map"),
-        FingerMethod::Linear,
-        Side::Right,
-        &model,
-    )
-    .expect("retargeter");
-    let mut home = [0.0f32; ACTION_DIM];
-    // The UR5 reference pose (elbow up, tool down), as `dexbridge robot ik` uses.
-    let h = std::f32::consts::FRAC_PI_2;
-    let arm = [0.0, -h, h, -h, -h, 0.0];
-    home[..6].copy_from_slice(&arm);
+    let (mut retargeter, home) = retargeter_at_home();
     let mut validator = FrameValidator::new(ValidatorConfig::default());
     let mut targets = Vec::new();
     let mut received = Vec::new();
