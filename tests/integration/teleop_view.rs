@@ -123,9 +123,11 @@ fn a_fast_session_serves_the_view_at_a_bounded_rate() {
     );
     let tf = &v["topics"]["/tf"];
     assert!(tf["count"].as_u64() > Some(10), "{v}");
-    // Steps run far faster than real time; the view still sends at most 50 Hz.
+    // Steps run at thousands a second; the view still sends at most 50
+    // updates a second, plus each episode's reset (always sent: a fast
+    // episode lasts a fraction of a second).
     let rate = tf["rate_hz"].as_f64().expect("rate");
-    assert!(rate <= 55.0, "{rate} Hz");
+    assert!(rate <= 70.0, "{rate} Hz");
     let report: Value = serde_json::from_slice(&out.stdout).expect("report");
     assert_eq!(report["episodes"], 20, "{report}");
 }
