@@ -207,8 +207,9 @@ impl<'a> Console<'a> {
 
     /// Draws the screen: the status, the newest key's effect, `logs`, the keys.
     pub fn draw(&self, f: &mut Frame, s: &LiveSnapshot, logs: &[String]) {
+        let lines = self.status_lines(s);
         let [status, message, log, keys, _] = Layout::vertical([
-            Constraint::Length(11),
+            Constraint::Length(lines.len() as u16 + 2),
             Constraint::Length(1),
             Constraint::Length(LOG_LINES_SHOWN as u16 + 2),
             Constraint::Length(1),
@@ -220,8 +221,7 @@ impl<'a> Console<'a> {
             self.cfg.spec.kind.name(),
             self.cfg.source.operator_name()
         );
-        let rows = Paragraph::new(self.status_lines(s))
-            .block(Block::default().borders(Borders::ALL).title(title));
+        let rows = Paragraph::new(lines).block(Block::default().borders(Borders::ALL).title(title));
         f.render_widget(rows, status);
         f.render_widget(
             Paragraph::new(format!(" {}", self.status)).style(Style::default().fg(Color::Yellow)),
@@ -294,7 +294,7 @@ impl<'a> Console<'a> {
             (Some(_), None) => "starting".into(),
         };
         let us = |v: Option<u64>| v.map_or("-".into(), |v| format!("{v} us"));
-        vec![
+        let mut rows = vec![
             row("episode", episode),
             row(
                 "elapsed",
@@ -328,7 +328,19 @@ impl<'a> Console<'a> {
                 format!("p99 {} (last second)", us(s.frame_to_command_p99_us)),
             ),
             row("live view", view),
-        ]
+        ];
+        let stream = match s.stream_connected {
+            None => None,
+            Some(true) => Some(format!("up   reconnects {}", s.stream_reconnects)),
+            Some(false) => Some(format!(
+                "lost: reconnecting (the robot holds)   reconnects {}",
+                s.stream_reconnects
+            )),
+        };
+        if let Some(stream) = stream {
+            rows.insert(4, row("stream", stream));
+        }
+        rows
     }
 }
 
@@ -524,6 +536,7 @@ mod tests {
         let control = SessionControl::default();
         let live = &control.live;
         live.view_started(Some(8766));
+        live.stream(Some(false), 2);
         live.episode_started(2);
         for _ in 0..150 {
             live.step_taken(GateState::Following, 52, 7);
@@ -551,6 +564,7 @@ mod tests {
             "elapsed         0:0",
             "1 of 2 finished",
             "90.0 Hz   drops 3 (wrist jump 2, late 1)",
+            "stream          lost: reconnecting (the robot holds)   reconnects 2",
             "following   held 52 steps, recovering 7 steps",
             "calibrated   calibrations 3, re-calibrations 0",
             "loop jitter     p99 66 us (last second)",

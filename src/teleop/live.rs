@@ -132,6 +132,10 @@ pub struct LiveStatus {
     /// The live view's port; 0 before it started, [`VIEW_FAILED`] when it
     /// could not.
     view_port: AtomicU32,
+    /// A live stream source's state: 0 not a stream, 1 up, 2 reconnecting.
+    stream: AtomicU8,
+    /// Times the stream was lost and reconnected.
+    stream_reconnects: AtomicU64,
     /// Lateness of the 100 Hz loop's steps against their deadlines.
     pub loop_jitter: RecentSamples,
     /// From a frame's receipt to its command's publication.
@@ -173,6 +177,10 @@ pub struct LiveSnapshot {
     pub view_port: Option<u16>,
     /// Whether the live view could not start.
     pub view_failed: bool,
+    /// Whether a stream source is up (`None`: not a stream).
+    pub stream_connected: Option<bool>,
+    /// Times the stream was lost and reconnected.
+    pub stream_reconnects: u64,
     /// p99 of the loop's jitter over the window asked for (µs).
     pub loop_jitter_p99_us: Option<u64>,
     /// p99 from frame receipt to command publication over the window (µs).
@@ -246,6 +254,18 @@ impl LiveStatus {
             .store(port.map_or(VIEW_FAILED, u32::from), Relaxed);
     }
 
+    /// A stream source's state: up or not (`None`: not a stream), and the
+    /// reconnects so far.
+    pub fn stream(&self, connected: Option<bool>, reconnects: u64) {
+        let code = match connected {
+            None => 0,
+            Some(true) => 1,
+            Some(false) => 2,
+        };
+        self.stream.store(code, Relaxed);
+        self.stream_reconnects.store(reconnects, Relaxed);
+    }
+
     /// The re-calibrations taken so far.
     pub fn recalibrations(&self) -> u64 {
         self.recalibrations.load(Relaxed)
@@ -278,6 +298,12 @@ impl LiveStatus {
                 .ok()
                 .filter(|p| *p != 0),
             view_failed: self.view_port.load(Relaxed) == VIEW_FAILED,
+            stream_connected: match self.stream.load(Relaxed) {
+                1 => Some(true),
+                2 => Some(false),
+                _ => None,
+            },
+            stream_reconnects: self.stream_reconnects.load(Relaxed),
             loop_jitter_p99_us: self.loop_jitter.p99_us(now_ns, window),
             frame_to_command_p99_us: self.frame_to_command.p99_us(now_ns, window),
         }

@@ -329,6 +329,10 @@ impl FrameSource for AvpSource {
         AvpSource::reconnects(self)
     }
 
+    fn connected(&self) -> Option<bool> {
+        Some(AvpSource::connected(self))
+    }
+
     fn describe(&self) -> String {
         format!("avp:{}", self.addr)
     }

@@ -151,6 +151,12 @@ pub trait FrameSource: Send {
         0
     }
 
+    /// Whether a live stream is up now; `None` for sources that are not
+    /// a stream with a connection of their own.
+    fn connected(&self) -> Option<bool> {
+        None
+    }
+
     /// A short description for logs and summaries.
     fn describe(&self) -> String;
 }

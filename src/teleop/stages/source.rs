@@ -180,7 +180,11 @@ impl<'a> SourceStage<'a> {
         loop {
             match self.src.poll(now_s, POLL_TIMEOUT)? {
                 Poll::Frame(incoming) => self.validate_and_publish(*incoming)?,
-                Poll::Idle => return Ok(Flow::Continue),
+                Poll::Idle => {
+                    // A lost stream shows while no frames come.
+                    self.share_counts();
+                    return Ok(Flow::Continue);
+                }
                 Poll::End => {
                     self.report.exhausted = true;
                     self.publish_signal(FrameFlags::END, 0, now_s)?;
@@ -237,6 +241,9 @@ impl<'a> SourceStage<'a> {
         let mut dropped = stats.dropped;
         dropped.merge(&self.src.decode_drops());
         self.h.live().frames(stats.accepted, &dropped);
+        self.h
+            .live()
+            .stream(self.src.connected(), self.src.reconnects());
     }
 
     /// Publishes a clock signal (a tick or the end) at session time `now_s`.
