@@ -29,6 +29,14 @@ impl Drop for Server {
     }
 }
 
+/// A TCP port that was free a moment ago.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port()
+}
+
 /// Writes the closing hand's FRAMES frames (a second at 90 Hz) as JSONL.
 fn write_closing(path: &Path) {
     let mut f = std::fs::File::create(path).expect("jsonl");
@@ -74,10 +82,7 @@ fn a_session_from_the_vision_pro_app_closes_the_fingers_and_drops_repeats_as_dup
     let dir = tempfile::tempdir().expect("tempdir");
     let jsonl = dir.path().join("closing.jsonl");
     write_closing(&jsonl);
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port();
+    let port = free_port();
     let (_server, mut stdout) = server(&py, &jsonl, port);
     let out = dir.path().join("avp.h5");
     let source = format!("avp:127.0.0.1:{port}");
@@ -127,10 +132,7 @@ fn a_session_outlives_the_headset_going_away_and_coming_back() {
     let dir = tempfile::tempdir().expect("tempdir");
     let jsonl = dir.path().join("closing.jsonl");
     write_closing(&jsonl);
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port();
+    let port = free_port();
     let (first, _out) = server(&py, &jsonl, port);
     let teleop = crate::common::bin()
         // Pick-and-place: a 7 s episode, long enough to see the headset return.

@@ -252,19 +252,21 @@ fn a_chunking_bc_checkpoint_predicts_next_actions_and_acts_one_step_at_a_time() 
     assert!(r.episodes.iter().all(|e| e.steps == 30), "{:?}", r.episodes);
 }
 
+/// A small MSE BC policy trained `epochs` on one expert demo in `dir`, and
+/// the lift task cut to `max_steps`.
+fn small_lift_policy(dir: &Path, epochs: usize, max_steps: usize) -> (Policy, TaskSpec) {
+    let mut cfg = small_bc(BcLoss::Mse);
+    cfg.epochs = epochs;
+    train_bc(bc_run(cfg, demos_of(expert_demos(1)), dir), &mut |_, _| {}).unwrap();
+    let mut spec = TaskSpec::new(TaskKind::Lift);
+    spec.max_steps = max_steps;
+    (Policy::load(dir).unwrap(), spec)
+}
+
 #[test]
 fn eval_is_deterministic_for_a_seed() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = small_bc(BcLoss::Mse);
-    cfg.epochs = 3;
-    train_bc(
-        bc_run(cfg, demos_of(expert_demos(1)), dir.path()),
-        &mut |_, _| {},
-    )
-    .unwrap();
-    let p = Policy::load(dir.path()).unwrap();
-    let mut spec = TaskSpec::new(TaskKind::Lift);
-    spec.max_steps = 120;
+    let (p, spec) = small_lift_policy(dir.path(), 3, 120);
     let a = evaluate_policy(&p, &spec, 3, 9, 1, EvalOutput::default()).unwrap();
     let b = evaluate_policy(&p, &spec, 3, 9, 2, EvalOutput::default()).unwrap();
     assert_eq!(a.success, b.success);
@@ -330,16 +332,7 @@ impl dexbridge::sim::watch::EpisodeWatch for Watched {
 #[test]
 fn a_watched_evaluation_hands_over_every_reset_and_step_and_ends_the_same() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = small_bc(BcLoss::Mse);
-    cfg.epochs = 2;
-    train_bc(
-        bc_run(cfg, demos_of(expert_demos(1)), dir.path()),
-        &mut |_, _| {},
-    )
-    .unwrap();
-    let p = Policy::load(dir.path()).unwrap();
-    let mut spec = TaskSpec::new(TaskKind::Lift);
-    spec.max_steps = 40;
+    let (p, spec) = small_lift_policy(dir.path(), 2, 40);
     let plain = evaluate_policy(&p, &spec, 3, 4, 1, EvalOutput::default()).unwrap();
     let mut w = Watched::default();
     let watched = evaluate_policy(
