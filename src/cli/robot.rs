@@ -23,7 +23,7 @@ use clap::{Args, Subcommand};
 use dexbridge_robot::joints::{RobotTable, ARM_DOF, FRANKA, FRANKA_ADAPT_HAND, UR5_ADAPT_HAND};
 use dexbridge_robot::kinematics::panda::{self, IkOptions};
 use dexbridge_robot::kinematics::ur5::{self, IkSolution};
-use dexbridge_robot::kinematics::{JointRole, RobotModel};
+use dexbridge_robot::kinematics::{self, JointRole, RobotModel};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde_json::json;
 
@@ -320,7 +320,7 @@ fn ik(pose: &[f64], near: Option<&[f64]>, args: &ModelArgs) -> anyhow::Result<()
         .chain(table.flange)
         .context(table.flange)?
         .pose_actions(&arm_action(&best.q, table))?;
-    let (dp, dr) = ur5::pose_error(&urdf_pose, &target);
+    let (dp, dr) = kinematics::pose_error(&urdf_pose, &target);
     if dp > ur5::POSITION_TOLERANCE || dr > ur5::ROTATION_TOLERANCE {
         bail!(
             "the URDF's arm does not match the UR5 DH model: its tool0 misses the target by {dp:.3e} m, {dr:.3e} rad"
@@ -370,7 +370,7 @@ fn ik_panda(pose: &[f64], near: Option<&[f64]>, args: &ModelArgs) -> anyhow::Res
         .chain(table.flange)
         .context(table.flange)?
         .pose_actions(&arm_action(&best.q, table))?;
-    let (dp, dr) = panda::pose_error(&urdf_pose, &target);
+    let (dp, dr) = kinematics::pose_error(&urdf_pose, &target);
     let opts = IkOptions::default();
     if dp > opts.position_tolerance || dr > opts.rotation_tolerance {
         bail!(

@@ -18,6 +18,14 @@ pub mod panda;
 pub mod ur5;
 
 pub use error::KinematicsError;
+
+use nalgebra::Isometry3;
+
+/// Position (m) and rotation (rad) residual between two poses.
+pub fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+    let dp = (a.translation.vector - b.translation.vector).norm();
+    (dp, a.rotation.angle_to(&b.rotation))
+}
 pub use model::{
     Chain, Joint, JointKind, JointRole, Link, Mimic, RobotModel, EMBEDDED_FRANKA_ADAPT_HAND_URDF,
     EMBEDDED_FRANKA_URDF, EMBEDDED_URDF,

@@ -113,12 +113,6 @@ pub fn reach() -> f64 {
     D[2].hypot(A[3]) + A[4].hypot(D[4]) + A[6].hypot(FLANGE)
 }
 
-/// Position (m) and rotation (rad) residual between two poses.
-pub fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
-    let dp = (a.translation.vector - b.translation.vector).norm();
-    (dp, a.rotation.angle_to(&b.rotation))
-}
-
 /// Whether every joint is inside [`LIMITS`].
 pub fn within_limits(q: &[f64; DOF]) -> bool {
     q.iter()

@@ -96,13 +96,6 @@ pub fn jacobian(q: &[f64; 6]) -> Matrix6<f64> {
     j
 }
 
-/// Position (m) and rotation (rad) residual between two poses.
-pub fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
-    let dp = (a.translation.vector - b.translation.vector).norm();
-    let dr = a.rotation.angle_to(&b.rotation);
-    (dp, dr)
-}
-
 /// How an IK solution was found.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum IkMethod {
@@ -254,7 +247,7 @@ fn analytic(pose: &Isometry3<f64>, q6_hint: f64) -> Result<Vec<[f64; 6]>, &'stat
 }
 
 fn verify(q: &[f64; 6], pose: &Isometry3<f64>, method: IkMethod) -> Option<IkSolution> {
-    let (dp, dr) = pose_error(&fk(q), pose);
+    let (dp, dr) = super::pose_error(&fk(q), pose);
     (dp < POSITION_TOLERANCE && dr < ROTATION_TOLERANCE).then_some(IkSolution {
         q: *q,
         method,
