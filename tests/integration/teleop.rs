@@ -50,7 +50,7 @@ fn smooth(x: f64) -> f32 {
 /// moving over 1.5 s, still for 1 s (90 Hz).
 const D: [f32; 3] = [0.05, 0.0, 0.03];
 
-fn closing_hand_lines() -> Vec<Value> {
+pub(crate) fn closing_hand_lines() -> Vec<Value> {
     (0..270)
         .map(|i| {
             let t = i as f64 / 90.0;
@@ -60,7 +60,7 @@ fn closing_hand_lines() -> Vec<Value> {
         .collect()
 }
 
-fn write_jsonl(path: &Path, lines: &[String]) {
+pub(crate) fn write_jsonl(path: &Path, lines: &[String]) {
     let mut f = std::fs::File::create(path).expect("create jsonl");
     for l in lines {
         writeln!(f, "{l}").expect("write jsonl");
@@ -518,10 +518,7 @@ fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
     let jsonl = dir.path().join("close.jsonl");
     let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
     write_jsonl(&jsonl, &lines);
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("free port")
-        .port();
+    let port = crate::common::free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let conf = dir.path().join("bridge.json5");
     std::fs::write(

@@ -4,74 +4,33 @@
 //! of new data) closes the robot's fingers, counts the app's repeats as
 //! duplicates and never as a frozen hand.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, ChildStdout, Command, Stdio};
+use std::process::{ChildStdout, Stdio};
 
-use dexbridge_bridge::retarget::HandSkeleton;
-use dexbridge_bridge::tracking::json::write_frame;
-use dexbridge_bridge::tracking::{Hand, Side, TrackingFrame};
+use avp_server::AvpServer;
 use dexbridge_datasets::Dataset;
-use nalgebra::{Matrix4, Vector3};
 
-use crate::common::{closing_hand_angles, json, python_with};
+use crate::common::{free_port, json, python_with};
+use crate::teleop::{closing_hand_lines, write_jsonl};
 
-/// Frames of the recording: a second of closing at 90 Hz.
-const FRAMES: usize = 90;
+#[path = "../../bridge/tests/integration/support/avp_server.rs"]
+mod avp_server;
 
-/// The server, killed when dropped.
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        self.0.kill().ok();
-        self.0.wait().ok();
-    }
+/// Writes the closing-hand recording of the teleop tests (3 s at 90 Hz);
+/// its frame count.
+fn write_closing(path: &Path) -> usize {
+    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
+    write_jsonl(path, &lines);
+    lines.len()
 }
 
-/// A TCP port that was free a moment ago.
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port()
-}
-
-/// Writes the closing hand's FRAMES frames (a second at 90 Hz) as JSONL.
-fn write_closing(path: &Path) {
-    let mut f = std::fs::File::create(path).expect("jsonl");
-    for k in 0..FRAMES {
-        let c = k as f32 / (FRAMES - 1) as f32;
-        let fingers = HandSkeleton::default().joints(&closing_hand_angles(c), Side::Right);
-        let wrist = Matrix4::new_translation(&Vector3::new(0.2, 1.0, -0.4));
-        let mut frame = TrackingFrame::empty(k as u64 + 1, k as f64 / 90.0);
-        frame.head = Matrix4::new_translation(&Vector3::new(0.0, 1.6, 0.0));
-        frame.right = Some(Hand::new(wrist, fingers));
-        writeln!(f, "{}", write_frame(&frame)).expect("write");
-    }
-}
-
-/// Starts the stand-in server on `port` (an open hand held 2 s, then the
-/// recording); its stdout once it listens.
-fn server(py: &Path, jsonl: &Path, port: u16) -> (Server, BufReader<ChildStdout>) {
+/// Starts the stand-in server on `port` (an open hand held 2 s for the
+/// session's start-up and calibration, then the recording); its stdout
+/// once it listens.
+fn server(py: &Path, jsonl: &Path, port: u16) -> (AvpServer, BufReader<ChildStdout>) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bridge/tests/python/avp_server.py");
-    let mut child = Command::new(py)
-        .arg(&script)
-        .arg(jsonl)
-        .arg(port.to_string())
-        // An open hand held for the session's start-up and calibration.
-        .args(["--lead", "2"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start avp_server.py");
-    let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
-    let mut first = String::new();
-    stdout
-        .read_line(&mut first)
-        .expect("the server's first line");
-    assert!(first.contains("listening"), "{first}");
-    (Server(child), stdout)
+    avp_server::start(py, &script, jsonl, port, &["--lead", "2"])
 }
 
 #[test]
@@ -81,7 +40,7 @@ fn a_session_from_the_vision_pro_app_closes_the_fingers_and_drops_repeats_as_dup
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let jsonl = dir.path().join("closing.jsonl");
-    write_closing(&jsonl);
+    let frames = write_closing(&jsonl);
     let port = free_port();
     let (_server, mut stdout) = server(&py, &jsonl, port);
     let out = dir.path().join("avp.h5");
@@ -108,7 +67,7 @@ fn a_session_from_the_vision_pro_app_closes_the_fingers_and_drops_repeats_as_dup
     assert!(handshake.contains("\"code\": 888.0"), "{handshake}");
     assert_eq!(r["source"], source.as_str(), "{r}");
     assert!(
-        r["frames_accepted"].as_u64() >= Some(FRAMES as u64 / 2),
+        r["frames_accepted"].as_u64() >= Some(frames as u64 / 2),
         "{r}"
     );
     assert!(r["frames_dropped"]["duplicate"].as_u64() > Some(20), "{r}");

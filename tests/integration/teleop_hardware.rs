@@ -19,10 +19,7 @@ fn the_applied_targets_go_to_the_hardware_as_ros2_joint_states_with_a_heartbeat(
     let Some(py) = python_with("zenoh, rosbags") else {
         return;
     };
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port();
+    let port = crate::common::free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bridge/tests/python/ros2_listener.py");
     let mut listener = Command::new(&py)

@@ -8,14 +8,8 @@ use std::path::Path;
 use std::process::{Child, Stdio};
 use std::time::Duration;
 
-use crate::common::{bin, python_with};
+use crate::common::{bin, free_port, python_with};
 use serde_json::Value;
-
-/// A TCP port that was free a moment ago.
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
-    l.local_addr().expect("addr").port()
-}
 
 fn teleop(session: &str, port: u16, extra: &[&str]) -> Child {
     bin()

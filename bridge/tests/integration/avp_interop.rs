@@ -12,7 +12,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, ChildStdout, Command, Stdio};
+use std::process::ChildStdout;
 use std::time::{Duration, Instant};
 
 use dexbridge_bridge::source::avp::AvpSource;
@@ -20,35 +20,14 @@ use dexbridge_bridge::source::{FrameSource, Poll};
 use dexbridge_bridge::tracking::{DropKind, FrameValidator, ValidatorConfig};
 use dexbridge_robot::joints::action_index;
 
+use crate::avp_server::{self, AvpServer};
 use crate::common::python_with;
 use crate::zenoh_interop::{free_port, retargeter_at_home, write_closing_jsonl, FRAMES};
 
-/// A server process, killed when dropped (a failing test leaves none behind).
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        self.0.kill().ok();
-        self.0.wait().ok();
-    }
-}
-
-/// Starts the server on `port`; its stdout, once it listens.
-fn server(py: &Path, frames: &Path, port: u16) -> (Server, BufReader<ChildStdout>) {
+/// Starts the stand-in server on `port`; its stdout, once it listens.
+fn server(py: &Path, frames: &Path, port: u16) -> (AvpServer, BufReader<ChildStdout>) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/avp_server.py");
-    let mut child = Command::new(py)
-        .arg(&script)
-        .arg(frames)
-        .arg(port.to_string())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start avp_server.py");
-    let mut out = BufReader::new(child.stdout.take().expect("stdout"));
-    let mut line = String::new();
-    out.read_line(&mut line).expect("the server's first line");
-    assert!(line.contains("listening"), "avp_server.py said {line:?}");
-    (Server(child), out)
+    avp_server::start(py, &script, frames, port, &[])
 }
 
 /// Polls `source` until `n` frames arrived or `within` passed.

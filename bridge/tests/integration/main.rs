@@ -4,6 +4,8 @@
 #[path = "support/app_recording.rs"]
 mod app_recording;
 mod avp_interop;
+#[path = "support/avp_server.rs"]
+mod avp_server;
 mod common;
 #[path = "support/figures.rs"]
 mod figures;

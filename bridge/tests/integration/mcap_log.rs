@@ -417,48 +417,48 @@ fn mcap_source_replays_the_readable_prefix_of_a_truncated_log() {
     assert!(!msg.contains('\n'));
 }
 
+/// Writes an MCAP file of one message `data` on `topic` in `encoding`,
+/// with the schema (name, encoding) when given.
+fn one_message_mcap(
+    path: &Path,
+    schema: Option<(&str, &str)>,
+    topic: &str,
+    encoding: &str,
+    data: &[u8],
+) {
+    let f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = mcap::Writer::new(f).unwrap();
+    let schema = schema.map_or(0, |(name, enc)| w.add_schema(name, enc, b"").unwrap());
+    let ch = w
+        .add_channel(schema, topic, encoding, &BTreeMap::new())
+        .unwrap();
+    let header = mcap::records::MessageHeader {
+        channel_id: ch,
+        sequence: 1,
+        log_time: 1,
+        publish_time: 1,
+    };
+    w.write_to_known_channel(&header, data).unwrap();
+    w.finish().unwrap();
+}
+
 #[test]
 fn mcap_source_refuses_foreign_and_non_mcap_files() {
     let dir = tempfile::tempdir().unwrap();
     let foreign = dir.path().join("foreign.mcap");
-    {
-        let f = std::io::BufWriter::new(std::fs::File::create(&foreign).unwrap());
-        let mut w = mcap::Writer::new(f).unwrap();
-        let ch = w
-            .add_channel(0, "/camera/info", "json", &BTreeMap::new())
-            .unwrap();
-        let header = mcap::records::MessageHeader {
-            channel_id: ch,
-            sequence: 1,
-            log_time: 1,
-            publish_time: 1,
-        };
-        w.write_to_known_channel(&header, b"{}").unwrap();
-        w.finish().unwrap();
-    }
+    one_message_mcap(&foreign, None, "/camera/info", "json", b"{}");
     let e = McapSource::open(&foreign).err().expect("foreign");
     assert!(e.to_string().contains("no /tracking/frames channel"), "{e}");
 
     // Frames in an encoding this version does not replay: one line naming it.
     let other = dir.path().join("other-format.mcap");
-    {
-        let f = std::io::BufWriter::new(std::fs::File::create(&other).unwrap());
-        let mut w = mcap::Writer::new(f).unwrap();
-        let schema = w
-            .add_schema("dexbridge.TrackingFrameV9", "protobuf", b"")
-            .unwrap();
-        let ch = w
-            .add_channel(schema, FRAMES_TOPIC, "protobuf", &BTreeMap::new())
-            .unwrap();
-        let header = mcap::records::MessageHeader {
-            channel_id: ch,
-            sequence: 1,
-            log_time: 1,
-            publish_time: 1,
-        };
-        w.write_to_known_channel(&header, b"\x08\x01").unwrap();
-        w.finish().unwrap();
-    }
+    one_message_mcap(
+        &other,
+        Some(("dexbridge.TrackingFrameV9", "protobuf")),
+        FRAMES_TOPIC,
+        "protobuf",
+        b"\x08\x01",
+    );
     let e = McapSource::open(&other)
         .err()
         .expect("other format")

@@ -1,6 +1,7 @@
 //! Kinematics tests: the URDF against the joint table and the DH model, and
 //! the UR5 IK (analytic, nearest choice, DLS near singularities, unreachable).
 
+use crate::common::{assert_chains_match_the_tree, assert_pose_close};
 use dexbridge_robot::joints::{self, ACTION_DIM, ARM_JOINTS, COUPLINGS, FINGERTIPS};
 use dexbridge_robot::kinematics::ur5::{self, IkMethod, LIMITS};
 use dexbridge_robot::kinematics::{
@@ -28,14 +29,6 @@ fn random_action(m: &RobotModel, rng: &mut ChaCha8Rng) -> [f64; ACTION_DIM] {
             lim[i].0
         }
     })
-}
-
-fn assert_pose_close(a: &Isometry3<f64>, b: &Isometry3<f64>, tol: f64, what: &str) {
-    let (dp, dr) = ur5::pose_error(a, b);
-    assert!(
-        dp < tol && dr < tol,
-        "{what}: position error {dp:e} m, rotation error {dr:e} rad"
-    );
 }
 
 fn assert_reproduces(q: &[f64; 6], pose: &Isometry3<f64>, what: &str) {
@@ -201,15 +194,7 @@ fn urdf_tool0_equals_dh_fk_at_2000_configurations() {
             let all = m.link_poses(&full).unwrap();
             let ti = m.links().iter().position(|l| l.name == "tool0").unwrap();
             assert_pose_close(&all[ti], &dh, 1e-9, "link_poses");
-            // Every link: the per-link chain agrees with the one-pass tree walk.
-            for (li, l) in m.links().iter().enumerate() {
-                assert_pose_close(
-                    &m.chain(&l.name).unwrap().pose(&full).unwrap(),
-                    &all[li],
-                    1e-12,
-                    &l.name,
-                );
-            }
+            assert_chains_match_the_tree(&m, &full);
         }
     }
 }

@@ -2,13 +2,14 @@
 //! franka_adapt_hand.urdf) against the joint tables and the modified-DH
 //! product, and the differential IK (round trips, limits, centring, errors).
 
+use crate::common::{assert_chains_match_the_tree, assert_pose_close};
 use dexbridge_robot::joints::{
     self, RobotTable, COUPLINGS, FRANKA, FRANKA_ADAPT_HAND, PANDA_ARM_JOINTS, PANDA_EFFORT_LIMITS,
     PANDA_FINGER_TRAVEL, PANDA_VELOCITY_LIMITS,
 };
 use dexbridge_robot::kinematics::panda::{self, IkOptions, DOF, LIMITS, READY};
 use dexbridge_robot::kinematics::{
-    JointKind, JointRole, KinematicsError, RobotModel, EMBEDDED_FRANKA_URDF,
+    self, JointKind, JointRole, KinematicsError, RobotModel, EMBEDDED_FRANKA_URDF,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -28,14 +29,6 @@ fn random_action(m: &RobotModel, rng: &mut ChaCha8Rng) -> Vec<f64> {
         .iter()
         .map(|&(lo, hi)| rng.random_range(lo..hi))
         .collect()
-}
-
-fn assert_pose_close(a: &Isometry3<f64>, b: &Isometry3<f64>, tol: f64, what: &str) {
-    let (dp, dr) = panda::pose_error(a, b);
-    assert!(
-        dp < tol && dr < tol,
-        "{what}: position error {dp:e} m, rotation error {dr:e} rad"
-    );
 }
 
 #[test]
@@ -145,16 +138,7 @@ fn urdf_flange_equals_dh_fk_at_2000_configurations() {
                 for (i, c) in links.iter().enumerate() {
                     assert_pose_close(&c.pose_actions(&a).unwrap(), &frames[i], 1e-9, &what);
                 }
-                let full = m.full_positions(&a).unwrap();
-                let all = m.link_poses(&full).unwrap();
-                for (li, l) in m.links().iter().enumerate() {
-                    assert_pose_close(
-                        &m.chain(&l.name).unwrap().pose(&full).unwrap(),
-                        &all[li],
-                        1e-12,
-                        &l.name,
-                    );
-                }
+                assert_chains_match_the_tree(&m, &m.full_positions(&a).unwrap());
             }
         }
     }
@@ -212,7 +196,7 @@ fn ik_round_trips_random_targets_within_the_limits() {
         match panda::ik(&pose, &READY, &opts) {
             Ok(s) => {
                 assert!(panda::within_limits(&s.q), "sample {k}: {:?}", s.q);
-                let (dp, dr) = panda::pose_error(&panda::fk(&s.q), &pose);
+                let (dp, dr) = kinematics::pose_error(&panda::fk(&s.q), &pose);
                 assert!(dp < 1e-4 && dr < 1e-3, "sample {k}: {dp:e} m, {dr:e} rad");
                 assert!(dp <= opts.position_tolerance && dr <= opts.rotation_tolerance);
             }

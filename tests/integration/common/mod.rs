@@ -90,6 +90,14 @@ pub fn closing_hand_angles(c: f32) -> dexbridge_bridge::retarget::HandAngles {
     a
 }
 
+/// A TCP port on the loopback interface that was free a moment ago.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port()
+}
+
 /// The test venv's Python (`DEXBRIDGE_PYTHON` or build/venv/bin/python) if
 /// it has `module`: skipped without it, except under `CI=true`, where it fails.
 pub fn python_with(module: &str) -> Option<PathBuf> {
