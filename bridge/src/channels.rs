@@ -33,7 +33,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use dexbridge_robot::joints::{action_joints, ACTION_DIM};
-use dexbridge_robot::kinematics::RobotModel;
+use dexbridge_robot::kinematics::{Chain, RobotModel};
 use foxglove::messages::{
     line_primitive, scene_entity_deletion, Color, CubePrimitive, FrameTransform, FrameTransforms,
     LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneEntityDeletion, SceneUpdate,
@@ -183,6 +183,8 @@ pub struct SessionChannels {
     /// Index of each link's parent link (none for the root).
     parents: Vec<Option<usize>>,
     tool: Option<usize>,
+    /// The chain to [`TOOL_LINK`], for the commanded tool pose.
+    tool_chain: Option<Chain>,
     spec: SceneSpec,
     side: Side,
     offset_ns: i128,
@@ -195,11 +197,7 @@ pub struct SessionChannels {
 
 /// Unix time minus monotonic time, now (ns).
 pub fn unix_minus_monotonic_ns() -> i128 {
-    let unix = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i128)
-        .unwrap_or(0);
-    unix - crate::clock::now_ns() as i128
+    crate::clock::unix_ns() as i128 - crate::clock::now_ns() as i128
 }
 
 fn raw(
@@ -236,6 +234,7 @@ impl SessionChannels {
         })?;
         let link_names: Vec<String> = model.links().iter().map(|l| l.name.clone()).collect();
         let tool = link_names.iter().position(|n| n == TOOL_LINK);
+        let tool_chain = model.chain(TOOL_LINK).ok();
         let parents = model
             .links()
             .iter()
@@ -256,6 +255,7 @@ impl SessionChannels {
             link_names,
             parents,
             tool,
+            tool_chain,
             spec,
             side,
             offset_ns,
@@ -403,16 +403,14 @@ impl SessionChannels {
         let h = c.frame.hand.hand()?;
         let flags = c.flags();
         let calibrated = c.seq != 0 && flags.contains(CommandFlags::CALIBRATED);
-        let tool = self.tool?;
         let wrist_at = if calibrated {
             let q: [f64; ACTION_DIM] = c.targets.map(f64::from);
-            let links = self
-                .model
-                .link_poses(&self.model.full_joint_positions(&q))
-                .ok()?;
-            *links.get(tool)?
+            self.tool_chain
+                .as_ref()?
+                .pose(&self.model.full_joint_positions(&q))
+                .ok()?
         } else {
-            *robot.links.get(tool)?
+            *robot.links.get(self.tool?)?
         };
         let colour = if !calibrated {
             color(0.6, 0.6, 0.6, 0.8)

@@ -15,6 +15,15 @@ pub fn now_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// Nanoseconds since the Unix epoch on the system's wall clock (0 if the
+/// clock reads before the epoch).
+pub fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+        .unwrap_or(0)
+}
+
 /// Sleeps until the monotonic clock reads `deadline_ns` (absolute, so a
 /// loop of deadlines does not drift), returning at once if it has passed.
 pub fn sleep_until_ns(deadline_ns: u64) {

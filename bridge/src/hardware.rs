@@ -19,6 +19,7 @@ use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF, ARM_JOINTS, HAND_JOINTS};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
+use crate::clock::unix_ns;
 use crate::source::SourceError;
 
 /// Heartbeats a second.
@@ -186,13 +187,6 @@ pub fn joint_state(unix_ns: u64, names: &[&str], positions: &[f64]) -> Vec<u8> {
         .doubles(&[])
         .doubles(&[])
         .finish()
-}
-
-fn unix_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
 }
 
 /// The hardware output of a session.
