@@ -14,7 +14,16 @@ fn bench(args: &[&str]) -> std::process::Output {
 
 #[test]
 fn bench_sim_json_has_positive_rates_for_both_tasks() {
-    let out = bench(&["--episodes", "1", "--skip-mujoco", "--json"]);
+    let out = bench(&[
+        "--episodes",
+        "1",
+        "--skip-mujoco",
+        "--json",
+        "--vec-envs",
+        "1,3",
+        "--vec-steps",
+        "30",
+    ]);
     assert!(
         out.status.success(),
         "bench sim failed: {}",
@@ -38,6 +47,18 @@ fn bench_sim_json_has_positive_rates_for_both_tasks() {
             assert!(r["steps"].as_u64().unwrap_or(0) > 0);
             assert!(r["step_us"]["p50"].as_f64().unwrap_or(0.0) > 0.0);
             assert!(r["step_us"]["p99"].as_f64() >= r["step_us"]["p50"].as_f64());
+        }
+        let vec_env = t["vec_env"].as_array().expect("vec_env array");
+        let sizes: Vec<u64> = vec_env.iter().filter_map(|v| v["envs"].as_u64()).collect();
+        assert_eq!(sizes, [1, 3], "{} VecEnv sizes", t["task"]);
+        for v in vec_env {
+            // 30 steps in batches of the size: 30 and 30.
+            assert_eq!(v["env_steps"], 30, "{v}");
+            assert!(v["steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{v}");
+            assert!(
+                v["batch_step_us"]["p50"].as_f64().unwrap_or(0.0) > 0.0,
+                "{v}"
+            );
         }
         assert_eq!(t["single_thread"]["threads"], 1);
         assert!(t["mujoco"].is_null(), "--skip-mujoco still ran MuJoCo");

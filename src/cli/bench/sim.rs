@@ -7,7 +7,9 @@
 //! each `Env::step` call (mean, p50, p99). One `Env::step` is one
 //! `PhysicsWorld::step()` plus clamping, reward and observation. Steps per
 //! CPU-second (each worker's own CPU time, from Linux `schedstat`) are
-//! reported too: on a shared machine they are the figure to compare.
+//! reported too: on a shared machine they are the figure to compare. Last,
+//! a [`VecEnv`] of 1, 2 and 16 environments steps on the same threads, as
+//! PPO's rollouts do (`--vec-envs`), replaying the first episode's targets.
 //!
 //! The peer is MuJoCo: the joint targets the expert applied in the first
 //! episode of each task are written to a temporary file with the scene, and
@@ -24,7 +26,9 @@ use std::time::Instant;
 
 use anyhow::Context;
 use dexbridge::expert::{episode_seed, ScriptedExpert};
-use dexbridge::sim::{par_episodes, task, Env, TaskKind, TaskSpec, SOLVER_ITERATIONS, URDF};
+use dexbridge::sim::{
+    par_episodes, task, Env, TaskKind, TaskSpec, VecEnv, SOLVER_ITERATIONS, URDF,
+};
 use dexbridge_robot::joints::{self, ACTION_DIM, COUPLINGS};
 use serde::{Deserialize, Serialize};
 
@@ -66,6 +70,13 @@ pub struct SimArgs {
     /// How many times MuJoCo replays each episode (its figures are over all replays).
     #[arg(long, default_value_t = 5)]
     pub mujoco_repeats: usize,
+    /// Batch sizes of the `VecEnv` measurement (comma-separated; empty: skip it).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,16")]
+    pub vec_envs: Vec<usize>,
+    /// Environment steps per batch size in the `VecEnv` measurement (all
+    /// environments together).
+    #[arg(long, default_value_t = 8000)]
+    pub vec_steps: usize,
 }
 
 /// Mean and percentiles of a set of durations, in microseconds.
@@ -186,6 +197,29 @@ pub struct TaskReport {
     pub ratio_vs_mujoco_cpu: Option<f64>,
     /// Steps of the replayed episode, and whether rapier lifted the cube in it.
     pub replayed_episode: ReplayedEpisode,
+    /// `VecEnv` throughput per batch size.
+    pub vec_env: Vec<VecEnvStats>,
+}
+
+/// A [`VecEnv`] of `envs` environments stepping together on the worker
+/// threads, as PPO's rollouts step them: each replays the applied targets of
+/// the first single-thread episode and is reset when its episode ends.
+#[derive(Debug, Clone, Serialize)]
+pub struct VecEnvStats {
+    /// Environments in the batch.
+    pub envs: usize,
+    /// Worker threads.
+    pub threads: usize,
+    /// Environment steps taken, all environments together.
+    pub env_steps: usize,
+    /// Wall-clock seconds, resets included.
+    pub wall_s: f64,
+    /// Environment steps per wall-clock second.
+    pub steps_per_s: f64,
+    /// Environment steps per CPU-second of the whole process (Linux only).
+    pub steps_per_cpu_s: Option<f64>,
+    /// Time of one `VecEnv::step` over the whole batch.
+    pub batch_step_us: Micros,
 }
 
 /// The episode handed to MuJoCo, as rapier ran it.
@@ -311,6 +345,87 @@ fn thread_cpu_ns() -> Option<u64> {
         .next()?
         .parse()
         .ok()
+}
+
+/// CPU time of the whole process, all threads, in ns (Linux `/proc/self/stat`,
+/// clock-tick resolution).
+fn process_cpu_ns() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are the
+    // 14th and 15th fields of the line.
+    let rest = stat.rsplit_once(')')?.1;
+    let mut fields = rest.split_whitespace().skip(11);
+    let utime: u64 = fields.next()?.parse().ok()?;
+    let stime: u64 = fields.next()?.parse().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (ticks > 0).then(|| (utime + stime) * 1_000_000_000 / ticks as u64)
+}
+
+/// Steps a [`VecEnv`] of `n` environments on `threads` threads for about
+/// `total` environment steps, replaying `targets` in every environment.
+fn bench_vec_env(
+    spec: &TaskSpec,
+    seed: u64,
+    targets: &[[f32; ACTION_DIM]],
+    n: usize,
+    threads: usize,
+    total: usize,
+) -> anyhow::Result<VecEnvStats> {
+    anyhow::ensure!(!targets.is_empty(), "no recorded targets to replay");
+    let envs = (0..n)
+        .map(|_| Env::new(spec.clone(), URDF))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut vec = VecEnv::new(envs, threads)?;
+    for r in vec.map(|_, env| env.reset(seed).map(|_| ())) {
+        r?;
+    }
+    let mut cursor = vec![0usize; n];
+    let batches = total.div_ceil(n).max(1);
+    let mut batch_ns = Vec::with_capacity(batches);
+    let cpu0 = process_cpu_ns();
+    let start = Instant::now();
+    for _ in 0..batches {
+        let actions: Vec<Vec<f32>> = cursor.iter().map(|&c| targets[c].to_vec()).collect();
+        let t = Instant::now();
+        let steps = vec.step(&actions);
+        batch_ns.push(t.elapsed().as_nanos() as u64);
+        let mut ended = vec![false; n];
+        for (i, step) in steps.into_iter().enumerate() {
+            cursor[i] += 1;
+            ended[i] = step?.done || cursor[i] >= targets.len();
+        }
+        if ended.iter().any(|&e| e) {
+            for r in vec.map(|i, env| {
+                if ended[i] {
+                    env.reset(seed).map(|_| ())
+                } else {
+                    Ok(())
+                }
+            }) {
+                r?;
+            }
+            for (c, e) in cursor.iter_mut().zip(&ended) {
+                if *e {
+                    *c = 0;
+                }
+            }
+        }
+    }
+    let wall_s = start.elapsed().as_secs_f64();
+    let cpu_s = cpu0
+        .zip(process_cpu_ns())
+        .map(|(a, b)| b.saturating_sub(a) as f64 / 1e9);
+    let env_steps = batches * n;
+    Ok(VecEnvStats {
+        envs: n,
+        threads,
+        env_steps,
+        wall_s,
+        steps_per_s: env_steps as f64 / wall_s.max(1e-9),
+        steps_per_cpu_s: cpu_s.filter(|c| *c > 0.0).map(|c| env_steps as f64 / c),
+        batch_step_us: Micros::from_nanos(&mut batch_ns),
+    })
 }
 
 fn stats(threads: usize, wall_s: f64, episodes: &[Episode]) -> RunStats {
@@ -547,6 +662,15 @@ fn bench_task(
             .with_context(|| format!("resetting {kind} for MuJoCo"))?;
         Some(run_mujoco(args, &spec, &env, seed0, targets).with_context(|| format!("{kind}"))?)
     };
+    let mut vec_env = Vec::with_capacity(args.vec_envs.len());
+    for &n in &args.vec_envs {
+        bar.set_message(format!("{kind}, VecEnv of {n}"));
+        let targets = first.targets.as_deref().unwrap_or(&[]);
+        vec_env.push(
+            bench_vec_env(&spec, seed0, targets, n, threads, args.vec_steps)
+                .with_context(|| format!("{kind}: VecEnv of {n}"))?,
+        );
+    }
     let ratio_vs_mujoco = mujoco
         .as_ref()
         .filter(|m| m.steps_per_s > 0.0)
@@ -570,6 +694,7 @@ fn bench_task(
         ratio_vs_mujoco_p50,
         ratio_vs_mujoco_cpu,
         replayed_episode,
+        vec_env,
     })
 }
 
@@ -579,6 +704,10 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
         args.mujoco_repeats > 0,
         "--mujoco-repeats must be at least 1"
+    );
+    anyhow::ensure!(
+        args.vec_envs.iter().all(|&n| n > 0),
+        "--vec-envs sizes must be at least 1"
     );
     let nproc = std::thread::available_parallelism()
         .map(|n| n.get())
@@ -690,6 +819,20 @@ fn print_text(r: &Report) {
                 s.expert_us_mean,
                 s.successes,
                 s.episodes
+            );
+        }
+        for v in &t.vec_env {
+            println!(
+                "  VecEnv of {:>2} on {} thread(s): {:>6.0} env steps/s, {} per CPU-second; \
+                 batch step p50 {:.0} µs, p99 {:.0}",
+                v.envs,
+                v.threads,
+                v.steps_per_s,
+                v.steps_per_cpu_s
+                    .map(|x| format!("{x:.0}"))
+                    .unwrap_or_else(|| "?".into()),
+                v.batch_step_us.p50,
+                v.batch_step_us.p99
             );
         }
         match (&t.mujoco, t.ratio_vs_mujoco) {
