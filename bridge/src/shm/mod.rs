@@ -10,6 +10,9 @@
 //! Stages re-check every message they read ([`check`]): a message that is
 //! not finite, in range and known is dropped and counted, never used.
 //!
+//! A subscriber either sleeps on its topic's event ([`Subscriber::wait`]) or
+//! busy-waits a bounded moment ([`Subscriber::spin_until`]).
+//!
 //! Service names are `dexbridge/<session>/<topic>`, so several sessions can
 //! run side by side. Every opener uses the same quality-of-service settings
 //! ([`Topic::settings`]), which iceoryx2 requires for a service to be shared.
@@ -326,6 +329,30 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
             .map(|s| *s))
     }
 
+    /// Whether a message is queued.
+    pub fn has_samples(&self) -> Result<bool, ShmError> {
+        self.port.has_samples().map_err(iox("checking for samples"))
+    }
+
+    /// Busy-waits until a message is queued or the monotonic clock reads
+    /// `deadline_ns`; returns whether one is queued. No system call: a
+    /// message published meanwhile is seen within a microsecond, where a
+    /// sleeping subscriber takes the event's wake-up.
+    pub fn spin_until(&self, deadline_ns: u64) -> Result<bool, ShmError> {
+        let mut error = None;
+        let queued = crate::clock::spin_until_ns(deadline_ns, || match self.has_samples() {
+            Ok(q) => q,
+            Err(e) => {
+                error = Some(e);
+                true
+            }
+        });
+        match error {
+            Some(e) => Err(e),
+            None => Ok(queued),
+        }
+    }
+
     /// Sleeps until a publisher signals new data or `timeout` passes
     /// (returns at once when data is already queued).
     ///
@@ -334,11 +361,7 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
     /// a short timeout by several milliseconds, which a 10 ms control loop
     /// cannot afford.
     pub fn wait(&self, timeout: Duration) -> Result<(), ShmError> {
-        if !self
-            .port
-            .has_samples()
-            .map_err(iox("checking for samples"))?
-        {
+        if !self.has_samples()? {
             // SAFETY: the descriptor belongs to the listener, which outlives this call.
             let fd = unsafe { self.listener.file_descriptor().native_handle() };
             let mut pfd = libc::pollfd {
@@ -399,5 +422,36 @@ mod tests {
         assert_eq!(sub.recv().expect("recv").map(|f| f.seq), Some(1));
         assert_eq!(sub.recv_latest().expect("recv").map(|f| f.seq), Some(3));
         assert!(sub.recv().expect("recv").is_none());
+    }
+
+    #[test]
+    fn a_spinning_subscriber_sees_a_sample_published_meanwhile_and_gives_up_at_its_deadline() {
+        use crate::clock::now_ns;
+        let session = format!("unit-spin-{}", std::process::id());
+        let b = ShmNode::new(&session, "b").expect("node");
+        let sub = b.subscriber::<FrameMsg>(Topic::Frames).expect("sub");
+        // Nothing published: it spins to its deadline and says so.
+        let t0 = now_ns();
+        assert!(!sub.spin_until(t0 + 2_000_000).expect("spin"));
+        assert!(now_ns() >= t0 + 2_000_000);
+        // A publisher in another thread (its own node: ports stay on their thread).
+        let publisher = std::thread::spawn({
+            let session = session.clone();
+            move || {
+                let a = ShmNode::new(&session, "a").expect("node");
+                let publ = a.publisher::<FrameMsg>(Topic::Frames).expect("pub");
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                publ.send(FrameMsg {
+                    seq: 7,
+                    ..FrameMsg::EMPTY
+                })
+                .expect("send");
+                // Keep the port until the sample was read.
+                std::thread::sleep(std::time::Duration::from_millis(500));
+            }
+        });
+        assert!(sub.spin_until(now_ns() + 5_000_000_000).expect("spin"));
+        assert_eq!(sub.recv().expect("recv").map(|f| f.seq), Some(7));
+        publisher.join().expect("publisher");
     }
 }

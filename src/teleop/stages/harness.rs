@@ -10,7 +10,7 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use dexbridge_bridge::clock::{now_ns, set_realtime_priority};
+use dexbridge_bridge::clock::{now_ns, set_realtime_priority, set_timer_slack_ns};
 use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::shm::{
     Fault, FaultCounts, PipelineMsg, Publisher, ShmNode, Subscriber, Topic,
@@ -84,7 +84,8 @@ pub(super) struct Harness<'a> {
 }
 
 impl<'a> Harness<'a> {
-    /// Opens the node `name` of the session and schedules the calling thread.
+    /// Opens the node `name` of the session and schedules the calling
+    /// thread (its timer slack set to 1 ns: timed waits end when asked).
     pub fn open(
         cfg: &'a SessionConfig,
         control: &'a SessionControl,
@@ -92,6 +93,9 @@ impl<'a> Harness<'a> {
         scheduling: Scheduling,
     ) -> Result<Self> {
         let node = ShmNode::new(&cfg.session, name)?;
+        if let Err(e) = set_timer_slack_ns(1) {
+            tracing::debug!("{name}: timer slack left as it was ({e})");
+        }
         if scheduling == Scheduling::Realtime && cfg.rt_priority > 0 {
             if let Err(e) = set_realtime_priority(cfg.rt_priority) {
                 tracing::warn!(
@@ -274,6 +278,18 @@ impl<T: PipelineMsg> Inbox<T> {
     /// Sleeps until a message arrives or `timeout` passes.
     pub fn wait(&self, timeout: Duration) -> Result<()> {
         Ok(self.port.wait(timeout)?)
+    }
+
+    /// Sleeps until a message arrives or the monotonic clock reads `until_ns`.
+    pub fn wait_until(&self, until_ns: u64) -> Result<()> {
+        self.wait(Duration::from_nanos(until_ns.saturating_sub(now_ns())))
+    }
+
+    /// Busy-waits until a message is queued or the monotonic clock reads
+    /// `until_ns`.
+    pub fn spin_until(&self, until_ns: u64) -> Result<()> {
+        self.port.spin_until(until_ns)?;
+        Ok(())
     }
 }
 

@@ -307,8 +307,12 @@ impl<'a> SimStage<'a> {
 
     /// Takes commands until the step's moment: its deadline (live) or the
     /// tick of the previous step (lock-step); [`Flow::End`] on a stop.
+    /// Live, it sleeps until the clock's wake lead before the deadline and
+    /// spins the rest, taking the commands that come meanwhile.
     fn await_step_moment(&mut self, episode: u64) -> Result<Flow> {
         let wait_from = Instant::now();
+        // Whether the stage slept towards the wake-up, and recorded how late it woke.
+        let (mut slept, mut woke) = (false, false);
         loop {
             if !self.h.proceed()? {
                 return Ok(Flow::End);
@@ -321,20 +325,30 @@ impl<'a> SimStage<'a> {
                     Err(e)
                 };
             }
-            let timeout = if self.h.cfg.fast {
+            if self.h.cfg.fast {
                 if self.stream.acknowledged(self.steps.last_seq())
                     || wait_from.elapsed() > LOCKSTEP_TIMEOUT
                 {
                     return Ok(Flow::Continue);
                 }
-                LOCKSTEP_POLL
+                self.commands.wait(LOCKSTEP_POLL)?;
             } else {
-                match self.clock.time_to_wake() {
-                    Some(t) => t,
-                    None => return Ok(Flow::Continue),
+                let now = now_ns();
+                if now >= self.clock.deadline {
+                    return Ok(Flow::Continue);
                 }
-            };
-            self.commands.wait(timeout)?;
+                let wake_at = self.clock.wake_at();
+                if now < wake_at {
+                    self.commands.wait_until(wake_at)?;
+                    slept = true;
+                } else {
+                    if slept && !woke {
+                        self.clock.woke(now);
+                        woke = true;
+                    }
+                    self.commands.spin_until(self.clock.deadline)?;
+                }
+            }
             while let Some(c) = self.h.receive(&self.commands)? {
                 let now_s = self.clock.session_time();
                 match not_ahead("command's frame", c.frame.session_time_s, now_s) {

@@ -1,16 +1,14 @@
 //! The simulator's clocks: simulated time, and the 100 Hz grid of step
-//! deadlines on the monotonic clock that a live session keeps.
+//! deadlines on the monotonic clock that a live session keeps. Live, the
+//! stage sleeps until its [`WakeLead`] before a deadline and busy-waits the
+//! rest (taking commands meanwhile), so a step starts on time whether or
+//! not the scheduler wakes the thread promptly (the lead adapts: a thread
+//! that is woken on time, as under `SCHED_FIFO`, spins tens of µs).
 
-use std::time::Duration;
-
-use dexbridge_bridge::clock::{now_ns, sleep_until_ns};
+use dexbridge_bridge::clock::{now_ns, sleep_until_ns, WakeLead};
 
 use crate::sim::CONTROL_DT;
 use crate::teleop::stages::seconds;
-
-/// Live, the wait for commands ends this long before a deadline (ns); the
-/// rest is slept precisely.
-const WAKE_BEFORE_NS: u64 = 150_000;
 
 /// Simulated time and the deadline grid of one session.
 #[derive(Debug, Clone)]
@@ -22,6 +20,8 @@ pub(super) struct StepClock {
     /// The next step's deadline on the grid (monotonic ns).
     pub deadline: u64,
     period_ns: u64,
+    /// How long before a deadline the stage asks to be woken.
+    lead: WakeLead,
 }
 
 impl StepClock {
@@ -32,6 +32,7 @@ impl StepClock {
             sim_time: 0.0,
             deadline: 0,
             period_ns: (CONTROL_DT as f64 * 1e9) as u64,
+            lead: WakeLead::default(),
         }
     }
 
@@ -66,14 +67,20 @@ impl StepClock {
         }
     }
 
-    /// How long commands can still be awaited before the deadline, or
-    /// `None` when it is time to get ready for the step.
-    pub fn time_to_wake(&self) -> Option<Duration> {
-        let wake = now_ns() + WAKE_BEFORE_NS;
-        (wake < self.deadline).then(|| Duration::from_nanos(self.deadline - wake))
+    /// When the stage asks to be woken before the deadline (monotonic ns):
+    /// the deadline less the wake lead.
+    pub fn wake_at(&self) -> u64 {
+        self.deadline.saturating_sub(self.lead.lead_ns())
     }
 
-    /// Sleeps until the deadline; returns the moment it woke (monotonic ns).
+    /// Records that a wait meant to end at [`StepClock::wake_at`] ended at
+    /// `woke_ns`, which adapts the lead.
+    pub fn woke(&mut self, woke_ns: u64) {
+        self.lead.woke(self.wake_at(), woke_ns);
+    }
+
+    /// Sleeps until the deadline (at once when the stage spun up to it);
+    /// returns the moment it woke (monotonic ns).
     pub fn sleep_to_deadline(&self) -> u64 {
         sleep_until_ns(self.deadline);
         now_ns()
