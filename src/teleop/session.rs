@@ -1,5 +1,6 @@
 //! A whole teleop session as threads of one process (`dexbridge teleop`):
-//! the four stages of [`super::stages`] on their own iceoryx2 nodes, and the
+//! the four stages of [`super::stages`] on their own iceoryx2 nodes (the
+//! source and the retargeter in one thread, frames passed directly), and the
 //! session summary printed at the end (episodes, success rate, frames
 //! accepted and dropped by reason, safety holds, latency percentiles).
 
@@ -225,7 +226,8 @@ wrist jump {}, duplicate {}, out of order {}, oversized {}, future {}, time-base
     }
 }
 
-/// Runs all four stages as threads until the episodes are done, the source
+/// Runs the four stages as threads (the source and retarget stages in one)
+/// until the episodes are done, the source
 /// ends or `control.stop` is set. A stage that fails or panics stops the
 /// others (the simulator ends the session on its next control step); the
 /// error names the stage that failed first, not the stages that stopped
@@ -247,15 +249,21 @@ pub fn run_session(cfg: &SessionConfig, control: &SessionControl) -> Result<Sess
         let view = viewer.map(|v| {
             s.spawn(move || run_stage("view", control, || stages::view::run_view(cfg, control, v)))
         });
-        let source = s.spawn(|| run_stage("source", control, || stages::run_source(cfg, control)));
-        let retarget =
-            s.spawn(|| run_stage("retarget", control, || stages::run_retarget(cfg, control)));
+        let source_and_retarget = s.spawn(|| {
+            run_stage("source and retarget", control, || {
+                stages::run_source_and_retarget(cfg, control)
+            })
+        });
         let recorder =
             s.spawn(|| run_stage("recorder", control, || stages::run_recorder(cfg, control)));
         let sim = s.spawn(|| run_stage("sim", control, || stages::run_sim(cfg, control)));
+        let (source, retarget) = match joined("source and retarget", source_and_retarget.join()) {
+            Ok((source, retarget)) => (Ok(source), Ok(retarget)),
+            Err(e) => (Err(e), Err(anyhow!("the source stage failed"))),
+        };
         (
-            joined("source", source.join()),
-            joined("retarget", retarget.join()),
+            source,
+            retarget,
             joined("sim", sim.join()),
             joined("recorder", recorder.join()),
             view.map(|v| joined("view", v.join())),

@@ -4,9 +4,14 @@
 //! | --- | --- | --- | --- |
 //! | source | steps | frames | [`source`] |
 //! | retarget | frames, steps | commands | [`retarget`] |
+
 //! | sim | commands | steps | [`sim`] |
 //! | recorder | steps | dataset, MCAP log | [`recorder`] |
 //! | view (optional) | steps | the live 3D view | [`view`] |
+//!
+//! In `dexbridge teleop` the source and retarget stages share a thread and
+//! the frames go from one to the other directly
+//! ([`source::run_source_and_retarget`]).
 //!
 //! Each stage opens its own iceoryx2 node and ports through the
 //! [`harness`], so a stage runs the same as a thread of `teleop` or as its
@@ -34,7 +39,9 @@ pub use harness::PeerLost;
 pub use recorder::{run_recorder, EpisodeSummary, RecorderReport};
 pub use retarget::{run_retarget, RetargetReport, CALIBRATION_DELAY_S};
 pub use sim::{run_sim, SimReport, LOCKSTEP_TIMEOUT, STARTUP_TIMEOUT, STEP_SUBSCRIBERS};
-pub use source::{open_source, run_source, validator_config, SourceReport};
+pub use source::{
+    open_source, run_source, run_source_and_retarget, validator_config, SourceReport,
+};
 
 /// Seconds of a monotonic stamp (ns).
 fn seconds(ns: u64) -> f64 {

@@ -3,7 +3,9 @@
 //! calibrate the wrist once per episode (on the first still frame after the
 //! reset) and to know the robot's pose for a re-calibration; the source's
 //! clock signals pass through as [`CommandFlags::TICK`] and
-//! [`CommandFlags::END`].
+//! [`CommandFlags::END`]. In `dexbridge teleop` it runs in the source's
+//! thread and takes each frame from it directly ([`super::source::run_source_and_retarget`]);
+//! as its own process (`dexbridge node retarget`) it subscribes to the frames.
 
 use std::time::Duration;
 
@@ -52,9 +54,18 @@ pub struct RetargetReport {
 /// The retarget stage: [`FrameMsg`]s in, [`CommandMsg`]s out.
 pub fn run_retarget(cfg: &SessionConfig, control: &SessionControl) -> Result<RetargetReport> {
     let h = Harness::open(cfg, control, "retarget", Scheduling::Realtime)?;
-    let mut stage = RetargetStage::open(h)?;
+    let mut stage = RetargetStage::open(h, FrameInput::Subscribed)?;
     stage.run()?;
     Ok(stage.finish())
+}
+
+/// How the retarget stage gets its frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum FrameInput {
+    /// From the frames topic.
+    Subscribed,
+    /// Handed over by the source stage in the same thread ([`RetargetStage::take_frame`]).
+    Direct,
 }
 
 /// An episode reset awaiting its calibration frame.
@@ -68,8 +79,9 @@ struct PendingCalibration {
 }
 
 /// The retarget stage's ports and state.
-struct RetargetStage<'a> {
-    frames: Inbox<FrameMsg>,
+pub(super) struct RetargetStage<'a> {
+    /// The frames, when they come over shared memory.
+    frames: Option<Inbox<FrameMsg>>,
     steps: Inbox<StepMsg>,
     commands: Outbox<CommandMsg>,
     rt: Retargeter,
@@ -88,8 +100,12 @@ struct RetargetStage<'a> {
 }
 
 impl<'a> RetargetStage<'a> {
-    fn open(h: Harness<'a>) -> Result<Self> {
-        let frames = h.inbox(Topic::Frames, Some("hop.frames"))?;
+    /// Opens the stage's ports (the frames topic only for [`FrameInput::Subscribed`]).
+    pub fn open(h: Harness<'a>, input: FrameInput) -> Result<Self> {
+        let frames = match input {
+            FrameInput::Subscribed => Some(h.inbox(Topic::Frames, Some("hop.frames"))?),
+            FrameInput::Direct => None,
+        };
         let steps = h.inbox(Topic::Steps, None)?;
         let commands = h.outbox(Topic::Commands)?;
         let model = RobotModel::embedded().context("loading the robot model")?;
@@ -119,22 +135,28 @@ impl<'a> RetargetStage<'a> {
             if self.follow_steps()? == Flow::End {
                 return Ok(());
             }
-            let f = match source_ended {
-                false => self.h.receive(&self.frames)?,
-                true => None,
-            };
-            let Some(f) = f.filter(|f| self.on_time(f)) else {
-                match source_ended {
-                    false => self.frames.wait(FRAME_WAIT)?,
-                    true => self.steps.wait(FRAME_WAIT)?,
-                }
+            let Some(frames) = self.frames.as_ref().filter(|_| !source_ended) else {
+                self.steps.wait(FRAME_WAIT)?;
                 continue;
             };
-            let flags = self.command_flags(&f);
-            self.share_calibration();
-            source_ended = self.publish_command(f, flags)? == Flow::End;
+            match self.h.receive(frames)? {
+                Some(f) => source_ended = self.take_frame(f)? == Flow::End,
+                None => frames.wait(FRAME_WAIT)?,
+            }
         }
         Ok(())
+    }
+
+    /// Turns frame `f` into a command (one it drops when stamped ahead of
+    /// the session clock); [`Flow::End`] once it forwarded the source's end.
+    /// The steps must have been taken first ([`RetargetStage::follow_steps`]).
+    pub fn take_frame(&mut self, f: FrameMsg) -> Result<Flow> {
+        if !self.on_time(&f) {
+            return Ok(Flow::Continue);
+        }
+        let flags = self.command_flags(&f);
+        self.share_calibration();
+        self.publish_command(f, flags)
     }
 
     /// Whether frame `f` is not stamped ahead of the session clock (the
@@ -155,8 +177,9 @@ impl<'a> RetargetStage<'a> {
     }
 
     /// Takes the queued step messages: a reset starts a new episode's
-    /// calibration, a step updates the robot's configuration.
-    fn follow_steps(&mut self) -> Result<Flow> {
+    /// calibration, a step updates the robot's configuration; [`Flow::End`]
+    /// once the simulator ended the session.
+    pub fn follow_steps(&mut self) -> Result<Flow> {
         while let Some(s) = self.h.receive(&self.steps)? {
             self.step_time_s = Some(s.session_time_s);
             match s.kind() {
@@ -290,7 +313,8 @@ impl<'a> RetargetStage<'a> {
         })
     }
 
-    fn finish(mut self) -> RetargetReport {
+    /// The stage's report.
+    pub fn finish(mut self) -> RetargetReport {
         self.report.retarget = self.rt.stats();
         self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();

@@ -3,6 +3,11 @@
 //! when the session starts and, in paced replay (`--fast`), which frames are
 //! due by simulated time; after releasing those it publishes a clock tick
 //! ([`FrameFlags::TICK`]) so the stages move in lock-step.
+//!
+//! As its own process (`dexbridge node source`) it publishes the frames to
+//! the retarget stage; in `dexbridge teleop` the retarget stage runs in its
+//! thread ([`run_source_and_retarget`]) and takes each frame as it is
+//! validated, with no shared-memory hop (and no wake-up) between them.
 
 use std::time::{Duration, Instant};
 
@@ -15,6 +20,7 @@ use dexbridge_bridge::tracking::{DropCounts, FrameValidator, ValidationStats, Va
 use serde::Serialize;
 
 use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};
+use super::retarget::{FrameInput, RetargetReport, RetargetStage};
 use super::seconds;
 use crate::teleop::{OperatorConfig, SessionConfig, SessionControl, SourceSpec, VirtualOperator};
 
@@ -80,16 +86,73 @@ pub struct SourceReport {
 
 /// The source stage: frames in, validated [`FrameMsg`]s out.
 pub fn run_source(cfg: &SessionConfig, control: &SessionControl) -> Result<SourceReport> {
-    let mut stage =
-        SourceStage::open(Harness::open(cfg, control, "source", Scheduling::Realtime)?)?;
+    let h = Harness::open(cfg, control, "source", Scheduling::Realtime)?;
+    let frames = FrameSink::Published(Box::new(h.outbox(Topic::Frames)?));
+    let mut stage = SourceStage::open(h, frames)?;
     stage.run()?;
-    Ok(stage.finish())
+    Ok(stage.finish().0)
+}
+
+/// The source and retarget stages in one thread: each validated frame is
+/// retargeted as the source takes it and its command published, with no
+/// frames topic between them (`dexbridge teleop`).
+pub fn run_source_and_retarget(
+    cfg: &SessionConfig,
+    control: &SessionControl,
+) -> Result<(SourceReport, RetargetReport)> {
+    let rh = Harness::open(cfg, control, "retarget", Scheduling::Realtime)?;
+    let retarget = RetargetStage::open(rh, FrameInput::Direct)?;
+    let h = Harness::open(cfg, control, "source", Scheduling::Realtime)?;
+    let frames = FrameSink::Retargeted {
+        stage: Box::new(retarget),
+        seq: 0,
+    };
+    let mut stage = SourceStage::open(h, frames)?;
+    stage.run()?;
+    let (source, retarget) = stage.finish();
+    Ok((
+        source,
+        retarget.map_or_else(RetargetReport::default, |r| r.finish()),
+    ))
+}
+
+/// Where the source stage's frames go.
+enum FrameSink<'a> {
+    /// To the frames topic.
+    Published(Box<Outbox<FrameMsg>>),
+    /// To the retarget stage in the same thread, numbered 1, 2, ... and
+    /// stamped as a publication would be.
+    Retargeted {
+        stage: Box<RetargetStage<'a>>,
+        seq: u64,
+    },
+}
+
+impl FrameSink<'_> {
+    /// Sends `msg` on.
+    fn send(&mut self, mut msg: FrameMsg) -> Result<()> {
+        match self {
+            FrameSink::Published(out) => {
+                out.send(msg)?;
+            }
+            FrameSink::Retargeted { stage, seq } => {
+                *seq += 1;
+                msg.seq = *seq;
+                msg.published_ns = now_ns();
+                // The session's end comes to the source too, which stops.
+                if stage.follow_steps()? == Flow::Continue {
+                    stage.take_frame(msg)?;
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The source stage's ports and state.
 struct SourceStage<'a> {
     steps: Inbox<StepMsg>,
-    frames: Outbox<FrameMsg>,
+    frames: FrameSink<'a>,
     src: Box<dyn FrameSource>,
     validator: FrameValidator,
     report: SourceReport,
@@ -105,9 +168,8 @@ struct SourceStage<'a> {
 }
 
 impl<'a> SourceStage<'a> {
-    fn open(h: Harness<'a>) -> Result<Self> {
+    fn open(h: Harness<'a>, frames: FrameSink<'a>) -> Result<Self> {
         let steps = h.inbox(Topic::Steps, None)?;
-        let frames = h.outbox(Topic::Frames)?;
         let src = open_source(h.cfg)?;
         Ok(SourceStage {
             steps,
@@ -273,12 +335,17 @@ impl<'a> SourceStage<'a> {
         Ok(())
     }
 
-    fn finish(mut self) -> SourceReport {
+    /// The stage's report, and the retarget stage it ran, if it did.
+    fn finish(mut self) -> (SourceReport, Option<RetargetStage<'a>>) {
         self.report.frames = *self.validator.stats();
         self.report.skipped_by_source = self.src.decode_drops();
         self.report.reconnects = self.src.reconnects();
         self.report.rejected = self.h.rejected();
         self.report.latency = self.h.take_latency();
-        self.report
+        let retarget = match self.frames {
+            FrameSink::Published(_) => None,
+            FrameSink::Retargeted { stage, .. } => Some(*stage),
+        };
+        (self.report, retarget)
     }
 }
