@@ -28,6 +28,9 @@ pub struct LatencySummary {
     pub mean_us: f64,
     /// Median (µs).
     pub p50_us: f64,
+    /// 90th percentile (µs).
+    #[serde(default)]
+    pub p90_us: f64,
     /// 99th percentile (µs).
     pub p99_us: f64,
     /// 99.9th percentile (µs).
@@ -81,6 +84,7 @@ impl LatencyHistogram {
             count: self.h.len(),
             mean_us: self.h.mean() / 1000.0,
             p50_us: us(self.h.value_at_quantile(0.5)),
+            p90_us: us(self.h.value_at_quantile(0.9)),
             p99_us: us(self.h.value_at_quantile(0.99)),
             p999_us: us(self.h.value_at_quantile(0.999)),
             max_us: us(self.h.max()),
@@ -198,6 +202,7 @@ mod tests {
         let s = h.summary();
         assert_eq!(s.count, 1000);
         assert!((s.p50_us - 500.0).abs() < 1.0, "{s:?}");
+        assert!((s.p90_us - 900.0).abs() < 1.0, "{s:?}");
         assert!((s.p99_us - 990.0).abs() < 1.5, "{s:?}");
         assert!((s.max_us - 1000.0).abs() < 1.5, "{s:?}");
         let mut set = LatencySet::default();

@@ -3,6 +3,7 @@
 
 mod app_recordings;
 mod architecture;
+mod bench_latency;
 mod bench_sim;
 mod checkpoint_hostile;
 mod common;
