@@ -4,7 +4,10 @@
 //!
 //! It is the synthetic-demonstration source (the thesis used an RL expert
 //! for this) and the proof that the physics can grasp. Every episode varies
-//! speed, approach path, grasp aperture and pauses from its own seed.
+//! speed, approach path, grasp aperture and pauses from its own seed. On
+//! hand-pose the grasp centre stays put and the hand blends from its start
+//! configuration to the task's target after a seeded pause, at a seeded
+//! speed.
 
 use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
 use dexbridge_robot::kinematics::ur5;
@@ -70,7 +73,9 @@ pub struct ScriptedExpert {
     t: usize,
     from: Vector3<f64>,
     from_closure: f32,
-    style: Style,
+    /// The hand targets at closure 0 and 1.
+    hand_from: [f32; 15],
+    hand_to: [f32; 15],
     q_arm: [f64; 6],
 }
 
@@ -126,6 +131,8 @@ impl ScriptedExpert {
                 closure: 1.0,
                 steps: 200,
             }),
+            // Planned below, from the start configuration.
+            TaskKind::HandPose => {}
             TaskKind::PickPlace => {
                 let b = spec.boxes[1];
                 let place = Vector3::new(
@@ -170,13 +177,39 @@ impl ScriptedExpert {
         }
         let tool = ur5::fk(&q_arm);
         let from = tool.translation.vector + tool.rotation * Vector3::from(GRASP_IN_TOOL0);
+        let mut hand_from = HAND_OPEN;
+        let mut hand_to = HAND_CLOSED.map(|c| c * style.aperture);
+        if spec.kind == TaskKind::HandPose {
+            // The grasp centre holds where it is; the hand goes from where it
+            // starts to exactly the target.
+            hand_from = obs.hand_joint_pos;
+            hand_to = spec.pose_target;
+            legs = vec![
+                Leg {
+                    to: from,
+                    closure: 0.0,
+                    steps: style.pause + 1,
+                },
+                Leg {
+                    to: from,
+                    closure: 1.0,
+                    steps: dur(0.6),
+                },
+                Leg {
+                    to: from,
+                    closure: 1.0,
+                    steps: spec.max_steps,
+                },
+            ];
+        }
         ScriptedExpert {
             legs,
             leg: 0,
             t: 0,
             from,
             from_closure: 0.0,
-            style,
+            hand_from,
+            hand_to,
             q_arm,
         }
     }
@@ -203,8 +236,8 @@ impl ScriptedExpert {
             *o = v as f32;
         }
         for i in 0..15 {
-            let closed = HAND_CLOSED[i] * self.style.aperture;
-            a[ARM_DOF + i] = HAND_OPEN[i] + (closed - HAND_OPEN[i]) * closure;
+            let (open, closed) = (self.hand_from[i], self.hand_to[i]);
+            a[ARM_DOF + i] = open + (closed - open) * closure;
         }
         a
     }

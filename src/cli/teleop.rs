@@ -315,6 +315,14 @@ pub fn session_config(
     out: Option<PathBuf>,
     mcap: Option<PathBuf>,
 ) -> Result<SessionConfig> {
+    if !a.task.has_object() {
+        bail!(
+            "teleop drives the arm to a cube; {} has neither (record its demos with \
+             `dexbridge expert --task {} --out DATA.h5`)",
+            a.task,
+            a.task
+        );
+    }
     let source =
         SourceSpec::parse(&a.source, a.zenoh_config.clone()).map_err(anyhow::Error::msg)?;
     if a.fast && !source.is_replay() {

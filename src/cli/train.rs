@@ -1,4 +1,4 @@
-//! `dexbridge train bc|ppo|bc-ppo`: reads the config (TOML or JSON, every
+//! `dexbridge train bc|ppo|bc-ppo|gail`: reads the config (TOML or JSON, every
 //! field optional) and the dataset, applies command-line overrides, runs
 //! the trainer with a progress bar, saves a checkpoint on Ctrl-C, and
 //! prints a summary (`--json` for scripts).
@@ -12,10 +12,12 @@ use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::action::ActionSpec;
 use dexbridge::train::bc::{train_bc, BcRun};
 use dexbridge::train::config::{load_config, load_config_over};
+use dexbridge::train::demos::normalise_action;
 use dexbridge::train::demos::{
     from_expert, load_hdf5, resolve_filter_keys, DemoSet, DemoSource, Demos, FilterKeys,
 };
 use dexbridge::train::env::SimVecEnv;
+use dexbridge::train::gail::{train_gail, ActionColumns, GailConfig, GailRun, GailVariant};
 use dexbridge::train::log::LogRow;
 use dexbridge::train::ppo::{train_ppo, PpoRun};
 use dexbridge::train::{device_from_name, BcConfig, BcLoss, PpoConfig, StopFlag};
@@ -29,6 +31,9 @@ pub enum TrainCommand {
     Ppo(PpoArgs),
     /// PPO plus lambda_BC x the MLE BC loss on expert pairs.
     BcPpo(BcPpoArgs),
+    /// GAIL: PPO on the reward of a discriminator between the policy's and
+    /// the demos' state-action pairs (Wasserstein by default: Wd-GAIL).
+    Gail(GailArgs),
 }
 
 /// Arguments every trainer takes.
@@ -129,6 +134,22 @@ pub struct BcPpoArgs {
     /// Warm start the actor from a BC checkpoint.
     #[arg(long)]
     warm_start: Option<PathBuf>,
+    /// Filter key of the expert demos.
+    #[arg(long)]
+    train_key: Option<String>,
+}
+
+/// `dexbridge train gail`.
+#[derive(Debug, clap::Args)]
+pub struct GailArgs {
+    #[command(flatten)]
+    ppo: PpoArgs,
+    /// Curated dataset (HDF5) of expert demos of the task.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Adversarial objective (default wasserstein).
+    #[arg(long, value_enum)]
+    variant: Option<GailVariant>,
     /// Filter key of the expert demos.
     #[arg(long)]
     train_key: Option<String>,
@@ -499,6 +520,112 @@ fn run_bc_ppo(a: BcPpoArgs) -> anyhow::Result<()> {
     run_ppo_common(&a.ppo, cfg, Some((demos.train, demos.source)))
 }
 
+fn run_gail(a: GailArgs) -> anyhow::Result<()> {
+    let c = &a.ppo.common;
+    let spec = TaskSpec::new(c.task);
+    let base = GailConfig::for_task(&spec);
+    let mut cfg = match &c.config {
+        Some(p) => {
+            load_config_over(p, base).with_context(|| format!("reading config {}", p.display()))?
+        }
+        None => base,
+    };
+    let g = &mut cfg.generator;
+    if let Some(v) = a.ppo.iterations {
+        g.iterations = v;
+    }
+    if let Some(v) = a.ppo.num_envs {
+        g.num_envs = v;
+    }
+    if let Some(v) = a.ppo.eval_every {
+        g.eval_every = v;
+    }
+    if let Some(v) = c.threads {
+        g.threads = v;
+    }
+    if let Some(v) = a.variant {
+        cfg.variant = v;
+    }
+    if let Some(v) = &a.train_key {
+        cfg.train_key = v.clone();
+    }
+    cfg.validate()?;
+    resolve_keys(&a.dataset, &mut cfg.train_key, &mut String::new())?;
+    let keys = cfg.generator.obs_keys.clone();
+    let mut demos = load_hdf5(&a.dataset, &keys, &cfg.train_key, "", 0.0)
+        .with_context(|| format!("loading demos from {}", a.dataset.display()))?;
+    anyhow::ensure!(
+        demos.source.task == c.task.name(),
+        "{}: its demos are of task {:?}, not {} (record them with `dexbridge expert --task {} --out DATA.h5`)",
+        a.dataset.display(),
+        demos.source.task,
+        c.task,
+        c.task
+    );
+    let (_, limits) = dexbridge::train::bc::task_dims(&spec, &keys)?;
+    demos
+        .renormalise(&limits)
+        .with_context(|| format!("loading demos from {}", a.dataset.display()))?;
+    write_config(&c.out, &cfg)?;
+    let g = &cfg.generator;
+    let env = SimVecEnv::new(&spec, g.num_envs, &keys, c.seed, g.threads)
+        .context("starting the simulator")?;
+    let action = ActionSpec::from_limits(env.limits());
+    let columns = ActionColumns {
+        cols: c.task.commanded(),
+        fill: normalise_action(&spec.home, env.limits()),
+    };
+    let bar = super::progress_bar(g.iterations as u64, "iterations", c.json);
+    let mut cb = bar_callback(&bar);
+    let summary = train_gail(
+        GailRun {
+            cfg,
+            env,
+            spec: Some(spec),
+            action,
+            columns,
+            demos: (demos.train, demos.source),
+            out: c.out.clone(),
+            seed: c.seed,
+            resume: c.resume,
+            device: device_from_name(&c.device)?,
+            stop: Some(stop_flag()),
+        },
+        &mut cb,
+    )
+    .context("GAIL training")?;
+    bar.finish_and_clear();
+    if c.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "GAIL ({:?}): {} iterations, {:.0} env steps/s{}{}; last checkpoint {}{}",
+            summary.variant,
+            summary.iterations,
+            summary.steps_per_s,
+            summary
+                .last_disc
+                .map(|d| format!(
+                    ", last discriminator accuracy {:.0}%, E_E[D] - E_pi[D] {:.3}",
+                    100.0 * d.accuracy,
+                    d.wasserstein
+                ))
+                .unwrap_or_default(),
+            summary
+                .best_success
+                .map(|(s, i)| format!(", best success {:.0}% at iteration {i}", 100.0 * s))
+                .unwrap_or_default(),
+            summary.last_checkpoint.display(),
+            if summary.interrupted {
+                " (interrupted)"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(())
+}
+
 /// Runs a `dexbridge train` subcommand.
 pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     match cmd {
@@ -508,5 +635,6 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
             run_ppo_common(&a, cfg, None)
         }
         TrainCommand::BcPpo(a) => run_bc_ppo(a),
+        TrainCommand::Gail(a) => run_gail(a),
     }
 }

@@ -2,13 +2,14 @@
 //! `step(action)`, observations per key and exact state snapshots.
 //!
 //! One environment is one world: the kinematic UR5 arm with the Adapt Hand's
-//! finger multibodies, the support boxes and the cube. Control runs at 100 Hz; actions are the 21 joint
-//! targets (radians), clamped to the joint limits and rate-limited to the
-//! joint velocity limit before the kinematic arm and the finger motors
-//! follow them.
+//! finger multibodies, the support boxes and the cube (hand-pose: neither).
+//! Control runs at 100 Hz; actions are the 21 joint targets (radians),
+//! clamped to the joint limits and rate-limited to the joint velocity limit
+//! before the kinematic arm and the finger motors follow them; the joints a
+//! task does not command ([`super::TaskKind::commanded`]) hold their targets.
 
 use dexbridge_robot::joints::{action_joints, ACTION_DIM, ARM_DOF, HAND_DOF};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 use serde::Serialize;
@@ -150,7 +151,8 @@ pub struct Env {
     robot_model: RobotModel,
     world: PhysicsWorld,
     robot: RobotHandles,
-    cube: RigidBodyHandle,
+    /// The cube (`None` in a scene without one).
+    cube: Option<RigidBodyHandle>,
     limits: [[f32; 2]; ACTION_DIM],
     target: [f32; ACTION_DIM],
     cube_start: Vector,
@@ -165,9 +167,11 @@ impl Env {
     /// configuration with the cube at the centre of its box. Call
     /// [`Env::reset`] to start a seeded episode.
     pub fn new(spec: TaskSpec, urdf: &'static str) -> Result<Self, SimError> {
-        let cube = Vector::new(spec.boxes[0][0], spec.boxes[0][1], spec.rest_height());
+        let cube = spec.boxes.first().map_or(Vector::ZERO, |b| {
+            Vector::new(b[0], b[1], spec.rest_height())
+        });
         let robot_model = RobotModel::parse(urdf)?;
-        let (world, robot, cube_handle) = build_world(&spec, &robot_model, cube)?;
+        let (world, robot, cube_handle) = build_world(&spec, &robot_model, cube, &spec.home)?;
         let limits = robot.action_limits();
         Ok(Env {
             tracker: SuccessTracker::new(&spec),
@@ -195,16 +199,25 @@ impl Env {
         &self.limits
     }
 
-    /// Starts a new episode: robot at home, cube placed from `seed`.
+    /// Starts a new episode: robot at home (hand-pose: the hand perturbed
+    /// by [`TaskSpec::start_jitter`]), cube placed from `seed`.
     pub fn reset(&mut self, seed: u64) -> Result<Observation, SimError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let cube = self.spec.sample_cube(&mut rng);
-        let (world, robot, cube_handle) = build_world(&self.spec, &self.robot_model, cube)?;
+        let mut start = self.spec.home;
+        let jitter = self.spec.start_jitter;
+        if jitter > 0.0 {
+            for i in ARM_DOF..ACTION_DIM {
+                let [lo, hi] = self.limits[i];
+                start[i] = (start[i] + rng.random_range(-jitter..=jitter)).clamp(lo, hi);
+            }
+        }
+        let (world, robot, cube_handle) = build_world(&self.spec, &self.robot_model, cube, &start)?;
         self.world = world;
         self.robot = robot;
         self.cube = cube_handle;
         self.cube_start = cube;
-        self.target = self.spec.home;
+        self.target = start;
         self.tracker = SuccessTracker::new(&self.spec);
         self.steps = 0;
         self.done = false;
@@ -246,11 +259,16 @@ impl Env {
         self.steps += 1;
         self.curriculum_step += 1;
 
-        let cube_body = &self.world.bodies[self.cube];
-        let cube = cube_body.translation();
-        let speed = cube_body.linvel().length();
-        let progress = self.tracker.update(&self.spec, cube, speed);
-        let (_, qd) = self.robot.joint_state(&self.world);
+        let (cube, speed) = match self.cube {
+            Some(h) => {
+                let b = &self.world.bodies[h];
+                (b.translation(), b.linvel().length())
+            }
+            None => (Vector::ZERO, 0.0),
+        };
+        let (q, qd) = self.robot.joint_state(&self.world);
+        let pose_error = self.spec.pose_error(&q[ARM_DOF..]);
+        let progress = self.tracker.update(&self.spec, cube, speed, pose_error);
         check_joint_speeds(&qd, self.steps, self.spec.max_joint_speed)?;
         let r = reward(
             self.spec.reward,
@@ -263,6 +281,7 @@ impl Env {
                 joint_vel: &qd,
                 progress,
                 curriculum_step: self.curriculum_step,
+                pose_error,
             },
         );
         let timed_out = self.steps >= self.spec.max_steps && !progress.success;
@@ -293,12 +312,18 @@ impl Env {
     /// The joint targets [`Env::step`] would command for `action` now: clamped
     /// to the joint limits and to what the velocity limit allows from the
     /// previous target. Entries past the action width are ignored, missing
-    /// ones hold the previous target.
+    /// ones and those the task does not command hold the previous target.
     pub fn command_for(&self, action: &[f32]) -> [f32; ACTION_DIM] {
         let prev = self.target;
         let max_delta = VELOCITY_LIMIT * CONTROL_DT;
         let mut applied = prev;
-        for (i, a) in action.iter().enumerate().take(ACTION_DIM) {
+        let commanded = self.spec.kind.commanded();
+        for (i, a) in action
+            .iter()
+            .enumerate()
+            .take(ACTION_DIM)
+            .filter(|(i, _)| commanded.contains(i))
+        {
             let [lo, hi] = self.limits[i];
             applied[i] = a
                 .clamp(lo, hi)
@@ -311,7 +336,9 @@ impl Env {
     pub fn observe(&self) -> Observation {
         let (q, qd) = self.robot.joint_state(&self.world);
         let tool = self.robot.tool0_pose(&self.world);
-        let cube = self.world.bodies[self.cube].translation();
+        let cube = self
+            .cube
+            .map_or(Vector::ZERO, |h| self.world.bodies[h].translation());
         let mut arm_joint_pos = [0.0; ARM_DOF];
         let mut arm_joint_vel = [0.0; ARM_DOF];
         let mut hand_joint_pos = [0.0; HAND_DOF];
@@ -346,7 +373,10 @@ impl Env {
     /// Names of what touches the cube now: robot link names, `box` or `floor`.
     pub fn cube_contacts(&self) -> Vec<String> {
         let mut out = Vec::new();
-        for c in self.world.bodies[self.cube].colliders() {
+        let Some(cube) = self.cube else {
+            return out;
+        };
+        for c in self.world.bodies[cube].colliders() {
             for pair in self.world.narrow_phase.contact_pairs_with(*c) {
                 let touching = pair
                     .manifolds()
@@ -387,17 +417,25 @@ impl Env {
 
     /// A snapshot of the simulator state, see [`STATE_LAYOUT`]:
     /// every generalised joint position and velocity of the robot, the cube's
-    /// pose and velocity, and the commanded targets.
+    /// pose and velocity (at rest at the origin without a cube), and the
+    /// commanded targets.
     pub fn state(&self) -> Vec<f32> {
         let (q, qd) = self.robot.full_state(&self.world);
-        let b = &self.world.bodies[self.cube];
-        let p = b.position();
-        let (v, w) = (b.linvel(), b.angvel());
         let mut s = q;
         s.extend(qd);
-        s.extend([p.translation.x, p.translation.y, p.translation.z]);
-        s.extend([p.rotation.w, p.rotation.x, p.rotation.y, p.rotation.z]);
-        s.extend([v.x, v.y, v.z, w.x, w.y, w.z]);
+        match self.cube {
+            Some(h) => {
+                let b = &self.world.bodies[h];
+                let p = b.position();
+                let (v, w) = (b.linvel(), b.angvel());
+                s.extend([p.translation.x, p.translation.y, p.translation.z]);
+                s.extend([p.rotation.w, p.rotation.x, p.rotation.y, p.rotation.z]);
+                s.extend([v.x, v.y, v.z, w.x, w.y, w.z]);
+            }
+            None => s.extend([
+                0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            ]),
+        }
         s.extend(self.target);
         s
     }
@@ -460,11 +498,14 @@ impl Observation {
     }
 }
 
+/// The scene of `spec`: the robot at joint configuration `start`, the boxes
+/// and, when the task has one, the cube at `cube`.
 fn build_world(
     spec: &TaskSpec,
     robot_model: &RobotModel,
     cube: Vector,
-) -> Result<(PhysicsWorld, RobotHandles, RigidBodyHandle), SimError> {
+    start: &[f32; ACTION_DIM],
+) -> Result<(PhysicsWorld, RobotHandles, Option<RigidBodyHandle>), SimError> {
     let mut world = PhysicsWorld::new();
     world.gravity = Vector::new(0.0, 0.0, -9.81);
     world.integration_parameters.dt = CONTROL_DT;
@@ -473,7 +514,7 @@ fn build_world(
     // and a box top 1.3 cm below it drag the whole arm; 5 mm is enough at our
     // speeds (a link moves at most ~3 mm per 10 ms step) and halves the pairs.
     world.integration_parameters.normalized_prediction_distance = PREDICTION_DISTANCE;
-    let robot = insert_robot(&mut world, robot_model, &spec.home)?;
+    let robot = insert_robot(&mut world, robot_model, start)?;
     let half = BOX_SIDE / 2.0;
     for c in &spec.boxes {
         let body = world
@@ -504,6 +545,9 @@ fn build_world(
         floor,
         &mut world.bodies,
     );
+    if !spec.kind.has_object() {
+        return Ok((world, robot, None));
+    }
     let c = CUBE_SIDE / 2.0;
     let cube_body = world.bodies.insert(
         RigidBodyBuilder::dynamic()
@@ -521,7 +565,7 @@ fn build_world(
     world
         .colliders
         .insert_with_parent(collider, cube_body, &mut world.bodies);
-    Ok((world, robot, cube_body))
+    Ok((world, robot, Some(cube_body)))
 }
 
 #[cfg(test)]

@@ -27,7 +27,10 @@ impl FailureMode {
     /// progress `p` failed (never [`FailureMode::Diverged`], which the
     /// simulator reports as an error instead of an episode's end).
     pub fn classify(kind: TaskKind, p: &Progress) -> FailureMode {
-        if !p.ever_lifted {
+        if !kind.has_object() {
+            // Hand-pose has nothing to grasp: it only runs out of time.
+            FailureMode::TimedOut
+        } else if !p.ever_lifted {
             FailureMode::NeverGrasped
         } else if kind == TaskKind::PickPlace && p.reached_target {
             FailureMode::NotReleased

@@ -1,10 +1,13 @@
-//! The two tasks, lift and pick-and-place: scene geometry, cube
-//! randomisation, success definitions and the thesis' reward functions.
+//! The tasks: lift and pick-and-place (scene geometry, cube randomisation)
+//! and the hand-configuration task of the thesis' Wd-GAIL (section 4.4.1),
+//! with their success definitions and reward functions.
 //!
 //! World frame = UR5 `base_link`, z up. Geometry follows DESIGN.md and the
-//! thesis (sections 3.2.2, 3.3.4, 4.4.2).
+//! thesis (sections 3.2.2, 3.3.4, 4.4.1, 4.4.2).
 
-use dexbridge_robot::joints::ACTION_DIM;
+use std::ops::Range;
+
+use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF, HAND_DOF};
 use rand::Rng;
 use rapier3d::math::Vector;
 use serde::{Deserialize, Serialize};
@@ -37,6 +40,11 @@ pub enum TaskKind {
     Lift,
     /// Carry the cube from the first box and leave it on the second.
     PickPlace,
+    /// The hand configuration task (thesis section 4.4.1, Figure 3.7): the
+    /// Adapt Hand and its wrist alone go from an open hand to
+    /// [`HAND_POSE_TARGET`] and hold it; the arm holds its home pose and
+    /// there is no object.
+    HandPose,
 }
 
 impl TaskKind {
@@ -45,17 +53,47 @@ impl TaskKind {
         match self {
             TaskKind::Lift => "lift",
             TaskKind::PickPlace => "pick-place",
+            TaskKind::HandPose => "hand-pose",
         }
     }
 
-    /// The reward the thesis used for this task.
+    /// The reward the thesis used for this task (hand-pose: the joint-space
+    /// closeness, the thesis trained it from demos alone).
     pub fn default_reward(self) -> RewardKind {
         match self {
             TaskKind::Lift => RewardKind::Dense,
             TaskKind::PickPlace => RewardKind::DistanceThenSuccess,
+            TaskKind::HandPose => RewardKind::PoseCloseness,
+        }
+    }
+
+    /// Whether the scene has the cube and its boxes (not hand-pose).
+    pub fn has_object(self) -> bool {
+        !matches!(self, TaskKind::HandPose)
+    }
+
+    /// The entries of the 21-value action this task commands: all of them,
+    /// or hand-pose's 15 hand and wrist joints (the arm holds its home pose
+    /// whatever the action says).
+    pub fn commanded(self) -> Range<usize> {
+        match self {
+            TaskKind::Lift | TaskKind::PickPlace => 0..ACTION_DIM,
+            TaskKind::HandPose => ARM_DOF..ACTION_DIM,
         }
     }
 }
+
+/// The hand-pose task's target (rad, the 15 hand entries of an action): the
+/// "task completion" grasp shape of the thesis' Figure 3.7, wrist pitched
+/// and yawed a little, thumb opposed and flexed, fingers curled.
+pub const HAND_POSE_TARGET: [f32; HAND_DOF] = [
+    0.2, -0.1, // wrist pitch, yaw
+    0.8, 0.2, 0.5, 0.3, // thumb CMC1, CMC2, MCP, IP
+    -0.1, 0.9, 0.6, // index spread, MCP, PIP
+    0.9, 0.6, // middle
+    0.9, 0.6, // ring
+    0.9, 0.6, // little
+];
 
 impl std::fmt::Display for TaskKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -73,6 +111,9 @@ pub enum RewardKind {
     Sparse,
     /// Hand-to-cube closeness until the cube reaches the target area, then success feedback.
     DistanceThenSuccess,
+    /// Hand-pose: `1 - tanh(e / 0.2)` of the largest hand joint error `e`
+    /// (rad) from the target configuration, 10 on success.
+    PoseCloseness,
 }
 
 /// Geometry and limits of a task.
@@ -100,6 +141,27 @@ pub struct TaskSpec {
     /// as diverged ([`MAX_JOINT_SPEED`] unless set).
     #[serde(default = "default_max_joint_speed")]
     pub max_joint_speed: f32,
+    /// Hand-pose: the hand configuration to reach and hold (rad, the 15
+    /// hand entries of an action); [`HAND_POSE_TARGET`].
+    #[serde(default = "default_pose_target")]
+    pub pose_target: [f32; HAND_DOF],
+    /// Hand-pose: every hand joint within this of [`TaskSpec::pose_target`]
+    /// (rad) counts as in the pose. Default 0.05.
+    #[serde(default = "default_pose_tolerance")]
+    pub pose_tolerance: f32,
+    /// Half-range of the uniform per-joint perturbation of the hand's start
+    /// configuration around `home` (rad, clamped to the joint limits; 0 on
+    /// the cube tasks, 0.1 on hand-pose).
+    #[serde(default)]
+    pub start_jitter: f32,
+}
+
+fn default_pose_target() -> [f32; HAND_DOF] {
+    HAND_POSE_TARGET
+}
+
+fn default_pose_tolerance() -> f32 {
+    0.05
 }
 
 fn default_max_joint_speed() -> f32 {
@@ -121,6 +183,9 @@ impl TaskSpec {
                 target_xy: [[0.0; 2]; 2],
                 home: [0.0; ACTION_DIM],
                 max_joint_speed: MAX_JOINT_SPEED,
+                pose_target: HAND_POSE_TARGET,
+                pose_tolerance: default_pose_tolerance(),
+                start_jitter: 0.0,
             },
             TaskKind::PickPlace => TaskSpec {
                 kind,
@@ -133,26 +198,57 @@ impl TaskSpec {
                 target_xy: [[0.525, 0.775], [-0.325, -0.075]],
                 home: [0.0; ACTION_DIM],
                 max_joint_speed: MAX_JOINT_SPEED,
+                pose_target: HAND_POSE_TARGET,
+                pose_tolerance: default_pose_tolerance(),
+                start_jitter: 0.0,
+            },
+            // About 2 s (the thesis' horizon), success after 0.2 s in the pose.
+            TaskKind::HandPose => TaskSpec {
+                kind,
+                boxes: vec![],
+                spawn_half_range: 0.0,
+                max_steps: 200,
+                reward: kind.default_reward(),
+                lift_height: 0.0,
+                hold_steps: 20,
+                target_xy: [[0.0; 2]; 2],
+                home: [0.0; ACTION_DIM],
+                max_joint_speed: MAX_JOINT_SPEED,
+                pose_target: HAND_POSE_TARGET,
+                pose_tolerance: default_pose_tolerance(),
+                start_jitter: 0.1,
             },
         };
         // The home pose is reachable by construction (checked in tests); a
-        // failed IK would leave the all-zero configuration.
-        let c = spec.boxes[0];
-        let cube = [c[0] as f64, c[1] as f64, spec.rest_height() as f64];
+        // failed IK would leave the all-zero configuration. Hand-pose holds
+        // the arm where lift starts, the hand in the air before its box.
+        let c = match spec.boxes.first() {
+            Some(b) => *b,
+            None => TaskSpec::new(TaskKind::Lift).boxes[0],
+        };
+        let cube = [
+            c[0] as f64,
+            c[1] as f64,
+            (c[2] + BOX_SIDE / 2.0 + CUBE_SIDE / 2.0) as f64,
+        ];
         if let Ok(home) = super::home::home_configuration(cube) {
             spec.home = home;
         }
         spec
     }
 
-    /// Height of the cube's centre when it rests on a box.
+    /// Height of the cube's centre when it rests on a box (0 without boxes).
     pub fn rest_height(&self) -> f32 {
-        self.boxes[0][2] + BOX_SIDE / 2.0 + CUBE_SIDE / 2.0
+        self.boxes
+            .first()
+            .map_or(0.0, |b| b[2] + BOX_SIDE / 2.0 + CUBE_SIDE / 2.0)
     }
 
-    /// Samples the cube's initial centre.
+    /// Samples the cube's initial centre (the origin without boxes).
     pub fn sample_cube(&self, rng: &mut impl Rng) -> Vector {
-        let c = self.boxes[0];
+        let Some(&c) = self.boxes.first() else {
+            return Vector::ZERO;
+        };
         let r = self.spawn_half_range;
         Vector::new(
             c[0] + rng.random_range(-r..=r),
@@ -170,7 +266,17 @@ impl TaskSpec {
                 let b = self.boxes[1];
                 Vector::new(b[0], b[1], self.rest_height())
             }
+            TaskKind::HandPose => cube_start,
         }
+    }
+
+    /// The largest absolute error (rad) of the hand joint positions `hand`
+    /// (the 15 hand entries) from [`TaskSpec::pose_target`].
+    pub fn pose_error(&self, hand: &[f32]) -> f32 {
+        hand.iter()
+            .zip(&self.pose_target)
+            .map(|(q, t)| (q - t).abs())
+            .fold(0.0, f32::max)
     }
 
     /// Whether the cube centre is inside pick-and-place's target area.
@@ -195,6 +301,8 @@ pub struct Progress {
     pub fell: bool,
     /// Pick-and-place: the cube was inside the target area while lifted.
     pub reached_target: bool,
+    /// Hand-pose: every hand joint is within the tolerance of the target now.
+    pub in_pose: bool,
 }
 
 /// Tracks success over an episode.
@@ -219,9 +327,22 @@ impl SuccessTracker {
         }
     }
 
-    /// Updates with the cube's state after a step.
-    pub fn update(&mut self, spec: &TaskSpec, cube: Vector, cube_speed: f32) -> Progress {
+    /// Updates with the state after a step: the cube's centre and speed
+    /// (cube tasks) or the hand's [`TaskSpec::pose_error`] (hand-pose).
+    pub fn update(
+        &mut self,
+        spec: &TaskSpec,
+        cube: Vector,
+        cube_speed: f32,
+        pose_error: f32,
+    ) -> Progress {
         let p = &mut self.progress;
+        if spec.kind == TaskKind::HandPose {
+            p.in_pose = pose_error <= spec.pose_tolerance;
+            self.streak = if p.in_pose { self.streak + 1 } else { 0 };
+            p.success = self.streak >= self.hold_steps;
+            return *p;
+        }
         p.lifted = cube.z > self.rest_height + self.lift_height;
         p.ever_lifted |= p.lifted;
         p.fell = cube.z < self.rest_height - CUBE_SIDE;
@@ -244,6 +365,7 @@ impl SuccessTracker {
                 };
                 p.success = self.streak >= self.hold_steps;
             }
+            TaskKind::HandPose => {}
         }
         *p
     }
@@ -268,6 +390,8 @@ pub struct RewardInputs<'a> {
     pub progress: Progress,
     /// Environment steps taken since the environment was made (curriculum clock).
     pub curriculum_step: u64,
+    /// Hand-pose: the hand's [`TaskSpec::pose_error`] after the step (rad).
+    pub pose_error: f32,
 }
 
 /// Curriculum of the penalty weights: 1e-4 rising linearly to 1e-1 over 10,000 steps.
@@ -316,6 +440,13 @@ pub fn reward(kind: RewardKind, r: &RewardInputs<'_>) -> f32 {
                 reach + carry
             }
         }
+        RewardKind::PoseCloseness => {
+            if r.progress.success {
+                10.0
+            } else {
+                closeness(r.pose_error, 0.2)
+            }
+        }
     }
 }
 
@@ -346,6 +477,7 @@ mod tests {
             joint_vel: &[0.0; 21],
             progress,
             curriculum_step: 0,
+            pose_error: 0.0,
         }
     }
 
@@ -417,7 +549,7 @@ mod tests {
         let mut t = SuccessTracker::new(&spec);
         let up = Vector::new(0.6, 0.0, spec.rest_height() + 0.05);
         for i in 0..spec.hold_steps {
-            let p = t.update(&spec, up, 0.0);
+            let p = t.update(&spec, up, 0.0, 0.0);
             assert_eq!(p.success, i + 1 == spec.hold_steps, "step {i}");
         }
     }
@@ -428,13 +560,41 @@ mod tests {
         let mut t = SuccessTracker::new(&spec);
         let held = Vector::new(0.65, -0.2, spec.rest_height() + 0.1);
         for _ in 0..20 {
-            assert!(!t.update(&spec, held, 0.0).success);
+            assert!(!t.update(&spec, held, 0.0, 0.0).success);
         }
         let placed = Vector::new(0.65, -0.2, spec.rest_height());
         let mut ok = false;
         for _ in 0..spec.hold_steps {
-            ok = t.update(&spec, placed, 0.0).success;
+            ok = t.update(&spec, placed, 0.0, 0.0).success;
         }
         assert!(ok);
+    }
+
+    #[test]
+    fn hand_pose_succeeds_after_holding_the_pose_within_tolerance() {
+        let spec = TaskSpec::new(TaskKind::HandPose);
+        assert!(!spec.kind.has_object() && spec.boxes.is_empty());
+        assert_eq!(spec.kind.commanded(), ARM_DOF..ACTION_DIM);
+        assert_eq!(spec.pose_error(&spec.pose_target), 0.0);
+        let mut off = spec.pose_target;
+        off[3] += 0.3;
+        assert!((spec.pose_error(&off) - 0.3).abs() < 1e-6);
+        let mut t = SuccessTracker::new(&spec);
+        let near = spec.pose_tolerance * 0.5;
+        for _ in 0..spec.hold_steps - 1 {
+            assert!(!t.update(&spec, Vector::ZERO, 0.0, near).success);
+        }
+        // Leaving the pose restarts the count.
+        assert!(!t.update(&spec, Vector::ZERO, 0.0, 0.3).in_pose);
+        for i in 0..spec.hold_steps {
+            let p = t.update(&spec, Vector::ZERO, 0.0, near);
+            assert_eq!(p.success, i + 1 == spec.hold_steps, "step {i}");
+            assert!(!p.lifted && !p.fell);
+        }
+        // The home arm is lift's, the hand open.
+        assert_eq!(
+            spec.home[..ARM_DOF],
+            TaskSpec::new(TaskKind::Lift).home[..ARM_DOF]
+        );
     }
 }

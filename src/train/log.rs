@@ -48,9 +48,20 @@ pub struct LogRow {
     pub steps_per_s: Option<f64>,
     /// Seconds since the start of the run.
     pub seconds: f64,
+    /// Mean discriminator loss of the iteration's steps (GAIL).
+    pub disc_loss: Option<f64>,
+    /// Fraction of pairs the discriminator put on the right side (GAIL).
+    pub disc_accuracy: Option<f64>,
+    /// The critic's `E_expert[D] - E_policy[D]` (GAIL; the Wasserstein
+    /// estimate of Wd-GAIL).
+    pub wasserstein: Option<f64>,
+    /// The gradient penalty before its weight lambda_GP (GAIL).
+    pub grad_penalty: Option<f64>,
 }
 
-const COLUMNS: [&str; 18] = [
+/// The CSV header; GAIL's columns come after `seconds`, so logs written
+/// before them keep their positions when a resumed run appends.
+const COLUMNS: [&str; 22] = [
     "iteration",
     "env_steps",
     "train_loss",
@@ -69,6 +80,10 @@ const COLUMNS: [&str; 18] = [
     "grad_norm",
     "steps_per_s",
     "seconds",
+    "disc_loss",
+    "disc_accuracy",
+    "wasserstein",
+    "grad_penalty",
 ];
 
 impl LogRow {
@@ -92,6 +107,10 @@ impl LogRow {
             self.grad_norm,
             self.steps_per_s,
             Some(self.seconds),
+            self.disc_loss,
+            self.disc_accuracy,
+            self.wasserstein,
+            self.grad_penalty,
         ]
     }
 }
@@ -257,6 +276,10 @@ fn y_label(name: &str) -> &'static str {
         "success" | "eval_success" => "success rate",
         "grad_norm" => "gradient norm",
         "steps_per_s" => "per second",
+        "disc_loss" => "discriminator loss",
+        "disc_accuracy" => "discriminator accuracy",
+        "wasserstein" => "E_E[D] - E_pi[D]",
+        "grad_penalty" => "gradient penalty",
         _ => "value",
     }
 }

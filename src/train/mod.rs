@@ -1,5 +1,6 @@
-//! Trainers: behavioural cloning (MSE and MLE), PPO with RSL-RL semantics
-//! and the BC-PPO hybrid of the thesis (section 3.4.4, appendix B), with
+//! Trainers: behavioural cloning (MSE and MLE), PPO with RSL-RL semantics,
+//! the BC-PPO hybrid of the thesis (section 3.4.4, appendix B) and GAIL /
+//! Wd-GAIL (section 3.4.3), with
 //! their candle-nn models, checkpoints, evaluation in the simulator, logs
 //! and plots.
 //!
@@ -25,6 +26,8 @@
 //!   periodic evaluation with `best`, `last` and numbered checkpoints,
 //!   Ctrl-C stop, plots);
 //! - [`bc`], [`ppo`] (which also runs BC-PPO): the trainers' steps;
+//! - [`gail`]: GAIL and Wd-GAIL, PPO as the generator of a discriminator's
+//!   reward;
 //! - [`bench`](mod@bench): BC training throughput against PyTorch, and PPO rollout and
 //!   update throughput.
 
@@ -37,6 +40,7 @@ pub mod demos;
 pub mod env;
 pub mod error;
 pub mod eval;
+pub mod gail;
 pub mod log;
 pub mod model;
 pub mod nn;

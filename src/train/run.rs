@@ -1,4 +1,4 @@
-//! The training harness every trainer plugs into. A trainer (BC, PPO and
+//! The training harness every trainer plugs into. A trainer (BC, PPO, GAIL and
 //! BC-PPO today) implements [`Trainer`]: one epoch or iteration at a time,
 //! its policy in checkpoint form and as evaluation actions, its optimiser.
 //! [`run`] owns the rest, the same for all of them:

@@ -159,10 +159,7 @@ fn session(args: &LatencyArgs, name: &str) -> Result<Condition> {
     let session = format!("bench-latency-{name}-{}", std::process::id());
     // Episodes end on success (about 3 s for lift) or at the step limit.
     let episodes = ((args.seconds / 3.0).ceil() as usize).max(1).to_string();
-    let task = match args.task {
-        TaskKind::Lift => "lift",
-        TaskKind::PickPlace => "pick-place",
-    };
+    let task = args.task.name();
     let mut children = Vec::new();
     for stage in ["recorder", "retarget", "source", "sim"] {
         let child = Command::new(&exe)

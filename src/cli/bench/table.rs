@@ -3,7 +3,9 @@
 //! teleop bridge, keeps the successes and splits them trajectory-wise, then
 //! trains pure BC (MLE), BC-PPO as the thesis ran it, BC-PPO with the fixes
 //! (warm start from the BC run, a small fixed rate, a KL anchor to the
-//! frozen BC policy) and, on lift, PPO on the dense reward. Each
+//! frozen BC policy), on lift PPO on the dense reward, and Wd-GAIL on
+//! lift and on hand-pose (whose demos come from the scripted expert, and
+//! which runs Wd-GAIL alone, as the thesis did). Each
 //! run's best checkpoint (chosen by the trainer's own success evaluations)
 //! is scored on fresh seeds; the time to that best evaluation and the run's
 //! total time are reported beside the thesis' figures.
@@ -19,12 +21,14 @@ use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::config::load_config_over;
 use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
+use dexbridge::train::gail::GailConfig;
 use dexbridge::train::log::time_to_best;
 use dexbridge::train::policy::Policy;
 use dexbridge::train::{BcConfig, BcLoss, PpoConfig, TrainError};
 use dexbridge_datasets::curation;
 use serde::{Deserialize, Serialize};
 
+use crate::cli::expert::{run_expert, ExpertArgs, NoiseArgs};
 use crate::cli::run_command;
 use crate::cli::teleop::record_virtual_operator;
 
@@ -39,7 +43,8 @@ pub struct TableArgs {
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [TaskKind::Lift, TaskKind::PickPlace])]
     pub tasks: Vec<TaskKind>,
     /// Settings over the embedded defaults (TOML or JSON; nested tables
-    /// `[bc]`, `[bc_ppo_thesis]`, `[bc_ppo_fixes]`, `[ppo]` set single fields).
+    /// `[bc]`, `[bc_ppo_thesis]`, `[bc_ppo_fixes]`, `[ppo]`, `[wd_gail]` set
+    /// single fields).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Seed of the demonstrations, the splits and the trainers.
@@ -86,6 +91,9 @@ pub struct TableConfig {
     pub bc_ppo_fixes: PpoConfig,
     /// PPO on the dense reward (lift only, as in the thesis).
     pub ppo: PpoConfig,
+    /// Wd-GAIL (lift and hand-pose; on hand-pose the generator observes
+    /// the task's own keys, see `GailConfig::for_task`).
+    pub wd_gail: GailConfig,
 }
 
 impl Default for TableConfig {
@@ -135,6 +143,12 @@ impl Default for TableConfig {
             save_every: 0,
             ..PpoConfig::default()
         };
+        let mut wd_gail = GailConfig {
+            train_key: "success_train".into(),
+            ..GailConfig::default()
+        };
+        wd_gail.generator.eval_episodes = 30;
+        wd_gail.generator.save_every = 0;
         TableConfig {
             demos: 100,
             // 100 lift demos took 132 episodes of the noise mix below.
@@ -151,6 +165,7 @@ impl Default for TableConfig {
             bc_ppo_thesis,
             bc_ppo_fixes,
             ppo,
+            wd_gail,
         }
     }
 }
@@ -167,16 +182,25 @@ pub enum Method {
     BcPpoFixes,
     /// PPO on the dense reward.
     Ppo,
+    /// Wasserstein GAIL.
+    WdGail,
 }
 
 impl Method {
-    /// The rows of a task: PPO on the dense reward only on lift, as in the thesis.
+    /// The rows of a task: PPO on the dense reward and Wd-GAIL only on
+    /// lift, hand-pose Wd-GAIL alone, as in the thesis.
     fn of(task: TaskKind) -> Vec<Method> {
-        let mut methods = vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes];
-        if task == TaskKind::Lift {
-            methods.push(Method::Ppo);
+        match task {
+            TaskKind::Lift => vec![
+                Method::Bc,
+                Method::BcPpoThesis,
+                Method::BcPpoFixes,
+                Method::Ppo,
+                Method::WdGail,
+            ],
+            TaskKind::PickPlace => vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes],
+            TaskKind::HandPose => vec![Method::WdGail],
         }
-        methods
     }
 
     fn label(self) -> &'static str {
@@ -185,6 +209,7 @@ impl Method {
             Method::BcPpoThesis => "BC-PPO (thesis)",
             Method::BcPpoFixes => "BC-PPO (fixes)",
             Method::Ppo => "Pure PPO (dense)",
+            Method::WdGail => "Wd-GAIL",
         }
     }
 
@@ -194,14 +219,18 @@ impl Method {
             Method::BcPpoThesis => "bc-ppo-thesis",
             Method::BcPpoFixes => "bc-ppo-fixes",
             Method::Ppo => "ppo",
+            Method::WdGail => "wd-gail",
         }
     }
 
     /// The thesis' Table 4.1 figures on the UR5 + Adapt Hand: success,
     /// convergence and total seconds (PPO: the Franka lift, the only robot
-    /// it was run on).
+    /// it was run on; Wd-GAIL: section 4.4.1).
     fn thesis(self, task: TaskKind) -> &'static str {
         match (task, self) {
+            (TaskKind::HandPose, Method::WdGail) => "100%, 147 s (it. 300), 736 s",
+            (_, Method::WdGail) => "failed (no success reported)",
+            (TaskKind::HandPose, _) => "not run",
             (TaskKind::Lift, Method::Bc) => "86.7%, 101 s, 380 s",
             (TaskKind::Lift, Method::BcPpoThesis) => "83.3%, 1449 s, 2898 s",
             (TaskKind::PickPlace, Method::Bc) => "70.0%, 169 s, 508 s",
@@ -410,10 +439,26 @@ fn record_until_successes(
         );
         // A seed per round far from the others' (each session adds its part).
         let round_seed = seed.wrapping_add(round.wrapping_mul(1_000_003));
-        let reports =
-            record_virtual_operator(task, n, round_seed, &cfg.noise_levels, path, "table")?;
-        episodes += reports.iter().map(|(_, r)| r.episodes).sum::<usize>();
-        successes += reports.iter().map(|(_, r)| r.successes).sum::<usize>();
+        if task.has_object() {
+            let reports =
+                record_virtual_operator(task, n, round_seed, &cfg.noise_levels, path, "table")?;
+            episodes += reports.iter().map(|(_, r)| r.episodes).sum::<usize>();
+            successes += reports.iter().map(|(_, r)| r.successes).sum::<usize>();
+        } else {
+            // No cube for the operator to reach: the scripted expert, clean.
+            let summary = run_expert(&ExpertArgs {
+                task,
+                episodes: n,
+                seed: round_seed,
+                threads: 0,
+                out: Some(path.to_path_buf()),
+                noise: NoiseArgs::default(),
+                json: true,
+                view: None,
+            })?;
+            episodes += summary.episodes;
+            successes += summary.successes;
+        }
         tracing::info!(%task, round, episodes, successes, "recorded demos");
     }
     Ok(episodes)
@@ -454,6 +499,13 @@ fn train_and_score(
             ("bc-ppo", serde_json::to_value(&fixes)?)
         }
         Method::Ppo => ("ppo", serde_json::to_value(&cfg.ppo)?),
+        Method::WdGail => {
+            let mut gail = cfg.wd_gail.clone();
+            gail.generator.obs_keys = GailConfig::for_task(&TaskSpec::new(task))
+                .generator
+                .obs_keys;
+            ("gail", serde_json::to_value(&gail)?)
+        }
     };
     write_json(&config_path, &config)?;
     let (out_s, config_s, data_s) = (
