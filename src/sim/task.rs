@@ -42,8 +42,8 @@ pub enum TaskKind {
     PickPlace,
     /// The hand configuration task (thesis section 4.4.1, Figure 3.7): the
     /// Adapt Hand and its wrist alone go from an open hand to
-    /// [`HAND_POSE_TARGET`] and hold it; the arm holds its home pose and
-    /// there is no object.
+    /// [`HAND_POSE_TARGET`] and hold it to the end of the episode; the arm
+    /// holds its home pose and there is no object.
     HandPose,
 }
 
@@ -131,7 +131,8 @@ pub struct TaskSpec {
     pub reward: RewardKind,
     /// Height above rest that counts as lifted (m).
     pub lift_height: f32,
-    /// Consecutive lifted steps that make a lift a success.
+    /// Consecutive lifted steps that make a lift a success (hand-pose: the
+    /// steps in the pose that end an episode of `max_steps` in success).
     pub hold_steps: usize,
     /// Target area of pick-and-place: x range then y range (m).
     pub target_xy: [[f32; 2]; 2],
@@ -146,7 +147,7 @@ pub struct TaskSpec {
     #[serde(default = "default_pose_target")]
     pub pose_target: [f32; HAND_DOF],
     /// Hand-pose: every hand joint within this of [`TaskSpec::pose_target`]
-    /// (rad) counts as in the pose. Default 0.05.
+    /// (rad) counts as in the pose. Default 0.1.
     #[serde(default = "default_pose_tolerance")]
     pub pose_tolerance: f32,
     /// Half-range of the uniform per-joint perturbation of the hand's start
@@ -161,7 +162,7 @@ fn default_pose_target() -> [f32; HAND_DOF] {
 }
 
 fn default_pose_tolerance() -> f32 {
-    0.05
+    0.1
 }
 
 fn default_max_joint_speed() -> f32 {
@@ -202,7 +203,7 @@ impl TaskSpec {
                 pose_tolerance: default_pose_tolerance(),
                 start_jitter: 0.0,
             },
-            // About 2 s (the thesis' horizon), success after 0.2 s in the pose.
+            // 2 s (the thesis' horizon); success = in the pose for its last 0.5 s.
             TaskKind::HandPose => TaskSpec {
                 kind,
                 boxes: vec![],
@@ -210,7 +211,7 @@ impl TaskSpec {
                 max_steps: 200,
                 reward: kind.default_reward(),
                 lift_height: 0.0,
-                hold_steps: 20,
+                hold_steps: 50,
                 target_xy: [[0.0; 2]; 2],
                 home: [0.0; ACTION_DIM],
                 max_joint_speed: MAX_JOINT_SPEED,
@@ -308,6 +309,8 @@ pub struct Progress {
 /// Tracks success over an episode.
 #[derive(Debug, Clone)]
 pub struct SuccessTracker {
+    /// Updates so far (steps of the episode).
+    steps: usize,
     rest_height: f32,
     lift_height: f32,
     hold_steps: usize,
@@ -319,6 +322,7 @@ impl SuccessTracker {
     /// A tracker for a new episode.
     pub fn new(spec: &TaskSpec) -> Self {
         SuccessTracker {
+            steps: 0,
             rest_height: spec.rest_height(),
             lift_height: spec.lift_height,
             hold_steps: spec.hold_steps,
@@ -337,10 +341,12 @@ impl SuccessTracker {
         pose_error: f32,
     ) -> Progress {
         let p = &mut self.progress;
+        self.steps += 1;
         if spec.kind == TaskKind::HandPose {
+            // Reach and hold: judged on the episode's last step.
             p.in_pose = pose_error <= spec.pose_tolerance;
             self.streak = if p.in_pose { self.streak + 1 } else { 0 };
-            p.success = self.streak >= self.hold_steps;
+            p.success = self.steps >= spec.max_steps && self.streak >= self.hold_steps;
             return *p;
         }
         p.lifted = cube.z > self.rest_height + self.lift_height;
@@ -571,25 +577,32 @@ mod tests {
     }
 
     #[test]
-    fn hand_pose_succeeds_after_holding_the_pose_within_tolerance() {
-        let spec = TaskSpec::new(TaskKind::HandPose);
+    fn hand_pose_succeeds_when_its_last_steps_hold_the_pose() {
+        let mut spec = TaskSpec::new(TaskKind::HandPose);
+        spec.max_steps = 2 * spec.hold_steps + 1;
         assert!(!spec.kind.has_object() && spec.boxes.is_empty());
         assert_eq!(spec.kind.commanded(), ARM_DOF..ACTION_DIM);
         assert_eq!(spec.pose_error(&spec.pose_target), 0.0);
         let mut off = spec.pose_target;
         off[3] += 0.3;
         assert!((spec.pose_error(&off) - 0.3).abs() < 1e-6);
-        let mut t = SuccessTracker::new(&spec);
         let near = spec.pose_tolerance * 0.5;
-        for _ in 0..spec.hold_steps - 1 {
-            assert!(!t.update(&spec, Vector::ZERO, 0.0, near).success);
-        }
-        // Leaving the pose restarts the count.
-        assert!(!t.update(&spec, Vector::ZERO, 0.0, 0.3).in_pose);
-        for i in 0..spec.hold_steps {
+        let mut t = SuccessTracker::new(&spec);
+        // In the pose from the start: not a success before the last step.
+        for i in 0..spec.max_steps {
             let p = t.update(&spec, Vector::ZERO, 0.0, near);
-            assert_eq!(p.success, i + 1 == spec.hold_steps, "step {i}");
-            assert!(!p.lifted && !p.fell);
+            assert_eq!(p.success, i + 1 == spec.max_steps, "step {i}");
+            assert!(p.in_pose && !p.lifted && !p.fell);
+        }
+        // Leaving the pose within the last hold_steps: no success.
+        let mut t = SuccessTracker::new(&spec);
+        for i in 0..spec.max_steps {
+            let e = if i == spec.max_steps - spec.hold_steps {
+                0.3
+            } else {
+                near
+            };
+            assert!(!t.update(&spec, Vector::ZERO, 0.0, e).success, "step {i}");
         }
         // The home arm is lift's, the hand open.
         assert_eq!(

@@ -16,10 +16,13 @@
 //! diag(s'(z_1)) W_2 ... w_L` with `s'` a differentiable tensor function),
 //! through which autograd then takes the penalty to the weights.
 //!
-//! Every iteration collects a PPO rollout, takes `epochs x mini_batches /
+//! The observation normaliser starts from the demos' statistics and then
+//! follows the rollouts, as PPO's does. Every iteration collects a PPO
+//! rollout, takes `epochs x mini_batches /
 //! update_ratio` discriminator steps on it against the expert pairs (the
 //! thesis' 5:1), rewards the rollout with the updated discriminator,
-//! normalises the rewards by running statistics and runs PPO's update.
+//! scales the rewards by the running spread of their discounted return and
+//! runs PPO's update.
 //! Every episode end but a failure is bootstrapped: the imitation reward
 //! does not stop at the task's success, so ending there must not change
 //! the return. On a task that commands only some joints (hand-pose) the
@@ -60,6 +63,19 @@ pub enum GailVariant {
     Js,
 }
 
+/// What the discriminator compares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DiscInput {
+    /// (normalised observation, sampled action clamped to [-1, 1]): the
+    /// thesis' `D(s, a)`.
+    StateAction,
+    /// The normalised observation alone: with `prev_action` among the
+    /// observation keys it holds the command the simulator executed (rate
+    /// limited), not the policy's exploration noise around it.
+    State,
+}
+
 /// GAIL settings: the generator's PPO and the discriminator's own.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -70,6 +86,8 @@ pub struct GailConfig {
     /// unset). Default [`PpoConfig::default`] with 300 iterations, an
     /// evaluation of 10 episodes every 10 and initial std 0.5.
     pub generator: PpoConfig,
+    /// What the discriminator compares. Default `state_action`.
+    pub disc_input: DiscInput,
     /// Hidden sizes of the discriminator. Default 256, 128, 64 (the thesis).
     pub disc_hidden: Vec<usize>,
     /// Hidden activation of the discriminator. Default `tanh`, smooth, so
@@ -86,8 +104,9 @@ pub struct GailConfig {
     /// `epochs x mini_batches` and the discriminator that divided by this
     /// (at least one). Default 5, the thesis' 5:1.
     pub update_ratio: usize,
-    /// Scale the imitation rewards by running statistics (mean 0, std 1,
-    /// clipped to ±10). Default on.
+    /// Divide the imitation rewards by the running standard deviation of
+    /// their discounted return (clipped to ±10), so the critic's targets
+    /// keep a unit scale whatever the discriminator's. Default on.
     pub normalize_reward: bool,
     /// Filter key of the expert demos. Default `train`.
     pub train_key: String,
@@ -104,6 +123,7 @@ impl Default for GailConfig {
                 init_std: 0.5,
                 ..PpoConfig::default()
             },
+            disc_input: DiscInput::StateAction,
             disc_hidden: vec![256, 128, 64],
             disc_activation: Activation::Tanh,
             disc_lr: 3e-4,
@@ -569,6 +589,9 @@ pub struct GailTrainer<E: RlEnv> {
     seed: u64,
     obs: Option<Vec<f32>>,
     ep_ret: Vec<f64>,
+    /// Each environment's running discounted imitation return (reward
+    /// normalisation; restarts on resume).
+    disc_return: Vec<f64>,
     env_steps: u64,
     last_disc: Option<DiscStats>,
     steps_this_run: u64,
@@ -583,7 +606,9 @@ impl<E: RlEnv> GailTrainer<E> {
             let mut o = obs[i * od..(i + 1) * od].to_vec();
             self.learner.norm.apply(&mut o);
             out.extend(o);
-            out.extend_from_slice(&act[i * ad..(i + 1) * ad]);
+            if self.cfg.disc_input == DiscInput::StateAction {
+                out.extend_from_slice(&act[i * ad..(i + 1) * ad]);
+            }
         }
         out
     }
@@ -688,6 +713,12 @@ impl<E: RlEnv> Trainer for GailTrainer<E> {
         Ok(())
     }
 
+    /// The untrained policy's success is logged as step 0: the baseline
+    /// the imitation raises.
+    fn evaluate_at_start(&self) -> bool {
+        true
+    }
+
     fn step(&mut self, _it: usize) -> Result<Option<run::Step>> {
         let cfg = self.learner.cfg.clone();
         let nenv = self.env.num_envs();
@@ -735,8 +766,22 @@ impl<E: RlEnv> Trainer for GailTrainer<E> {
         let imitation = self.disc.values(self.pairs(&raw_obs, &executed, &all))?;
         let mut rewards = imitation.clone();
         if self.cfg.normalize_reward {
-            self.reward_norm.update(&imitation);
-            self.reward_norm.apply(&mut rewards);
+            // Each environment's discounted return of the imitation reward,
+            // as it accumulates step by step.
+            let mut returns = Vec::with_capacity(rewards.len());
+            for (k, &rew) in imitation.iter().enumerate() {
+                let e = k % nenv;
+                self.disc_return[e] = self.disc_return[e] * f64::from(gamma) + f64::from(rew);
+                returns.push(self.disc_return[e] as f32);
+                if r.dones[k] {
+                    self.disc_return[e] = 0.0;
+                }
+            }
+            self.reward_norm.update(&returns);
+            let scale = self.reward_norm.var[0].sqrt() + self.reward_norm.std_eps;
+            for rew in &mut rewards {
+                *rew = (f64::from(*rew) / scale).clamp(-10.0, 10.0) as f32;
+            }
         }
         for (k, rew) in rewards.iter_mut().enumerate() {
             if bootstrap[k] {
@@ -867,9 +912,17 @@ pub fn train_gail<E: RlEnv>(run: GailRun<E>, progress: Progress<'_>) -> Result<G
     }
     let ad = columns.cols.len();
     let g = &cfg.generator;
-    let learner = PpoLearner::new(g, od, ad, seed, &device)?;
+    let mut learner = PpoLearner::new(g, od, ad, seed, &device)?;
+    // The running statistics start from the demos', so the expert's states
+    // lie inside the range both networks see (fitted to the first rollouts
+    // alone, they would clip the expert's far-off states together).
+    learner.norm.update(&demos.obs);
+    let disc_in = match cfg.disc_input {
+        DiscInput::StateAction => od + ad,
+        DiscInput::State => od,
+    };
     let disc = Discriminator::new(
-        od + ad,
+        disc_in,
         &cfg.disc_hidden,
         cfg.disc_activation,
         seed.wrapping_add(17),
@@ -893,6 +946,7 @@ pub fn train_gail<E: RlEnv>(run: GailRun<E>, progress: Progress<'_>) -> Result<G
         seed,
         obs: None,
         ep_ret: vec![0.0; nenv],
+        disc_return: vec![0.0; nenv],
         env_steps: 0,
         last_disc: None,
         steps_this_run: 0,

@@ -21,3 +21,4 @@ mod teleop_hardware;
 mod teleop_view;
 mod train_cli;
 mod train_core;
+mod train_gail;

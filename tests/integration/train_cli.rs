@@ -286,7 +286,7 @@ fn bad_input_is_a_one_line_error() {
 #[test]
 fn bench_table_runs_every_method_and_keeps_earlier_results() {
     // The whole chain on a tiny budget: demos through the bridge, the
-    // success filter and split, the four trainers, the final evaluations.
+    // success filter and split, the five trainers, the final evaluations.
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("tiny.toml");
     let small = "iterations = 1\neval_every = 1\neval_episodes = 2\nnum_envs = 2\n";
@@ -297,7 +297,8 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         &cfg,
         format!(
             "demos = 3\neval_episodes = 2\n[bc]\nepochs = 1\neval_episodes = 2\nhidden = [32, 32]\n\
-             [bc_ppo_thesis]\n{small}[bc_ppo_fixes]\n{small}{diverging}[ppo]\n{small}"
+             [bc_ppo_thesis]\n{small}[bc_ppo_fixes]\n{small}{diverging}[ppo]\n{small}\
+             [wd_gail.generator]\n{small}"
         ),
     )
     .unwrap();
@@ -313,6 +314,7 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         "BC-PPO (thesis)",
         "BC-PPO (fixes)",
         "Pure PPO (dense)",
+        "Wd-GAIL",
     ] {
         assert!(
             md.contains(&format!("| lift | {method}")),
@@ -323,7 +325,7 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
     assert!(md.contains("training diverged"), "{md}");
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(table.join("table.json")).unwrap()).unwrap();
-    assert_eq!(rows["rows"].as_array().map(Vec::len), Some(4));
+    assert_eq!(rows["rows"].as_array().map(Vec::len), Some(5));
     assert_eq!(rows["rows"][0]["eval"]["success"]["episodes"], 2);
     // Episodes were recorded until exactly `demos` had succeeded.
     assert_eq!(rows["demos"][0]["successes"], 3, "{}", rows["demos"]);
