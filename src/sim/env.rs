@@ -207,9 +207,8 @@ impl Env {
         let mut start = self.spec.home;
         let jitter = self.spec.start_jitter;
         if jitter > 0.0 {
-            for i in ARM_DOF..ACTION_DIM {
-                let [lo, hi] = self.limits[i];
-                start[i] = (start[i] + rng.random_range(-jitter..=jitter)).clamp(lo, hi);
+            for (q, [lo, hi]) in start[ARM_DOF..].iter_mut().zip(&self.limits[ARM_DOF..]) {
+                *q = (*q + rng.random_range(-jitter..=jitter)).clamp(*lo, *hi);
             }
         }
         let (world, robot, cube_handle) = build_world(&self.spec, &self.robot_model, cube, &start)?;

@@ -20,7 +20,9 @@
 //! follows the rollouts, as PPO's does. Every iteration collects a PPO
 //! rollout, takes `epochs x mini_batches /
 //! update_ratio` discriminator steps on it against the expert pairs (the
-//! thesis' 5:1), rewards the rollout with the updated discriminator,
+//! thesis' 5:1; the expert's actions carry the policy's current
+//! exploration noise, so the discriminator compares the actions' means, not
+//! their noise), rewards the rollout with the updated discriminator,
 //! scales the rewards by the running spread of their discounted return and
 //! runs PPO's update.
 //! Every episode end but a failure is bootstrapped: the imitation reward
@@ -63,19 +65,6 @@ pub enum GailVariant {
     Js,
 }
 
-/// What the discriminator compares.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DiscInput {
-    /// (normalised observation, sampled action clamped to [-1, 1]): the
-    /// thesis' `D(s, a)`.
-    StateAction,
-    /// The normalised observation alone: with `prev_action` among the
-    /// observation keys it holds the command the simulator executed (rate
-    /// limited), not the policy's exploration noise around it.
-    State,
-}
-
 /// GAIL settings: the generator's PPO and the discriminator's own.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -84,10 +73,14 @@ pub struct GailConfig {
     pub variant: GailVariant,
     /// The generator (PPO's settings; `bc_coef` and `warm_start` must stay
     /// unset). Default [`PpoConfig::default`] with 300 iterations, an
-    /// evaluation of 10 episodes every 10 and initial std 0.5.
+    /// evaluation of 10 episodes every 10, and a quieter, steadier policy:
+    /// initial std 0.2, no entropy bonus and a fixed rate of 3e-4. The
+    /// discriminator tells the policy's sampled actions from the expert's
+    /// by their noise first; PPO's std 1, its entropy bonus (which grew the
+    /// std) and the adaptive rate (which fell to its 1e-5 floor at small
+    /// stds) left hand-pose at 0% after 300 iterations (see BENCHMARKS.md,
+    /// Wd-GAIL).
     pub generator: PpoConfig,
-    /// What the discriminator compares. Default `state_action`.
-    pub disc_input: DiscInput,
     /// Hidden sizes of the discriminator. Default 256, 128, 64 (the thesis).
     pub disc_hidden: Vec<usize>,
     /// Hidden activation of the discriminator. Default `tanh`, smooth, so
@@ -120,10 +113,12 @@ impl Default for GailConfig {
                 iterations: 300,
                 eval_every: 10,
                 eval_episodes: 10,
-                init_std: 0.5,
+                init_std: 0.2,
+                entropy_coef: 0.0,
+                schedule: "fixed".into(),
+                lr: 3e-4,
                 ..PpoConfig::default()
             },
-            disc_input: DiscInput::StateAction,
             disc_hidden: vec![256, 128, 64],
             disc_activation: Activation::Tanh,
             disc_lr: 3e-4,
@@ -606,11 +601,17 @@ impl<E: RlEnv> GailTrainer<E> {
             let mut o = obs[i * od..(i + 1) * od].to_vec();
             self.learner.norm.apply(&mut o);
             out.extend(o);
-            if self.cfg.disc_input == DiscInput::StateAction {
-                out.extend_from_slice(&act[i * ad..(i + 1) * ad]);
-            }
+            out.extend_from_slice(&act[i * ad..(i + 1) * ad]);
         }
         out
+    }
+
+    /// The expert's observation rows `idx`.
+    fn expert_rows(&self, idx: &[usize]) -> Vec<f32> {
+        let od = self.learner.model.arch.obs_dim;
+        idx.iter()
+            .flat_map(|&i| self.expert_obs[i * od..(i + 1) * od].iter().copied())
+            .collect()
     }
 
     fn disc_update(&mut self, obs: &[f32], act: &[f32]) -> Result<DiscStats> {
@@ -622,15 +623,27 @@ impl<E: RlEnv> GailTrainer<E> {
         let width = self.disc.in_dim();
         let mut sum = DiscStats::default();
         let steps = self.cfg.disc_steps();
+        let sigma = self.learner.model.policy.std()?;
         for _ in 0..steps {
             let pi: Vec<usize> = (0..b).map(|_| self.rng.random_range(0..n_pol)).collect();
             let ei: Vec<usize> = (0..b).map(|_| self.rng.random_range(0..n_exp)).collect();
             let policy = nn::matrix(self.pairs(obs, act, &pi), width, &dev)?;
-            let expert = nn::matrix(
-                self.pairs(&self.expert_obs, &self.expert_act, &ei),
-                width,
-                &dev,
-            )?;
+            // The expert's actions with the policy's exploration noise
+            // (instance noise), clamped as the policy's are.
+            let mut noisy = Vec::with_capacity(ei.len() * ad);
+            for &i in &ei {
+                let eps = nn::randn(&mut self.rng, ad);
+                let row = &self.expert_act[i * ad..(i + 1) * ad];
+                noisy.extend(
+                    row.iter()
+                        .zip(&eps)
+                        .zip(&sigma)
+                        .map(|((a, e), s)| (a + s * e).clamp(-1.0, 1.0)),
+                );
+            }
+            let expert_obs = self.expert_rows(&ei);
+            let all: Vec<usize> = (0..ei.len()).collect();
+            let expert = nn::matrix(self.pairs(&expert_obs, &noisy, &all), width, &dev)?;
             let s = disc_step(
                 &self.disc,
                 &mut self.disc_opt,
@@ -917,12 +930,8 @@ pub fn train_gail<E: RlEnv>(run: GailRun<E>, progress: Progress<'_>) -> Result<G
     // lie inside the range both networks see (fitted to the first rollouts
     // alone, they would clip the expert's far-off states together).
     learner.norm.update(&demos.obs);
-    let disc_in = match cfg.disc_input {
-        DiscInput::StateAction => od + ad,
-        DiscInput::State => od,
-    };
     let disc = Discriminator::new(
-        disc_in,
+        od + ad,
         &cfg.disc_hidden,
         cfg.disc_activation,
         seed.wrapping_add(17),

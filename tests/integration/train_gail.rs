@@ -1,13 +1,17 @@
-//! `dexbridge train gail` end to end: a short seeded Wd-GAIL run on the
-//! hand-pose task raises its success from the untrained policy's 0, logs
-//! the discriminator per iteration and resumes; bad input (another task's
-//! dataset, another action width, an unknown observation key) is a one-line
-//! error.
+//! Wd-GAIL: a short seeded run raises hand-pose success from the untrained
+//! policy's 0; `dexbridge train gail` end to end logs the discriminator per
+//! iteration, writes checkpoints `eval` runs, and resumes; bad input
+//! (another task's dataset, another action width, an unknown observation
+//! key, a missing filter key) is a one-line error.
 
 use std::path::{Path, PathBuf};
 
+use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::demos::write_expert_dataset;
+use dexbridge::train::action::ActionSpec;
+use dexbridge::train::demos::{from_expert, normalise_action, write_expert_dataset, DemoSource};
+use dexbridge::train::env::SimVecEnv;
+use dexbridge::train::gail::{train_gail, ActionColumns, GailConfig, GailRun};
 use dexbridge::train::log::read_csv;
 use dexbridge_datasets::{ActionLayout, Dataset, Recorder};
 
@@ -28,14 +32,84 @@ fn column(out: &Path, name: &str) -> Vec<(f64, f64)> {
         .unwrap_or_default()
 }
 
+/// The hand-pose task at a looser tolerance, 0.25 rad instead of 0.1, so
+/// that 40 iterations (half a minute in the test profile) can show the
+/// learning: the untrained policy ends about 0.3 rad from the target on its
+/// worst joint, these iterations bring it to about 0.2 (the full task takes
+/// some 100 to 250, see BENCHMARKS.md, Wd-GAIL).
 #[test]
-fn gail_raises_hand_pose_success_from_zero_and_resumes() {
+fn a_short_wd_gail_run_raises_hand_pose_success_from_zero() {
     let dir = tempfile::tempdir().unwrap();
-    let data = hand_pose_demos(dir.path(), 20);
+    let mut spec = TaskSpec::new(TaskKind::HandPose);
+    spec.pose_tolerance = 0.25;
+    let cfg = GailConfig::for_task(&spec);
+    let keys = cfg.generator.obs_keys.clone();
+    let demos = from_expert(&spec, &keys, 80, 0).unwrap();
+    let mut cfg = cfg;
+    let g = &mut cfg.generator;
+    (g.iterations, g.eval_every, g.eval_episodes, g.save_every) = (ITERATIONS, 10, 2, 0);
+    let env = SimVecEnv::new(&spec, g.num_envs, &keys, 1, 0).unwrap();
+    let columns = ActionColumns {
+        cols: spec.kind.commanded(),
+        fill: normalise_action(&spec.home, env.limits()),
+    };
+    let out = dir.path().join("run");
+    let spec2 = spec.clone();
+    let summary = train_gail(
+        GailRun {
+            cfg,
+            action: ActionSpec::from_limits(env.limits()),
+            env,
+            spec: Some(spec),
+            columns,
+            demos: (demos, DemoSource::default()),
+            out: out.clone(),
+            seed: 1,
+            resume: false,
+            device: Device::Cpu,
+            stop: None,
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let success = column(&out, "eval_success");
+    assert_eq!(success.first(), Some(&(0.0, 0.0)), "untrained: {success:?}");
+    let best = summary.best_success.unwrap();
+    let err = final_pose_error(&out.join("checkpoints/best.json"), &spec2);
+    assert!(best.0 > 0.0, "{success:?}, best's error {err} rad");
+    assert!(err < spec2.pose_tolerance, "{err}");
+}
+
+/// The largest hand joint error from the target at the end of one
+/// episode of the checkpoint's deterministic policy.
+fn final_pose_error(ckpt: &Path, spec: &TaskSpec) -> f32 {
+    let policy = dexbridge::train::policy::Policy::load(ckpt).unwrap();
+    let keys = policy.meta.obs_keys.clone();
+    let mut env = dexbridge::sim::Env::new(spec.clone(), dexbridge::sim::URDF).unwrap();
+    let limits = env.action_limits().to_vec();
+    let mut obs = env.reset(5).unwrap();
+    loop {
+        let a = policy.mean_actions(obs.flat(&keys).unwrap()).unwrap();
+        let raw = dexbridge::train::demos::denormalise_action(&a, &limits);
+        let step = env.step(&raw).unwrap();
+        obs = step.obs;
+        if step.done {
+            return spec.pose_error(&obs.hand_joint_pos);
+        }
+    }
+}
+
+/// Iterations of the short run.
+const ITERATIONS: usize = 40;
+
+#[test]
+fn train_gail_logs_the_discriminator_writes_checkpoints_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = hand_pose_demos(dir.path(), 5);
     let cfg = dir.path().join("short.toml");
     std::fs::write(
         &cfg,
-        "[generator]\niterations = 30\neval_every = 10\neval_episodes = 5\nsave_every = 0\n",
+        "[generator]\niterations = 3\neval_every = 3\neval_episodes = 2\nsave_every = 0\nnum_envs = 4\n",
     )
     .unwrap();
     let out = dir.path().join("run");
@@ -61,13 +135,12 @@ fn gail_raises_hand_pose_success_from_zero_and_resumes() {
     ];
     let summary = json(&args);
     assert_eq!(summary["variant"], "wasserstein", "{summary}");
-    let success = column(&out, "eval_success");
-    assert_eq!(success.first(), Some(&(0.0, 0.0)), "untrained: {success:?}");
-    let best = summary["best_success"][0].as_f64().unwrap();
-    assert!(best > 0.0, "{summary}");
+    // The untrained policy's evaluation, then the last iteration's.
+    let success: Vec<f64> = column(&out, "eval_success").iter().map(|p| p.0).collect();
+    assert_eq!(success, [0.0, 3.0]);
     // The discriminator's figures, every iteration.
     for name in ["disc_loss", "disc_accuracy", "wasserstein", "grad_penalty"] {
-        assert_eq!(column(&out, name).len(), 30, "{name}");
+        assert_eq!(column(&out, name).len(), 3, "{name}");
     }
     assert!(out.join("curves.png").is_file());
     // Its checkpoints are full 21-joint policies, which eval loads as any other.
@@ -83,10 +156,10 @@ fn gail_raises_hand_pose_success_from_zero_and_resumes() {
     ]);
     assert_eq!(eval["episodes"].as_array().map(Vec::len), Some(5));
     // Resume: two more iterations, appended to the log.
-    let more = [&args[..], &["--resume", "--iterations", "32"]].concat();
+    let more = [&args[..], &["--resume", "--iterations", "5"]].concat();
     let summary = json(&more);
-    assert_eq!(summary["iterations"], 32, "{summary}");
-    assert_eq!(column(&out, "disc_loss").len(), 32);
+    assert_eq!(summary["iterations"], 5, "{summary}");
+    assert_eq!(column(&out, "disc_loss").len(), 5);
 }
 
 /// A copy of `src` whose action layout and actions keep only the hand's 15

@@ -147,7 +147,9 @@ impl Default for TableConfig {
             train_key: "success_train".into(),
             ..GailConfig::default()
         };
-        wd_gail.generator.eval_episodes = 30;
+        // Evaluated every 20 iterations on 10 episodes (the final score is
+        // the table's 30): Wd-GAIL's success swings between evaluations.
+        wd_gail.generator.eval_every = 20;
         wd_gail.generator.save_every = 0;
         TableConfig {
             demos: 100,
