@@ -631,9 +631,17 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
         }
     }
     for d in demos {
+        let source = if d.task.has_object() {
+            format!(
+                "virtual-operator episodes through the bridge (DART noise {:?} rad, in equal parts per round)",
+                cfg.noise_levels
+            )
+        } else {
+            "scripted-expert episodes".to_string()
+        };
         md.push_str(&format!(
-            "- {}: {} successful demos ({} train / {} valid) from {} virtual-operator episodes through the bridge (DART noise {:?} rad, in equal parts per round), recorded in {:.0} s\n",
-            d.task, d.successes, d.train, d.valid, d.episodes, cfg.noise_levels, d.seconds
+            "- {}: {} successful demos ({} train / {} valid) from {} {source}, recorded in {:.0} s\n",
+            d.task, d.successes, d.train, d.valid, d.episodes, d.seconds
         ));
     }
     md.push_str(&format!(
