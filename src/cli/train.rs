@@ -12,7 +12,6 @@ use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::action::ActionSpec;
 use dexbridge::train::bc::{train_bc, BcRun};
 use dexbridge::train::config::{load_config, load_config_over};
-use dexbridge::train::demos::normalise_action;
 use dexbridge::train::demos::{
     from_expert, load_hdf5, resolve_filter_keys, DemoSet, DemoSource, Demos, FilterKeys,
 };
@@ -571,10 +570,7 @@ fn run_gail(a: GailArgs) -> anyhow::Result<()> {
     let env = SimVecEnv::new(&spec, g.num_envs, &keys, c.seed, g.threads)
         .context("starting the simulator")?;
     let action = ActionSpec::from_limits(env.limits());
-    let columns = ActionColumns {
-        cols: c.task.commanded(),
-        fill: normalise_action(&spec.home, env.limits()),
-    };
+    let columns = ActionColumns::for_task(&spec, env.limits());
     let bar = super::progress_bar(g.iterations as u64, "iterations", c.json);
     let mut cb = bar_callback(&bar);
     let summary = train_gail(

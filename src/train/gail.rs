@@ -397,11 +397,12 @@ pub struct ActionColumns {
 }
 
 impl ActionColumns {
-    /// Every entry of `fill`: the policy's actions are the environment's.
-    pub fn all(fill: Vec<f32>) -> Self {
+    /// The entries `spec`'s task commands, the others at its home pose
+    /// (normalised by the joint limits `limits`).
+    pub fn for_task(spec: &TaskSpec, limits: &[[f32; 2]]) -> Self {
         ActionColumns {
-            cols: 0..fill.len(),
-            fill,
+            cols: spec.kind.commanded(),
+            fill: super::demos::normalise_action(&spec.home, limits),
         }
     }
 

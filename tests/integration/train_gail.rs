@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::action::ActionSpec;
-use dexbridge::train::demos::{from_expert, normalise_action, write_expert_dataset, DemoSource};
+use dexbridge::train::demos::{from_expert, write_expert_dataset, DemoSource};
 use dexbridge::train::env::SimVecEnv;
 use dexbridge::train::gail::{train_gail, ActionColumns, GailConfig, GailRun};
 use dexbridge::train::log::read_csv;
@@ -49,10 +49,7 @@ fn a_short_wd_gail_run_raises_hand_pose_success_from_zero() {
     let g = &mut cfg.generator;
     (g.iterations, g.eval_every, g.eval_episodes, g.save_every) = (ITERATIONS, 10, 2, 0);
     let env = SimVecEnv::new(&spec, g.num_envs, &keys, 1, 0).unwrap();
-    let columns = ActionColumns {
-        cols: spec.kind.commanded(),
-        fill: normalise_action(&spec.home, env.limits()),
-    };
+    let columns = ActionColumns::for_task(&spec, env.limits());
     let out = dir.path().join("run");
     let spec2 = spec.clone();
     let summary = train_gail(
