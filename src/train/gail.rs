@@ -18,14 +18,13 @@
 //!
 //! The observation normaliser starts from the demos' statistics and then
 //! follows the rollouts, as PPO's does. Every iteration collects a PPO
-//! rollout, takes `epochs x mini_batches /
-//! update_ratio` discriminator steps on it against the expert pairs (the
-//! thesis' 5:1; the expert's actions carry the policy's current
-//! exploration noise, so the discriminator compares the actions' means, not
-//! their noise), rewards the rollout with the updated discriminator,
-//! scales the rewards by the running spread of their discounted return and
-//! runs PPO's update.
-//! Every episode end but a failure is bootstrapped: the imitation reward
+//! rollout, takes `epochs x mini_batches / update_ratio` discriminator
+//! steps on it against the expert pairs (the thesis' 5:1; the expert's
+//! actions carry the policy's current exploration noise, so the
+//! discriminator compares the actions' means, not their noise), rewards the
+//! rollout with the updated discriminator, scales the rewards by the
+//! running spread of their discounted return and runs PPO's update. Every
+//! episode end but a failure is bootstrapped: the imitation reward
 //! does not stop at the task's success, so ending there must not change
 //! the return. On a task that commands only some joints (hand-pose) the
 //! policy acts on those alone, and its checkpoints hold the full 21-wide
@@ -578,6 +577,8 @@ pub struct GailTrainer<E: RlEnv> {
     columns: ActionColumns,
     disc: Discriminator,
     disc_opt: AdamW,
+    /// Running statistics of the discounted imitation returns (the scale
+    /// of the rewards).
     reward_norm: ObsNorm,
     expert_obs: Vec<f32>,
     expert_act: Vec<f32>,
