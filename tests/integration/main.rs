@@ -22,3 +22,4 @@ mod teleop_hardware;
 mod teleop_view;
 mod train_cli;
 mod train_core;
+mod train_gail;

@@ -260,10 +260,7 @@ fn session(args: &LatencyArgs, name: &str, stages: Stages) -> Result<Condition> 
     );
     // Episodes end on success (about 3 s for lift) or at the step limit.
     let episodes = ((args.seconds / 3.0).ceil() as usize).max(1).to_string();
-    let task = match args.task {
-        TaskKind::Lift => "lift",
-        TaskKind::PickPlace => "pick-place",
-    };
+    let task = args.task.name();
     let rt_priority = (args.rt_priority > 0).then(|| args.rt_priority.to_string());
     let common = [
         "--task",
