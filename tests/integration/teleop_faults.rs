@@ -56,6 +56,10 @@ fn hostile_commands() -> Vec<CommandMsg> {
     vec![nan, future]
 }
 
+/// In `teleop` the source and retarget stages share a thread, so the
+/// simulator's commands are the shared-memory topic an intruder can reach:
+/// its hostile commands are dropped and counted, and frames published on the
+/// frames topic find no reader.
 #[test]
 fn hostile_shared_memory_messages_are_dropped_and_counted_and_the_session_goes_on() {
     let s = session("hostile");
@@ -87,12 +91,15 @@ fn hostile_shared_memory_messages_are_dropped_and_counted_and_the_session_goes_o
     assert!(!stderr.contains("panicked"), "{stderr}");
     let r: Value = serde_json::from_slice(&out.stdout).expect("json report");
     let rejected = &r["messages_rejected"];
-    for fault in ["non_finite", "unknown", "future"] {
+    for fault in ["non_finite", "future"] {
         assert!(rejected[fault].as_u64() > Some(10), "{fault}: {r}");
     }
     // The intruder's messages changed nothing: the episode is solved.
     assert_eq!(r["successes"], 1, "{r}");
-    assert!(stderr.contains("dropped a message on `frames`"), "{stderr}");
+    assert!(
+        stderr.contains("dropped a message on `commands`"),
+        "{stderr}"
+    );
     crate::common::figures::report(
         "hostile_shm",
         serde_json::json!({
@@ -100,6 +107,67 @@ fn hostile_shared_memory_messages_are_dropped_and_counted_and_the_session_goes_o
             "messages_rejected": rejected,
             "solved": r["successes"] == 1,
         }),
+    );
+}
+
+/// With the stages as `dexbridge node` processes the frames cross shared
+/// memory too: the retarget stage drops and counts the intruder's hostile
+/// frames, and the episode is still solved.
+#[test]
+fn hostile_frames_between_node_processes_are_dropped_and_counted() {
+    let s = session("hostile-nodes");
+    let node = ShmNode::new(&s, "intruder").expect("node");
+    let frames = node.publisher::<FrameMsg>(Topic::Frames).expect("frames");
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("episodes.h5");
+    let out_s = out.to_str().expect("path").to_string();
+    let mut children: Vec<(&str, Child)> = [
+        ("recorder", vec!["--fast", "--out", out_s.as_str()]),
+        ("retarget", vec!["--fast", "--json"]),
+        ("source", vec!["--fast"]),
+        ("sim", vec!["--fast"]),
+    ]
+    .into_iter()
+    .map(|(stage, flags)| {
+        let report = stage == "retarget";
+        let child = crate::common::lift_node(stage, &s, 1, &flags, report)
+            .spawn()
+            .expect("spawn");
+        (stage, child)
+    })
+    .collect();
+    let bad = hostile_frames();
+    let at = children
+        .iter()
+        .position(|(n, _)| *n == "retarget")
+        .expect("retarget");
+    let (_, child) = children.remove(at);
+    // The intruder publishes for as long as the retarget stage runs.
+    let retarget = feed_until_exit(child, Duration::from_secs(120), |i| {
+        frames.send(bad[i % bad.len()]).expect("send a frame");
+    });
+    let mut outputs = vec![("retarget", retarget)];
+    for (stage, child) in children {
+        outputs.push((stage, child.wait_with_output().expect("output")));
+    }
+    for (stage, o) in &outputs {
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{stage}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{stage}: {stderr}");
+    }
+    let (_, retarget) = &outputs[0];
+    let stderr = String::from_utf8_lossy(&retarget.stderr);
+    assert!(stderr.contains("dropped a message on `frames`"), "{stderr}");
+    let r: Value = serde_json::from_slice(&retarget.stdout).expect("json report");
+    let rejected = &r["report"]["rejected"];
+    for fault in ["non_finite", "unknown", "future"] {
+        assert!(rejected[fault].as_u64() > Some(10), "{fault}: {r}");
+    }
+    let ds = Dataset::open(&out).expect("the dataset opens");
+    assert_eq!(ds.demos().len(), 1);
+    assert!(
+        ds.demos()[0].meta.success,
+        "the intruder's frames changed the episode"
     );
 }
 

@@ -165,7 +165,10 @@ impl ShmNode {
         for view in dead {
             match view.try_remove_stale_resources() {
                 Ok(()) => cleaned += 1,
-                Err(e) => tracing::warn!("could not clean a dead node's resources: {e:?}"),
+                // Remains iceoryx2 cannot take apart (a node killed while it
+                // was being created leaves a directory without its details)
+                // harm no session, and would warn on every start: debug only.
+                Err(e) => tracing::debug!("could not clean a dead node's resources: {e:?}"),
             }
         }
         Ok(cleaned)
