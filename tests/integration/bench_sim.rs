@@ -73,6 +73,26 @@ fn bench_sim_json_has_positive_rates_for_both_tasks() {
 }
 
 #[test]
+fn bench_sim_skips_the_vec_env_measurement_when_asked() {
+    let out = bench(&[
+        "--episodes",
+        "1",
+        "--task",
+        "lift",
+        "--skip-mujoco",
+        "--skip-vec-env",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    assert_eq!(v["tasks"][0]["vec_env"], serde_json::json!([]));
+}
+
+#[test]
 fn bench_sim_rejects_zero_episodes_in_one_line() {
     let out = bench(&["--episodes", "0", "--skip-mujoco"]);
     assert!(!out.status.success());

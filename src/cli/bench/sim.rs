@@ -70,9 +70,12 @@ pub struct SimArgs {
     /// How many times MuJoCo replays each episode (its figures are over all replays).
     #[arg(long, default_value_t = 5)]
     pub mujoco_repeats: usize,
-    /// Batch sizes of the `VecEnv` measurement (comma-separated; empty: skip it).
+    /// Batch sizes of the `VecEnv` measurement (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "1,2,16")]
     pub vec_envs: Vec<usize>,
+    /// Do not run the `VecEnv` measurement.
+    #[arg(long)]
+    pub skip_vec_env: bool,
     /// Environment steps per batch size in the `VecEnv` measurement (all
     /// environments together).
     #[arg(long, default_value_t = 8000)]
@@ -662,8 +665,13 @@ fn bench_task(
             .with_context(|| format!("resetting {kind} for MuJoCo"))?;
         Some(run_mujoco(args, &spec, &env, seed0, targets).with_context(|| format!("{kind}"))?)
     };
-    let mut vec_env = Vec::with_capacity(args.vec_envs.len());
-    for &n in &args.vec_envs {
+    let sizes: &[usize] = if args.skip_vec_env {
+        &[]
+    } else {
+        &args.vec_envs
+    };
+    let mut vec_env = Vec::with_capacity(sizes.len());
+    for &n in sizes {
         bar.set_message(format!("{kind}, VecEnv of {n}"));
         let targets = first.targets.as_deref().unwrap_or(&[]);
         vec_env.push(
