@@ -35,7 +35,7 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -48,7 +48,7 @@ use super::env::{RlEnv, StepBatch};
 use super::error::{io_err, Result, TrainError};
 use super::log::{LogRow, Progress};
 use super::model::{check_hidden, ActorCritic, Arch};
-use super::nn::{self, Activation, ObsNorm, ParamStore};
+use super::nn::{self, Activation, Mlp, ObsNorm, ParamStore};
 use super::optim::AdamW;
 use super::ppo::{gae, PpoLearner, Rollout};
 use super::run::{self, Evaluation, RunSettings, StopFlag, Trainer};
@@ -189,8 +189,7 @@ impl GailConfig {
 pub struct Discriminator {
     /// Its parameters (`disc.{i}.weight` `(in, out)`, `disc.{i}.bias`).
     pub store: ParamStore,
-    layers: Vec<(Var, Var)>,
-    activation: Activation,
+    mlp: Mlp,
 }
 
 impl Discriminator {
@@ -204,38 +203,19 @@ impl Discriminator {
     ) -> Result<Self> {
         let mut store = ParamStore::new();
         let mut rng = nn::rng(seed);
-        let mut dims = vec![in_dim];
-        dims.extend_from_slice(hidden);
-        dims.push(1);
-        let mut layers = Vec::new();
-        for (i, w) in dims.windows(2).enumerate() {
-            let (fi, fo) = (w[0], w[1]);
-            let bound = 1.0 / (fi as f32).sqrt();
-            let wv: Vec<f32> = (0..fi * fo)
-                .map(|_| rng.random_range(-bound..bound))
-                .collect();
-            let bv: Vec<f32> = (0..fo).map(|_| rng.random_range(-bound..bound)).collect();
-            let wvar = store.add(
-                &format!("disc.{i}.weight"),
-                Tensor::from_vec(wv, (fi, fo), device)?,
-            )?;
-            let bvar = store.add(&format!("disc.{i}.bias"), Tensor::from_vec(bv, fo, device)?)?;
-            layers.push((wvar, bvar));
-        }
-        Ok(Discriminator {
-            store,
-            layers,
-            activation,
-        })
+        let mlp = Mlp::new(
+            &mut store, "disc", in_dim, hidden, 1, activation, &mut rng, device,
+        )?;
+        Ok(Discriminator { store, mlp })
     }
 
     /// Input width.
     pub fn in_dim(&self) -> usize {
-        self.layers.first().map_or(0, |(w, _)| w.dims()[0])
+        self.mlp.in_dim()
     }
 
     fn act(&self, z: &Tensor) -> Result<Tensor> {
-        Ok(match self.activation {
+        Ok(match self.mlp.activation() {
             Activation::Relu => z.relu()?,
             Activation::Elu => z.elu(1.0)?,
             Activation::Tanh => z.tanh()?,
@@ -246,7 +226,7 @@ impl Discriminator {
     /// expression autograd differentiates further (ReLU's is a step, whose
     /// derivative is 0 almost everywhere).
     fn act_derivative(&self, z: &Tensor) -> Result<Tensor> {
-        Ok(match self.activation {
+        Ok(match self.mlp.activation() {
             Activation::Relu => z.gt(0.0)?.to_dtype(DType::F32)?,
             // exp(min(z, 0)) = exp(-relu(-z)).
             Activation::Elu => z.neg()?.relu()?.neg()?.exp()?,
@@ -256,10 +236,10 @@ impl Discriminator {
 
     /// Pre-activations of every hidden layer and the output `(batch,)`.
     fn forward_keep(&self, x: &Tensor) -> Result<(Vec<Tensor>, Tensor)> {
-        let n = self.layers.len();
+        let n = self.mlp.layers().len();
         let mut zs = Vec::with_capacity(n);
         let mut h = x.clone();
-        for (i, (w, b)) in self.layers.iter().enumerate() {
+        for (i, (w, b)) in self.mlp.layers().iter().enumerate() {
             let z = h.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
             if i + 1 < n {
                 h = self.act(&z)?;
@@ -283,13 +263,13 @@ impl Discriminator {
     pub fn input_grad(&self, x: &Tensor) -> Result<Tensor> {
         let (zs, _) = self.forward_keep(x)?;
         let batch = x.dim(0)?;
-        let n = self.layers.len();
-        let w_last = self.layers[n - 1].0.as_tensor();
+        let n = self.mlp.layers().len();
+        let w_last = self.mlp.layers()[n - 1].0.as_tensor();
         let width = w_last.dim(0)?;
         let mut g = w_last.t()?.broadcast_as((batch, width))?;
         for i in (0..n - 1).rev() {
             let gz = (g * self.act_derivative(&zs[i])?)?;
-            g = gz.matmul(&self.layers[i].0.as_tensor().t()?)?;
+            g = gz.matmul(&self.mlp.layers()[i].0.as_tensor().t()?)?;
         }
         Ok(g)
     }
@@ -303,7 +283,7 @@ impl Discriminator {
 
     /// `D` of row-major pairs, outside any graph.
     pub fn values(&self, rows: Vec<f32>) -> Result<Vec<f32>> {
-        let dev = self.layers[0].0.device().clone();
+        let dev = self.mlp.layers()[0].0.device().clone();
         let x = nn::matrix(rows, self.in_dim(), &dev)?;
         Ok(self.forward(&x)?.detach().to_vec1()?)
     }

@@ -178,6 +178,16 @@ impl Mlp {
         self.layers.first().map(|(w, _)| w.dims()[0]).unwrap_or(0)
     }
 
+    /// Each layer's weight `(in, out)` and bias, input layer first.
+    pub fn layers(&self) -> &[(Var, Var)] {
+        &self.layers
+    }
+
+    /// The hidden layers' activation.
+    pub fn activation(&self) -> Activation {
+        self.activation
+    }
+
     /// Output width.
     pub fn out_dim(&self) -> usize {
         self.layers.last().map(|(w, _)| w.dims()[1]).unwrap_or(0)
