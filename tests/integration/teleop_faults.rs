@@ -121,21 +121,7 @@ fn hostile_frames_between_node_processes_are_dropped_and_counted() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("episodes.h5");
     let out_s = out.to_str().expect("path").to_string();
-    let mut children: Vec<(&str, Child)> = [
-        ("recorder", vec!["--fast", "--out", out_s.as_str()]),
-        ("retarget", vec!["--fast", "--json"]),
-        ("source", vec!["--fast"]),
-        ("sim", vec!["--fast"]),
-    ]
-    .into_iter()
-    .map(|(stage, flags)| {
-        let report = stage == "retarget";
-        let child = crate::common::lift_node(stage, &s, 1, &flags, report)
-            .spawn()
-            .expect("spawn");
-        (stage, child)
-    })
-    .collect();
+    let mut children = spawn_lift_stages(&s, 1, &out_s, Some("retarget"));
     let bad = hostile_frames();
     let at = children
         .iter()
@@ -185,6 +171,34 @@ fn feed_until_exit(mut child: Child, limit: Duration, mut feed: impl FnMut(usize
     child.wait_with_output().expect("output")
 }
 
+/// Starts a lift session of `episodes` as four `--fast` node processes
+/// (recorder writing `out`, retarget, source, sim), in that order;
+/// `json_stage` prints its JSON report on a piped stdout.
+fn spawn_lift_stages(
+    session: &str,
+    episodes: usize,
+    out: &str,
+    json_stage: Option<&str>,
+) -> Vec<(&'static str, Child)> {
+    ["recorder", "retarget", "source", "sim"]
+        .into_iter()
+        .map(|stage| {
+            let report = json_stage == Some(stage);
+            let mut flags = vec!["--fast"];
+            if stage == "recorder" {
+                flags.extend(["--out", out]);
+            }
+            if report {
+                flags.push("--json");
+            }
+            let child = crate::common::lift_node(stage, session, episodes, &flags, report)
+                .spawn()
+                .expect("spawn");
+            (stage, child)
+        })
+        .collect()
+}
+
 /// How a stage leaves a running multi-process session.
 #[derive(Debug, Clone, Copy)]
 enum Leave {
@@ -202,21 +216,7 @@ fn session_losing(victim: &str, how: Leave) -> Vec<(String, bool, String, f64)> 
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("episodes.h5");
     let out_s = out.to_str().expect("path").to_string();
-    let mut children: Vec<(String, Child)> = [
-        ("recorder", vec!["--out", out_s.as_str()]),
-        ("retarget", vec![]),
-        ("source", vec![]),
-        ("sim", vec![]),
-    ]
-    .into_iter()
-    .map(|(stage, extra)| {
-        let flags: Vec<&str> = ["--fast"].into_iter().chain(extra).collect();
-        let child = crate::common::lift_node(stage, &s, 50, &flags, false)
-            .spawn()
-            .expect("spawn");
-        (stage.to_string(), child)
-    })
-    .collect();
+    let mut children = spawn_lift_stages(&s, 50, &out_s, None);
     let t0 = Instant::now();
     while Dataset::open(&out).map_or(true, |d| d.demos().is_empty()) {
         assert!(
@@ -227,7 +227,7 @@ fn session_losing(victim: &str, how: Leave) -> Vec<(String, bool, String, f64)> 
     }
     let at = children
         .iter()
-        .position(|(n, _)| n == victim)
+        .position(|(n, _)| *n == victim)
         .expect("victim");
     let (_, mut v) = children.remove(at);
     match how {
@@ -250,7 +250,7 @@ fn session_losing(victim: &str, how: Leave) -> Vec<(String, bool, String, f64)> 
         let took = left.elapsed().as_secs_f64();
         let o = child.wait_with_output().expect("output");
         let stderr = String::from_utf8_lossy(&o.stderr).trim().to_string();
-        ended.push((stage, o.status.success(), stderr, took));
+        ended.push((stage.to_string(), o.status.success(), stderr, took));
     }
     // Every episode finished before the loss is in the dataset, whole.
     let ds = Dataset::open(&out).expect("the dataset opens");
