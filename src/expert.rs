@@ -131,8 +131,9 @@ impl ScriptedExpert {
                 closure: 1.0,
                 steps: 200,
             }),
-            // Planned below, from the start configuration.
-            TaskKind::HandPose => {}
+            // Planned below, from the start configuration; the Franka
+            // tasks have no scripted expert (`dexbridge expert` refuses them).
+            TaskKind::HandPose | TaskKind::FrankaLift | TaskKind::FrankaReachPose => {}
             TaskKind::PickPlace => {
                 let b = spec.boxes[1];
                 let place = Vector3::new(
@@ -172,8 +173,8 @@ impl ScriptedExpert {
             }
         }
         let mut q_arm = [0.0; 6];
-        for (q, v) in q_arm.iter_mut().zip(obs.arm_joint_pos) {
-            *q = v as f64;
+        for (q, v) in q_arm.iter_mut().zip(&obs.arm_joint_pos) {
+            *q = *v as f64;
         }
         let tool = ur5::fk(&q_arm);
         let from = tool.translation.vector + tool.rotation * Vector3::from(GRASP_IN_TOOL0);
@@ -182,7 +183,7 @@ impl ScriptedExpert {
         if spec.kind == TaskKind::HandPose {
             // The grasp centre holds where it is; the hand goes from where it
             // starts to exactly the target.
-            hand_from = obs.hand_joint_pos;
+            hand_from.copy_from_slice(&obs.hand_joint_pos);
             hand_to = spec.pose_target;
             legs = vec![
                 Leg {
@@ -397,7 +398,7 @@ pub fn step_with_noise(
     env: &mut Env,
     action: [f32; ACTION_DIM],
     noise: Option<&mut NoiseProcess>,
-) -> Result<(crate::sim::Step, [f32; ACTION_DIM]), SimError> {
+) -> Result<(crate::sim::Step, Vec<f32>), SimError> {
     match noise {
         Some(p) => {
             let label = env.command_for(&action);
@@ -409,7 +410,7 @@ pub fn step_with_noise(
         }
         None => {
             let step = env.step(&action)?;
-            let label = step.applied;
+            let label = step.applied.clone();
             Ok((step, label))
         }
     }
@@ -425,7 +426,7 @@ pub fn run_episode_with(
     env: &mut Env,
     seed: u64,
     noise: &ActionNoise,
-    mut on_step: impl FnMut(&Observation, &[f32], &crate::sim::Step, &[f32; ACTION_DIM]),
+    mut on_step: impl FnMut(&Observation, &[f32], &crate::sim::Step, &[f32]),
 ) -> Result<EpisodeOutcome, SimError> {
     let mut obs = env.reset(seed)?;
     let mut expert = ScriptedExpert::new(env.spec(), &obs, seed);

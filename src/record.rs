@@ -5,22 +5,23 @@
 use std::time::Instant;
 
 use dexbridge_datasets::{ActionLayout, EnvArgs, Episode, EpisodeBuffer, EpisodeMeta, Source};
-use dexbridge_robot::joints;
+use dexbridge_robot::joints::RobotTable;
 
-use crate::sim::{
-    Env, Observation, Step, TaskKind, CONTROL_RATE_HZ, OBS_KEYS, SIM_REVISION, STATE_LAYOUT,
-};
+use crate::sim::{Env, Observation, Step, TaskKind, CONTROL_RATE_HZ, SIM_REVISION};
 
-/// Robot name written into datasets.
-pub const ROBOT: &str = "ur5_adapt_hand";
+/// The robot name written into datasets: the table's, with underscores
+/// (`ur5_adapt_hand`, `franka`, `franka_adapt_hand`).
+pub fn robot_name(robot: &RobotTable) -> String {
+    robot.name.replace('-', "_")
+}
 
-/// The dataset description of `env`'s task: observation keys, the 21-joint
+/// The dataset description of `env`'s task: observation keys, the robot's
 /// action layout with the joint limits that normalise it, the state layout
 /// and the simulator revision.
 pub fn env_args(env: &Env) -> EnvArgs {
     let limits = env.action_limits();
     let layout = ActionLayout {
-        names: joints::action_joints().map(str::to_string).collect(),
+        names: env.robot().action_joints().map(str::to_string).collect(),
         lower: limits.iter().map(|l| l[0]).collect(),
         upper: limits.iter().map(|l| l[1]).collect(),
     };
@@ -28,13 +29,13 @@ pub fn env_args(env: &Env) -> EnvArgs {
     let mut args = EnvArgs::new(
         &env_name(task),
         task.name(),
-        ROBOT,
+        &robot_name(env.robot()),
         CONTROL_RATE_HZ,
-        OBS_KEYS.iter().map(|(k, _)| k.to_string()).collect(),
+        task.obs_keys().iter().map(|(k, _)| k.to_string()).collect(),
         layout,
     );
     let extra = &mut args.env_kwargs.extra;
-    extra.insert("state_layout".into(), STATE_LAYOUT.into());
+    extra.insert("state_layout".into(), env.state_layout().into());
     extra.insert("max_steps".into(), env.spec().max_steps.into());
     extra.insert("sim_revision".into(), SIM_REVISION.into());
     extra.insert(
@@ -100,10 +101,12 @@ impl EpisodeCollector {
     }
 
     /// Adds a step given as flat vectors: `obs` and `next_obs` hold every key
-    /// in [`OBS_KEYS`] order (as [`Observation::flat_all`] writes them).
+    /// of `keys` (the task's [`TaskKind::obs_keys`]) in order, as
+    /// [`Observation::flat_all`] writes them.
     #[allow(clippy::too_many_arguments)]
     pub fn push_flat(
         &mut self,
+        keys: &'static [(&'static str, usize)],
         obs: &[f32],
         next_obs: &[f32],
         state: &[f32],
@@ -113,7 +116,7 @@ impl EpisodeCollector {
         tracking: Option<&[f32]>,
         flags: &[(&str, u8)],
     ) {
-        let (now, next) = (split_keys(obs), split_keys(next_obs));
+        let (now, next) = (split_keys(keys, obs), split_keys(keys, next_obs));
         self.buf
             .push(action, reward, done, state, &now, &next, tracking, flags);
     }
@@ -121,13 +124,7 @@ impl EpisodeCollector {
     /// Adds a step labelled with `action` instead of the executed
     /// `step.applied` (noise-injected expert episodes record the clean
     /// expert action; see [`crate::expert::run_episode_with`]).
-    pub fn push_labelled(
-        &mut self,
-        obs: &Observation,
-        state: &[f32],
-        step: &Step,
-        action: &[f32; dexbridge_robot::joints::ACTION_DIM],
-    ) {
+    pub fn push_labelled(&mut self, obs: &Observation, state: &[f32], step: &Step, action: &[f32]) {
         let (now, next) = (keyed(obs), keyed(&step.obs));
         self.buf.push(
             action,
@@ -183,18 +180,20 @@ impl EpisodeCollector {
 
 /// Every observation key with its values.
 fn keyed(o: &Observation) -> Vec<(&'static str, &[f32])> {
-    OBS_KEYS
+    o.keys
         .iter()
         .map(|(k, _)| (*k, o.key(k).unwrap_or(&[])))
         .collect()
 }
 
-/// A flat [`OBS_KEYS`]-ordered vector cut into its keys (short input gives
-/// short keys; the dataset's shape checks report it).
-fn split_keys(v: &[f32]) -> Vec<(&'static str, &[f32])> {
+/// A flat vector of `keys` cut into its keys (short input gives short keys;
+/// the dataset's shape checks report it).
+fn split_keys<'a>(
+    keys: &'static [(&'static str, usize)],
+    v: &'a [f32],
+) -> Vec<(&'static str, &'a [f32])> {
     let mut at = 0;
-    OBS_KEYS
-        .iter()
+    keys.iter()
         .map(|(k, n)| {
             let end = (at + n).min(v.len());
             let s = &v[at.min(end)..end];
@@ -248,7 +247,7 @@ mod tests {
 
     #[test]
     fn a_recording_names_its_simulator_revision() {
-        let env = Env::new(crate::sim::TaskSpec::new(TaskKind::Lift), crate::sim::URDF).unwrap();
+        let env = Env::new(crate::sim::TaskSpec::new(TaskKind::Lift)).unwrap();
         let args = env_args(&env);
         assert_eq!(
             args.env_kwargs

@@ -195,6 +195,12 @@ pub struct RobotTable {
     pub couplings: &'static [Coupling],
     /// Fingertip links (none for a parallel gripper).
     pub fingertips: &'static [&'static str],
+    /// The link the fingers leave from: base to it is one rigid chain of
+    /// arm (and wrist) joints, which the simulator moves kinematically.
+    pub hand_root: &'static str,
+    /// The tool centre point between a parallel gripper's pads (`None` for
+    /// a hand, whose grasp centre comes from its fingertips).
+    pub tcp: Option<&'static str>,
 }
 
 impl RobotTable {
@@ -232,6 +238,8 @@ pub const UR5_ADAPT_HAND: RobotTable = RobotTable {
     prismatic: &[],
     couplings: &COUPLINGS,
     fingertips: &FINGERTIPS,
+    hand_root: "palm",
+    tcp: None,
 };
 
 /// The Franka Panda with the Franka Hand: 7 arm joints + 1 finger (8 actions).
@@ -244,6 +252,8 @@ pub const FRANKA: RobotTable = RobotTable {
     prismatic: &PANDA_FINGER_JOINTS,
     couplings: &PANDA_FINGER_COUPLINGS,
     fingertips: &[],
+    hand_root: "panda_hand",
+    tcp: Some("panda_hand_tcp"),
 };
 
 /// The Franka Panda with the Adapt Hand on panda_link8: 7 + 15 actions.
@@ -256,6 +266,8 @@ pub const FRANKA_ADAPT_HAND: RobotTable = RobotTable {
     prismatic: &[],
     couplings: &COUPLINGS,
     fingertips: &FINGERTIPS,
+    hand_root: "palm",
+    tcp: None,
 };
 
 /// Every robot table, the default (UR5 + Adapt Hand) first.

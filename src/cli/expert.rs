@@ -10,7 +10,7 @@ use dexbridge::expert::{episode_seed, run_episode_with, ActionNoise, EpisodeOutc
 use dexbridge::metrics::SuccessRate;
 use dexbridge::record::{env_args, EpisodeCollector};
 use dexbridge::sim::watch::EpisodeWatch;
-use dexbridge::sim::{par_episodes, Env, FailureMode, TaskKind, TaskSpec, URDF};
+use dexbridge::sim::{par_episodes, Env, FailureMode, TaskKind, TaskSpec};
 use dexbridge::teleop::stages::view::{EpisodeView, ViewAddr, DEFAULT_VIEW};
 use dexbridge_datasets::{Recorder, Source};
 use serde::Serialize;
@@ -150,6 +150,14 @@ pub fn run(args: ExpertArgs) -> anyhow::Result<()> {
 pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     let noise = args.noise.noise()?;
+    anyhow::ensure!(
+        args.task.robot().name == dexbridge_robot::joints::UR5_ADAPT_HAND.name,
+        "the scripted expert drives the UR5 + Adapt Hand; {} runs on the {} (its demos come \
+         from a trained policy: `dexbridge eval CHECKPOINT --task {} --out DATA.h5`)",
+        args.task,
+        args.task.robot().name,
+        args.task
+    );
     let spec = TaskSpec::new(args.task);
     let view = match ViewAddr::optional(args.view.as_deref()).map_err(anyhow::Error::msg)? {
         Some(addr) => Some(Mutex::new(EpisodeView::start(&addr, &spec)?)),
@@ -166,7 +174,7 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     let start = std::time::Instant::now();
     let mut recorder = match &args.out {
         Some(path) => {
-            let probe = Env::new(spec.clone(), URDF)?;
+            let probe = Env::new(spec.clone())?;
             Some(
                 Recorder::open_or_create(path, env_args(&probe))
                     .with_context(|| format!("opening {} for recording", path.display()))?,

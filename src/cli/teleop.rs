@@ -315,6 +315,16 @@ pub fn session_config(
     out: Option<PathBuf>,
     mcap: Option<PathBuf>,
 ) -> Result<SessionConfig> {
+    let robot = a.task.robot();
+    if robot.name != dexbridge_robot::joints::UR5_ADAPT_HAND.name {
+        bail!(
+            "teleop drives the UR5 + Adapt Hand; {} runs on the {} (train and evaluate it with \
+             `dexbridge train ppo --task {}`)",
+            a.task,
+            robot.name,
+            a.task
+        );
+    }
     if !a.task.has_object() {
         bail!(
             "teleop drives the arm to a cube; {} has neither (record its demos with \

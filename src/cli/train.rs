@@ -9,9 +9,8 @@ use std::sync::{Arc, OnceLock};
 
 use anyhow::Context;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::action::ActionSpec;
 use dexbridge::train::bc::{train_bc, BcRun};
-use dexbridge::train::config::{load_config, load_config_over};
+use dexbridge::train::config::{load_config, load_config_over, task_obs_keys};
 use dexbridge::train::demos::{
     from_expert, load_hdf5, resolve_filter_keys, DemoSet, DemoSource, Demos, FilterKeys,
 };
@@ -26,8 +25,8 @@ use dexbridge::train::{device_from_name, BcConfig, BcLoss, PpoConfig, StopFlag};
 pub enum TrainCommand {
     /// Behavioural cloning (MSE or MLE) on a curated dataset.
     Bc(BcArgs),
-    /// PPO in the simulator (RSL-RL semantics).
-    Ppo(PpoArgs),
+    /// PPO in the simulator (RSL-RL semantics, or the CPU preset).
+    Ppo(PpoCmdArgs),
     /// PPO plus lambda_BC x the MLE BC loss on expert pairs.
     BcPpo(BcPpoArgs),
     /// GAIL: PPO on the reward of a discriminator between the policy's and
@@ -114,6 +113,27 @@ pub struct PpoArgs {
     /// Evaluate success every K iterations (0 = never).
     #[arg(long)]
     eval_every: Option<usize>,
+}
+
+/// `dexbridge train ppo`.
+#[derive(Debug, clap::Args)]
+pub struct PpoCmdArgs {
+    #[command(flatten)]
+    ppo: PpoArgs,
+    /// Hyper-parameter preset under the config file and flags: `rsl-rl`
+    /// (the thesis' GPU settings) or `cpu` (fewer environments, more
+    /// samples per update; see `PpoConfig::cpu`).
+    #[arg(long, value_enum, default_value_t = PpoPreset::RslRl)]
+    preset: PpoPreset,
+}
+
+/// The presets of `train ppo`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PpoPreset {
+    /// RSL-RL's defaults (section 3.2.4).
+    RslRl,
+    /// `PpoConfig::cpu`.
+    Cpu,
 }
 
 /// `dexbridge train bc-ppo`.
@@ -438,8 +458,9 @@ fn run_ppo_common(
     write_config(&c.out, &cfg)?;
     let spec = TaskSpec::new(c.task);
     let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, c.seed, cfg.threads)
-        .context("starting the simulator")?;
-    let action = ActionSpec::from_limits(env.limits());
+        .context("starting the simulator")?
+        .centred(cfg.action_centre);
+    let action = env.action_spec();
     let bar = super::progress_bar(cfg.iterations as u64, "iterations", c.json);
     let mut cb = bar_callback(&bar);
     let summary = train_ppo(
@@ -569,7 +590,7 @@ fn run_gail(a: GailArgs) -> anyhow::Result<()> {
     let g = &cfg.generator;
     let env = SimVecEnv::new(&spec, g.num_envs, &keys, c.seed, g.threads)
         .context("starting the simulator")?;
-    let action = ActionSpec::from_limits(env.limits());
+    let action = env.action_spec();
     let columns = ActionColumns::for_task(&spec, env.limits());
     let bar = super::progress_bar(g.iterations as u64, "iterations", c.json);
     let mut cb = bar_callback(&bar);
@@ -627,8 +648,16 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     match cmd {
         TrainCommand::Bc(a) => run_bc(a),
         TrainCommand::Ppo(a) => {
-            let cfg = ppo_config(&a, PpoConfig::default())?;
-            run_ppo_common(&a, cfg, None)
+            let preset = match a.preset {
+                PpoPreset::RslRl => PpoConfig::default(),
+                PpoPreset::Cpu => PpoConfig::cpu(),
+            };
+            let base = PpoConfig {
+                obs_keys: task_obs_keys(a.ppo.common.task),
+                ..preset
+            };
+            let cfg = ppo_config(&a.ppo, base)?;
+            run_ppo_common(&a.ppo, cfg, None)
         }
         TrainCommand::BcPpo(a) => run_bc_ppo(a),
         TrainCommand::Gail(a) => run_gail(a),

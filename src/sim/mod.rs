@@ -1,7 +1,7 @@
-//! The simulator: a rapier3d scene of the UR5 + Adapt Hand built from the
-//! URDF (a kinematic arm, a multibody per finger), the lift and
-//! pick-and-place tasks, and the environment API that
-//! teleop, the expert and the trainers drive.
+//! The simulator: rapier3d scenes of the UR5 + Adapt Hand and the Franka
+//! Panda (with its gripper or the Adapt Hand) built from their URDFs (a
+//! kinematic arm, a multibody per finger), the tasks, and the environment
+//! API that teleop, the expert and the trainers drive.
 
 mod env;
 pub mod failure;
@@ -11,10 +11,15 @@ pub mod task;
 mod vec_env;
 pub mod watch;
 
-pub use env::{Env, Observation, Step, StepInfo, OBS_KEYS, SOLVER_ITERATIONS, STATE_LAYOUT};
+pub use env::{
+    Env, Observation, Step, StepInfo, FRANKA_LIFT_OBS_KEYS, FRANKA_REACH_OBS_KEYS, OBS_KEYS,
+    SOLVER_ITERATIONS,
+};
 pub use failure::FailureMode;
 pub use robot::SERVO_SPEED_LIMIT;
-pub use task::{RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ, MAX_JOINT_SPEED};
+pub use task::{
+    ReachSpec, RewardKind, TaskKind, TaskSpec, CONTROL_DT, CONTROL_RATE_HZ, MAX_JOINT_SPEED,
+};
 pub use vec_env::{par_episodes, VecEnv};
 
 /// Revision of the simulator's dynamics model, recorded in every dataset's
@@ -37,7 +42,7 @@ pub fn warn_other_revision(what: &str, revision: Option<u32>) {
     }
 }
 
-/// The robot description shipped in the binary.
+/// The UR5 + Adapt Hand's description shipped in the binary.
 pub const URDF: &str = include_str!("../../assets/ur5_adapt_hand.urdf");
 
 /// What can go wrong in the simulator.
@@ -47,8 +52,15 @@ pub enum SimError {
     #[error("robot model: {0}")]
     Urdf(String),
     /// An action of the wrong length.
-    #[error("action has {0} values, expected 21 (6 arm + 15 hand joint targets)")]
-    ActionLength(usize),
+    #[error(
+        "action has {got} values, expected {expected} (the robot's arm then hand joint targets)"
+    )]
+    ActionLength {
+        /// Values given.
+        got: usize,
+        /// The robot's action width.
+        expected: usize,
+    },
     /// An action with NaN or infinity in it.
     #[error("action value {index} is {value}: actions must be finite joint targets in radians")]
     NonFiniteAction {
@@ -70,6 +82,11 @@ pub enum SimError {
         what: String,
     },
     /// An observation key that does not exist.
-    #[error("unknown observation key {0:?} (known: arm_joint_pos, arm_joint_vel, hand_joint_pos, eef_pose, object_pos, prev_action, object_in_eef)")]
-    UnknownKey(String),
+    #[error("unknown observation key {key:?} (this task observes: {known})")]
+    UnknownKey {
+        /// The key asked for.
+        key: String,
+        /// The task's keys, comma-separated.
+        known: String,
+    },
 }

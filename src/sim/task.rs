@@ -1,15 +1,21 @@
-//! The tasks: lift and pick-and-place (scene geometry, cube randomisation)
-//! and the hand-configuration task of the thesis' Wd-GAIL (section 4.4.1),
-//! with their success definitions and reward functions.
+//! The tasks: the UR5 + Adapt Hand's lift and pick-and-place (scene
+//! geometry, cube randomisation), the hand-configuration task of the
+//! thesis' Wd-GAIL (section 4.4.1), and the Franka Panda's lift with its
+//! gripper and reach with hand pose (sections 3.2.2, 3.2.3), with their
+//! success definitions and reward functions.
 //!
-//! World frame = UR5 `base_link`, z up. Geometry follows DESIGN.md and the
-//! thesis (sections 3.2.2, 3.3.4, 4.4.1, 4.4.2).
+//! World frame = the robot's base link, z up. Geometry follows DESIGN.md and
+//! the thesis (sections 3.2.2, 3.2.3, 3.3.4, 4.1.1, 4.4.1, 4.4.2).
 
 use std::ops::Range;
 
-use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF, HAND_DOF};
+use std::f32::consts::{FRAC_PI_2, PI};
+
+use dexbridge_robot::joints::{
+    RobotTable, FRANKA, FRANKA_ADAPT_HAND, HAND_DOF, PANDA_READY, UR5_ADAPT_HAND,
+};
 use rand::Rng;
-use rapier3d::math::Vector;
+use rapier3d::math::{Rotation, Vector};
 use serde::{Deserialize, Serialize};
 
 /// Side of the cube (m).
@@ -45,6 +51,14 @@ pub enum TaskKind {
     /// [`HAND_POSE_TARGET`] and hold it to the end of the episode; the arm
     /// holds its home pose and there is no object.
     HandPose,
+    /// Franka Lift (thesis section 3.2.2): the Panda with the Franka Hand
+    /// lifts the cube from the table towards a sampled goal; success = the
+    /// cube more than 4 cm above its rest height for 0.5 s.
+    FrankaLift,
+    /// Franka Reach with Hand Pose (thesis section 3.2.3): the Panda with
+    /// the Adapt Hand brings its flange to a sampled pose and touches the
+    /// thumb tip to the index tip, and holds both to the end of the episode.
+    FrankaReachPose,
 }
 
 impl TaskKind {
@@ -54,6 +68,17 @@ impl TaskKind {
             TaskKind::Lift => "lift",
             TaskKind::PickPlace => "pick-place",
             TaskKind::HandPose => "hand-pose",
+            TaskKind::FrankaLift => "franka-lift",
+            TaskKind::FrankaReachPose => "franka-reach-pose",
+        }
+    }
+
+    /// The robot the task runs on.
+    pub fn robot(self) -> &'static RobotTable {
+        match self {
+            TaskKind::Lift | TaskKind::PickPlace | TaskKind::HandPose => &UR5_ADAPT_HAND,
+            TaskKind::FrankaLift => &FRANKA,
+            TaskKind::FrankaReachPose => &FRANKA_ADAPT_HAND,
         }
     }
 
@@ -61,25 +86,33 @@ impl TaskKind {
     /// closeness, the thesis trained it from demos alone).
     pub fn default_reward(self) -> RewardKind {
         match self {
-            TaskKind::Lift => RewardKind::Dense,
+            TaskKind::Lift | TaskKind::FrankaLift => RewardKind::Dense,
             TaskKind::PickPlace => RewardKind::DistanceThenSuccess,
             TaskKind::HandPose => RewardKind::PoseCloseness,
+            TaskKind::FrankaReachPose => RewardKind::ReachPinch,
         }
     }
 
-    /// Whether the scene has the cube and its boxes (not hand-pose).
+    /// Whether the scene has the cube (and its boxes): not the two pose tasks.
     pub fn has_object(self) -> bool {
-        !matches!(self, TaskKind::HandPose)
+        !matches!(self, TaskKind::HandPose | TaskKind::FrankaReachPose)
     }
 
-    /// The entries of the 21-value action this task commands: all of them,
+    /// The entries of the robot's action this task commands: all of them,
     /// or hand-pose's 15 hand and wrist joints (the arm holds its home pose
     /// whatever the action says).
     pub fn commanded(self) -> Range<usize> {
+        let robot = self.robot();
         match self {
-            TaskKind::Lift | TaskKind::PickPlace => 0..ACTION_DIM,
-            TaskKind::HandPose => ARM_DOF..ACTION_DIM,
+            TaskKind::HandPose => robot.arm_dof()..robot.action_dim(),
+            _ => 0..robot.action_dim(),
         }
+    }
+
+    /// Whether success is judged on the episode's last step (a pose reached
+    /// and held to the end) rather than the first step it holds.
+    pub fn judged_at_end(self) -> bool {
+        matches!(self, TaskKind::HandPose | TaskKind::FrankaReachPose)
     }
 }
 
@@ -114,6 +147,11 @@ pub enum RewardKind {
     /// Hand-pose: `1 - tanh(e / 0.2)` of the largest hand joint error `e`
     /// (rad) from the target configuration, 10 on success.
     PoseCloseness,
+    /// Reach with hand pose (thesis equation 3.18): 1 for being alive, minus
+    /// the flange's position error (m) and orientation error (rad), minus 3
+    /// times the thumb-index tip distance (m), 10 while that distance is
+    /// within the pinch tolerance, minus 0.001 times the squared joint speeds.
+    ReachPinch,
 }
 
 /// Geometry and limits of a task.
@@ -137,7 +175,7 @@ pub struct TaskSpec {
     /// Target area of pick-and-place: x range then y range (m).
     pub target_xy: [[f32; 2]; 2],
     /// Joint configuration at the start of every episode (rad).
-    pub home: [f32; ACTION_DIM],
+    pub home: Vec<f32>,
     /// A commanded joint moving faster than this (rad/s) ends the episode
     /// as diverged ([`MAX_JOINT_SPEED`] unless set).
     #[serde(default = "default_max_joint_speed")]
@@ -155,6 +193,50 @@ pub struct TaskSpec {
     /// the cube tasks, 0.1 on hand-pose).
     #[serde(default)]
     pub start_jitter: f32,
+    /// Franka lift: the box the cube's goal is sampled from, x, y and z
+    /// ranges (m); all zero on the other tasks.
+    #[serde(default)]
+    pub goal_range: [[f32; 2]; 3],
+    /// Franka reach with hand pose: the target sampling and success tolerances.
+    #[serde(default)]
+    pub reach: ReachSpec,
+}
+
+/// The target poses and tolerances of the reach-with-hand-pose task
+/// (thesis sections 3.2.3, 4.1.1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReachSpec {
+    /// Inner and outer radius of the cylinder targets are sampled in (m).
+    pub radius: [f32; 2],
+    /// Height range of the targets (m).
+    pub height: [f32; 2],
+    /// Half-range of the targets' azimuth about the base's z axis from +x (rad, 90 deg).
+    pub azimuth: f32,
+    /// Half-range of the targets' roll and pitch about the downward flange (rad, 20 deg).
+    pub tilt: f32,
+    /// Half-range of the targets' yaw (rad, 90 deg).
+    pub yaw: f32,
+    /// Flange position error that counts as reached (m).
+    pub position_tolerance: f32,
+    /// Flange orientation error that counts as reached (rad).
+    pub rotation_tolerance: f32,
+    /// Thumb-index tip distance that counts as a pinch (m).
+    pub pinch_tolerance: f32,
+}
+
+impl Default for ReachSpec {
+    fn default() -> Self {
+        ReachSpec {
+            radius: [0.2, 0.6],
+            height: [0.3, 0.6],
+            azimuth: FRAC_PI_2,
+            tilt: 20f32.to_radians(),
+            yaw: FRAC_PI_2,
+            position_tolerance: 0.01,
+            rotation_tolerance: 0.15,
+            pinch_tolerance: 0.005,
+        }
+    }
 }
 
 fn default_pose_target() -> [f32; HAND_DOF] {
@@ -172,54 +254,74 @@ fn default_max_joint_speed() -> f32 {
 impl TaskSpec {
     /// The task with the thesis' geometry and defaults.
     pub fn new(kind: TaskKind) -> Self {
+        let robot = kind.robot();
+        let base = TaskSpec {
+            kind,
+            boxes: vec![],
+            spawn_half_range: 0.0,
+            max_steps: 400,
+            reward: kind.default_reward(),
+            lift_height: 0.04,
+            hold_steps: 50,
+            target_xy: [[0.0; 2]; 2],
+            home: vec![0.0; robot.action_dim()],
+            max_joint_speed: MAX_JOINT_SPEED,
+            pose_target: HAND_POSE_TARGET,
+            pose_tolerance: default_pose_tolerance(),
+            start_jitter: 0.0,
+            goal_range: [[0.0; 2]; 3],
+            reach: ReachSpec::default(),
+        };
         let mut spec = match kind {
             TaskKind::Lift => TaskSpec {
-                kind,
                 boxes: vec![[0.6, 0.0, 0.125]],
                 spawn_half_range: 0.06,
-                max_steps: 400,
-                reward: kind.default_reward(),
-                lift_height: 0.04,
-                hold_steps: 50,
-                target_xy: [[0.0; 2]; 2],
-                home: [0.0; ACTION_DIM],
-                max_joint_speed: MAX_JOINT_SPEED,
-                pose_target: HAND_POSE_TARGET,
-                pose_tolerance: default_pose_tolerance(),
-                start_jitter: 0.0,
+                ..base
             },
             TaskKind::PickPlace => TaskSpec {
-                kind,
                 boxes: vec![[0.65, 0.2, 0.125], [0.65, -0.2, 0.125]],
                 spawn_half_range: 0.03,
                 max_steps: 700,
-                reward: kind.default_reward(),
-                lift_height: 0.04,
                 hold_steps: 10,
                 target_xy: [[0.525, 0.775], [-0.325, -0.075]],
-                home: [0.0; ACTION_DIM],
-                max_joint_speed: MAX_JOINT_SPEED,
-                pose_target: HAND_POSE_TARGET,
-                pose_tolerance: default_pose_tolerance(),
-                start_jitter: 0.0,
+                ..base
             },
             // 2 s (the thesis' horizon); success = in the pose for its last 0.5 s.
             TaskKind::HandPose => TaskSpec {
-                kind,
-                boxes: vec![],
-                spawn_half_range: 0.0,
                 max_steps: 200,
-                reward: kind.default_reward(),
                 lift_height: 0.0,
-                hold_steps: 50,
-                target_xy: [[0.0; 2]; 2],
-                home: [0.0; ACTION_DIM],
-                max_joint_speed: MAX_JOINT_SPEED,
-                pose_target: HAND_POSE_TARGET,
-                pose_tolerance: default_pose_tolerance(),
                 start_jitter: 0.1,
+                ..base
+            },
+            // The table is a box whose top is the robot's base plane; the
+            // cube starts in a 6 cm square (thesis section 4.2.1), its goal
+            // in Isaac Lab's lift command ranges; 5 s episodes.
+            TaskKind::FrankaLift => TaskSpec {
+                boxes: vec![[0.5, 0.0, -BOX_SIDE / 2.0]],
+                spawn_half_range: 0.03,
+                max_steps: 500,
+                goal_range: [[0.4, 0.6], [-0.25, 0.25], [0.25, 0.5]],
+                ..base
+            },
+            // 3 s (the thesis' 300 steps); success = reached and pinched for its last 0.5 s.
+            TaskKind::FrankaReachPose => TaskSpec {
+                max_steps: 300,
+                lift_height: 0.0,
+                ..base
             },
         };
+        if kind.robot().name != UR5_ADAPT_HAND.name {
+            // The Panda starts at its ready pose, gripper or hand open.
+            for (h, q) in spec.home.iter_mut().zip(PANDA_READY) {
+                *h = q as f32;
+            }
+            if kind == TaskKind::FrankaLift {
+                if let Some(g) = spec.home.last_mut() {
+                    *g = dexbridge_robot::joints::PANDA_FINGER_TRAVEL.1 as f32;
+                }
+            }
+            return spec;
+        }
         // The home pose is reachable by construction (checked in tests); a
         // failed IK would leave the all-zero configuration. Hand-pose holds
         // the arm where lift starts, the hand in the air before its box.
@@ -233,7 +335,7 @@ impl TaskSpec {
             (c[2] + BOX_SIDE / 2.0 + CUBE_SIDE / 2.0) as f64,
         ];
         if let Ok(home) = super::home::home_configuration(cube) {
-            spec.home = home;
+            spec.home = home.to_vec();
         }
         spec
     }
@@ -267,7 +369,49 @@ impl TaskSpec {
                 let b = self.boxes[1];
                 Vector::new(b[0], b[1], self.rest_height())
             }
-            TaskKind::HandPose => cube_start,
+            TaskKind::HandPose | TaskKind::FrankaLift | TaskKind::FrankaReachPose => cube_start,
+        }
+    }
+
+    /// Samples the episode's goal after the cube was placed at `cube_start`:
+    /// franka lift's cube goal in [`TaskSpec::goal_range`], franka reach's
+    /// flange target pose in [`TaskSpec::reach`]'s cylinder (orientation:
+    /// the flange pointing down, tilted by roll and pitch, turned by yaw);
+    /// the other tasks' fixed [`TaskSpec::goal`] with no rotation, drawing
+    /// nothing from `rng`.
+    pub fn sample_goal(&self, rng: &mut impl Rng, cube_start: Vector) -> (Vector, Rotation) {
+        let mut uniform = |r: [f32; 2]| {
+            if r[1] > r[0] {
+                rng.random_range(r[0]..=r[1])
+            } else {
+                r[0]
+            }
+        };
+        match self.kind {
+            TaskKind::FrankaLift => {
+                let [x, y, z] = self.goal_range;
+                (
+                    Vector::new(uniform(x), uniform(y), uniform(z)),
+                    Rotation::IDENTITY,
+                )
+            }
+            TaskKind::FrankaReachPose => {
+                let c = &self.reach;
+                let [ri, ro] = c.radius;
+                let s = uniform([0.0, 1.0]);
+                let r = (ri * ri + s * (ro * ro - ri * ri)).sqrt();
+                let theta = uniform([-c.azimuth, c.azimuth]);
+                let z = uniform(c.height);
+                let roll = uniform([-c.tilt, c.tilt]);
+                let pitch = uniform([-c.tilt, c.tilt]);
+                let yaw = uniform([-c.yaw, c.yaw]);
+                let rot = Rotation::from_rotation_z(yaw)
+                    * Rotation::from_rotation_x(PI)
+                    * Rotation::from_rotation_x(roll)
+                    * Rotation::from_rotation_y(pitch);
+                (Vector::new(r * theta.cos(), r * theta.sin(), z), rot)
+            }
+            _ => (self.goal(cube_start), Rotation::IDENTITY),
         }
     }
 
@@ -302,8 +446,25 @@ pub struct Progress {
     pub fell: bool,
     /// Pick-and-place: the cube was inside the target area while lifted.
     pub reached_target: bool,
-    /// Hand-pose: every hand joint is within the tolerance of the target now.
+    /// Hand-pose: every hand joint is within the tolerance of the target
+    /// now; reach with hand pose: the flange is at its target and the hand pinches.
     pub in_pose: bool,
+    /// Reach with hand pose: the thumb and index tips are within the pinch tolerance.
+    pub pinched: bool,
+}
+
+/// What the success tracker and the reward measure after a step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Measured {
+    /// Cube centre (the origin without a cube).
+    pub cube: Vector,
+    /// Cube speed (m/s).
+    pub cube_speed: f32,
+    /// Hand-pose: the hand's [`TaskSpec::pose_error`] (rad).
+    pub pose_error: f32,
+    /// Reach with hand pose: the flange's position error (m) and
+    /// orientation error (rad) from the target, and the thumb-index tip distance (m).
+    pub reach: [f32; 3],
 }
 
 /// Tracks success over an episode.
@@ -331,20 +492,21 @@ impl SuccessTracker {
         }
     }
 
-    /// Updates with the state after a step: the cube's centre and speed
-    /// (cube tasks) or the hand's [`TaskSpec::pose_error`] (hand-pose).
-    pub fn update(
-        &mut self,
-        spec: &TaskSpec,
-        cube: Vector,
-        cube_speed: f32,
-        pose_error: f32,
-    ) -> Progress {
+    /// Updates with what was measured after a step.
+    pub fn update(&mut self, spec: &TaskSpec, m: &Measured) -> Progress {
         let p = &mut self.progress;
+        let cube = m.cube;
         self.steps += 1;
-        if spec.kind == TaskKind::HandPose {
+        if spec.kind.judged_at_end() {
+            if spec.kind == TaskKind::HandPose {
+                p.in_pose = m.pose_error <= spec.pose_tolerance;
+            } else {
+                let c = &spec.reach;
+                let [pos, rot, pinch] = m.reach;
+                p.pinched = pinch <= c.pinch_tolerance;
+                p.in_pose = pos <= c.position_tolerance && rot <= c.rotation_tolerance && p.pinched;
+            }
             // Reach and hold: judged on the episode's last step.
-            p.in_pose = pose_error <= spec.pose_tolerance;
             self.streak = if p.in_pose { self.streak + 1 } else { 0 };
             p.success = self.steps >= spec.max_steps && self.streak >= self.hold_steps;
             return *p;
@@ -353,7 +515,7 @@ impl SuccessTracker {
         p.ever_lifted |= p.lifted;
         p.fell = cube.z < self.rest_height - CUBE_SIDE;
         match spec.kind {
-            TaskKind::Lift => {
+            TaskKind::Lift | TaskKind::FrankaLift => {
                 self.streak = if p.lifted { self.streak + 1 } else { 0 };
                 p.dropped = p.ever_lifted && !p.lifted;
                 p.success = self.streak >= self.hold_steps;
@@ -361,7 +523,7 @@ impl SuccessTracker {
             TaskKind::PickPlace => {
                 let inside = spec.in_target_area(cube);
                 p.reached_target |= inside && p.lifted;
-                let resting = (cube.z - self.rest_height).abs() < 0.01 && cube_speed < 0.05;
+                let resting = (cube.z - self.rest_height).abs() < 0.01 && m.cube_speed < 0.05;
                 // Dropped in transport: back at rest height outside the target.
                 p.dropped = p.ever_lifted && !p.lifted && !inside;
                 self.streak = if inside && resting {
@@ -371,7 +533,7 @@ impl SuccessTracker {
                 };
                 p.success = self.streak >= self.hold_steps;
             }
-            TaskKind::HandPose => {}
+            TaskKind::HandPose | TaskKind::FrankaReachPose => {}
         }
         *p
     }
@@ -380,7 +542,8 @@ impl SuccessTracker {
 /// Inputs of a reward evaluation.
 #[derive(Debug, Clone, Copy)]
 pub struct RewardInputs<'a> {
-    /// Grasp centre of the hand (between thumb and fingers), world frame.
+    /// Grasp centre of the hand (between thumb and fingers, or the
+    /// gripper's tool centre point), world frame.
     pub grasp_point: Vector,
     /// Cube centre.
     pub cube: Vector,
@@ -390,14 +553,14 @@ pub struct RewardInputs<'a> {
     pub action: &'a [f32],
     /// Previous action.
     pub prev_action: &'a [f32],
-    /// Joint velocities of the 21 action joints.
+    /// Joint velocities of the action joints.
     pub joint_vel: &'a [f32],
     /// Success tracking after the step.
     pub progress: Progress,
     /// Environment steps taken since the environment was made (curriculum clock).
     pub curriculum_step: u64,
-    /// Hand-pose: the hand's [`TaskSpec::pose_error`] after the step (rad).
-    pub pose_error: f32,
+    /// What was measured after the step.
+    pub measured: Measured,
 }
 
 /// Curriculum of the penalty weights: 1e-4 rising linearly to 1e-1 over 10,000 steps.
@@ -450,8 +613,17 @@ pub fn reward(kind: RewardKind, r: &RewardInputs<'_>) -> f32 {
             if r.progress.success {
                 10.0
             } else {
-                closeness(r.pose_error, 0.2)
+                closeness(r.measured.pose_error, 0.2)
             }
+        }
+        RewardKind::ReachPinch => {
+            // The thesis' termination penalty (-10) has nothing to punish
+            // here: actions are clamped to the joint limits and speeds
+            // saturate, so no episode leaves its bounds.
+            let [pos, rot, pinch] = r.measured.reach;
+            let vel: f32 = r.joint_vel.iter().map(|v| v * v).sum();
+            let pinched = f32::from(u8::from(r.progress.pinched));
+            1.0 - pos - rot - 3.0 * pinch + 10.0 * pinched - 1e-3 * vel
         }
     }
 }
@@ -459,6 +631,21 @@ pub fn reward(kind: RewardKind, r: &RewardInputs<'_>) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
+
+    fn at(cube: Vector) -> Measured {
+        Measured {
+            cube,
+            ..Measured::default()
+        }
+    }
+
+    fn posed(pose_error: f32) -> Measured {
+        Measured {
+            pose_error,
+            ..Measured::default()
+        }
+    }
 
     #[test]
     fn penalty_curriculum_runs_from_1e4_to_1e1() {
@@ -483,7 +670,7 @@ mod tests {
             joint_vel: &[0.0; 21],
             progress,
             curriculum_step: 0,
-            pose_error: 0.0,
+            measured: Measured::default(),
         }
     }
 
@@ -555,7 +742,7 @@ mod tests {
         let mut t = SuccessTracker::new(&spec);
         let up = Vector::new(0.6, 0.0, spec.rest_height() + 0.05);
         for i in 0..spec.hold_steps {
-            let p = t.update(&spec, up, 0.0, 0.0);
+            let p = t.update(&spec, &at(up));
             assert_eq!(p.success, i + 1 == spec.hold_steps, "step {i}");
         }
     }
@@ -566,12 +753,12 @@ mod tests {
         let mut t = SuccessTracker::new(&spec);
         let held = Vector::new(0.65, -0.2, spec.rest_height() + 0.1);
         for _ in 0..20 {
-            assert!(!t.update(&spec, held, 0.0, 0.0).success);
+            assert!(!t.update(&spec, &at(held)).success);
         }
         let placed = Vector::new(0.65, -0.2, spec.rest_height());
         let mut ok = false;
         for _ in 0..spec.hold_steps {
-            ok = t.update(&spec, placed, 0.0, 0.0).success;
+            ok = t.update(&spec, &at(placed)).success;
         }
         assert!(ok);
     }
@@ -590,7 +777,7 @@ mod tests {
         let mut t = SuccessTracker::new(&spec);
         // In the pose from the start: not a success before the last step.
         for i in 0..spec.max_steps {
-            let p = t.update(&spec, Vector::ZERO, 0.0, near);
+            let p = t.update(&spec, &posed(near));
             assert_eq!(p.success, i + 1 == spec.max_steps, "step {i}");
             assert!(p.in_pose && !p.lifted && !p.fell);
         }
@@ -602,12 +789,155 @@ mod tests {
             } else {
                 near
             };
-            assert!(!t.update(&spec, Vector::ZERO, 0.0, e).success, "step {i}");
+            assert!(!t.update(&spec, &posed(e)).success, "step {i}");
         }
         // The home arm is lift's, the hand open.
         assert_eq!(
             spec.home[..ARM_DOF],
             TaskSpec::new(TaskKind::Lift).home[..ARM_DOF]
         );
+    }
+
+    #[test]
+    fn franka_tasks_run_on_the_panda_with_the_thesis_widths() {
+        let lift = TaskSpec::new(TaskKind::FrankaLift);
+        assert_eq!(lift.kind.robot().name, "franka");
+        assert_eq!((lift.home.len(), lift.kind.commanded()), (8, 0..8));
+        assert!(lift.kind.has_object() && !lift.kind.judged_at_end());
+        assert_eq!(lift.home[7], 0.04, "the gripper starts open");
+        // The table's top is the base plane: the cube rests on it.
+        assert!((lift.rest_height() - CUBE_SIDE / 2.0).abs() < 1e-6);
+        let reach = TaskSpec::new(TaskKind::FrankaReachPose);
+        assert_eq!(reach.kind.robot().name, "franka-adapt-hand");
+        assert_eq!((reach.home.len(), reach.kind.commanded()), (22, 0..22));
+        assert!(!reach.kind.has_object() && reach.kind.judged_at_end());
+        for spec in [&lift, &reach] {
+            for (h, q) in spec.home.iter().zip(PANDA_READY) {
+                assert_eq!(*h, q as f32);
+            }
+        }
+    }
+
+    #[test]
+    fn franka_goals_are_sampled_in_the_thesis_ranges() {
+        use rand::SeedableRng;
+        let lift = TaskSpec::new(TaskKind::FrankaLift);
+        let reach = TaskSpec::new(TaskKind::FrankaReachPose);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (mut yaws_low, mut yaws_high) = (false, false);
+        for _ in 0..2000 {
+            let cube = lift.sample_cube(&mut rng);
+            assert!(
+                (cube.x - 0.5).abs() <= 0.03 && cube.y.abs() <= 0.03,
+                "{cube:?}"
+            );
+            let (g, rot) = lift.sample_goal(&mut rng, cube);
+            assert!((0.4..=0.6).contains(&g.x) && (-0.25..=0.25).contains(&g.y));
+            assert!((0.25..=0.5).contains(&g.z) && rot == Rotation::IDENTITY);
+            let (p, rot) = reach.sample_goal(&mut rng, Vector::ZERO);
+            let r = (p.x * p.x + p.y * p.y).sqrt();
+            assert!(
+                (0.2 - 1e-5..=0.6 + 1e-5).contains(&r) && p.x >= -1e-6,
+                "{p:?}"
+            );
+            assert!((0.3..=0.6).contains(&p.z));
+            // The flange's z axis points down, within the tilt of the vertical.
+            let z = rot * Vector::Z;
+            let tilt = (-z.z).clamp(-1.0, 1.0).acos();
+            assert!(tilt <= 2f32.sqrt() * reach.reach.tilt + 1e-4, "tilt {tilt}");
+            let x = rot * Vector::X;
+            let yaw = x.y.atan2(x.x);
+            yaws_low |= yaw < -1.0;
+            yaws_high |= yaw > 1.0;
+        }
+        assert!(yaws_low && yaws_high, "yaw spans its range");
+        // The UR5 tasks draw nothing for their goal.
+        let spec = TaskSpec::new(TaskKind::Lift);
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let b = a.clone();
+        let c = Vector::new(0.6, 0.0, spec.rest_height());
+        assert_eq!(
+            spec.sample_goal(&mut a, c).0,
+            c + Vector::new(0.0, 0.0, 0.1)
+        );
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn franka_successes_follow_section_4_1_1() {
+        // Lift: the cube above 4 cm for 50 steps.
+        let spec = TaskSpec::new(TaskKind::FrankaLift);
+        let mut t = SuccessTracker::new(&spec);
+        let up = Vector::new(0.5, 0.0, spec.rest_height() + 0.041);
+        for i in 0..spec.hold_steps {
+            assert_eq!(t.update(&spec, &at(up)).success, i + 1 == spec.hold_steps);
+        }
+        // Reach: 1 cm, 0.15 rad, 5 mm, held for the last hold_steps steps.
+        let mut spec = TaskSpec::new(TaskKind::FrankaReachPose);
+        spec.max_steps = 60;
+        let good = Measured {
+            reach: [0.009, 0.14, 0.004],
+            ..Measured::default()
+        };
+        for bad in [
+            [0.011, 0.1, 0.001],
+            [0.005, 0.16, 0.001],
+            [0.005, 0.1, 0.006],
+        ] {
+            let mut t = SuccessTracker::new(&spec);
+            let m = Measured {
+                reach: bad,
+                ..Measured::default()
+            };
+            for _ in 0..spec.max_steps {
+                assert!(!t.update(&spec, &m).success, "{bad:?}");
+            }
+        }
+        let mut t = SuccessTracker::new(&spec);
+        for i in 0..spec.max_steps {
+            let p = t.update(&spec, &good);
+            assert!(p.in_pose && p.pinched);
+            assert_eq!(p.success, i + 1 == spec.max_steps, "step {i}");
+        }
+    }
+
+    #[test]
+    fn reach_pinch_reward_has_the_thesis_terms() {
+        let input = |m: Measured, progress: Progress, joint_vel: &'static [f32]| {
+            let r = RewardInputs {
+                grasp_point: Vector::ZERO,
+                cube: Vector::ZERO,
+                goal: Vector::ZERO,
+                action: &[],
+                prev_action: &[],
+                joint_vel,
+                progress,
+                curriculum_step: 0,
+                measured: m,
+            };
+            reward(RewardKind::ReachPinch, &r)
+        };
+        static ZERO: [f32; 22] = [0.0; 22];
+        static VEL: [f32; 22] = {
+            let mut v = [0.0; 22];
+            v[3] = 2.0;
+            v
+        };
+        let m = Measured {
+            reach: [0.2, 0.3, 0.05],
+            ..Measured::default()
+        };
+        // 1 - 0.2 - 0.3 - 3 * 0.05 = 0.35.
+        let r = input(m, Progress::default(), &ZERO);
+        assert!((r - 0.35).abs() < 1e-6, "{r}");
+        let pinched = Progress {
+            pinched: true,
+            ..Progress::default()
+        };
+        let r2 = input(m, pinched, &ZERO);
+        assert!((r2 - 10.35).abs() < 1e-5, "{r2}");
+        // 0.001 * 2^2 off for a joint moving at 2 rad/s.
+        let r3 = input(m, Progress::default(), &VEL);
+        assert!((r - r3 - 0.004).abs() < 1e-6, "{r3}");
     }
 }

@@ -5,7 +5,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use super::{Env, SimError, Step, TaskSpec, URDF};
+use super::{Env, SimError, Step, TaskSpec};
 
 /// Runs `f(env, i)` for every `i` in `indices` on `pool`, each worker thread
 /// building one environment for `spec` and reusing it; results come back in
@@ -24,7 +24,7 @@ where
         indices
             .into_par_iter()
             .map_init(
-                || Env::new(spec.clone(), URDF),
+                || Env::new(spec.clone()),
                 |env, i| match env {
                     Ok(env) => f(env, i),
                     Err(e) => Err(E::from(e.clone())),

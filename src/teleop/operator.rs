@@ -30,7 +30,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::expert::ScriptedExpert;
-use crate::sim::{Observation, TaskSpec, CONTROL_DT};
+use crate::sim::{Observation, TaskSpec, CONTROL_DT, OBS_KEYS};
 
 /// When the operator's hand is back at its rest pose after a reset (s).
 pub const RETURN_S: f64 = 0.15;
@@ -164,7 +164,7 @@ impl VirtualOperator {
     }
 
     fn start(&mut self, step: &StepMsg) {
-        let Some(obs) = Observation::from_flat_all(step.obs()) else {
+        let Some(obs) = Observation::from_flat(&OBS_KEYS, step.obs()) else {
             tracing::warn!(
                 "virtual operator: reset message with {} observation values",
                 step.obs_len
@@ -172,7 +172,7 @@ impl VirtualOperator {
             return;
         };
         let arm: [f64; ARM_DOF] = std::array::from_fn(|i| obs.arm_joint_pos[i] as f64);
-        let targets = obs.joint_positions();
+        let targets = super::stages::ur5_targets(&obs.joint_positions());
         let rng = &mut self.rng;
         let mut jitter = |r: f64| rng.random_range(-r..=r);
         let rest = Isometry3::from_parts(

@@ -13,8 +13,6 @@ use super::config::Residual;
 use super::error::{Result, TrainError};
 use super::model::{ActorCritic, Arch};
 use super::nn::{Activation, ObsNorm};
-use crate::sim::OBS_KEYS;
-use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF, HAND_DOF};
 
 /// The action layout a policy's normalised outputs map onto.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,12 +26,10 @@ pub struct ActionSpec {
 }
 
 impl ActionSpec {
-    /// The simulator's 21 action joints and limits.
-    pub fn from_limits(limits: &[[f32; 2]]) -> Self {
+    /// `robot`'s action joints with the simulator's `limits` of them.
+    pub fn from_limits(robot: &dexbridge_robot::joints::RobotTable, limits: &[[f32; 2]]) -> Self {
         ActionSpec {
-            names: dexbridge_robot::joints::action_joints()
-                .map(String::from)
-                .collect(),
+            names: robot.action_joints().map(String::from).collect(),
             lower: limits.iter().map(|l| l[0]).collect(),
             upper: limits.iter().map(|l| l[1]).collect(),
         }
@@ -208,14 +204,22 @@ pub struct ResidualBase {
 }
 
 impl ResidualBase {
-    /// The base of `kind` for observations concatenated from `obs_keys` and
-    /// actions with joint `limits`; `None` for absolute actions. An error
-    /// when the keys lack what the base needs.
-    pub fn new(kind: Residual, obs_keys: &[String], limits: &[[f32; 2]]) -> Result<Option<Self>> {
+    /// The base of `kind` for observations concatenated from `obs_keys` (of
+    /// a task whose keys have the sizes `key_sizes`, see
+    /// [`crate::sim::TaskKind::obs_keys`]) and actions with joint `limits`;
+    /// `None` for absolute actions. An error when the keys lack what the
+    /// base needs.
+    pub fn new(
+        kind: Residual,
+        key_sizes: &[(&str, usize)],
+        obs_keys: &[String],
+        limits: &[[f32; 2]],
+    ) -> Result<Option<Self>> {
+        let size_of = |key: &str| key_sizes.iter().find(|(k, _)| *k == key).map(|(_, n)| *n);
         let offset_of = |key: &str| -> Option<usize> {
             let mut at = 0;
             for k in obs_keys {
-                let (_, n) = OBS_KEYS.iter().find(|(name, _)| name == k)?;
+                let n = size_of(k)?;
                 if k == key {
                     return Some(at);
                 }
@@ -235,14 +239,20 @@ impl ResidualBase {
                     .ok_or_else(|| missing("s arm_joint_pos and hand_joint_pos"))?;
                 let hand = offset_of("hand_joint_pos")
                     .ok_or_else(|| missing("s arm_joint_pos and hand_joint_pos"))?;
-                (0..ARM_DOF)
+                let (na, nh) = (
+                    size_of("arm_joint_pos").unwrap_or(0),
+                    size_of("hand_joint_pos").unwrap_or(0),
+                );
+                (0..na)
                     .map(|i| arm + i)
-                    .chain((0..HAND_DOF).map(|i| hand + i))
+                    .chain((0..nh).map(|i| hand + i))
                     .collect()
             }
             Residual::PrevAction => {
                 let p = offset_of("prev_action").ok_or_else(|| missing(" prev_action"))?;
-                (0..ACTION_DIM).map(|i| p + i).collect()
+                (0..size_of("prev_action").unwrap_or(0))
+                    .map(|i| p + i)
+                    .collect()
             }
         };
         if obs_index.len() != limits.len() {
@@ -530,8 +540,10 @@ impl ActionTransform {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::OBS_KEYS;
     use crate::train::nn;
     use candle_core::Device;
+    use dexbridge_robot::joints::ACTION_DIM;
 
     #[test]
     fn folding_the_residual_base_is_exact_and_invertible() {
@@ -540,14 +552,14 @@ mod tests {
             .map(|s| s.to_string())
             .collect();
         let limits: Vec<[f32; 2]> = (0..ACTION_DIM).map(|i| [-1.0 - i as f32, 2.0]).collect();
-        let base = ResidualBase::new(Residual::JointPos, &keys, &limits)
+        let base = ResidualBase::new(Residual::JointPos, &OBS_KEYS, &keys, &limits)
             .unwrap()
             .unwrap();
         assert_eq!(
             base.obs_index[0], 3,
             "arm joints follow the cube's 3 values"
         );
-        assert!(ResidualBase::new(Residual::PrevAction, &keys, &limits).is_err());
+        assert!(ResidualBase::new(Residual::PrevAction, &OBS_KEYS, &keys, &limits).is_err());
         let od = 3 + ACTION_DIM;
         let mut rng = nn::rng(2);
         let rows = nn::randn(&mut rng, 4 * od);

@@ -24,7 +24,7 @@ use super::model::{ActorCritic, Arch};
 use super::nn::{self, GaussianPolicy, ObsNorm};
 use super::optim::AdamW;
 use super::run::{self, Evaluation, RunSettings, StopFlag, Trainer};
-use crate::sim::{Env, TaskSpec, URDF};
+use crate::sim::{Env, TaskSpec};
 
 /// Everything a BC run needs.
 pub struct BcRun {
@@ -177,7 +177,7 @@ pub fn env_actions(
 
 /// The observation width a task gives for `keys` and its action width.
 pub fn task_dims(spec: &TaskSpec, keys: &[String]) -> Result<(usize, Vec<[f32; 2]>)> {
-    let mut env = Env::new(spec.clone(), URDF)?;
+    let mut env = Env::new(spec.clone())?;
     let o = env.reset(0)?;
     Ok((o.flat(keys)?.len(), env.action_limits().to_vec()))
 }
@@ -407,7 +407,8 @@ pub fn train_bc(run: BcRun, progress: Progress<'_>) -> Result<BcSummary> {
     };
     // Residual targets: the normalised action minus its base, from the
     // observation the policy sees at that step.
-    let base = ResidualBase::new(cfg.residual, &cfg.obs_keys, &limits)?.map(|b| b.repeat(chunk));
+    let base = ResidualBase::new(cfg.residual, spec.kind.obs_keys(), &cfg.obs_keys, &limits)?
+        .map(|b| b.repeat(chunk));
     if let Some(b) = &base {
         for set in [&mut demos.train, &mut demos.valid] {
             if !set.is_empty() && set.obs_dim == obs_dim && set.act_dim == b.obs_index.len() {
@@ -457,7 +458,7 @@ pub fn train_bc(run: BcRun, progress: Progress<'_>) -> Result<BcSummary> {
         obs_keys: cfg.obs_keys.clone(),
         arch: saved_arch,
         obs_norm: norm.clone(),
-        action: ActionSpec::from_limits(&limits),
+        action: ActionSpec::from_limits(spec.kind.robot(), &limits),
         dataset: Some(demos.source.clone()),
         hyper_parameters: serde_json::to_value(&cfg).unwrap_or_default(),
         seed,

@@ -10,7 +10,6 @@ use std::process::Command;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use super::action::ActionSpec;
 use super::bc::loss_and_grads;
 use super::config::{BcConfig, BcLoss, PpoConfig};
 use super::env::SimVecEnv;
@@ -118,7 +117,7 @@ pub fn ppo_throughput(iterations: usize, threads: usize) -> Result<PpoThroughput
     };
     let spec = TaskSpec::new(TaskKind::Lift);
     let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 0, cfg.threads)?;
-    let action = ActionSpec::from_limits(env.limits());
+    let action = env.action_spec();
     let out = tempfile::tempdir().map_err(io_err(std::env::temp_dir()))?;
     let setup = format!(
         "PPO, lift, {} envs x {} steps, actor and critic {:?} {:?}, {} epochs x {} mini-batches",

@@ -159,10 +159,26 @@ impl CheckpointMeta {
                 .map_err(|e| TrainError::Config(format!("checkpoint residual setting: {e}")))?,
             None => Residual::Absolute,
         };
+        let base = match residual {
+            Residual::Absolute => None,
+            _ => {
+                // The base's columns depend on the task's observation sizes.
+                let task: crate::sim::TaskKind = serde_json::from_value(serde_json::Value::String(
+                    self.task.clone(),
+                ))
+                .map_err(|_| {
+                    TrainError::Config(format!(
+                        "checkpoint task {:?} is unknown: its residual base cannot be placed",
+                        self.task
+                    ))
+                })?;
+                ResidualBase::new(residual, task.obs_keys(), &self.obs_keys, limits)?
+                    .map(|b| b.repeat(self.chunk))
+            }
+        };
         Ok(ActionTransform {
             action_norm: self.action_norm.clone(),
-            base: ResidualBase::new(residual, &self.obs_keys, limits)?
-                .map(|b| b.repeat(self.chunk)),
+            base,
         })
     }
 }

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::error::{io_err, Result, TrainError};
 use super::model::check_hidden;
 use super::nn::{Activation, STD_EPS};
+use crate::sim::TaskKind;
 
 /// Most actions one prediction may hold (a config's or a checkpoint's
 /// `chunk`).
@@ -64,6 +65,17 @@ pub const DEFAULT_OBS_KEYS: [&str; 3] = ["arm_joint_pos", "hand_joint_pos", "obj
 /// The default observation keys as owned strings.
 pub fn default_obs_keys() -> Vec<String> {
     DEFAULT_OBS_KEYS.iter().map(|s| s.to_string()).collect()
+}
+
+/// The RL trainers' default observation keys for a task: the thesis' 24
+/// values ([`DEFAULT_OBS_KEYS`]) on the UR5 tasks, every key on the Franka
+/// tasks (section 3.2.1's 40 values with the gripper, here with the cube in
+/// the flange frame too, and its 71 with the Adapt Hand).
+pub fn task_obs_keys(kind: TaskKind) -> Vec<String> {
+    match kind.robot().name == dexbridge_robot::joints::UR5_ADAPT_HAND.name {
+        true => default_obs_keys(),
+        false => kind.obs_keys().iter().map(|(k, _)| k.to_string()).collect(),
+    }
 }
 
 /// BC's default observation (61 values): the thesis' keys plus joint
@@ -377,6 +389,45 @@ pub struct PpoConfig {
     pub anchor_coef: f64,
     /// Filter key of the expert demos. Default `train`.
     pub train_key: String,
+    /// What a normalised action of zero commands. Default
+    /// [`ActionCentre::Limits`].
+    pub action_centre: ActionCentre,
+}
+
+/// Where a normalised action of zero points; the checkpoint records the
+/// resulting ranges, so `eval` maps the policy's actions the same way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionCentre {
+    /// The middle of each joint's range: [-1, 1] spans the joint limits.
+    #[default]
+    Limits,
+    /// The task's home configuration: 0 holds home and +-1 reaches the
+    /// farther of the joint's limits (Isaac Lab's default offset), so
+    /// exploration starts around a useful pose rather than mid-range.
+    Home,
+}
+
+impl PpoConfig {
+    /// The CPU preset: fewer environments and more samples per update than
+    /// RSL-RL's GPU settings, for sample efficiency on a few cores: 32
+    /// environments x 32 steps per iteration, discount 0.99, initial action
+    /// standard deviation 0.5, no entropy bonus, learning rate 3e-4
+    /// (adaptive), actions centred on the home pose
+    /// ([`ActionCentre::Home`]). The defaults ([`PpoConfig::default`]) stay
+    /// RSL-RL's.
+    pub fn cpu() -> Self {
+        PpoConfig {
+            num_envs: 32,
+            steps_per_env: 32,
+            init_std: 0.2,
+            action_centre: ActionCentre::Home,
+            gamma: 0.99,
+            entropy_coef: 0.0,
+            lr: 3e-4,
+            ..PpoConfig::default()
+        }
+    }
 }
 
 impl Default for PpoConfig {
@@ -415,6 +466,7 @@ impl Default for PpoConfig {
             warm_start: None,
             anchor_coef: 0.0,
             train_key: "train".into(),
+            action_centre: ActionCentre::Limits,
         }
     }
 }
@@ -484,6 +536,13 @@ impl PpoConfig {
         }
         if self.bc_coef < 0.0 || !(self.bc_coef_decay > 0.0 && self.bc_coef_decay <= 1.0) {
             return bad("bc_coef must be >= 0 and bc_coef_decay in (0, 1]");
+        }
+        if self.action_centre != ActionCentre::Limits
+            && (self.warm_start.is_some() || self.bc_coef > 0.0)
+        {
+            return bad(
+                "action_centre = \"home\" is for PPO from scratch: BC's actions and demos span the joint limits",
+            );
         }
         if self.anchor_coef < 0.0 || (self.anchor_coef > 0.0 && self.warm_start.is_none()) {
             return bad("anchor_coef must be >= 0, and above 0 it needs a warm_start");

@@ -10,7 +10,7 @@ use dexbridge_datasets::Dataset;
 use serde::{Deserialize, Serialize};
 
 use super::error::{Result, TrainError};
-use crate::sim::{Env, Observation, TaskSpec, URDF};
+use crate::sim::{Env, Observation, TaskSpec};
 
 /// Flattened demonstrations: `len()` rows of `obs_dim` observations and
 /// `act_dim` normalised actions, grouped into episodes.
@@ -414,7 +414,7 @@ pub fn from_expert(
     episodes: usize,
     seed: u64,
 ) -> Result<DemoSet> {
-    let mut env = Env::new(spec.clone(), URDF)?;
+    let mut env = Env::new(spec.clone())?;
     let limits = env.action_limits().to_vec();
     let probe = env.reset(0)?;
     let obs_dim = probe.flat(obs_keys)?.len();
@@ -474,7 +474,7 @@ pub fn record_expert_dataset(
 ) -> Result<()> {
     use crate::record::{env_args, EpisodeCollector};
     use dexbridge_datasets::{Recorder, Source};
-    let mut env = Env::new(spec.clone(), URDF)?;
+    let mut env = Env::new(spec.clone())?;
     let mut rec = Recorder::create(path, env_args(&env))?;
     for i in 0..episodes {
         let s = crate::expert::episode_seed(seed, i);

@@ -7,10 +7,12 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::action::ActionSpec;
+use super::config::ActionCentre;
 use super::demos::denormalise_action;
 use super::error::Result;
 use crate::expert::episode_seed;
-use crate::sim::{Env, SimError, TaskSpec, VecEnv, URDF};
+use crate::sim::{Env, SimError, TaskSpec, VecEnv};
 
 /// What one step of all environments returned.
 #[derive(Debug, Clone, Default)]
@@ -75,7 +77,7 @@ impl SimVecEnv {
         threads: usize,
     ) -> Result<Self> {
         let envs = (0..n)
-            .map(|_| Env::new(spec.clone(), URDF))
+            .map(|_| Env::new(spec.clone()))
             .collect::<Result<Vec<_>, _>>()?;
         let mut venv = VecEnv::new(envs, threads)?;
         let limits = venv.envs()[0].action_limits().to_vec();
@@ -91,9 +93,31 @@ impl SimVecEnv {
         })
     }
 
-    /// Joint limits of the actions.
+    /// Maps normalised actions around `centre` (see [`ActionCentre`]): the
+    /// joint limits' middle as built, or the task's home configuration.
+    pub fn centred(mut self, centre: ActionCentre) -> Self {
+        if centre == ActionCentre::Home {
+            let home = &self.venv.envs()[0].spec().home;
+            for (r, h) in self.limits.iter_mut().zip(home) {
+                let [lo, hi] = *r;
+                let reach = (h - lo).max(hi - h);
+                if reach > 0.0 {
+                    *r = [h - reach, h + reach];
+                }
+            }
+        }
+        self
+    }
+
+    /// The ranges the normalised actions map to: the joint limits, or
+    /// wider ones centred on home (targets past a limit are clamped to it).
     pub fn limits(&self) -> &[[f32; 2]] {
         &self.limits
+    }
+
+    /// The action joints' names and limits, as checkpoints record them.
+    pub fn action_spec(&self) -> ActionSpec {
+        ActionSpec::from_limits(self.venv.envs()[0].robot(), &self.limits)
     }
 
     fn seed_of(&self, env: usize, episode: usize) -> u64 {

@@ -9,6 +9,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
+use super::action::ActionSpec;
 use super::demos::denormalise_action;
 use super::error::{Result, TrainError};
 use super::policy::Policy;
@@ -16,7 +17,7 @@ use crate::expert::episode_seed;
 use crate::metrics::SuccessRate;
 use crate::record::{env_args, EpisodeCollector};
 use crate::sim::watch::EpisodeWatch;
-use crate::sim::{Env, FailureMode, Observation, TaskKind, TaskSpec, VecEnv, URDF};
+use crate::sim::{Env, FailureMode, Observation, TaskKind, TaskSpec, VecEnv};
 use dexbridge_datasets::Source;
 
 /// One evaluated episode.
@@ -136,15 +137,18 @@ impl<'a> EvalOutput<'a> {
 
 /// Evaluates a policy given as `act`: the indices of the episodes still
 /// running and their raw flattened observations (row-major, keys
-/// `obs_keys`, in that order) to normalised actions, which are mapped by
-/// the joint limits. Episode `i` uses seed `episode_seed(seed, i)`; the result only
+/// `obs_keys`, in that order) to normalised actions, which `action`'s
+/// ranges map to joint targets (the policy's own, as its checkpoint
+/// records them). Episode `i` uses seed `episode_seed(seed, i)`; the result only
 /// depends on `seed` (not on `threads`). With `output.record`, the
 /// rollouts are written into that new dataset (source `policy`, tagged
 /// `failure:MODE` when they failed), in episode order; with
 /// `output.watch`, every reset and step is handed to it as it happens.
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     spec: &TaskSpec,
     obs_keys: &[String],
+    action: &ActionSpec,
     episodes: usize,
     seed: u64,
     threads: usize,
@@ -159,10 +163,18 @@ pub fn evaluate(
     }
     let start = std::time::Instant::now();
     let envs = (0..episodes)
-        .map(|_| Env::new(spec.clone(), URDF))
+        .map(|_| Env::new(spec.clone()))
         .collect::<Result<Vec<_>, _>>()?;
     let mut venv = VecEnv::new(envs, threads)?;
-    let limits = venv.envs()[0].action_limits().to_vec();
+    let limits = action.limits();
+    if limits.len() != venv.envs()[0].action_limits().len() {
+        return Err(TrainError::Dimension(format!(
+            "the policy acts on {} joints, {} has {}",
+            limits.len(),
+            spec.kind,
+            venv.envs()[0].action_limits().len()
+        )));
+    }
     let seeds: Vec<u64> = (0..episodes).map(|i| episode_seed(seed, i)).collect();
     let resets = venv.map(|i, e| e.reset(seeds[i]));
     let mut obs: Vec<Observation> = resets.into_iter().collect::<Result<_, _>>()?;
@@ -308,13 +320,14 @@ pub fn evaluate_policy(
     threads: usize,
     output: EvalOutput<'_>,
 ) -> Result<EvalReport> {
-    let mut probe = Env::new(spec.clone(), URDF)?;
+    let mut probe = Env::new(spec.clone())?;
     let o = probe.reset(0)?;
     policy.check_dims(&o, probe.action_limits().len())?;
     let mut ensemble = policy.ensemble(episodes);
     evaluate(
         spec,
         &policy.meta.obs_keys,
+        &policy.meta.action,
         episodes,
         seed,
         threads,

@@ -52,7 +52,7 @@ use super::nn::{self, Activation, Mlp, ObsNorm, ParamStore};
 use super::optim::AdamW;
 use super::ppo::{gae, PpoLearner, Rollout};
 use super::run::{self, Evaluation, RunSettings, StopFlag, Trainer};
-use crate::sim::TaskSpec;
+use crate::sim::{TaskKind, TaskSpec};
 
 /// Which adversarial objective the discriminator learns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -136,7 +136,7 @@ impl GailConfig {
     /// is needed), the others PPO's default observation.
     pub fn for_task(spec: &TaskSpec) -> Self {
         let mut cfg = GailConfig::default();
-        if !spec.kind.has_object() {
+        if spec.kind == TaskKind::HandPose {
             cfg.generator.obs_keys = vec!["hand_joint_pos".into()];
         }
         cfg

@@ -19,6 +19,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 
+use super::action::ActionSpec;
 use super::checkpoint::{self, CheckpointMeta};
 use super::error::{io_err, Result, TrainError};
 use super::eval;
@@ -181,12 +182,18 @@ pub struct RunOutcome {
     pub seconds: f64,
 }
 
-/// The success rate of `trainer`'s deterministic policy under `ev`.
-fn success_rate<T: Trainer + ?Sized>(trainer: &T, ev: &Evaluation) -> Result<f64> {
+/// The success rate of `trainer`'s deterministic policy under `ev`, its
+/// actions mapped by `action` (the checkpoint's).
+fn success_rate<T: Trainer + ?Sized>(
+    trainer: &T,
+    ev: &Evaluation,
+    action: &ActionSpec,
+) -> Result<f64> {
     let mut ensemble = ChunkEnsemble::new(ev.chunk, ev.act_dim, ev.episodes);
     let report = eval::evaluate(
         &ev.spec,
         &ev.obs_keys,
+        action,
         ev.episodes,
         ev.seed ^ EVAL_SEED_MIX,
         ev.threads,
@@ -241,7 +248,7 @@ pub fn run<T: Trainer + ?Sized>(
     let t0 = std::time::Instant::now();
     let evaluation = s.evaluation.as_ref().filter(|_| s.eval_every > 0);
     if let Some(ev) = evaluation.filter(|_| start == 0 && trainer.evaluate_at_start()) {
-        let rate = success_rate(trainer, ev)?;
+        let rate = success_rate(trainer, ev, &meta.action)?;
         best = Some((rate, f64::NEG_INFINITY, 0));
         meta.progress.best_success = Some(rate);
         checkpoint::save(&ck_dir, "best", &trainer.saved_model()?, meta, None)?;
@@ -279,7 +286,7 @@ pub fn run<T: Trainer + ?Sized>(
         let saved = trainer.saved_model()?;
         if let Some(ev) = evaluation {
             if !step.interrupted && (it % s.eval_every == 0 || it == s.steps) {
-                let rate = success_rate(trainer, ev)?;
+                let rate = success_rate(trainer, ev, &meta.action)?;
                 row.eval_success = Some(rate);
                 if trainer.eval_is_success() {
                     row.success = Some(rate);

@@ -7,12 +7,12 @@
 
 use dexbridge::expert::{episode_seed, run_episode, run_episode_with, ActionNoise};
 use dexbridge::sim::{
-    par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, CONTROL_DT, SERVO_SPEED_LIMIT, URDF,
+    par_episodes, Env, SimError, TaskKind, TaskSpec, VecEnv, CONTROL_DT, SERVO_SPEED_LIMIT,
 };
 use dexbridge_robot::kinematics::ur5;
 
 fn env(kind: TaskKind) -> Env {
-    Env::new(TaskSpec::new(kind), URDF).expect("the embedded URDF builds a scene")
+    Env::new(TaskSpec::new(kind)).expect("the embedded URDF builds a scene")
 }
 
 #[test]
@@ -20,7 +20,7 @@ fn cube_left_alone_drifts_less_than_a_millimetre_in_five_seconds() {
     for kind in [TaskKind::Lift, TaskKind::PickPlace] {
         let mut e = env(kind);
         let start = e.reset(11).expect("reset");
-        let home = e.spec().home;
+        let home = e.spec().home.clone();
         let mut last = start.clone();
         for _ in 0..500 {
             match e.step(&home) {
@@ -39,7 +39,7 @@ fn cube_left_alone_drifts_less_than_a_millimetre_in_five_seconds() {
     // The pick-and-place episode is 7 s long, so it ran the full 5 s.
     let mut e = env(TaskKind::PickPlace);
     let start = e.reset(3).unwrap();
-    let home = e.spec().home;
+    let home = e.spec().home.clone();
     let mut obs = start.clone();
     for _ in 0..500 {
         obs = e.step(&home).unwrap().obs;
@@ -76,8 +76,8 @@ fn same_seed_and_actions_give_the_same_trajectory_bit_for_bit() {
 fn actions_are_clamped_to_limits_and_velocity_and_non_finite_ones_refused() {
     let mut e = env(TaskKind::Lift);
     e.reset(1).unwrap();
-    let limits = *e.action_limits();
-    let before = *e.target();
+    let limits = e.action_limits().to_vec();
+    let before = e.target().to_vec();
     // Far outside every limit: the target moves by at most pi * 10 ms per step.
     let wild = [100.0f32; 21];
     let s = e.step(&wild).unwrap();
@@ -109,7 +109,7 @@ fn actions_are_clamped_to_limits_and_velocity_and_non_finite_ones_refused() {
 
     let mut e = env(TaskKind::Lift);
     e.reset(1).unwrap();
-    let mut bad = e.spec().home;
+    let mut bad = e.spec().home.clone();
     bad[7] = f32::NAN;
     let err = e.step(&bad).unwrap_err();
     assert!(
@@ -122,9 +122,15 @@ fn actions_are_clamped_to_limits_and_velocity_and_non_finite_ones_refused() {
         e.step(&bad),
         Err(SimError::NonFiniteAction { .. })
     ));
-    assert!(matches!(e.step(&[0.0; 5]), Err(SimError::ActionLength(5))));
+    assert!(matches!(
+        e.step(&[0.0; 5]),
+        Err(SimError::ActionLength {
+            got: 5,
+            expected: 21
+        })
+    ));
     // The refused actions left the environment usable.
-    let home = e.spec().home;
+    let home = e.spec().home.clone();
     assert!(e.step(&home).is_ok());
 }
 
@@ -135,7 +141,7 @@ fn the_kinematic_arm_tracks_its_targets_within_the_rate_and_joint_limits() {
     // at most pi rad/s, report that rate as their velocity, and tool0 is
     // where the UR5's forward kinematics puts it.
     let mut e = env(TaskKind::Lift);
-    let limits = *e.action_limits();
+    let limits = e.action_limits().to_vec();
     let max_step = std::f32::consts::PI * CONTROL_DT;
     let mut bits = 0x9e37_79b9_7f4a_7c15u64;
     let mut moved = 0f32;
@@ -256,7 +262,7 @@ fn success_is_the_simulators_verdict_not_the_scripts() {
     // Holding still never lifts the cube: the simulator must not report success.
     let mut e = env(TaskKind::Lift);
     e.reset(2).unwrap();
-    let home = e.spec().home;
+    let home = e.spec().home.clone();
     loop {
         let s = e.step(&home).unwrap();
         assert!(!s.info.progress.success);
@@ -269,12 +275,12 @@ fn success_is_the_simulators_verdict_not_the_scripts() {
 
 #[test]
 fn noise_injected_expert_executes_noise_and_labels_with_the_clean_action() {
-    type Trace = Vec<([f32; 21], [f32; 21], [f32; 21])>;
+    type Trace = Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>;
     let run = |noise: &ActionNoise| -> (Trace, bool) {
         let mut e = env(TaskKind::Lift);
         let mut trace = Vec::new();
         let out = run_episode_with(&mut e, 7, noise, |obs, _, s, label| {
-            trace.push((obs.prev_action, s.applied, *label))
+            trace.push((obs.prev_action.clone(), s.applied.clone(), label.to_vec()))
         })
         .expect("the episode runs");
         (trace, out.success)
@@ -283,7 +289,7 @@ fn noise_injected_expert_executes_noise_and_labels_with_the_clean_action() {
     let (clean, _) = run(&ActionNoise::default());
     let mut e = env(TaskKind::Lift);
     let mut applied = Vec::new();
-    run_episode(&mut e, 7, |_, _, s| applied.push(s.applied)).expect("the episode runs");
+    run_episode(&mut e, 7, |_, _, s| applied.push(s.applied.clone())).expect("the episode runs");
     assert_eq!(clean.len(), applied.len());
     for ((_, a, l), b) in clean.iter().zip(&applied) {
         assert_eq!(a, b);
@@ -333,7 +339,7 @@ fn an_expert_episode_whose_physics_diverges_ends_as_a_failure() {
     // Any joint faster than 1 mrad/s counts as diverged: the expert's first
     // motion ends the episode.
     spec.max_joint_speed = 1e-3;
-    let mut e = Env::new(spec, URDF).unwrap();
+    let mut e = Env::new(spec).unwrap();
     let mut seen = 0;
     let out = run_episode(&mut e, 3, |_, _, _| seen += 1).unwrap();
     assert!(out.diverged && !out.success, "{out:?}");
@@ -349,7 +355,7 @@ fn bang_bang_targets_keep_every_joint_within_the_servo_speed_limit() {
     // Each step every target jumps to a random end of its range (rate-limited
     // to pi rad/s): the arm's wrist joints used to reach 15-45 rad/s.
     let mut e = env(TaskKind::Lift);
-    let limits = *e.action_limits();
+    let limits = e.action_limits().to_vec();
     let mut bits = 0x2545_f491_4f6c_dd1du64;
     let mut fastest = 0f32;
     for seed in 0..2 {

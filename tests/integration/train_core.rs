@@ -562,7 +562,7 @@ fn bc_ppo_drift_from_bc(
 ) -> f32 {
     let keys = cfg.obs_keys.clone();
     let env = SimVecEnv::new(spec, cfg.num_envs, &keys, 4, 1).unwrap();
-    let action = ActionSpec::from_limits(env.limits());
+    let action = env.action_spec();
     let s = train_ppo(
         PpoRun {
             cfg,
@@ -674,7 +674,7 @@ fn ppo_runs_in_the_simulator_and_resumes() {
     };
     let run = |cfg: PpoConfig, resume: bool| {
         let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 4, cfg.threads).unwrap();
-        let action = ActionSpec::from_limits(env.limits());
+        let action = env.action_spec();
         train_ppo(
             PpoRun {
                 cfg,
@@ -852,7 +852,10 @@ fn bad_input_gives_clear_errors() {
         obs_keys: default_obs_keys(),
         arch,
         obs_norm: dexbridge::train::nn::ObsNorm::new(10, false),
-        action: ActionSpec::from_limits(&[[-1.0, 1.0]; 21]),
+        action: ActionSpec::from_limits(
+            &dexbridge_robot::joints::UR5_ADAPT_HAND,
+            &[[-1.0, 1.0]; 21],
+        ),
         dataset: None,
         hyper_parameters: serde_json::Value::Null,
         seed: 0,

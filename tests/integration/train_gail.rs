@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::action::ActionSpec;
 use dexbridge::train::demos::{from_expert, write_expert_dataset, DemoSource};
 use dexbridge::train::env::SimVecEnv;
 use dexbridge::train::gail::{train_gail, ActionColumns, GailConfig, GailRun};
@@ -55,7 +54,7 @@ fn a_short_wd_gail_run_raises_hand_pose_success_from_zero() {
     let summary = train_gail(
         GailRun {
             cfg,
-            action: ActionSpec::from_limits(env.limits()),
+            action: env.action_spec(),
             env,
             spec: Some(spec),
             columns,
@@ -82,7 +81,7 @@ fn a_short_wd_gail_run_raises_hand_pose_success_from_zero() {
 fn final_pose_error(ckpt: &Path, spec: &TaskSpec) -> f32 {
     let policy = dexbridge::train::policy::Policy::load(ckpt).unwrap();
     let keys = policy.meta.obs_keys.clone();
-    let mut env = dexbridge::sim::Env::new(spec.clone(), dexbridge::sim::URDF).unwrap();
+    let mut env = dexbridge::sim::Env::new(spec.clone()).unwrap();
     let limits = env.action_limits().to_vec();
     let mut obs = env.reset(5).unwrap();
     loop {

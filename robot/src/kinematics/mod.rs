@@ -27,6 +27,6 @@ pub fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
     (dp, a.rotation.angle_to(&b.rotation))
 }
 pub use model::{
-    Chain, Joint, JointKind, JointRole, Link, Mimic, RobotModel, EMBEDDED_FRANKA_ADAPT_HAND_URDF,
-    EMBEDDED_FRANKA_URDF, EMBEDDED_URDF,
+    embedded_urdf, Chain, Joint, JointKind, JointRole, Link, Mimic, RobotModel,
+    EMBEDDED_FRANKA_ADAPT_HAND_URDF, EMBEDDED_FRANKA_URDF, EMBEDDED_URDF,
 };

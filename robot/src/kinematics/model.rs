@@ -56,6 +56,15 @@ const EMBEDDED: [(&str, &str, &str); 3] = [
     ),
 ];
 
+/// The compiled-in URDF text of `table`'s robot (`None` for a table
+/// without one).
+pub fn embedded_urdf(table: &RobotTable) -> Option<&'static str> {
+    EMBEDDED
+        .iter()
+        .find(|(name, ..)| *name == table.name)
+        .map(|(_, text, _)| *text)
+}
+
 /// Tolerance for comparing mimic multipliers and limits with the joint table.
 const TABLE_EPS: f64 = 1e-9;
 

@@ -29,7 +29,7 @@ use dexbridge::expert::{episode_seed, ScriptedExpert};
 use dexbridge::sim::{
     par_episodes, task, Env, TaskKind, TaskSpec, VecEnv, SOLVER_ITERATIONS, URDF,
 };
-use dexbridge_robot::joints::{self, ACTION_DIM, COUPLINGS};
+use dexbridge_robot::joints::{self, COUPLINGS};
 use serde::{Deserialize, Serialize};
 
 /// The MuJoCo side of the benchmark, shipped inside the binary.
@@ -296,7 +296,7 @@ struct Episode {
     /// CPU time of the thread over the episode, when the OS tells it.
     cpu_ns: Option<u64>,
     /// The applied joint targets, when asked for.
-    targets: Option<Vec<[f32; ACTION_DIM]>>,
+    targets: Option<Vec<Vec<f32>>>,
 }
 
 /// Runs one scripted-expert episode (what `expert::run_episode` does), timing
@@ -370,14 +370,14 @@ fn process_cpu_ns() -> Option<u64> {
 fn bench_vec_env(
     spec: &TaskSpec,
     seed: u64,
-    targets: &[[f32; ACTION_DIM]],
+    targets: &[Vec<f32>],
     n: usize,
     threads: usize,
     total: usize,
 ) -> anyhow::Result<VecEnvStats> {
     anyhow::ensure!(!targets.is_empty(), "no recorded targets to replay");
     let envs = (0..n)
-        .map(|_| Env::new(spec.clone(), URDF))
+        .map(|_| Env::new(spec.clone()))
         .collect::<Result<Vec<_>, _>>()?;
     let mut vec = VecEnv::new(envs, threads)?;
     for r in vec.map(|_, env| env.reset(seed).map(|_| ())) {
@@ -477,7 +477,7 @@ struct EpisodeFile<'a> {
     dt: f32,
     action_joints: Vec<&'static str>,
     couplings: Vec<(&'static str, &'static str, f64)>,
-    home: [f32; ACTION_DIM],
+    home: Vec<f32>,
     cube_start: [f32; 3],
     cube_side: f32,
     cube_mass: f32,
@@ -487,7 +487,7 @@ struct EpisodeFile<'a> {
     rest_height: f32,
     lift_height: f32,
     target_xy: Option<[[f32; 2]; 2]>,
-    targets: &'a [[f32; ACTION_DIM]],
+    targets: &'a [Vec<f32>],
 }
 
 /// The Python interpreter to run the MuJoCo script with.
@@ -521,7 +521,7 @@ fn run_mujoco(
     spec: &TaskSpec,
     env: &Env,
     seed: u64,
-    targets: &[[f32; ACTION_DIM]],
+    targets: &[Vec<f32>],
 ) -> anyhow::Result<MujocoStats> {
     let dir = std::env::temp_dir().join(format!(
         "dexbridge-bench-sim-{}-{}",
@@ -546,7 +546,7 @@ fn run_mujoco(
                 .iter()
                 .map(|c| (c.follower, c.leader, c.ratio))
                 .collect(),
-            home: spec.home,
+            home: spec.home.clone(),
             cube_start: [c.x, c.y, c.z],
             cube_side: task::CUBE_SIDE,
             cube_mass: task::CUBE_MASS,
@@ -613,8 +613,7 @@ fn bench_task(
     bar: &indicatif::ProgressBar,
 ) -> anyhow::Result<TaskReport> {
     let spec = TaskSpec::new(kind);
-    let mut env =
-        Env::new(spec.clone(), URDF).with_context(|| format!("building the {kind} scene"))?;
+    let mut env = Env::new(spec.clone()).with_context(|| format!("building the {kind} scene"))?;
 
     // One thread, on this thread.
     bar.set_message(format!("{kind}, 1 thread"));

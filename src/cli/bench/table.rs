@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::config::load_config_over;
+use dexbridge::train::config::{load_config_over, task_obs_keys};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::gail::GailConfig;
 use dexbridge::train::log::time_to_best;
@@ -89,8 +89,13 @@ pub struct TableConfig {
     /// BC-PPO with the fixes: its actor starts from BC's best checkpoint
     /// (taking its shape and activation) on BC's observation.
     pub bc_ppo_fixes: PpoConfig,
-    /// PPO on the dense reward (lift only, as in the thesis).
+    /// PPO on the dense reward (UR5 lift: the thesis did not run it).
     pub ppo: PpoConfig,
+    /// PPO on Franka lift (section 4.2.1), on the task's every observation key.
+    pub franka_lift_ppo: PpoConfig,
+    /// PPO on Franka reach with hand pose (section 4.2.2), on the task's
+    /// every observation key.
+    pub franka_reach_ppo: PpoConfig,
     /// Wd-GAIL (lift and hand-pose; on hand-pose the generator observes
     /// the task's own keys, see `GailConfig::for_task`).
     pub wd_gail: GailConfig,
@@ -143,6 +148,18 @@ impl Default for TableConfig {
             save_every: 0,
             ..PpoConfig::default()
         };
+        // The Franka rows: PPO's CPU preset on every key of the task,
+        // evaluated every 25 iterations on 10 episodes.
+        let franka = |task: TaskKind, iterations: usize| PpoConfig {
+            iterations,
+            eval_every: 25,
+            eval_episodes: 10,
+            save_every: 0,
+            obs_keys: task_obs_keys(task),
+            ..PpoConfig::cpu()
+        };
+        let franka_lift_ppo = franka(TaskKind::FrankaLift, 2000);
+        let franka_reach_ppo = franka(TaskKind::FrankaReachPose, 2000);
         let mut wd_gail = GailConfig {
             train_key: "success_train".into(),
             ..GailConfig::default()
@@ -167,6 +184,8 @@ impl Default for TableConfig {
             bc_ppo_thesis,
             bc_ppo_fixes,
             ppo,
+            franka_lift_ppo,
+            franka_reach_ppo,
             wd_gail,
         }
     }
@@ -202,6 +221,7 @@ impl Method {
             ],
             TaskKind::PickPlace => vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes],
             TaskKind::HandPose => vec![Method::WdGail],
+            TaskKind::FrankaLift | TaskKind::FrankaReachPose => vec![Method::Ppo],
         }
     }
 
@@ -225,14 +245,19 @@ impl Method {
         }
     }
 
-    /// The thesis' Table 4.1 figures on the UR5 + Adapt Hand: success,
-    /// convergence and total seconds (PPO: the Franka lift, the only robot
-    /// it was run on; Wd-GAIL: section 4.4.1).
+    /// The thesis' Table 4.1 figures: success, convergence and total
+    /// seconds (PPO on the UR5: the Franka lift's, the only robot it was
+    /// run on; the Franka rows: section 4.2; Wd-GAIL: section 4.4.1).
     fn thesis(self, task: TaskKind) -> &'static str {
         match (task, self) {
             (TaskKind::HandPose, Method::WdGail) => "100%, 147 s (it. 300), 736 s",
             (_, Method::WdGail) => "failed (no success reported)",
             (TaskKind::HandPose, _) => "not run",
+            (TaskKind::FrankaLift, Method::Ppo) => "100%, 286 s (it. 800), 537 s",
+            (TaskKind::FrankaLift, Method::Bc) => "93.3% (100 PPO-policy demos)",
+            (TaskKind::FrankaLift, Method::BcPpoThesis) => "100%",
+            (TaskKind::FrankaReachPose, Method::Ppo) => "100%, 493 s (it. 600), 1232 s",
+            (TaskKind::FrankaLift | TaskKind::FrankaReachPose, _) => "not run",
             (TaskKind::Lift, Method::Bc) => "86.7%, 101 s, 380 s",
             (TaskKind::Lift, Method::BcPpoThesis) => "83.3%, 1449 s, 2898 s",
             (TaskKind::PickPlace, Method::Bc) => "70.0%, 169 s, 508 s",
@@ -307,18 +332,27 @@ pub fn run(args: TableArgs) -> Result<()> {
     let mut demos = Vec::new();
     let mut rows = Vec::new();
     for &task in &args.tasks {
-        let d = record_demos(&args, &cfg, task)?;
-        println!(
-            "{task}: {}/{} demos successful ({} train / {} valid) in {:.0} s -> {}",
-            d.successes,
-            d.episodes,
-            d.train,
-            d.valid,
-            d.seconds,
-            d.dataset.display()
-        );
-        for method in Method::of(task) {
-            let row = train_and_score(&args, &cfg, task, method, &d.dataset)?;
+        let methods = Method::of(task);
+        // PPO alone (the Franka rows) learns from the reward, without demos.
+        let dataset = if methods.iter().all(|m| *m == Method::Ppo) {
+            None
+        } else {
+            let d = record_demos(&args, &cfg, task)?;
+            println!(
+                "{task}: {}/{} demos successful ({} train / {} valid) in {:.0} s -> {}",
+                d.successes,
+                d.episodes,
+                d.train,
+                d.valid,
+                d.seconds,
+                d.dataset.display()
+            );
+            let path = d.dataset.clone();
+            demos.push(d);
+            Some(path)
+        };
+        for method in methods {
+            let row = train_and_score(&args, &cfg, task, method, dataset.as_deref())?;
             println!(
                 "{task} {}: {} (best at {}), {:.0} s",
                 method.label(),
@@ -328,7 +362,6 @@ pub fn run(args: TableArgs) -> Result<()> {
             );
             rows.push(row);
         }
-        demos.push(d);
     }
     let total = started.elapsed().as_secs_f64();
     let md = markdown(&demos, &rows, &cfg, total);
@@ -472,7 +505,7 @@ fn train_and_score(
     cfg: &TableConfig,
     task: TaskKind,
     method: Method,
-    dataset: &Path,
+    dataset: Option<&Path>,
 ) -> Result<TableRow> {
     let task_dir = args.dir.join(task.name());
     let out = task_dir.join(method.folder());
@@ -500,7 +533,14 @@ fn train_and_score(
             };
             ("bc-ppo", serde_json::to_value(&fixes)?)
         }
-        Method::Ppo => ("ppo", serde_json::to_value(&cfg.ppo)?),
+        Method::Ppo => {
+            let ppo = match task {
+                TaskKind::FrankaLift => &cfg.franka_lift_ppo,
+                TaskKind::FrankaReachPose => &cfg.franka_reach_ppo,
+                _ => &cfg.ppo,
+            };
+            ("ppo", serde_json::to_value(ppo)?)
+        }
         Method::WdGail => {
             let mut gail = cfg.wd_gail.clone();
             gail.generator.obs_keys = GailConfig::for_task(&TaskSpec::new(task))
@@ -510,11 +550,8 @@ fn train_and_score(
         }
     };
     write_json(&config_path, &config)?;
-    let (out_s, config_s, data_s) = (
-        out.display().to_string(),
-        config_path.display().to_string(),
-        dataset.display().to_string(),
-    );
+    let (out_s, config_s) = (out.display().to_string(), config_path.display().to_string());
+    let data_s = dataset.map(|d| d.display().to_string());
     let seed = args.seed.to_string();
     let mut line = vec![
         "train",
@@ -528,8 +565,8 @@ fn train_and_score(
         "--seed",
         &seed,
     ];
-    if method != Method::Ppo {
-        line.extend(["--dataset", &data_s]);
+    if let (true, Some(d)) = (method != Method::Ppo, &data_s) {
+        line.extend(["--dataset", d]);
     }
     println!("{task} {}: dexbridge {}", method.label(), line.join(" "));
     let t = Instant::now();

@@ -33,7 +33,7 @@ pub mod view;
 
 use dexbridge_robot::joints::ACTION_DIM;
 
-use crate::sim::Observation;
+use crate::sim::{Observation, OBS_KEYS};
 
 pub use harness::PeerLost;
 pub use recorder::{run_recorder, EpisodeSummary, RecorderReport};
@@ -51,5 +51,15 @@ fn seconds(ns: u64) -> f64 {
 /// The 21 joint positions of a flat observation ([`Observation::flat_all`]
 /// order), as the step messages carry it.
 fn joint_positions(flat: &[f32]) -> Option<[f32; ACTION_DIM]> {
-    Observation::from_flat_all(flat).map(|o| o.joint_positions())
+    Observation::from_flat(&OBS_KEYS, flat).map(|o| ur5_targets(&o.joint_positions()))
+}
+
+/// The UR5 + Adapt Hand's 21 action values of `v` (teleop runs that robot
+/// only, so `v` has 21; missing entries would be zero).
+pub(crate) fn ur5_targets(v: &[f32]) -> [f32; ACTION_DIM] {
+    let mut out = [0.0; ACTION_DIM];
+    for (o, x) in out.iter_mut().zip(v) {
+        *o = *x;
+    }
+    out
 }

@@ -20,8 +20,8 @@ use serde::Serialize;
 use super::harness::{Flow, Harness, Inbox, Scheduling};
 use super::log::SessionLog;
 use crate::record::{env_args, EpisodeCollector};
+use crate::sim::Env;
 use crate::sim::FailureMode;
-use crate::sim::{Env, URDF};
 use crate::teleop::{SessionConfig, SessionControl};
 use pending::{Attempt, PendingEpisodes, RETRY_EVERY, RETRY_FOR};
 
@@ -139,7 +139,7 @@ impl<'a> RecorderStage<'a> {
             Some(p) => Some(SessionLog::open(cfg, p)?),
             None => None,
         };
-        let env = Env::new(cfg.spec.clone(), URDF).context("building the simulator")?;
+        let env = Env::new(cfg.spec.clone()).context("building the simulator")?;
         Ok(RecorderStage {
             steps,
             log,
@@ -298,6 +298,7 @@ impl<'a> RecorderStage<'a> {
         let row = s.command.frame.hand.to_row();
         let done = flags.contains(StepFlags::DONE);
         r.steps.push_flat(
+            self.h.cfg.spec.kind.obs_keys(),
             s.obs(),
             s.next_obs(),
             s.state(),

@@ -28,7 +28,7 @@ use dexbridge_robot::joints::ACTION_DIM;
 use serde::Serialize;
 
 use super::harness::{Flow, Harness, Inbox, Outbox, PeerLost, Scheduling};
-use crate::sim::{Env, SimError, Step, URDF};
+use crate::sim::{Env, SimError, Step};
 use crate::teleop::{SessionConfig, SessionControl};
 use clock::StepClock;
 use commands::CommandStream;
@@ -127,11 +127,14 @@ impl<'a> SimStage<'a> {
     fn open(h: Harness<'a>) -> Result<Self> {
         let commands = h.inbox(Topic::Commands, Some("hop.commands"))?;
         let steps = h.outbox(Topic::Steps)?;
-        let env = Env::new(h.cfg.spec.clone(), URDF).context("building the simulator")?;
+        let env = Env::new(h.cfg.spec.clone()).context("building the simulator")?;
         Ok(SimStage {
             commands,
             steps,
-            limits: env.action_limits().map(|l| (l[0], l[1])),
+            limits: std::array::from_fn(|i| {
+                let l = env.action_limits().get(i).copied().unwrap_or([0.0; 2]);
+                (l[0], l[1])
+            }),
             env,
             report: SimReport::default(),
             stream: CommandStream::default(),
@@ -426,7 +429,7 @@ impl<'a> SimStage<'a> {
         if let Some(hw) = self.hardware.as_mut() {
             match self.hardware_paused {
                 false => {
-                    hw.send(&step.applied);
+                    hw.send(&super::ur5_targets(&step.applied));
                     self.report.hardware_steps += 1;
                 }
                 true => hw.beat(std::time::Instant::now()),

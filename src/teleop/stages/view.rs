@@ -277,7 +277,7 @@ impl EpisodeWatch for EpisodeView {
             flags: flags.bits(),
             reward: step.reward,
             cube_height: step.info.cube_height,
-            action: step.applied,
+            action: super::ur5_targets(&step.applied),
             ..StepMsg::EMPTY
         };
         msg.set_vectors(&obs.flat_all(), &step.obs.flat_all(), state);

@@ -7,6 +7,7 @@ use dexbridge_bridge::safety::{CommandView, GateState, SafetyGate};
 use dexbridge_bridge::shm::{StepFlags, StepKind, StepMsg};
 use dexbridge_robot::joints::ACTION_DIM;
 
+use super::super::ur5_targets;
 use crate::expert::{episode_seed, step_with_noise, NoiseProcess};
 use crate::sim::{Env, SimError, Step, CONTROL_DT};
 use crate::teleop::SessionConfig;
@@ -41,7 +42,7 @@ impl Episode {
         let episode = Episode {
             index,
             seed,
-            gate: SafetyGate::new(cfg.safety, limits, obs.joint_positions()),
+            gate: SafetyGate::new(cfg.safety, limits, ur5_targets(&obs.joint_positions())),
             noise: (!cfg.action_noise.is_zero()).then(|| NoiseProcess::new(cfg.action_noise, seed)),
             obs: obs.flat_all(),
         };
@@ -69,7 +70,7 @@ impl Episode {
         env: &mut Env,
         action: [f32; ACTION_DIM],
     ) -> Result<(Step, [f32; ACTION_DIM]), SimError> {
-        step_with_noise(env, action, self.noise.as_mut())
+        step_with_noise(env, action, self.noise.as_mut()).map(|(s, l)| (s, ur5_targets(&l)))
     }
 
     /// The message of `step`, taken from `state` and labelled `label`; the

@@ -1,0 +1,108 @@
+//! PPO on the Franka reach-with-hand-pose task: a short seeded run of the
+//! CPU preset on every observation key, on its full reward, raises from
+//! zero the success of the hand's part (thumb and index tips brought
+//! together and held), with the reach tolerances opened so that it fits the
+//! test budget (the whole task is measured in BENCHMARKS.md).
+
+use candle_core::Device;
+use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::train::config::task_obs_keys;
+use dexbridge::train::env::SimVecEnv;
+use dexbridge::train::eval::{evaluate_policy, EvalOutput};
+use dexbridge::train::policy::Policy;
+use dexbridge::train::ppo::{train_ppo, PpoRun};
+use dexbridge::train::PpoConfig;
+
+#[test]
+fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
+    let mut spec = TaskSpec::new(TaskKind::FrankaReachPose);
+    // One target 15 cm from the ready flange (the ranges collapsed to a
+    // point, a yaw of +-0.05 rad left); the reach tolerances wide open and
+    // the tips within 5 cm (10 cm open) for the last 20 of 100 steps: the
+    // hand's part of the task. Reaching too is more than the test budget
+    // affords (BENCHMARKS.md, Franka rows).
+    spec.reach.radius = [0.40, 0.40];
+    spec.reach.height = [0.48, 0.48];
+    spec.reach.azimuth = 0.0;
+    spec.reach.tilt = 0.0;
+    spec.reach.yaw = 0.05;
+    spec.reach.position_tolerance = 2.0;
+    spec.reach.rotation_tolerance = std::f32::consts::PI;
+    spec.reach.pinch_tolerance = 0.05;
+    spec.max_steps = 100;
+    spec.hold_steps = 20;
+    let cfg = PpoConfig {
+        iterations: 100,
+        eval_every: 0,
+        save_every: 0,
+        obs_keys: task_obs_keys(spec.kind),
+        threads: 0,
+        ..PpoConfig::cpu()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 3, cfg.threads)
+        .unwrap()
+        .centred(cfg.action_centre);
+    let action = env.action_spec();
+    let before = {
+        // The untrained policy of the same seed: the first checkpoint.
+        let c = PpoConfig {
+            iterations: 1,
+            ..cfg.clone()
+        };
+        let env = SimVecEnv::new(&spec, c.num_envs, &c.obs_keys, 3, c.threads)
+            .unwrap()
+            .centred(c.action_centre);
+        let out0 = dir.path().join("run0");
+        train_ppo(
+            PpoRun {
+                cfg: c,
+                action: env.action_spec(),
+                env,
+                spec: Some(spec.clone()),
+                demos: None,
+                out: out0.clone(),
+                seed: 3,
+                resume: false,
+                device: Device::Cpu,
+                stop: None,
+            },
+            &mut |_, _| {},
+        )
+        .unwrap();
+        score(&out0, &spec)
+    };
+    let summary = train_ppo(
+        PpoRun {
+            cfg,
+            env,
+            spec: Some(spec.clone()),
+            action,
+            demos: None,
+            out: out.clone(),
+            seed: 3,
+            resume: false,
+            device: Device::Cpu,
+            stop: None,
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let first = summary.mean_rewards[0];
+    let last = *summary.mean_rewards.last().unwrap();
+    let after = score(&out, &spec);
+    assert!(
+        after > before && after >= 0.3,
+        "success {before} -> {after} (mean reward {first:.2} -> {last:.2})"
+    );
+}
+
+/// Success of the run's last checkpoint on 20 fresh episodes.
+fn score(run: &std::path::Path, spec: &TaskSpec) -> f64 {
+    let policy = Policy::load(&run.join("checkpoints/last.json")).unwrap();
+    evaluate_policy(&policy, spec, 20, 1_000, 0, EvalOutput::default())
+        .unwrap()
+        .success
+        .rate
+}
