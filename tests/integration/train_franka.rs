@@ -10,7 +10,7 @@ use dexbridge::train::config::task_obs_keys;
 use dexbridge::train::env::SimVecEnv;
 use dexbridge::train::eval::{evaluate_policy, EvalOutput};
 use dexbridge::train::policy::Policy;
-use dexbridge::train::ppo::{train_ppo, PpoRun};
+use dexbridge::train::ppo::{train_ppo, PpoRun, PpoSummary};
 use dexbridge::train::PpoConfig;
 
 #[test]
@@ -40,47 +40,36 @@ fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
         ..PpoConfig::cpu()
     };
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("run");
-    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 3, cfg.threads)
+    // The untrained policy of the same seed (its first checkpoint), then
+    // the trained one.
+    let once = PpoConfig {
+        iterations: 1,
+        ..cfg.clone()
+    };
+    let (untrained, _) = train(&spec, once, &dir.path().join("run0"));
+    let (trained, summary) = train(&spec, cfg, &dir.path().join("run"));
+    let first = summary.mean_rewards[0];
+    let last = *summary.mean_rewards.last().unwrap();
+    assert!(
+        trained > untrained && trained >= 0.3,
+        "success {untrained} -> {trained} (mean reward {first:.2} -> {last:.2})"
+    );
+}
+
+/// Trains `cfg` on `spec` (seed 3) into `out`; the last checkpoint's
+/// success and the run's summary.
+fn train(spec: &TaskSpec, cfg: PpoConfig, out: &std::path::Path) -> (f64, PpoSummary) {
+    let env = SimVecEnv::new(spec, cfg.num_envs, &cfg.obs_keys, 3, cfg.threads)
         .unwrap()
         .centred(cfg.action_centre);
-    let action = env.action_spec();
-    let before = {
-        // The untrained policy of the same seed: the first checkpoint.
-        let c = PpoConfig {
-            iterations: 1,
-            ..cfg.clone()
-        };
-        let env = SimVecEnv::new(&spec, c.num_envs, &c.obs_keys, 3, c.threads)
-            .unwrap()
-            .centred(c.action_centre);
-        let out0 = dir.path().join("run0");
-        train_ppo(
-            PpoRun {
-                cfg: c,
-                action: env.action_spec(),
-                env,
-                spec: Some(spec.clone()),
-                demos: None,
-                out: out0.clone(),
-                seed: 3,
-                resume: false,
-                device: Device::Cpu,
-                stop: None,
-            },
-            &mut |_, _| {},
-        )
-        .unwrap();
-        score(&out0, &spec)
-    };
     let summary = train_ppo(
         PpoRun {
             cfg,
+            action: env.action_spec(),
             env,
             spec: Some(spec.clone()),
-            action,
             demos: None,
-            out: out.clone(),
+            out: out.to_path_buf(),
             seed: 3,
             resume: false,
             device: Device::Cpu,
@@ -89,13 +78,7 @@ fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
         &mut |_, _| {},
     )
     .unwrap();
-    let first = summary.mean_rewards[0];
-    let last = *summary.mean_rewards.last().unwrap();
-    let after = score(&out, &spec);
-    assert!(
-        after > before && after >= 0.3,
-        "success {before} -> {after} (mean reward {first:.2} -> {last:.2})"
-    );
+    (score(out, spec), summary)
 }
 
 /// Success of the run's last checkpoint on 20 fresh episodes.
