@@ -36,13 +36,21 @@ sysdeps:
 		if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
 		DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq tmux || echo "tmux unavailable: the TUI terminal test will be skipped"; }
 
-# Python packages the interop tests use, in a venv inside the ignored build folder.
-pydeps: $(VENV)/.installed
+# Python packages the interop tests use, in a venv inside the ignored build folder,
+# and lerobot's (requirements-lerobot.txt) in a venv cached per machine.
+LEROBOT_VENV ?= $(HOME)/.cache/dexbridge/lerobot-0.4.4
+pydeps: $(VENV)/.installed $(LEROBOT_VENV)/.installed
 
 $(VENV)/.installed: requirements-test.txt
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements-test.txt
+	touch $@
+
+$(LEROBOT_VENV)/.installed: requirements-lerobot.txt
+	python3 -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LEROBOT_VENV)/bin/python -m pip install -q -r requirements-lerobot.txt
 	touch $@
 
 fmt:

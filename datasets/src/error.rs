@@ -171,6 +171,34 @@ pub enum DatasetError {
         /// The feature.
         what: &'static str,
     },
+    /// A LeRobotDataset this build cannot import, or cannot export to.
+    #[error("{}: {reason}", path.display())]
+    LeRobot {
+        /// The dataset folder or file.
+        path: PathBuf,
+        /// What is wrong, naming the feature, file or key.
+        reason: String,
+    },
+    /// A Parquet file could not be written or read.
+    #[error("{}: {context}: {}", path.display(), one_line(&source.to_string()))]
+    Parquet {
+        /// The file.
+        path: PathBuf,
+        /// What was being done.
+        context: String,
+        /// The Parquet error.
+        source: parquet::errors::ParquetError,
+    },
+    /// Arrow columns could not be assembled.
+    #[error("{}: {context}: {}", path.display(), one_line(&source.to_string()))]
+    Arrow {
+        /// The file the columns are for.
+        path: PathBuf,
+        /// What was being done.
+        context: String,
+        /// The Arrow error.
+        source: arrow_schema::ArrowError,
+    },
     /// An HDF5 call failed (HDF5's message, which can span lines, on one line).
     #[error("{}: {context}: {}", path.display(), one_line(&source.to_string()))]
     Hdf5 {
@@ -222,6 +250,26 @@ impl<T> Ctx<T> for Result<T, hdf5::Error> {
 impl<T> Ctx<T> for Result<T, std::io::Error> {
     fn ctx(self, path: &std::path::Path, context: &str) -> Result<T, DatasetError> {
         self.map_err(|source| DatasetError::Io {
+            path: path.to_path_buf(),
+            context: context.to_string(),
+            source,
+        })
+    }
+}
+
+impl<T> Ctx<T> for Result<T, parquet::errors::ParquetError> {
+    fn ctx(self, path: &std::path::Path, context: &str) -> Result<T, DatasetError> {
+        self.map_err(|source| DatasetError::Parquet {
+            path: path.to_path_buf(),
+            context: context.to_string(),
+            source,
+        })
+    }
+}
+
+impl<T> Ctx<T> for Result<T, arrow_schema::ArrowError> {
+    fn ctx(self, path: &std::path::Path, context: &str) -> Result<T, DatasetError> {
+        self.map_err(|source| DatasetError::Arrow {
             path: path.to_path_buf(),
             context: context.to_string(),
             source,

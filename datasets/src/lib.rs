@@ -1,6 +1,6 @@
 //! Episode datasets for dexbridge: a robomimic-compatible HDF5 schema, a
 //! crash-safe recorder, a streaming reader and curation (filter keys,
-//! splits, merge, tags, pack).
+//! splits, merge, tags, pack) and LeRobotDataset v3.0 export and import.
 //!
 //! # Layout on disk
 //!
@@ -47,6 +47,7 @@
 mod checked;
 pub mod curation;
 mod error;
+pub mod lerobot;
 mod reader;
 mod recorder;
 mod schema;

@@ -11,6 +11,7 @@ mod dataset_cli;
 mod dataset_crash;
 mod dataset_hostile;
 mod dataset_interop;
+mod dataset_lerobot;
 mod dataset_tui_tmux;
 mod robot_cli;
 mod sim_env;

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Subcommand;
 use dexbridge_datasets::curation::{self, FilterSpec};
-use dexbridge_datasets::{synthetic, Dataset, Recorder, Source};
+use dexbridge_datasets::{lerobot, synthetic, Dataset, Recorder, Source};
 
 /// `dexbridge dataset` subcommands.
 #[derive(Debug, Subcommand)]
@@ -93,6 +93,37 @@ pub enum DatasetCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Export as a LeRobotDataset v3.0 directory (state and action only, no videos).
+    Export {
+        /// The dataset.
+        data: PathBuf,
+        /// Output format (only `lerobot`).
+        #[arg(long, value_enum)]
+        format: ExportFormat,
+        /// The new directory (must not exist, or be empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Export only the episodes of this filter key.
+        #[arg(long, value_name = "KEY")]
+        filter_key: Option<String>,
+        /// Frames per second (default: the dataset's control rate).
+        #[arg(long)]
+        fps: Option<u32>,
+        /// Task text of every episode (default: the dataset's task name).
+        #[arg(long, value_name = "TEXT")]
+        task_text: Option<String>,
+    },
+    /// Import a LeRobotDataset v3.0 directory of states and actions as a new dataset.
+    Import {
+        /// The LeRobotDataset directory.
+        dir: PathBuf,
+        /// Input format (only `lerobot`).
+        #[arg(long, value_enum)]
+        format: ExportFormat,
+        /// The new dataset (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Browse episodes in the terminal: sort, filter, chart signals, mark, split.
     Tui {
         /// The dataset.
@@ -113,6 +144,13 @@ pub enum DatasetCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+/// Foreign dataset formats of `dataset export` and `dataset import`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// LeRobotDataset v3.0 (Hugging Face LeRobot).
+    Lerobot,
 }
 
 /// Runs a `dexbridge dataset` subcommand.
@@ -192,6 +230,61 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
         DatasetCommand::Pack { data, out } => {
             curation::pack(&data, &out).context("dataset pack")?;
             println!("{}: packed", out.display());
+            Ok(())
+        }
+        DatasetCommand::Export {
+            data,
+            format: ExportFormat::Lerobot,
+            out,
+            filter_key,
+            fps,
+            task_text,
+        } => {
+            let opts = lerobot::ExportOptions {
+                filter_key,
+                fps,
+                task_text,
+            };
+            let r = lerobot::export(&data, &out, &opts).context("dataset export")?;
+            let splits: Vec<String> = r.splits.iter().map(|(k, v)| format!("{k} {v}")).collect();
+            println!(
+                "{}: {} episodes, {} frames in {} data files (splits: {})",
+                out.display(),
+                r.episodes,
+                r.frames,
+                r.data_files,
+                splits.join(", ")
+            );
+            if !r.not_exported.is_empty() {
+                println!(
+                    "not exported (no LeRobot feature): {}",
+                    r.not_exported.join(", ")
+                );
+            }
+            Ok(())
+        }
+        DatasetCommand::Import {
+            dir,
+            format: ExportFormat::Lerobot,
+            out,
+        } => {
+            let r = lerobot::import(&dir, &out).context("dataset import")?;
+            let keys: Vec<String> = r
+                .filter_keys
+                .iter()
+                .map(|(k, n)| format!("{k} ({n})"))
+                .collect();
+            println!(
+                "{}: {} episodes, {} steps (filter keys: {})",
+                out.display(),
+                r.episodes,
+                r.steps,
+                if keys.is_empty() {
+                    "none".into()
+                } else {
+                    keys.join(", ")
+                }
+            );
             Ok(())
         }
         DatasetCommand::Tui { data } => tui::run(&data),
