@@ -340,3 +340,56 @@ fn lerobot_bad_input_gives_one_line_errors() {
     assert!(e.contains("no meta/info.json"), "{e}");
     assert!(!b.exists());
 }
+
+#[test]
+fn lerobot_import_of_a_dataset_lerobot_wrote() {
+    let Some(py) = lerobot_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let foreign = dir.path().join("foreign");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_lerobot.py");
+    let o = Command::new(py)
+        .arg(script)
+        .arg("make")
+        .arg(&foreign)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let h5 = dir.path().join("f.h5");
+    ok(&[
+        "dataset",
+        "import",
+        s(&foreign),
+        "--format",
+        "lerobot",
+        "--out",
+        s(&h5),
+    ]);
+    let ds = Dataset::open(&h5).unwrap();
+    let kw = &ds.env_args().env_kwargs;
+    assert_eq!(
+        (kw.task.as_str(), kw.robot.as_str()),
+        ("pick the cube", "so100")
+    );
+    assert_eq!(kw.control_rate_hz, 30.0);
+    assert_eq!(kw.action_layout.names, ["j0", "j1", "j2"]);
+    assert_eq!(ds.mask("train").unwrap().len(), 3);
+    let lens: Vec<u64> = ds.demos().iter().map(|d| d.num_samples).collect();
+    assert_eq!(lens, [5, 7, 6]);
+    for (e, d) in ds.demos().iter().enumerate() {
+        let ep = ds.read_episode(&d.name).unwrap();
+        let n = lens[e] as usize;
+        let e = e as f32;
+        for t in 0..n {
+            let tf = t as f32;
+            assert_eq!(ep.obs["state"].row(t), [e, tf, e * tf, 0.5]);
+            // Python computes in f64, then stores f32.
+            let (a0, r) = ((0.1 * t as f64) as f32, (t as f64 / 10.0) as f32);
+            assert_eq!(ep.actions_raw.row(t), [a0, -e, tf + e]);
+            assert_eq!(ep.rewards[t], r);
+            assert_eq!(ep.dones[t], u8::from(t == n - 1));
+        }
+        // Next observations: the following frame's, the last one repeated.
+        assert_eq!(ep.next_obs["state"].row(0), ep.obs["state"].row(1));
+        assert_eq!(ep.next_obs["state"].row(n - 1), ep.obs["state"].row(n - 1));
+    }
+}

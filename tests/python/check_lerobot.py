@@ -3,11 +3,16 @@ LeRobot package (LeRobotDataset(repo_id, root=DIR), offline) and compares it
 with the HDF5 dataset it came from, read with h5py.
 
 usage: check_lerobot.py DIR DATA.h5
-Checks frame and episode counts, episode boundaries, states, actions,
+       check_lerobot.py make DIR
+The first form checks frame and episode counts, episode boundaries, states, actions,
 rewards, dones and success labels (float32-exact), meta.stats against numpy
 and against LeRobot's own aggregate of the per-episode stats, the task text,
 and action chunks with padding at episode ends (delta_timestamps).
 Prints a JSON summary; exits non-zero with the first mismatch.
+The second writes DIR with LeRobot's own writer (LeRobotDataset.create,
+add_frame, save_episode, finalize): 3 episodes of 5, 7 and 6 frames at 30
+fps, with state [e, t, e*t, 0.5], action [0.1 t, -e, t + e], reward t/10 and
+done on the last frame, for the import test.
 """
 
 import json
@@ -130,5 +135,30 @@ def main():
     }))
 
 
+def make(root):
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": ["a", "b", "c", "d"]},
+        "action": {"dtype": "float32", "shape": (3,), "names": ["j0", "j1", "j2"]},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    ds = LeRobotDataset.create("dexbridge/foreign", fps=30, features=features, root=root,
+                               robot_type="so100", use_videos=False)
+    for e, n in enumerate((5, 7, 6)):
+        for t in range(n):
+            ds.add_frame({
+                "observation.state": np.array([e, t, e * t, 0.5], dtype=np.float32),
+                "action": np.array([0.1 * t, -e, t + e], dtype=np.float32),
+                "next.reward": np.array([t / 10], dtype=np.float32),
+                "next.done": np.array([t == n - 1]),
+                "task": "pick the cube",
+            })
+        ds.save_episode()
+    ds.finalize()
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1] == "make":
+        make(sys.argv[2])
+    else:
+        main()
