@@ -310,6 +310,23 @@ fn lerobot_bad_input_gives_one_line_errors() {
     ]);
     assert!(e.contains("v2.1") && e.contains("convert"), "{e}");
 
+    // Data files that do not match meta/episodes: nothing is left behind.
+    let data_file = out.join("data/chunk-000/file-000.parquet");
+    let saved = std::fs::read(&data_file).unwrap();
+    std::fs::remove_file(&data_file).unwrap();
+    let e = fails(&[
+        "dataset",
+        "import",
+        s(&out),
+        "--format",
+        "lerobot",
+        "--out",
+        s(&b),
+    ]);
+    assert!(e.contains("the data files hold 0 episodes"), "{e}");
+    assert!(!b.exists() && !dir.path().join("b.h5.d").exists());
+    std::fs::write(&data_file, saved).unwrap();
+
     // A dataset with a camera: the error names the video feature.
     let info_path = out.join("meta/info.json");
     let mut info: serde_json::Value =

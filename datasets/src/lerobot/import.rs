@@ -465,8 +465,21 @@ struct Frames {
     len: usize,
 }
 
+/// Removes a dataset this import created (manifest and sidecar folder)
+/// unless disarmed, so that a failed import leaves nothing behind.
+struct Unfinished(Option<PathBuf>);
+
+impl Drop for Unfinished {
+    fn drop(&mut self) {
+        if let Some(p) = self.0.take() {
+            let _ = fs::remove_file(&p);
+            let _ = fs::remove_dir_all(crate::store::sidecar_dir(&p));
+        }
+    }
+}
+
 /// Imports LeRobotDataset v3.0 directory `dir` as a new HDF5 dataset `out`
-/// (which must not exist). Filter keys come from the `dexbridge` object of
+/// (which must not exist; removed again if the import fails). Filter keys come from the `dexbridge` object of
 /// `info.json` when dexbridge exported it, else from `splits`.
 pub fn import(dir: &Path, out: &Path) -> Result<ImportReport> {
     let info = read_info(dir)?;
@@ -517,6 +530,7 @@ pub fn import(dir: &Path, out: &Path) -> Result<ImportReport> {
     let has = |n: &str| info.features.contains_key(n);
 
     let mut rec = Recorder::create(out, env.clone())?;
+    let mut unfinished = Unfinished(Some(out.to_path_buf()));
     let mut pending: Vec<Episode> = Vec::new();
     let mut done_eps = 0usize;
     let mut steps = 0u64;
@@ -685,6 +699,7 @@ pub fn import(dir: &Path, out: &Path) -> Result<ImportReport> {
     if !written.is_empty() {
         curation::write_masks(out, &written)?;
     }
+    unfinished.0 = None;
     tracing::info!(out = %out.display(), episodes = done_eps, steps, "imported");
     Ok(ImportReport {
         episodes: done_eps,
