@@ -111,21 +111,21 @@ impl Col {
         }
     }
 
-    fn to_arrow(&self, path: &Path) -> Result<ArrayRef> {
+    fn into_arrow(self, path: &Path) -> Result<ArrayRef> {
         Ok(match self {
             Col::F32s { dim, data } => {
                 let item = Arc::new(Field::new("item", DataType::Float32, true));
-                let values = Arc::new(Float32Array::from(data.clone()));
-                let width = i32::try_from(*dim)
+                let values = Arc::new(Float32Array::from(data));
+                let width = i32::try_from(dim)
                     .map_err(|_| bad(path, format!("feature width {dim} is too large")))?;
                 Arc::new(
                     FixedSizeListArray::try_new(item, width, values, None)
                         .ctx(path, "build list column")?,
                 )
             }
-            Col::F32(v) => Arc::new(Float32Array::from(v.clone())),
-            Col::I64(v) => Arc::new(Int64Array::from(v.clone())),
-            Col::Bool(v) => Arc::new(BooleanArray::from(v.clone())),
+            Col::F32(v) => Arc::new(Float32Array::from(v)),
+            Col::I64(v) => Arc::new(Int64Array::from(v)),
+            Col::Bool(v) => Arc::new(BooleanArray::from(v)),
         })
     }
 }
@@ -175,11 +175,10 @@ struct DataFile {
     chunk: u64,
     file: u64,
     cols: Vec<Col>,
-    rows: u64,
 }
 
 /// Writes data file `f` of `specs` columns under `out`.
-fn flush(out: &Path, specs: &[FeatureSpec], f: &DataFile) -> Result<()> {
+fn flush(out: &Path, specs: &[FeatureSpec], f: DataFile) -> Result<()> {
     let rel = DATA_PATH
         .replace("{chunk_index:03d}", &format!("{:03}", f.chunk))
         .replace("{file_index:03d}", &format!("{:03}", f.file));
@@ -188,8 +187,8 @@ fn flush(out: &Path, specs: &[FeatureSpec], f: &DataFile) -> Result<()> {
         fs::create_dir_all(dir).ctx(dir, "create folder")?;
     }
     let mut columns = Vec::with_capacity(specs.len());
-    for (s, c) in specs.iter().zip(&f.cols) {
-        columns.push((s.name.to_string(), c.to_arrow(&dest)?));
+    for (s, c) in specs.iter().zip(f.cols) {
+        columns.push((s.name.to_string(), c.into_arrow(&dest)?));
     }
     write_parquet(&dest, &batch(&dest, columns)?)
 }
@@ -365,12 +364,10 @@ pub fn export(data: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRep
             chunk,
             file,
             cols: cols.iter().map(Col::empty_like).collect(),
-            rows: 0,
         });
         for (acc, c) in f.cols.iter_mut().zip(&cols) {
             acc.extend(c);
         }
-        f.rows += t;
         let ep_stats: Vec<Stats> = cols.iter().map(Col::stats).collect();
         let meta = ep
             .meta
@@ -389,9 +386,10 @@ pub fn export(data: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRep
         }
         index += t;
         if f.cols.iter().map(Col::bytes).sum::<usize>() >= limit {
-            flush(out, &specs, f)?;
+            if let Some(full) = cur.take() {
+                flush(out, &specs, full)?;
+            }
             data_files += 1;
-            cur = None;
             (chunk, file) = if file + 1 == CHUNKS_SIZE {
                 (chunk + 1, 0)
             } else {
@@ -399,7 +397,7 @@ pub fn export(data: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRep
             };
         }
     }
-    if let Some(f) = &cur {
+    if let Some(f) = cur {
         flush(out, &specs, f)?;
         data_files += 1;
     }
