@@ -687,6 +687,7 @@ mod tests {
         assert!(BcConfig::thesis().validate().is_ok());
         assert!(PpoConfig::default().validate().is_ok());
         assert!(PpoConfig::bc_ppo().validate().is_ok());
+        assert!(PpoConfig::cpu().validate().is_ok());
         let bc = |f: fn(&mut BcConfig)| {
             let mut c = BcConfig::default();
             f(&mut c);
@@ -724,6 +725,13 @@ mod tests {
             (
                 ppo(|c| c.bc_passes_per_iteration = Some(-1.0)),
                 "bc_passes_per_iteration",
+            ),
+            (
+                ppo(|c| {
+                    c.action_centre = ActionCentre::Home;
+                    c.bc_coef = 0.1;
+                }),
+                "action_centre",
             ),
         ] {
             assert!(e.contains(field), "{field}: {e}");

@@ -151,6 +151,13 @@ impl GailConfig {
                 "generator.bc_coef and generator.warm_start are BC-PPO's, not GAIL's".into(),
             );
         }
+        if self.generator.action_centre != super::config::ActionCentre::Limits {
+            return bad(
+                "generator.action_centre must be \"limits\": the discriminator compares the \
+                 policy's actions with the demos', which span the joint limits"
+                    .into(),
+            );
+        }
         check_hidden("disc_hidden", &self.disc_hidden).map_err(TrainError::Config)?;
         if !(self.disc_lr.is_finite() && self.disc_lr > 0.0) {
             return bad(format!(
