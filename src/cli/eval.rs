@@ -93,6 +93,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             "failures: never grasped {} (never touched {}), dropped in transport {}, not released {}, timed out {}, diverged {}",
             f.never_grasped, f.never_touched, f.dropped_in_transport, f.not_released, f.timed_out, f.diverged
         );
+        if let Some([pos, rot, pinch]) = rep.mean_reach_error() {
+            println!(
+                "at the end (mean): flange {:.1} cm and {:.2} rad from the target, thumb-index tips {:.1} mm apart",
+                pos * 100.0,
+                rot,
+                pinch * 1000.0
+            );
+        }
         if let Some(out) = &args.out {
             println!(
                 "rollouts in {} (inspect with: dexbridge dataset tui {})",

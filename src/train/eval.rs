@@ -35,6 +35,10 @@ pub struct EpisodeResult {
     pub max_cube_height: f32,
     /// Whether a hand or arm link ever touched the cube.
     pub touched: bool,
+    /// Reach with hand pose: the flange's position (m) and orientation
+    /// (rad) errors and the thumb-index tip distance (m) after the last step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reach_error: Option<[f32; 3]>,
 }
 
 /// Failure counts.
@@ -94,8 +98,28 @@ struct EvalReportJson<'a> {
     success: &'a SuccessRate,
     mean_length: f64,
     failures: &'a FailureCounts,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mean_reach_error: Option<[f64; 3]>,
     episodes: &'a [EpisodeResult],
     seconds: f64,
+}
+
+impl EvalReport {
+    /// Reach with hand pose: the mean over episodes of
+    /// [`EpisodeResult::reach_error`] (`None` on the other tasks).
+    pub fn mean_reach_error(&self) -> Option<[f64; 3]> {
+        let errors: Vec<[f32; 3]> = self.episodes.iter().filter_map(|e| e.reach_error).collect();
+        if errors.is_empty() {
+            return None;
+        }
+        let mut mean = [0.0; 3];
+        for e in &errors {
+            for (m, v) in mean.iter_mut().zip(e) {
+                *m += f64::from(*v) / errors.len() as f64;
+            }
+        }
+        Some(mean)
+    }
 }
 
 impl Serialize for EvalReport {
@@ -109,6 +133,7 @@ impl Serialize for EvalReport {
             success: &self.success,
             mean_length: self.mean_length,
             failures: &self.failures,
+            mean_reach_error: self.mean_reach_error(),
             episodes: &self.episodes,
             seconds: self.seconds,
         }
@@ -230,11 +255,15 @@ pub fn evaluate(
                     .cube_contacts()
                     .iter()
                     .any(|n| !matches!(n.as_str(), "scene" | "cube" | "box" | "floor"));
-                (r, touch, state)
+                let reach =
+                    (env.spec().kind == TaskKind::FrankaReachPose).then(|| env.reach_error());
+                (r, touch, state, reach)
             })
         });
         for (i, o) in out.into_iter().enumerate() {
-            let Some((r, touch, state)) = o else { continue };
+            let Some((r, touch, state, reach)) = o else {
+                continue;
+            };
             touched[i] |= touch;
             steps[i] += 1;
             match r {
@@ -255,6 +284,7 @@ pub fn evaluate(
                             failure: (!p.success).then(|| FailureMode::classify(spec.kind, &p)),
                             max_cube_height: max_h[i],
                             touched: touched[i],
+                            reach_error: reach,
                         });
                     }
                     obs[i] = step.obs;
@@ -267,6 +297,7 @@ pub fn evaluate(
                         failure: Some(FailureMode::Diverged),
                         max_cube_height: max_h[i],
                         touched: touched[i],
+                        reach_error: reach,
                     });
                 }
                 Err(e) => return Err(e.into()),

@@ -84,8 +84,10 @@ fn train(spec: &TaskSpec, cfg: PpoConfig, out: &std::path::Path) -> (f64, PpoSum
 /// Success of the run's last checkpoint on 20 fresh episodes.
 fn score(run: &std::path::Path, spec: &TaskSpec) -> f64 {
     let policy = Policy::load(&run.join("checkpoints/last.json")).unwrap();
-    evaluate_policy(&policy, spec, 20, 1_000, 0, EvalOutput::default())
-        .unwrap()
-        .success
-        .rate
+    let rep = evaluate_policy(&policy, spec, 20, 1_000, 0, EvalOutput::default()).unwrap();
+    // Every episode reports how far from the target it ended.
+    assert!(rep.episodes.iter().all(|e| e.reach_error.is_some()));
+    let [pos, rot, pinch] = rep.mean_reach_error().unwrap();
+    assert!(pos.is_finite() && rot.is_finite() && pinch > 0.0);
+    rep.success.rate
 }
