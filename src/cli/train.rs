@@ -456,7 +456,10 @@ fn run_ppo_common(
     let c = &a.common;
     cfg.validate()?;
     write_config(&c.out, &cfg)?;
-    let spec = TaskSpec::new(c.task);
+    let mut spec = TaskSpec::new(c.task);
+    if let Some(steps) = cfg.penalty_ramp_steps {
+        spec.penalty_ramp_steps = steps;
+    }
     let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, c.seed, cfg.threads)
         .context("starting the simulator")?
         .centred(cfg.action_centre);

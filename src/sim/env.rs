@@ -394,6 +394,7 @@ impl Env {
                 joint_vel: &qd,
                 progress,
                 curriculum_step: self.curriculum_step,
+                penalty_ramp_steps: self.spec.penalty_ramp_steps,
                 measured,
             },
         );

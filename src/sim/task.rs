@@ -200,6 +200,10 @@ pub struct TaskSpec {
     /// Franka reach with hand pose: the target sampling and success tolerances.
     #[serde(default)]
     pub reach: ReachSpec,
+    /// Steps of each environment over which the dense reward's penalty
+    /// weights rise from 1e-4 to 1e-1 ([`PENALTY_RAMP_STEPS`] unless set).
+    #[serde(default = "default_penalty_ramp_steps")]
+    pub penalty_ramp_steps: u64,
 }
 
 /// The target poses and tolerances of the reach-with-hand-pose task
@@ -271,6 +275,7 @@ impl TaskSpec {
             start_jitter: 0.0,
             goal_range: [[0.0; 2]; 3],
             reach: ReachSpec::default(),
+            penalty_ramp_steps: PENALTY_RAMP_STEPS,
         };
         let mut spec = match kind {
             TaskKind::Lift => TaskSpec {
@@ -559,16 +564,26 @@ pub struct RewardInputs<'a> {
     pub progress: Progress,
     /// Environment steps taken since the environment was made (curriculum clock).
     pub curriculum_step: u64,
+    /// Steps over which the penalty weights rise ([`TaskSpec::penalty_ramp_steps`]).
+    pub penalty_ramp_steps: u64,
     /// What was measured after the step.
     pub measured: Measured,
 }
 
-/// Curriculum of the penalty weights: 1e-4 rising linearly to 1e-1 over 10,000 steps.
-pub fn penalty_weight(step: u64) -> f32 {
+/// Steps of each environment over which the penalty weights rise (the
+/// thesis' 10,000, section 3.2.2).
+pub const PENALTY_RAMP_STEPS: u64 = 10_000;
+
+/// Curriculum of the penalty weights: 1e-4 rising linearly to 1e-1 over
+/// `ramp` steps.
+pub fn penalty_weight(step: u64, ramp: u64) -> f32 {
     const W0: f32 = 1e-4;
     const W1: f32 = 1e-1;
-    const T: f32 = 10_000.0;
-    W0 + (step as f32 / T).min(1.0) * (W1 - W0)
+    W0 + (step as f32 / ramp.max(1) as f32).min(1.0) * (W1 - W0)
+}
+
+fn default_penalty_ramp_steps() -> u64 {
+    PENALTY_RAMP_STEPS
 }
 
 fn closeness(d: f32, sigma: f32) -> f32 {
@@ -584,7 +599,7 @@ pub fn reward(kind: RewardKind, r: &RewardInputs<'_>) -> f32 {
             let lifted = f32::from(u8::from(r.progress.lifted));
             let d_goal = (r.goal - r.cube).length();
             let track = lifted * (16.0 * closeness(d_goal, 0.3) + 5.0 * closeness(d_goal, 0.05));
-            let w = penalty_weight(r.curriculum_step);
+            let w = penalty_weight(r.curriculum_step, r.penalty_ramp_steps);
             let rate: f32 = r
                 .action
                 .iter()
@@ -649,10 +664,13 @@ mod tests {
 
     #[test]
     fn penalty_curriculum_runs_from_1e4_to_1e1() {
-        assert!((penalty_weight(0) - 1e-4).abs() < 1e-9);
-        assert!((penalty_weight(10_000) - 1e-1).abs() < 1e-7);
-        assert!((penalty_weight(1_000_000) - 1e-1).abs() < 1e-7);
-        assert!(penalty_weight(5_000) > penalty_weight(4_000));
+        let t = PENALTY_RAMP_STEPS;
+        assert!((penalty_weight(0, t) - 1e-4).abs() < 1e-9);
+        assert!((penalty_weight(10_000, t) - 1e-1).abs() < 1e-7);
+        assert!((penalty_weight(1_000_000, t) - 1e-1).abs() < 1e-7);
+        assert!(penalty_weight(5_000, t) > penalty_weight(4_000, t));
+        // A longer ramp is halfway at its middle.
+        assert!((penalty_weight(50_000, 100_000) - 0.05005).abs() < 1e-6);
     }
 
     fn inputs<'a>(
@@ -670,6 +688,7 @@ mod tests {
             joint_vel: &[0.0; 21],
             progress,
             curriculum_step: 0,
+            penalty_ramp_steps: PENALTY_RAMP_STEPS,
             measured: Measured::default(),
         }
     }
@@ -913,6 +932,7 @@ mod tests {
                 joint_vel,
                 progress,
                 curriculum_step: 0,
+                penalty_ramp_steps: PENALTY_RAMP_STEPS,
                 measured: m,
             };
             reward(RewardKind::ReachPinch, &r)

@@ -392,6 +392,12 @@ pub struct PpoConfig {
     /// What a normalised action of zero commands. Default
     /// [`ActionCentre::Limits`].
     pub action_centre: ActionCentre,
+    /// Steps of each environment over which the dense reward's penalty
+    /// weights rise, replacing the task's (the thesis' 10,000: with 4,096
+    /// environments that is 41 M transitions of experience before the
+    /// penalties bite, with 32 it is 320 k); `train ppo` sets it on the task
+    /// it builds. Default unset: the task's.
+    pub penalty_ramp_steps: Option<u64>,
 }
 
 /// Where a normalised action of zero points; the checkpoint records the
@@ -414,7 +420,8 @@ impl PpoConfig {
     /// environments x 32 steps per iteration, discount 0.99, initial action
     /// standard deviation 0.5, no entropy bonus, learning rate 3e-4
     /// (adaptive), actions centred on the home pose
-    /// ([`ActionCentre::Home`]). The defaults ([`PpoConfig::default`]) stay
+    /// ([`ActionCentre::Home`]), the penalty curriculum over 100,000 steps
+    /// per environment (3.2 M transitions). The defaults ([`PpoConfig::default`]) stay
     /// RSL-RL's.
     pub fn cpu() -> Self {
         PpoConfig {
@@ -422,6 +429,7 @@ impl PpoConfig {
             steps_per_env: 32,
             init_std: 0.2,
             action_centre: ActionCentre::Home,
+            penalty_ramp_steps: Some(100_000),
             gamma: 0.99,
             entropy_coef: 0.0,
             lr: 3e-4,
@@ -467,6 +475,7 @@ impl Default for PpoConfig {
             anchor_coef: 0.0,
             train_key: "train".into(),
             action_centre: ActionCentre::Limits,
+            penalty_ramp_steps: None,
         }
     }
 }
