@@ -18,6 +18,21 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+/// `dataset VERB SRC --format lerobot --out OUT EXTRA...` (VERB export or import).
+fn lerobot<'a>(verb: &'a str, src: &'a Path, out: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "dataset",
+        verb,
+        s(src),
+        "--format",
+        "lerobot",
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    args
+}
+
 /// The Python with `lerobot` and `h5py`, if installed.
 fn lerobot_python() -> Option<PathBuf> {
     let p = std::env::var_os("DEXBRIDGE_LEROBOT_PYTHON")
@@ -65,17 +80,12 @@ fn lerobot_export_of_a_recording_loads_in_lerobot_and_trains_back() {
     // 3 expert episodes with a train/valid split (mask/train, mask/valid).
     write_expert_dataset(&data, &spec, 3, 1, 0.34).unwrap();
     let out = dir.path().join("lerobot");
-    let text = ok(&[
-        "dataset",
+    let text = ok(&lerobot(
         "export",
-        s(&data),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&out),
-        "--task-text",
-        "Lift the cube",
-    ]);
+        &data,
+        &out,
+        &["--task-text", "Lift the cube"],
+    ));
     assert!(text.contains("3 episodes"), "{text}");
     let ds = Dataset::open(&data).unwrap();
     let n_valid = ds.mask("valid").unwrap().len();
@@ -105,15 +115,7 @@ fn lerobot_export_of_a_recording_loads_in_lerobot_and_trains_back() {
 
     // Back to HDF5: the curation commands and BC training accept it.
     let back = dir.path().join("back.h5");
-    ok(&[
-        "dataset",
-        "import",
-        s(&out),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&back),
-    ]);
+    ok(&lerobot("import", &out, &back, &[]));
     let b = Dataset::open(&back).unwrap();
     assert_eq!(b.total(), ds.total());
     assert_eq!(b.env_args(), ds.env_args());
@@ -174,29 +176,13 @@ fn lerobot_export_then_import_is_the_same_dataset() {
     ok(&["dataset", "filter", s(&a), "--name", "good", "--success"]);
     ok(&["dataset", "tag", s(&a), "--demo", "2", "--add", "bad"]);
     let out = dir.path().join("lr");
-    let text = ok(&[
-        "dataset",
-        "export",
-        s(&a),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&out),
-    ]);
+    let text = ok(&lerobot("export", &a, &out, &[]));
     assert!(
         text.contains("not exported (no LeRobot feature): tracking, tracking_stale"),
         "{text}"
     );
     let b = dir.path().join("b.h5");
-    ok(&[
-        "dataset",
-        "import",
-        s(&out),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&b),
-    ]);
+    ok(&lerobot("import", &out, &b, &[]));
     let (da, db) = (Dataset::open(&a).unwrap(), Dataset::open(&b).unwrap());
     assert_eq!(da.env_args(), db.env_args());
     assert_eq!(da.masks(), db.masks());
@@ -206,27 +192,9 @@ fn lerobot_export_then_import_is_the_same_dataset() {
     // --filter-key exports only that key's episodes.
     let good = da.mask("good").unwrap().to_vec();
     let out2 = dir.path().join("good");
-    ok(&[
-        "dataset",
-        "export",
-        s(&a),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&out2),
-        "--filter-key",
-        "good",
-    ]);
+    ok(&lerobot("export", &a, &out2, &["--filter-key", "good"]));
     let c = dir.path().join("c.h5");
-    ok(&[
-        "dataset",
-        "import",
-        s(&out2),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&c),
-    ]);
+    ok(&lerobot("import", &out2, &c, &[]));
     let dc = Dataset::open(&c).unwrap();
     assert_eq!(dc.demos().len(), good.len());
     assert_eq!(dc.mask("good").unwrap().len(), good.len());
@@ -247,47 +215,13 @@ fn lerobot_bad_input_gives_one_line_errors() {
         "10",
     ]);
     let out = dir.path().join("lr");
-    let e = fails(&[
-        "dataset",
-        "export",
-        s(&a),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&out),
-        "--filter-key",
-        "nope",
-    ]);
+    let e = fails(&lerobot("export", &a, &out, &["--filter-key", "nope"]));
     assert!(e.contains("no filter key mask/nope"), "{e}");
     assert!(!out.join("meta/info.json").exists());
-    ok(&[
-        "dataset",
-        "export",
-        s(&a),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&out),
-    ]);
-    let e = fails(&[
-        "dataset",
-        "export",
-        s(&a),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&out),
-    ]);
+    ok(&lerobot("export", &a, &out, &[]));
+    let e = fails(&lerobot("export", &a, &out, &[]));
     assert!(e.contains("already exists"), "{e}");
-    let e = fails(&[
-        "dataset",
-        "import",
-        s(&out),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&a),
-    ]);
+    let e = fails(&lerobot("import", &out, &a, &[]));
     assert!(e.contains("already exists"), "{e}");
 
     // A v2.1 dataset: told to convert it.
@@ -299,30 +233,14 @@ fn lerobot_bad_input_gives_one_line_errors() {
     )
     .unwrap();
     let b = dir.path().join("b.h5");
-    let e = fails(&[
-        "dataset",
-        "import",
-        s(&v21),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&b),
-    ]);
+    let e = fails(&lerobot("import", &v21, &b, &[]));
     assert!(e.contains("v2.1") && e.contains("convert"), "{e}");
 
     // Data files that do not match meta/episodes: nothing is left behind.
     let data_file = out.join("data/chunk-000/file-000.parquet");
     let saved = std::fs::read(&data_file).unwrap();
     std::fs::remove_file(&data_file).unwrap();
-    let e = fails(&[
-        "dataset",
-        "import",
-        s(&out),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&b),
-    ]);
+    let e = fails(&lerobot("import", &out, &b, &[]));
     assert!(e.contains("the data files hold 0 episodes"), "{e}");
     assert!(!b.exists() && !dir.path().join("b.h5.d").exists());
     std::fs::write(&data_file, saved).unwrap();
@@ -333,27 +251,11 @@ fn lerobot_bad_input_gives_one_line_errors() {
         serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
     info["features"]["observation.images.top"] = serde_json::json!({"dtype": "video", "shape": [480, 640, 3], "names": ["height", "width", "channels"]});
     std::fs::write(&info_path, info.to_string()).unwrap();
-    let e = fails(&[
-        "dataset",
-        "import",
-        s(&out),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&b),
-    ]);
+    let e = fails(&lerobot("import", &out, &b, &[]));
     assert!(e.contains("observation.images.top (video)"), "{e}");
 
     // No info.json (e.g. an interrupted export).
-    let e = fails(&[
-        "dataset",
-        "import",
-        dir.path().to_str().unwrap(),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&b),
-    ]);
+    let e = fails(&lerobot("import", dir.path(), &b, &[]));
     assert!(e.contains("no meta/info.json"), "{e}");
     assert!(!b.exists());
 }
@@ -372,15 +274,7 @@ fn lerobot_import_of_a_dataset_lerobot_wrote() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let h5 = dir.path().join("f.h5");
-    ok(&[
-        "dataset",
-        "import",
-        s(&foreign),
-        "--format",
-        "lerobot",
-        "--out",
-        s(&h5),
-    ]);
+    ok(&lerobot("import", &foreign, &h5, &[]));
     let ds = Dataset::open(&h5).unwrap();
     let kw = &ds.env_args().env_kwargs;
     assert_eq!(
