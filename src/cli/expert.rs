@@ -151,7 +151,7 @@ pub fn run_expert(args: &ExpertArgs) -> anyhow::Result<Summary> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     let noise = args.noise.noise()?;
     anyhow::ensure!(
-        args.task.robot().name == dexbridge_robot::joints::UR5_ADAPT_HAND.name,
+        args.task.on_ur5(),
         "the scripted expert drives the UR5 + Adapt Hand; {} runs on the {} (its demos come \
          from a trained policy: `dexbridge eval CHECKPOINT --task {} --out DATA.h5`)",
         args.task,

@@ -315,13 +315,12 @@ pub fn session_config(
     out: Option<PathBuf>,
     mcap: Option<PathBuf>,
 ) -> Result<SessionConfig> {
-    let robot = a.task.robot();
-    if robot.name != dexbridge_robot::joints::UR5_ADAPT_HAND.name {
+    if !a.task.on_ur5() {
         bail!(
             "teleop drives the UR5 + Adapt Hand; {} runs on the {} (train and evaluate it with \
              `dexbridge train ppo --task {}`)",
             a.task,
-            robot.name,
+            a.task.robot().name,
             a.task
         );
     }

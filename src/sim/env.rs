@@ -18,8 +18,8 @@ use serde::Serialize;
 
 use super::robot::{insert_robot, RobotHandles, RobotModel};
 use super::task::{
-    reward, Measured, Progress, RewardInputs, SuccessTracker, TaskKind, TaskSpec, BOX_SIDE,
-    CONTROL_DT, CUBE_MASS, CUBE_SIDE,
+    reward, Measured, Progress, RewardInputs, RewardKind, SuccessTracker, TaskKind, TaskSpec,
+    BOX_SIDE, CONTROL_DT, CUBE_MASS, CUBE_SIDE,
 };
 use super::SimError;
 
@@ -199,6 +199,10 @@ pub struct StepInfo {
     pub cube_height: f32,
     /// Step index within the episode (1 after the first step).
     pub step: usize,
+    /// Reach with hand pose: [`Env::reach_error`] after the step (zero on
+    /// the other tasks, which have no target pose, unless their reward is
+    /// [`RewardKind::ReachPinch`]).
+    pub reach_error: [f32; 3],
 }
 
 /// Result of [`Env::step`].
@@ -241,16 +245,6 @@ impl Env {
     /// the centre of its box. Call [`Env::reset`] to start a seeded episode.
     pub fn new(spec: TaskSpec) -> Result<Self, SimError> {
         let robot_model = RobotModel::embedded(spec.kind.robot())?;
-        Self::with_model(spec, robot_model)
-    }
-
-    /// [`Env::new`] on a robot description of the task's robot from `urdf`.
-    pub fn from_urdf(spec: TaskSpec, urdf: &str) -> Result<Self, SimError> {
-        let robot_model = RobotModel::parse(spec.kind.robot(), urdf)?;
-        Self::with_model(spec, robot_model)
-    }
-
-    fn with_model(spec: TaskSpec, robot_model: RobotModel) -> Result<Self, SimError> {
         let robot = spec.kind.robot();
         if spec.home.len() != robot.action_dim() {
             return Err(SimError::ActionLength {
@@ -379,7 +373,14 @@ impl Env {
             cube,
             cube_speed: speed,
             pose_error: self.spec.pose_error(&q[self.robot().arm_dof()..]),
-            reach: self.reach_error(),
+            // Only the reach task's success and reward read it.
+            reach: if self.spec.kind == TaskKind::FrankaReachPose
+                || self.spec.reward == RewardKind::ReachPinch
+            {
+                self.reach_error()
+            } else {
+                [0.0; 3]
+            },
         };
         let progress = self.tracker.update(&self.spec, &measured);
         check_joint_speeds(self.robot(), &qd, self.steps, self.spec.max_joint_speed)?;
@@ -418,6 +419,7 @@ impl Env {
                 failed,
                 cube_height: cube.z - self.spec.rest_height(),
                 step: self.steps,
+                reach_error: measured.reach,
             },
             applied,
         })

@@ -73,6 +73,12 @@ impl TaskKind {
         }
     }
 
+    /// Whether the task runs on the UR5 + Adapt Hand, the robot teleop,
+    /// the scripted expert and the live view are built for.
+    pub fn on_ur5(self) -> bool {
+        self.robot().name == UR5_ADAPT_HAND.name
+    }
+
     /// The robot the task runs on.
     pub fn robot(self) -> &'static RobotTable {
         match self {
@@ -315,7 +321,7 @@ impl TaskSpec {
                 ..base
             },
         };
-        if kind.robot().name != UR5_ADAPT_HAND.name {
+        if !kind.on_ur5() {
             // The Panda starts at its ready pose, gripper or hand open.
             for (h, q) in spec.home.iter_mut().zip(PANDA_READY) {
                 *h = q as f32;

@@ -72,9 +72,10 @@ pub fn default_obs_keys() -> Vec<String> {
 /// tasks (section 3.2.1's 40 values with the gripper, here with the cube in
 /// the flange frame too, and its 71 with the Adapt Hand).
 pub fn task_obs_keys(kind: TaskKind) -> Vec<String> {
-    match kind.robot().name == dexbridge_robot::joints::UR5_ADAPT_HAND.name {
-        true => default_obs_keys(),
-        false => kind.obs_keys().iter().map(|(k, _)| k.to_string()).collect(),
+    if kind.on_ur5() {
+        default_obs_keys()
+    } else {
+        kind.obs_keys().iter().map(|(k, _)| k.to_string()).collect()
     }
 }
 

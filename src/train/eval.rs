@@ -255,8 +255,11 @@ pub fn evaluate(
                     .cube_contacts()
                     .iter()
                     .any(|n| !matches!(n.as_str(), "scene" | "cube" | "box" | "floor"));
-                let reach =
-                    (env.spec().kind == TaskKind::FrankaReachPose).then(|| env.reach_error());
+                // The step measured it; a diverged step leaves the env's state.
+                let reach = (env.spec().kind == TaskKind::FrankaReachPose).then(|| match &r {
+                    Ok(s) => s.info.reach_error,
+                    Err(_) => env.reach_error(),
+                });
                 (r, touch, state, reach)
             })
         });

@@ -3,19 +3,11 @@ use std::path::{Path, PathBuf};
 
 use dexbridge_datasets::{hdf5, Dataset, Recorder};
 
-use crate::common::{fails_one_line as fails, ok};
+use crate::common::{fails_one_line as fails, ok, record_synthetic};
 
 fn record(dir: &Path, name: &str, n: u64) -> PathBuf {
     let p = dir.join(name);
-    ok(&[
-        "dataset",
-        "record-synthetic",
-        s(&p),
-        "--episodes",
-        &n.to_string(),
-        "--steps",
-        "40",
-    ]);
+    record_synthetic(&p, n as usize, 40);
     p
 }
 

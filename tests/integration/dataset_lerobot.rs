@@ -12,7 +12,7 @@ use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::demos::write_expert_dataset;
 use dexbridge_datasets::Dataset;
 
-use crate::common::{fails_one_line as fails, ok};
+use crate::common::{fails_one_line as fails, ok, python_at, record_synthetic};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -33,28 +33,15 @@ fn lerobot<'a>(verb: &'a str, src: &'a Path, out: &'a Path, extra: &[&'a str]) -
     args
 }
 
-/// The Python with `lerobot` and `h5py`, if installed.
+/// The Python with `lerobot` and `h5py` (`DEXBRIDGE_LEROBOT_PYTHON` or the
+/// cached venv), if installed.
 fn lerobot_python() -> Option<PathBuf> {
-    let p = std::env::var_os("DEXBRIDGE_LEROBOT_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            let home = std::env::var_os("HOME").unwrap_or_default();
-            Path::new(&home).join(".cache/dexbridge/lerobot-0.4.4/bin/python")
-        });
-    let works = Command::new(&p)
-        .args(["-c", "import lerobot.datasets.lerobot_dataset, h5py"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if works {
-        return Some(p);
-    }
-    let msg = format!(
-        "no python with lerobot at {} (run `make pydeps`, which `make test` does)",
-        p.display()
-    );
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "{msg}");
-    eprintln!("skipping the lerobot check: {msg}");
-    None
+    let home = std::env::var_os("HOME").unwrap_or_default();
+    python_at(
+        "DEXBRIDGE_LEROBOT_PYTHON",
+        Path::new(&home).join(".cache/dexbridge/lerobot-0.4.4/bin/python"),
+        "lerobot.datasets.lerobot_dataset, h5py",
+    )
 }
 
 /// Episodes as compared across a round trip: what LeRobot's layout carries.
@@ -164,15 +151,7 @@ fn lerobot_export_of_a_recording_loads_in_lerobot_and_trains_back() {
 fn lerobot_export_then_import_is_the_same_dataset() {
     let dir = tempfile::tempdir().unwrap();
     let a = dir.path().join("a.h5");
-    ok(&[
-        "dataset",
-        "record-synthetic",
-        s(&a),
-        "--episodes",
-        "7",
-        "--steps",
-        "15",
-    ]);
+    record_synthetic(&a, 7, 15);
     ok(&["dataset", "filter", s(&a), "--name", "good", "--success"]);
     ok(&["dataset", "tag", s(&a), "--demo", "2", "--add", "bad"]);
     let out = dir.path().join("lr");
@@ -205,15 +184,7 @@ fn lerobot_export_then_import_is_the_same_dataset() {
 fn lerobot_bad_input_gives_one_line_errors() {
     let dir = tempfile::tempdir().unwrap();
     let a = dir.path().join("a.h5");
-    ok(&[
-        "dataset",
-        "record-synthetic",
-        s(&a),
-        "--episodes",
-        "2",
-        "--steps",
-        "10",
-    ]);
+    record_synthetic(&a, 2, 10);
     let out = dir.path().join("lr");
     let e = fails(&lerobot("export", &a, &out, &["--filter-key", "nope"]));
     assert!(e.contains("no filter key mask/nope"), "{e}");

@@ -115,12 +115,11 @@ impl Viewer {
     /// Starts the server at `addr` for a session of the task `spec`, driven
     /// by the operator's `side` hand.
     pub fn start(addr: &ViewAddr, spec: &TaskSpec, side: Side) -> Result<Self> {
-        let robot = spec.kind.robot();
         anyhow::ensure!(
-            robot.name == dexbridge_robot::joints::UR5_ADAPT_HAND.name,
+            spec.kind.on_ur5(),
             "the live view draws the UR5 + Adapt Hand; {} runs on the {} (run it without --view)",
             spec.kind,
-            robot.name
+            spec.kind.robot().name
         );
         let context = Context::new();
         let last = addr.port.saturating_add(addr.fallbacks);

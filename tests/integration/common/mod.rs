@@ -101,23 +101,46 @@ pub fn free_port() -> u16 {
 /// The test venv's Python (`DEXBRIDGE_PYTHON` or build/venv/bin/python) if
 /// it has `module`: skipped without it, except under `CI=true`, where it fails.
 pub fn python_with(module: &str) -> Option<PathBuf> {
-    let p = std::env::var_os("DEXBRIDGE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv/bin/python"));
+    python_at(
+        "DEXBRIDGE_PYTHON",
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("build/venv/bin/python"),
+        module,
+    )
+}
+
+/// The Python at `$var`, else at `default`, if it imports `modules`
+/// (comma-separated): skipped without it, except under `CI=true`, where it
+/// fails.
+pub fn python_at(var: &str, default: PathBuf, modules: &str) -> Option<PathBuf> {
+    let p = std::env::var_os(var).map(PathBuf::from).unwrap_or(default);
     let works = Command::new(&p)
-        .args(["-c", &format!("import {module}")])
+        .args(["-c", &format!("import {modules}")])
         .output()
         .is_ok_and(|o| o.status.success());
     if works {
         return Some(p);
     }
     let msg = format!(
-        "no python with `{module}` at {} (run `make pydeps`, which `make test` does)",
+        "no python with `{modules}` at {} (run `make pydeps`, which `make test` does)",
         p.display()
     );
     assert!(std::env::var("CI").as_deref() != Ok("true"), "{msg}");
     eprintln!("skipping: {msg}");
     None
+}
+
+/// Records `episodes` synthetic episodes of about `steps` steps into `path`
+/// (`dataset record-synthetic`).
+pub fn record_synthetic(path: &Path, episodes: usize, steps: usize) {
+    ok(&[
+        "dataset",
+        "record-synthetic",
+        path.to_str().expect("a UTF-8 path"),
+        "--episodes",
+        &episodes.to_string(),
+        "--steps",
+        &steps.to_string(),
+    ]);
 }
 
 /// An in-process `--fast` lift session of the virtual operator, seed 1,
