@@ -10,7 +10,7 @@ use std::sync::{Arc, OnceLock};
 use anyhow::Context;
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::bc::{train_bc, BcRun};
-use dexbridge::train::config::{load_config, load_config_over, task_obs_keys};
+use dexbridge::train::config::{bc_obs_keys, load_config, load_config_over, task_obs_keys};
 use dexbridge::train::demos::{
     from_expert, load_hdf5, resolve_filter_keys, DemoSet, DemoSource, Demos, FilterKeys,
 };
@@ -122,7 +122,8 @@ pub struct PpoCmdArgs {
     ppo: PpoArgs,
     /// Hyper-parameter preset under the config file and flags: `rsl-rl`
     /// (the thesis' GPU settings) or `cpu` (fewer environments, more
-    /// samples per update; see `PpoConfig::cpu`).
+    /// samples per update, actions that step from the previous target; see
+    /// `PpoConfig::cpu`; on the UR5 tasks it observes BC's keys).
     #[arg(long, value_enum, default_value_t = PpoPreset::RslRl)]
     preset: PpoPreset,
 }
@@ -651,13 +652,22 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     match cmd {
         TrainCommand::Bc(a) => run_bc(a),
         TrainCommand::Ppo(a) => {
-            let preset = match a.preset {
-                PpoPreset::RslRl => PpoConfig::default(),
-                PpoPreset::Cpu => PpoConfig::cpu(),
-            };
-            let base = PpoConfig {
-                obs_keys: task_obs_keys(a.ppo.common.task),
-                ..preset
+            let task = a.ppo.common.task;
+            let base = match a.preset {
+                PpoPreset::RslRl => PpoConfig {
+                    obs_keys: task_obs_keys(task),
+                    ..PpoConfig::default()
+                },
+                // Its actions step from the previous target, which it must
+                // observe: on the UR5 tasks BC's keys carry it.
+                PpoPreset::Cpu => PpoConfig {
+                    obs_keys: if task.on_ur5() {
+                        bc_obs_keys()
+                    } else {
+                        task_obs_keys(task)
+                    },
+                    ..PpoConfig::cpu()
+                },
             };
             let cfg = ppo_config(&a.ppo, base)?;
             run_ppo_common(&a.ppo, cfg, None)

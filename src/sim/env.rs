@@ -92,8 +92,9 @@ pub const FRANKA_LIFT_OBS_KEYS: [(&str, usize); 8] = [
 
 /// Observation keys of Franka reach with hand pose: the thesis' 71 values
 /// (arm 7 + 7, hand 15, flange pose 7, target pose 7, thumb and index tips
-/// 6, previous action 22).
-pub const FRANKA_REACH_OBS_KEYS: [(&str, usize); 7] = [
+/// 6, previous action 22), then the target in the flange frame and the
+/// tips' gap (80 in all).
+pub const FRANKA_REACH_OBS_KEYS: [(&str, usize); 9] = [
     ("arm_joint_pos", 7),
     ("arm_joint_vel", 7),
     ("hand_joint_pos", 15),
@@ -101,6 +102,8 @@ pub const FRANKA_REACH_OBS_KEYS: [(&str, usize); 7] = [
     ("goal_pose", 7),
     ("fingertip_pos", 6),
     ("prev_action", 22),
+    ("goal_in_eef", 6),
+    ("tip_gap", 3),
 ];
 
 impl TaskKind {
@@ -144,6 +147,13 @@ pub struct Observation {
     pub goal_pose: [f32; 7],
     /// Thumb and index fingertip positions (m; zero without fingertips).
     pub fingertip_pos: [f32; 6],
+    /// The goal pose in the flange frame: its position (m) and the rotation
+    /// from the flange to it as a rotation vector (rad), the errors reach's
+    /// reward measures, which a policy would otherwise have to compute from
+    /// `eef_pose` and `goal_pose`.
+    pub goal_in_eef: [f32; 6],
+    /// Index tip minus thumb tip (m): the pinch's gap.
+    pub tip_gap: [f32; 3],
 }
 
 impl Observation {
@@ -162,6 +172,8 @@ impl Observation {
             "object_in_eef" => &self.object_in_eef,
             "goal_pose" => &self.goal_pose,
             "fingertip_pos" => &self.fingertip_pos,
+            "goal_in_eef" => &self.goal_in_eef,
+            "tip_gap" => &self.tip_gap,
             _ => return None,
         })
     }
@@ -465,6 +477,10 @@ impl Env {
         let (t, r) = (tool.translation, tool.rotation);
         let rel = r.inverse() * (cube - t);
         let (gp, gr) = self.goal;
+        // The shorter way round (w >= 0), so the angle is at most pi.
+        let dq = r.inverse() * gr;
+        let ga = if dq.w < 0.0 { -dq } else { dq }.to_scaled_axis();
+        let gt = r.inverse() * (gp - t);
         let mut fingertip_pos = [0.0; 6];
         for (o, tip) in fingertip_pos
             .chunks_mut(3)
@@ -483,6 +499,12 @@ impl Env {
             object_in_eef: [rel.x, rel.y, rel.z],
             goal_pose: [gp.x, gp.y, gp.z, gr.w, gr.x, gr.y, gr.z],
             fingertip_pos,
+            goal_in_eef: [gt.x, gt.y, gt.z, ga.x, ga.y, ga.z],
+            tip_gap: [
+                fingertip_pos[3] - fingertip_pos[0],
+                fingertip_pos[4] - fingertip_pos[1],
+                fingertip_pos[5] - fingertip_pos[2],
+            ],
         }
     }
 
@@ -650,6 +672,8 @@ impl Observation {
             object_in_eef: [0.0; 3],
             goal_pose: [0.0; 7],
             fingertip_pos: [0.0; 6],
+            goal_in_eef: [0.0; 6],
+            tip_gap: [0.0; 3],
         };
         let mut at = 0;
         for (k, n) in keys {
@@ -677,6 +701,8 @@ impl Observation {
                 "object_in_eef" => &mut o.object_in_eef,
                 "goal_pose" => &mut o.goal_pose,
                 "fingertip_pos" => &mut o.fingertip_pos,
+                "goal_in_eef" => &mut o.goal_in_eef,
+                "tip_gap" => &mut o.tip_gap,
                 _ => return None,
             };
             if fixed.len() != src.len() {

@@ -13,7 +13,7 @@ pub mod watch;
 
 pub use env::{
     Env, Observation, Step, StepInfo, FRANKA_LIFT_OBS_KEYS, FRANKA_REACH_OBS_KEYS, OBS_KEYS,
-    SOLVER_ITERATIONS,
+    SOLVER_ITERATIONS, VELOCITY_LIMIT,
 };
 pub use failure::FailureMode;
 pub use robot::SERVO_SPEED_LIMIT;

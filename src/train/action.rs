@@ -537,6 +537,39 @@ impl ActionTransform {
     }
 }
 
+/// The transform of [`super::config::ActionCentre::Previous`] on `task`:
+/// each action relative to the observed previous target (`prev_action`, a
+/// [`Residual::PrevAction`] base), one policy unit the largest step the
+/// velocity limit allows in a control period, for actions with joint
+/// `limits`.
+pub fn previous_target_transform(
+    task: crate::sim::TaskKind,
+    obs_keys: &[String],
+    limits: &[[f32; 2]],
+) -> Result<ActionTransform> {
+    let base = ResidualBase::new(Residual::PrevAction, task.obs_keys(), obs_keys, limits).map_err(
+        |e| match e {
+            TrainError::Config(_) => TrainError::Config(
+                "action_centre = \"previous\" needs the observation key prev_action in obs_keys"
+                    .into(),
+            ),
+            e => e,
+        },
+    )?;
+    let step = crate::sim::VELOCITY_LIMIT * crate::sim::CONTROL_DT;
+    let std = limits
+        .iter()
+        .map(|[lo, hi]| 2.0 * step / (hi - lo))
+        .collect();
+    Ok(ActionTransform {
+        action_norm: Some(ActionNorm {
+            mean: vec![0.0; limits.len()],
+            std,
+        }),
+        base,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -544,6 +577,42 @@ mod tests {
     use crate::train::nn;
     use candle_core::Device;
     use dexbridge_robot::joints::ACTION_DIM;
+
+    #[test]
+    fn a_unit_previous_target_action_is_one_rate_limited_step() {
+        let task = crate::sim::TaskKind::FrankaLift;
+        let keys: Vec<String> = task.obs_keys().iter().map(|(k, _)| k.to_string()).collect();
+        let width: usize = task.obs_keys().iter().map(|(_, n)| n).sum();
+        let mut limits = vec![[-2.5f32, 1.5]; 7];
+        limits.push([0.0, 0.04]);
+        let t = previous_target_transform(task, &keys, &limits).unwrap();
+        let at = width - 3 - 8; // prev_action sits before object_in_eef
+        let prev = [0.3f32, -1.0, 0.0, -2.0, 0.5, 1.0, 0.7, 0.02];
+        let mut obs = vec![0f32; width];
+        obs[at..at + 8].copy_from_slice(&prev);
+        let norm = ObsNorm::new(width, false);
+        let step = crate::sim::VELOCITY_LIMIT * crate::sim::CONTROL_DT;
+        for u in [1.0f32, -0.5, 0.0] {
+            let mut a = vec![u; 8];
+            t.to_env(&norm, &obs, &mut a);
+            for i in 0..8 {
+                let [lo, hi] = limits[i];
+                let target = lo + (a[i] + 1.0) / 2.0 * (hi - lo);
+                assert!(
+                    (target - prev[i] - u * step).abs() < 1e-5,
+                    "joint {i}, u {u}: {target} from {}",
+                    prev[i]
+                );
+            }
+        }
+        // Without the previous action in the observation there is no base.
+        let e = previous_target_transform(task, &keys[..3], &limits).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("needs the observation key prev_action"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn folding_the_residual_base_is_exact_and_invertible() {

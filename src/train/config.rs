@@ -413,23 +413,31 @@ pub enum ActionCentre {
     /// farther of the joint's limits (Isaac Lab's default offset), so
     /// exploration starts around a useful pose rather than mid-range.
     Home,
+    /// The previous joint target: 0 holds it and +-1 moves it by the
+    /// largest step the velocity limit allows ([`crate::sim::VELOCITY_LIMIT`]
+    /// x one control period), so exploration noise is a small step rather
+    /// than a jump across the joint's range. Checkpoints hold the step
+    /// folded into plain absolute weights (a ReLU actor, see
+    /// [`super::action::fold_residual`]).
+    Previous,
 }
 
 impl PpoConfig {
     /// The CPU preset: fewer environments and more samples per update than
     /// RSL-RL's GPU settings, for sample efficiency on a few cores: 32
-    /// environments x 32 steps per iteration, discount 0.99, initial action
-    /// standard deviation 0.5, no entropy bonus, learning rate 3e-4
-    /// (adaptive), actions centred on the home pose
-    /// ([`ActionCentre::Home`]), the penalty curriculum over 100,000 steps
-    /// per environment (3.2 M transitions). The defaults ([`PpoConfig::default`]) stay
-    /// RSL-RL's.
+    /// environments x 32 steps per iteration, discount 0.99, no entropy
+    /// bonus, learning rate 3e-4 (adaptive), a ReLU actor whose actions
+    /// step from the previous target ([`ActionCentre::Previous`], initial
+    /// standard deviation one full step), the penalty curriculum over
+    /// 100,000 steps per environment (3.2 M transitions). The defaults
+    /// ([`PpoConfig::default`]) stay RSL-RL's.
     pub fn cpu() -> Self {
         PpoConfig {
             num_envs: 32,
             steps_per_env: 32,
-            init_std: 0.2,
-            action_centre: ActionCentre::Home,
+            init_std: 1.0,
+            activation: Activation::Relu,
+            action_centre: ActionCentre::Previous,
             penalty_ramp_steps: Some(100_000),
             gamma: 0.99,
             entropy_coef: 0.0,
@@ -547,12 +555,18 @@ impl PpoConfig {
         if self.bc_coef < 0.0 || !(self.bc_coef_decay > 0.0 && self.bc_coef_decay <= 1.0) {
             return bad("bc_coef must be >= 0 and bc_coef_decay in (0, 1]");
         }
-        if self.action_centre != ActionCentre::Limits
-            && (self.warm_start.is_some() || self.bc_coef > 0.0)
-        {
+        if self.action_centre != ActionCentre::Limits && self.warm_start.is_some() {
             return bad(
-                "action_centre = \"home\" is for PPO from scratch: BC's actions and demos span the joint limits",
+                "a warm start keeps its BC checkpoint's action space: give action_centre = \"limits\"",
             );
+        }
+        if self.action_centre == ActionCentre::Home && self.bc_coef > 0.0 {
+            return bad(
+                "action_centre = \"home\" cannot take demos, whose actions span the joint limits (\"previous\" can)",
+            );
+        }
+        if self.action_centre == ActionCentre::Previous && self.activation != Activation::Relu {
+            return bad("action_centre = \"previous\" needs activation = \"relu\" (its checkpoints fold the step into a ReLU actor)");
         }
         if self.anchor_coef < 0.0 || (self.anchor_coef > 0.0 && self.warm_start.is_none()) {
             return bad("anchor_coef must be >= 0, and above 0 it needs a warm_start");
@@ -742,6 +756,13 @@ mod tests {
                     c.bc_coef = 0.1;
                 }),
                 "action_centre",
+            ),
+            (
+                ppo(|c| {
+                    c.action_centre = ActionCentre::Previous;
+                    c.activation = Activation::Elu;
+                }),
+                "needs activation = \"relu\"",
             ),
         ] {
             assert!(e.contains(field), "{field}: {e}");

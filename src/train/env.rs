@@ -94,7 +94,9 @@ impl SimVecEnv {
     }
 
     /// Maps normalised actions around `centre` (see [`ActionCentre`]): the
-    /// joint limits' middle as built, or the task's home configuration.
+    /// joint limits' middle as built, or the task's home configuration
+    /// (`Previous` keeps the limits: PPO's policy steps from the previous
+    /// target within them).
     pub fn centred(mut self, centre: ActionCentre) -> Self {
         if centre == ActionCentre::Home {
             let home = &self.venv.envs()[0].spec().home;

@@ -21,7 +21,7 @@ use serde::Serialize;
 use super::action::{ActionSpec, ActionTransform};
 use super::bc;
 use super::checkpoint::{self, CheckpointMeta, TrainProgress, CODE_VERSION};
-use super::config::PpoConfig;
+use super::config::{ActionCentre, PpoConfig};
 use super::demos::{DemoSet, DemoSource};
 use super::env::RlEnv;
 use super::error::{Result, TrainError};
@@ -655,6 +655,15 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
     // environments execute their temporal ensemble, as deployment does).
     let chunk = warm.as_ref().map_or(1, |w| w.1.chunk);
     let mut learner = PpoLearner::new(&cfg, od, ad * chunk, seed, &device)?;
+    if cfg.action_centre == ActionCentre::Previous {
+        let Some(task) = spec.as_ref().map(|s| s.kind) else {
+            return Err(TrainError::Config(
+                "action_centre = \"previous\" needs a simulated task".into(),
+            ));
+        };
+        learner.transform =
+            super::action::previous_target_transform(task, &cfg.obs_keys, &action.limits())?;
+    }
     let mut source = None;
     if let Some((set, src)) = demos {
         if set.is_empty() {
@@ -670,6 +679,13 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
         }
         learner.demos = Some(set);
         source = Some(src);
+    }
+    // The expert's targets as steps from its previous ones (exact: the
+    // base reads the raw previous target back through the normaliser).
+    if let (ActionCentre::Previous, Some(d)) = (cfg.action_centre, learner.demos.as_mut()) {
+        learner
+            .transform
+            .from_env(&learner.norm, &d.obs, &mut d.actions);
     }
     let algorithm = if learner.demos.is_some() {
         "bc-ppo"

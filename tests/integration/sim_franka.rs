@@ -53,7 +53,14 @@ fn franka_scenes_have_the_thesis_action_and_observation_widths() {
     let mut reach = env(TaskKind::FrankaReachPose);
     let o = reach.reset(3).unwrap();
     assert_eq!(reach.action_limits().len(), 22);
-    assert_eq!(o.flat_all().len(), 71, "the thesis' 71 values");
+    // The thesis' 71 values, the target in the flange frame and the tips' gap.
+    assert_eq!(o.flat_all().len(), 80);
+    let [pos, rot, pinch] = reach.reach_error();
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let rel = o.key("goal_in_eef").unwrap();
+    assert!((norm(&rel[..3]) - pos).abs() < 1e-4, "{rel:?} vs {pos}");
+    assert!((norm(&rel[3..]) - rot).abs() < 1e-3, "{rel:?} vs {rot}");
+    assert!((norm(o.key("tip_gap").unwrap()) - pinch).abs() < 1e-5);
     assert!(o.key("object_pos").is_none());
     let e = o.flat(&["object_pos".to_string()]).unwrap_err().to_string();
     assert!(e.contains("object_pos") && e.contains("goal_pose"), "{e}");

@@ -286,7 +286,8 @@ fn bad_input_is_a_one_line_error() {
 #[test]
 fn bench_table_runs_every_method_and_keeps_earlier_results() {
     // The whole chain on a tiny budget: demos through the bridge, the
-    // success filter and split, the five trainers, the final evaluations.
+    // success filter and split, the five trainers, the scarce-demo rows,
+    // the final evaluations.
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("tiny.toml");
     let small = "iterations = 1\neval_every = 1\neval_episodes = 2\nnum_envs = 2\n";
@@ -298,7 +299,7 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         format!(
             "demos = 3\neval_episodes = 2\n[bc]\nepochs = 1\neval_episodes = 2\nhidden = [32, 32]\n\
              [bc_ppo_thesis]\n{small}[bc_ppo_fixes]\n{small}{diverging}[ppo]\n{small}\
-             [wd_gail.generator]\n{small}"
+             [wd_gail.generator]\n{small}[[scarce]]\ntask = \"lift\"\ndemos = 1\n"
         ),
     )
     .unwrap();
@@ -322,10 +323,16 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         );
     }
     assert!(md.contains("| lift | BC-PPO (fixes) (diverged) |"), "{md}");
+    assert!(md.contains("| lift | Pure BC (1 demos) |"), "{md}");
+    assert!(
+        md.contains("| lift | BC-PPO (fixes) (1 demos) (diverged) |"),
+        "{md}"
+    );
     assert!(md.contains("training diverged"), "{md}");
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(table.join("table.json")).unwrap()).unwrap();
-    assert_eq!(rows["rows"].as_array().map(Vec::len), Some(5));
+    assert_eq!(rows["rows"].as_array().map(Vec::len), Some(7));
+    assert_eq!(rows["rows"][5]["demos"], 1);
     assert_eq!(rows["rows"][0]["eval"]["success"]["episodes"], 2);
     // Episodes were recorded until exactly `demos` had succeeded.
     assert_eq!(rows["demos"][0]["successes"], 3, "{}", rows["demos"]);
@@ -339,6 +346,22 @@ fn bench_table_runs_every_method_and_keeps_earlier_results() {
         .as_str()
         .unwrap()
         .ends_with("bc/checkpoints/best.json"));
+    // The scarce rows train on the first training demo, BC-PPO from their BC.
+    let scarce: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(table.join("lift/bc-ppo-fixes-1.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(scarce["warm_start"]
+        .as_str()
+        .unwrap()
+        .ends_with("bc-1/checkpoints/best.json"));
+    assert_eq!(scarce["train_key"], "success_train_1");
+    let ds = dexbridge_datasets::Dataset::open(table.join("lift.h5")).unwrap();
+    assert_eq!(
+        ds.mask("success_train_1").unwrap(),
+        &ds.mask("success_train").unwrap()[..1]
+    );
+    drop(ds);
     // A second table in the same folder refuses rather than overwrite.
     let before = std::fs::metadata(table.join("lift.h5")).unwrap().len();
     let config = std::fs::read_to_string(table.join("table-config.json")).unwrap();

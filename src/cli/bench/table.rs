@@ -96,6 +96,15 @@ pub struct TableConfig {
     /// PPO on Franka reach with hand pose (section 4.2.2), on the task's
     /// every observation key.
     pub franka_reach_ppo: PpoConfig,
+    /// BC on Franka lift's demos, which are rollouts of the Franka lift PPO
+    /// row's best policy (section 4.3.1: MLE, the 256-128-64 network).
+    pub franka_lift_bc: BcConfig,
+    /// BC-PPO on the same demos as the thesis ran it: PPO (here the CPU
+    /// preset of the PPO row) with lambda_BC x the MLE loss on expert pairs.
+    pub franka_lift_bc_ppo: PpoConfig,
+    /// The scarce-demo rows: pure BC and BC-PPO (fixes) on the first
+    /// `demos` training demos of a task (its validation demos unchanged).
+    pub scarce: Vec<Scarce>,
     /// Wd-GAIL (lift and hand-pose; on hand-pose the generator observes
     /// the task's own keys, see `GailConfig::for_task`).
     pub wd_gail: GailConfig,
@@ -158,8 +167,19 @@ impl Default for TableConfig {
             obs_keys: task_obs_keys(task),
             ..PpoConfig::cpu()
         };
-        let franka_lift_ppo = franka(TaskKind::FrankaLift, 2000);
+        let franka_lift_ppo = franka(TaskKind::FrankaLift, 3000);
         let franka_reach_ppo = franka(TaskKind::FrankaReachPose, 2000);
+        let franka_lift_bc = BcConfig {
+            hidden: vec![256, 128, 64],
+            obs_keys: task_obs_keys(TaskKind::FrankaLift),
+            eval_episodes: 10,
+            ..bc.clone()
+        };
+        let franka_lift_bc_ppo = PpoConfig {
+            bc_coef: 0.1,
+            train_key: "success_train".into(),
+            ..franka_lift_ppo.clone()
+        };
         let mut wd_gail = GailConfig {
             train_key: "success_train".into(),
             ..GailConfig::default()
@@ -186,9 +206,31 @@ impl Default for TableConfig {
             ppo,
             franka_lift_ppo,
             franka_reach_ppo,
+            franka_lift_bc,
+            franka_lift_bc_ppo,
+            scarce: vec![
+                Scarce {
+                    task: TaskKind::Lift,
+                    demos: 10,
+                },
+                Scarce {
+                    task: TaskKind::PickPlace,
+                    demos: 20,
+                },
+            ],
             wd_gail,
         }
     }
+}
+
+/// One scarce-demo experiment: BC and BC-PPO (fixes) on fewer demos.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scarce {
+    /// Task (one of the table's UR5 tasks with operator demos).
+    pub task: TaskKind,
+    /// Training demos kept: the first this many of `success_train`.
+    pub demos: usize,
 }
 
 /// The methods of the table, in row order.
@@ -221,7 +263,9 @@ impl Method {
             ],
             TaskKind::PickPlace => vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes],
             TaskKind::HandPose => vec![Method::WdGail],
-            TaskKind::FrankaLift | TaskKind::FrankaReachPose => vec![Method::Ppo],
+            // PPO first: its best policy records the demos of the others.
+            TaskKind::FrankaLift => vec![Method::Ppo, Method::Bc, Method::BcPpoThesis],
+            TaskKind::FrankaReachPose => vec![Method::Ppo],
         }
     }
 
@@ -255,7 +299,7 @@ impl Method {
             (TaskKind::HandPose, _) => "not run",
             (TaskKind::FrankaLift, Method::Ppo) => "100%, 286 s (it. 800), 537 s",
             (TaskKind::FrankaLift, Method::Bc) => "93.3% (100 PPO-policy demos)",
-            (TaskKind::FrankaLift, Method::BcPpoThesis) => "100%",
+            (TaskKind::FrankaLift, Method::BcPpoThesis) => "100% (it. 1400 of 4000)",
             (TaskKind::FrankaReachPose, Method::Ppo) => "100%, 493 s (it. 600), 1232 s",
             (TaskKind::FrankaLift | TaskKind::FrankaReachPose, _) => "not run",
             (TaskKind::Lift, Method::Bc) => "86.7%, 101 s, 380 s",
@@ -275,6 +319,8 @@ pub struct TableRow {
     pub task: TaskKind,
     /// Method.
     pub method: Method,
+    /// Training demos of a scarce-demo row (unset: all of them).
+    pub demos: Option<usize>,
     /// Final evaluation of the run's best checkpoint.
     pub eval: EvalReport,
     /// Iteration (BC: epoch) of the best of the trainer's evaluations.
@@ -288,6 +334,16 @@ pub struct TableRow {
     /// Why the run ended early, when it diverged (its best checkpoint
     /// before that is the one scored).
     pub stopped: Option<String>,
+}
+
+impl TableRow {
+    /// The row's method, with the demo count of a scarce-demo row.
+    fn label(&self) -> String {
+        match self.demos {
+            Some(n) => format!("{} ({n} demos)", self.method.label()),
+            None => self.method.label().to_string(),
+        }
+    }
 }
 
 /// What the demonstrations of one task were.
@@ -324,43 +380,56 @@ pub fn run(args: TableArgs) -> Result<()> {
         cfg.demos
     );
     anyhow::ensure!(cfg.eval_episodes > 0, "eval_episodes must be at least 1");
-    refuse_to_overwrite(&args)?;
+    refuse_to_overwrite(&args, &cfg)?;
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating {}", args.dir.display()))?;
     write_json(&args.dir.join("table-config.json"), &cfg)?;
     let started = Instant::now();
     let mut demos = Vec::new();
     let mut rows = Vec::new();
+    let report = |row: &TableRow| {
+        println!(
+            "{} {}: {} (best at {}), {:.0} s",
+            row.task,
+            row.label(),
+            row.eval.success,
+            row.converge_s.map_or("-".into(), |s| format!("{s:.0} s")),
+            row.total_s
+        )
+    };
     for &task in &args.tasks {
-        let methods = Method::of(task);
-        // PPO alone (the Franka rows) learns from the reward, without demos.
-        let dataset = if methods.iter().all(|m| *m == Method::Ppo) {
-            None
-        } else {
-            let d = record_demos(&args, &cfg, task)?;
-            println!(
-                "{task}: {}/{} demos successful ({} train / {} valid) in {:.0} s -> {}",
-                d.successes,
-                d.episodes,
-                d.train,
-                d.valid,
-                d.seconds,
-                d.dataset.display()
-            );
-            let path = d.dataset.clone();
-            demos.push(d);
-            Some(path)
-        };
-        for method in methods {
-            let row = train_and_score(&args, &cfg, task, method, dataset.as_deref())?;
-            println!(
-                "{task} {}: {} (best at {}), {:.0} s",
-                method.label(),
-                row.eval.success,
-                row.converge_s.map_or("-".into(), |s| format!("{s:.0} s")),
-                row.total_s
-            );
+        // PPO learns from the reward alone; the first method that needs
+        // demos records them (on Franka lift from the PPO row's policy).
+        let mut dataset: Option<PathBuf> = None;
+        for method in Method::of(task) {
+            if method != Method::Ppo && dataset.is_none() {
+                let d = record_demos(&args, &cfg, task)?;
+                println!(
+                    "{task}: {}/{} demos successful ({} train / {} valid) in {:.0} s -> {}",
+                    d.successes,
+                    d.episodes,
+                    d.train,
+                    d.valid,
+                    d.seconds,
+                    d.dataset.display()
+                );
+                dataset = Some(d.dataset.clone());
+                demos.push(d);
+            }
+            let row = train_and_score(&args, &cfg, task, method, dataset.as_deref(), None)?;
+            report(&row);
             rows.push(row);
+        }
+        for sc in cfg.scarce.iter().filter(|sc| sc.task == task) {
+            let Some(data) = dataset.as_deref() else {
+                bail!("scarce-demo rows on {task}: the task has no demos");
+            };
+            keep_first_train_demos(data, sc.demos)?;
+            for method in [Method::Bc, Method::BcPpoFixes] {
+                let row = train_and_score(&args, &cfg, task, method, Some(data), Some(sc.demos))?;
+                report(&row);
+                rows.push(row);
+            }
         }
     }
     let total = started.elapsed().as_secs_f64();
@@ -380,7 +449,7 @@ pub fn run(args: TableArgs) -> Result<()> {
 
 /// Refuses, before anything is written, a `--dir` that holds an earlier
 /// table's datasets (unless `--reuse-demos`) or runs.
-fn refuse_to_overwrite(args: &TableArgs) -> Result<()> {
+fn refuse_to_overwrite(args: &TableArgs, cfg: &TableConfig) -> Result<()> {
     for &task in &args.tasks {
         let data = args.dir.join(format!("{}.h5", task.name()));
         if data.exists() && !args.reuse_demos {
@@ -389,8 +458,22 @@ fn refuse_to_overwrite(args: &TableArgs) -> Result<()> {
                 data.display()
             );
         }
-        for method in Method::of(task) {
-            let out = args.dir.join(task.name()).join(method.folder());
+        let scarce = cfg
+            .scarce
+            .iter()
+            .filter(|sc| sc.task == task)
+            .flat_map(|sc| {
+                [
+                    (Method::Bc, Some(sc.demos)),
+                    (Method::BcPpoFixes, Some(sc.demos)),
+                ]
+            });
+        for (method, n) in Method::of(task)
+            .into_iter()
+            .map(|m| (m, None))
+            .chain(scarce)
+        {
+            let out = args.dir.join(task.name()).join(run_folder(method, n));
             if out.exists() {
                 bail!(
                     "{} exists from an earlier table: remove it or choose another --dir",
@@ -420,10 +503,15 @@ fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<D
         episodes = curation::info(&ds)?.episodes;
     } else {
         let t = Instant::now();
-        episodes = record_until_successes(args.seed, cfg, task, &path)?;
+        episodes = if task == TaskKind::FrankaLift {
+            let run = args.dir.join(task.name()).join(Method::Ppo.folder());
+            record_policy_rollouts(cfg, task, &scored_checkpoint(&run)?, &path)?
+        } else {
+            record_until_successes(args.seed, cfg, task, &path)?
+        };
         seconds = t.elapsed().as_secs_f64();
     }
-    let kept = curation::filter(
+    let mut kept = curation::filter(
         &path,
         "success",
         &curation::FilterSpec {
@@ -438,6 +526,12 @@ fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<D
         path.display(),
         kept.len()
     );
+    if kept.len() > cfg.demos {
+        // A policy's rollouts: the first `demos` successes are the demos.
+        kept.truncate(cfg.demos);
+        curation::write_mask(&path, "success", &kept)
+            .with_context(|| format!("writing the success mask of {}", path.display()))?;
+    }
     let split = curation::split(&path, cfg.val_ratio, args.seed, Some("success"))
         .with_context(|| format!("splitting {}", path.display()))?;
     Ok(DemoSummary {
@@ -449,6 +543,75 @@ fn record_demos(args: &TableArgs, cfg: &TableConfig, task: TaskKind) -> Result<D
         valid: split.valid.len(),
         seconds,
     })
+}
+
+/// Records rollouts of the policy at `checkpoint` into the new dataset
+/// `path` (as `eval --out` does): a quarter more episodes than `cfg.demos`,
+/// at most `cfg.max_episodes`; returns the episodes recorded.
+fn record_policy_rollouts(
+    cfg: &TableConfig,
+    task: TaskKind,
+    checkpoint: &Path,
+    path: &Path,
+) -> Result<usize> {
+    let policy = Policy::load(checkpoint)?;
+    let episodes = (cfg.demos + cfg.demos.div_ceil(4)).min(cfg.max_episodes);
+    println!(
+        "{task}: recording {episodes} rollouts of {} as demos",
+        checkpoint.display()
+    );
+    let rep = evaluate_policy(
+        &policy,
+        &TaskSpec::new(task),
+        episodes,
+        cfg.eval_seed.wrapping_add(1),
+        0,
+        EvalOutput::record(path),
+    )
+    .with_context(|| format!("recording {}", path.display()))?;
+    Ok(rep.success.episodes)
+}
+
+/// Writes the filter key [`scarce_key`]`(n)`: the first `n` demos of
+/// `success_train` (an error when it has fewer).
+fn keep_first_train_demos(path: &Path, n: usize) -> Result<()> {
+    let ds = dexbridge_datasets::Dataset::open(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let train = ds
+        .mask("success_train")
+        .with_context(|| format!("reading success_train of {}", path.display()))?
+        .to_vec();
+    anyhow::ensure!(
+        train.len() >= n,
+        "{}: a scarce-demo row wants {n} training demos, success_train has {}",
+        path.display(),
+        train.len()
+    );
+    drop(ds);
+    curation::write_mask(path, &scarce_key(n), &train[..n])
+        .with_context(|| format!("writing {} of {}", scarce_key(n), path.display()))
+}
+
+/// The filter key of a scarce-demo row's `n` training demos.
+fn scarce_key(n: usize) -> String {
+    format!("success_train_{n}")
+}
+
+/// The run folder of `method`, with the demo count of a scarce-demo row.
+fn run_folder(method: Method, demos: Option<usize>) -> String {
+    match demos {
+        Some(n) => format!("{}-{n}", method.folder()),
+        None => method.folder().to_string(),
+    }
+}
+
+/// A run's best checkpoint, else its last.
+fn scored_checkpoint(run: &Path) -> Result<PathBuf> {
+    let checkpoints = run.join("checkpoints");
+    [checkpoints.join("best.json"), checkpoints.join("last.json")]
+        .into_iter()
+        .find(|p| p.is_file())
+        .with_context(|| format!("{} holds no checkpoint", checkpoints.display()))
 }
 
 /// Records rounds of virtual-operator episodes into `path`, each round as
@@ -506,18 +669,36 @@ fn train_and_score(
     task: TaskKind,
     method: Method,
     dataset: Option<&Path>,
+    demos: Option<usize>,
 ) -> Result<TableRow> {
     let task_dir = args.dir.join(task.name());
-    let out = task_dir.join(method.folder());
+    let folder = run_folder(method, demos);
+    let out = task_dir.join(&folder);
     std::fs::create_dir_all(&task_dir)
         .with_context(|| format!("creating {}", task_dir.display()))?;
-    let config_path = task_dir.join(format!("{}.json", method.folder()));
+    let config_path = task_dir.join(format!("{folder}.json"));
+    let train_key = |default: &str| demos.map_or(default.to_string(), scarce_key);
+    let franka = task == TaskKind::FrankaLift;
     let (command, config) = match method {
-        Method::Bc => ("bc", serde_json::to_value(&cfg.bc)?),
-        Method::BcPpoThesis => ("bc-ppo", serde_json::to_value(&cfg.bc_ppo_thesis)?),
+        Method::Bc => {
+            let bc = if franka { &cfg.franka_lift_bc } else { &cfg.bc };
+            let bc = BcConfig {
+                train_key: train_key(&bc.train_key),
+                ..bc.clone()
+            };
+            ("bc", serde_json::to_value(&bc)?)
+        }
+        Method::BcPpoThesis => {
+            let ppo = if franka {
+                &cfg.franka_lift_bc_ppo
+            } else {
+                &cfg.bc_ppo_thesis
+            };
+            ("bc-ppo", serde_json::to_value(ppo)?)
+        }
         Method::BcPpoFixes => {
             let warm = task_dir
-                .join(Method::Bc.folder())
+                .join(run_folder(Method::Bc, demos))
                 .join("checkpoints/best.json");
             anyhow::ensure!(
                 warm.is_file(),
@@ -529,6 +710,7 @@ fn train_and_score(
                 obs_keys: cfg.bc.obs_keys.clone(),
                 normalize_obs: cfg.bc.normalize_obs,
                 warm_start: Some(warm.display().to_string()),
+                train_key: train_key(&cfg.bc_ppo_fixes.train_key),
                 ..cfg.bc_ppo_fixes.clone()
             };
             ("bc-ppo", serde_json::to_value(&fixes)?)
@@ -568,14 +750,14 @@ fn train_and_score(
     if let (true, Some(d)) = (method != Method::Ppo, &data_s) {
         line.extend(["--dataset", d]);
     }
-    println!("{task} {}: dexbridge {}", method.label(), line.join(" "));
+    println!("{task} {folder}: dexbridge {}", line.join(" "));
     let t = Instant::now();
     // A method that diverges is a result, not a reason to lose the table:
     // its best checkpoint so far is scored and the row says it stopped.
     let stopped = match run_command(&line) {
         Ok(()) => None,
         Err(e) if diverged(&e) => {
-            tracing::warn!("{task} {}: {e:#}", method.label());
+            tracing::warn!("{task} {folder}: {e:#}");
             Some(format!("{e:#}"))
         }
         Err(e) => return Err(e),
@@ -588,11 +770,7 @@ fn train_and_score(
         );
     }
     let best = time_to_best(&out.join("log.csv"))?;
-    let checkpoints = out.join("checkpoints");
-    let checkpoint = [checkpoints.join("best.json"), checkpoints.join("last.json")]
-        .into_iter()
-        .find(|p| p.is_file())
-        .with_context(|| format!("{} holds no checkpoint", checkpoints.display()))?;
+    let checkpoint = scored_checkpoint(&out)?;
     let policy = Policy::load(&checkpoint)?;
     let eval = evaluate_policy(
         &policy,
@@ -606,6 +784,7 @@ fn train_and_score(
     Ok(TableRow {
         task,
         method,
+        demos,
         eval,
         best_iteration: best.map(|b| b.1),
         converge_s: best.map(|b| b.2),
@@ -637,7 +816,7 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
         md.push_str(&format!(
             "| {} | {}{} | {}/{} ({:.1}%, {:.0}-{:.0}%) | {} | {:.0} s | {} / {} / {} / {} / {} | {} |\n",
             r.task,
-            r.method.label(),
+            r.label(),
             if r.stopped.is_some() { " (diverged)" } else { "" },
             s.successes,
             s.episodes,
@@ -654,7 +833,10 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
             f.not_released,
             f.timed_out,
             f.diverged,
-            r.method.thesis(r.task),
+            match r.demos {
+                Some(_) => "not run",
+                None => r.method.thesis(r.task),
+            },
         ));
     }
     md.push('\n');
@@ -663,12 +845,14 @@ fn markdown(demos: &[DemoSummary], rows: &[TableRow], cfg: &TableConfig, total_s
             md.push_str(&format!(
                 "- {} {} stopped early ({why}); its best checkpoint before that was scored\n",
                 r.task,
-                r.method.label()
+                r.label()
             ));
         }
     }
     for d in demos {
-        let source = if d.task.has_object() {
+        let source = if d.task == TaskKind::FrankaLift {
+            "rollouts of the PPO row's best policy (`eval --out`)".to_string()
+        } else if d.task.has_object() {
             format!(
                 "virtual-operator episodes through the bridge (DART noise {:?} rad, in equal parts per round)",
                 cfg.noise_levels
