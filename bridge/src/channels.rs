@@ -1,6 +1,8 @@
 //! The channels a session publishes, through Foxglove's SDK: the same calls
 //! feed its MCAP log ([`crate::mcap_log`], every step) and its live view
-//! (the binary's WebSocket server, the newest step at a bounded rate).
+//! (the binary's WebSocket server, the newest step at a bounded rate). They
+//! show the UR5 + Adapt Hand: its model, its 21 joint targets (the first 21
+//! of a message's [`crate::shm::Targets`]).
 //!
 //! | topic | schema | content |
 //! | --- | --- | --- |
@@ -327,7 +329,7 @@ impl SessionChannels {
         let ts = timestamp(t);
         self.status.log_with_time(&status(s), t);
         self.count(STATUS_TOPIC);
-        let rad = |a: &[f32; ACTION_DIM]| a.iter().map(|v| f64::from(*v)).collect();
+        let rad = |a: &[f32]| a.iter().take(ACTION_DIM).map(|v| f64::from(*v)).collect();
         self.joints.log_with_time(
             &Joints {
                 commanded: rad(&c.targets),
@@ -404,7 +406,7 @@ impl SessionChannels {
         let flags = c.flags();
         let calibrated = c.seq != 0 && flags.contains(CommandFlags::CALIBRATED);
         let wrist_at = if calibrated {
-            let q: [f64; ACTION_DIM] = c.targets.map(f64::from);
+            let q: [f64; ACTION_DIM] = std::array::from_fn(|i| f64::from(c.targets[i]));
             self.tool_chain
                 .as_ref()?
                 .pose(&self.model.full_joint_positions(&q))
@@ -683,7 +685,7 @@ pub fn command_json(c: &CommandMsg) -> Value {
         "published_ns": c.published_ns,
         "flags": c.flags().names(),
         "flag_bits": c.flags,
-        "targets": c.targets.to_vec(),
+        "targets": c.targets[..ACTION_DIM].to_vec(),
         "frame_seq": c.frame.seq,
         "source_seq": c.frame.source_seq,
         "capture_time_s": c.frame.capture_time_s,
@@ -709,7 +711,7 @@ pub fn step_json(s: &StepMsg) -> Value {
         "obs": s.obs(),
         "next_obs": s.next_obs(),
         "state": s.state(),
-        "action": s.action.to_vec(),
+        "action": s.action[..ACTION_DIM].to_vec(),
         "command_seq": s.command.seq,
     })
 }

@@ -245,11 +245,13 @@ impl HardwareOut {
         self.sent
     }
 
-    /// Sends `applied`, the targets the simulator applied this step, the
-    /// hand's limited to the hardware speed; and the heartbeat when due.
-    pub fn send(&mut self, applied: &[f32; ACTION_DIM]) {
+    /// Sends `applied`, the UR5 + Adapt Hand's targets the simulator applied
+    /// this step (21 values; missing ones are sent as 0), the hand's limited
+    /// to the hardware speed; and the heartbeat when due.
+    pub fn send(&mut self, applied: &[f32]) {
         let now = Instant::now();
-        let mut hand: [f32; ACTION_DIM - ARM_DOF] = std::array::from_fn(|i| applied[ARM_DOF + i]);
+        let at = |i: usize| applied.get(i).copied().unwrap_or(0.0);
+        let mut hand: [f32; ACTION_DIM - ARM_DOF] = std::array::from_fn(|i| at(ARM_DOF + i));
         if let Some((prev, at)) = self.last_hand {
             let step = self.config.hand_speed * now.duration_since(at).as_secs_f32();
             for (h, p) in hand.iter_mut().zip(prev) {
@@ -258,7 +260,7 @@ impl HardwareOut {
         }
         self.last_hand = Some((hand, now));
         let stamp = unix_ns();
-        let arm: Vec<f64> = applied[..ARM_DOF].iter().map(|v| f64::from(*v)).collect();
+        let arm: Vec<f64> = (0..ARM_DOF).map(|i| f64::from(at(i))).collect();
         let hand64: Vec<f64> = hand.iter().map(|v| f64::from(*v)).collect();
         // A dropped publication is the hardware's to notice (the heartbeat).
         let _ = self.arm.put(joint_state(stamp, &ARM_JOINTS, &arm)).wait();

@@ -12,7 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use dexbridge_robot::joints::ACTION_DIM;
+use crate::shm::Targets;
 
 /// How the control loop turns the newest commands into this tick's targets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -30,7 +30,7 @@ pub enum HoldMode {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TimedTargets {
     /// Joint targets.
-    pub targets: [f32; ACTION_DIM],
+    pub targets: Targets,
     /// Capture time of the frame (s).
     pub time_s: f64,
 }
@@ -47,7 +47,7 @@ pub fn sample(
     previous: Option<&TimedTargets>,
     latest: &TimedTargets,
     age_s: f64,
-) -> [f32; ACTION_DIM] {
+) -> Targets {
     let Some(prev) = previous.filter(|_| mode == HoldMode::Linear) else {
         return latest.targets;
     };
@@ -68,7 +68,7 @@ mod tests {
 
     fn at(x: f32, t: f64) -> TimedTargets {
         TimedTargets {
-            targets: [x; ACTION_DIM],
+            targets: [x; crate::shm::ACTION_CAPACITY],
             time_s: t,
         }
     }

@@ -3,9 +3,11 @@
 //! its last safe targets; when tracking returns it moves back towards the
 //! commanded targets at a limited rate, never jumping. Whatever comes in,
 //! what goes out stays inside the joint limits and moves at most
-//! `max_rate * dt` per step.
+//! `max_rate * dt` per step. The gate works on any robot: it is given the
+//! robot's joint limits (their number is the robot's action width) and how
+//! many of them are arm joints.
 
-use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
+use crate::shm::{Targets, ACTION_CAPACITY};
 
 /// Settings of the gate.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,8 +55,9 @@ pub enum GateState {
 /// The gate's view of the newest command on a step.
 #[derive(Debug, Clone, Copy)]
 pub struct CommandView<'a> {
-    /// The commanded targets.
-    pub targets: &'a [f32; ACTION_DIM],
+    /// The commanded targets, in the robot's action order (a missing or
+    /// non-finite entry holds that joint).
+    pub targets: &'a [f32],
     /// Age of the tracking frame behind them (s).
     pub age_s: f64,
     /// Whether the frame's hand was frozen or lost.
@@ -65,32 +68,45 @@ pub struct CommandView<'a> {
 #[derive(Debug, Clone)]
 pub struct SafetyGate {
     config: SafetyConfig,
-    limits: [(f32, f32); ACTION_DIM],
-    out: [f32; ACTION_DIM],
+    /// The robot's joint limits, one per action value (at most [`ACTION_CAPACITY`]).
+    limits: Vec<(f32, f32)>,
+    /// How many of the action values are arm joints (they recover at the arm rate).
+    arm_dof: usize,
+    out: Targets,
     state: GateState,
 }
 
 impl SafetyGate {
-    /// A gate holding `initial` (the robot's configuration) until a fresh command.
+    /// A gate for a robot with the joint `limits` (rad; one per action value,
+    /// the first `arm_dof` of them arm joints), holding `initial` (the
+    /// robot's configuration) until a fresh command. Limits past
+    /// [`ACTION_CAPACITY`] are ignored.
     pub fn new(
         config: SafetyConfig,
-        limits: [(f32, f32); ACTION_DIM],
-        initial: [f32; ACTION_DIM],
+        limits: &[(f32, f32)],
+        arm_dof: usize,
+        initial: &[f32],
     ) -> Self {
         let mut g = SafetyGate {
             config,
-            limits,
-            out: initial,
+            limits: limits.iter().copied().take(ACTION_CAPACITY).collect(),
+            arm_dof,
+            out: [0.0; ACTION_CAPACITY],
             state: GateState::Holding,
         };
         g.reset(initial);
         g
     }
 
-    /// Restarts from `initial` in the holding state (a new episode).
-    pub fn reset(&mut self, initial: [f32; ACTION_DIM]) {
-        for (o, (v, (lo, hi))) in self.out.iter_mut().zip(initial.iter().zip(self.limits)) {
-            *o = v.clamp(lo, hi);
+    /// Restarts from `initial` in the holding state (a new episode); a
+    /// missing or non-finite entry starts at the middle of its range.
+    pub fn reset(&mut self, initial: &[f32]) {
+        self.out = [0.0; ACTION_CAPACITY];
+        for (i, (lo, hi)) in self.limits.iter().copied().enumerate() {
+            self.out[i] = match initial.get(i) {
+                Some(v) if v.is_finite() => v.clamp(lo, hi),
+                _ => 0.5 * (lo + hi),
+            };
         }
         self.state = GateState::Holding;
     }
@@ -100,8 +116,9 @@ impl SafetyGate {
         self.state
     }
 
-    /// The targets to apply this step, `dt` seconds after the last one.
-    pub fn step(&mut self, command: Option<CommandView<'_>>, dt: f32) -> [f32; ACTION_DIM] {
+    /// The targets to apply this step, `dt` seconds after the last one (the
+    /// robot's action values, then zeros).
+    pub fn step(&mut self, command: Option<CommandView<'_>>, dt: f32) -> Targets {
         let (max_age, max_lead) = (self.config.max_age_s, self.config.max_lead_s);
         let fresh = command.filter(|c| !c.stale && (-max_lead..=max_age).contains(&c.age_s));
         let Some(c) = fresh else {
@@ -113,15 +130,13 @@ impl SafetyGate {
         }
         let dt = dt.max(0.0);
         let mut worst = 0.0f32;
-        for i in 0..ACTION_DIM {
-            let (lo, hi) = self.limits[i];
-            let target = if c.targets[i].is_finite() {
-                c.targets[i].clamp(lo, hi)
-            } else {
-                self.out[i]
+        for (i, (lo, hi)) in self.limits.iter().copied().enumerate() {
+            let target = match c.targets.get(i) {
+                Some(t) if t.is_finite() => t.clamp(lo, hi),
+                _ => self.out[i],
             };
             let rate = match self.state {
-                GateState::Recovering if i < ARM_DOF => self.config.recovery_arm_rate,
+                GateState::Recovering if i < self.arm_dof => self.config.recovery_arm_rate,
                 GateState::Recovering => self.config.recovery_hand_rate,
                 _ => self.config.max_rate,
             }
@@ -141,16 +156,21 @@ impl SafetyGate {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dexbridge_robot::joints::{ARM_DOF, FRANKA_ADAPT_HAND, PANDA_ARM_DOF};
+    use dexbridge_robot::kinematics::RobotModel;
+
+    const ACTION_DIM: usize = ACTION_CAPACITY;
 
     fn gate() -> SafetyGate {
         SafetyGate::new(
             SafetyConfig::default(),
-            [(-1.0, 1.0); ACTION_DIM],
-            [0.0; ACTION_DIM],
+            &[(-1.0, 1.0); ACTION_DIM],
+            ARM_DOF,
+            &[0.0; ACTION_DIM],
         )
     }
 
-    fn view(t: &[f32; ACTION_DIM], age_s: f64) -> Option<CommandView<'_>> {
+    fn view(t: &[f32], age_s: f64) -> Option<CommandView<'_>> {
         Some(CommandView {
             targets: t,
             age_s,
@@ -229,6 +249,7 @@ mod tests {
             0.5,
             0.5,
             0.5,
+            0.5,
         ];
         for _ in 0..2000 {
             let out = g.step(view(&wild, 0.0), 0.01);
@@ -240,5 +261,52 @@ mod tests {
             .step(view(&wild, f64::NAN), 0.01)
             .iter()
             .all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn the_franka_table_is_gated_on_its_own_limits_and_width() {
+        let model = RobotModel::embedded_robot(&FRANKA_ADAPT_HAND).expect("franka model");
+        let limits: Vec<(f32, f32)> = model
+            .action_ranges()
+            .iter()
+            .map(|&(lo, hi)| (lo as f32, hi as f32))
+            .collect();
+        assert_eq!(limits.len(), 22);
+        let home: Vec<f32> = limits.iter().map(|(lo, hi)| 0.5 * (lo + hi)).collect();
+        let config = SafetyConfig::default();
+        let mut g = SafetyGate::new(config, &limits, PANDA_ARM_DOF, &home);
+        // Every joint far past its upper limit, joint 4 NaN: the gate moves
+        // each at most max_rate * dt towards its limit and holds joint 4.
+        let mut wild = vec![1e3f32; 22];
+        wild[4] = f32::NAN;
+        let dt = 0.01;
+        let mut prev = home.clone();
+        for _ in 0..1000 {
+            let out = g.step(view(&wild, 0.0), dt);
+            for i in 0..22 {
+                let (lo, hi) = limits[i];
+                assert!((lo..=hi).contains(&out[i]), "joint {i}: {}", out[i]);
+                assert!(
+                    (out[i] - prev[i]).abs() <= config.max_rate * dt + 1e-5,
+                    "joint {i} jumped"
+                );
+            }
+            assert!(out[22..].iter().all(|v| *v == 0.0));
+            prev = out[..22].to_vec();
+        }
+        assert_eq!(g.state(), GateState::Following);
+        for (i, (lo, hi)) in limits.iter().enumerate() {
+            let expect = if i == 4 { 0.5 * (lo + hi) } else { *hi };
+            assert!((prev[i] - expect).abs() < 1e-5, "joint {i}: {}", prev[i]);
+        }
+        // The Panda's seventh joint recovers at the arm rate, the hand's
+        // first at the hand rate.
+        g.step(None, dt);
+        assert_eq!(g.state(), GateState::Holding);
+        let low: Vec<f32> = limits.iter().map(|(lo, _)| *lo).collect();
+        let out = g.step(view(&low, 0.0), dt);
+        let moved = |i: usize| (prev[i] - out[i]).abs();
+        assert!((moved(6) - config.recovery_arm_rate * dt).abs() < 1e-5);
+        assert!((moved(7) - config.recovery_hand_rate * dt).abs() < 1e-5);
     }
 }

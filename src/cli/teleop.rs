@@ -18,10 +18,11 @@ use dexbridge::teleop::{
 };
 use dexbridge_bridge::hardware;
 use dexbridge_bridge::hold::HoldMode;
-use dexbridge_bridge::retarget::{FingerMethod, RetargetConfig};
+use dexbridge_bridge::retarget::{ArmKinematics, FingerMethod, RetargetConfig};
 use dexbridge_bridge::safety::SafetyConfig;
 use dexbridge_bridge::shm::ShmNode;
 use dexbridge_bridge::tracking::{Side, ValidatorConfig};
+use dexbridge_robot::joints::HAND_JOINTS;
 
 use super::expert::NoiseArgs;
 
@@ -205,9 +206,12 @@ pub struct ViewArgs {
 }
 
 impl ViewArgs {
-    /// Where the view listens, unless turned off.
-    pub fn addr(&self) -> Result<Option<ViewAddr>> {
-        if self.no_view {
+    /// Where the view of a `task` session listens, unless turned off. The
+    /// view draws the UR5 + Adapt Hand: another robot's session has none by
+    /// default, and `--view` on one is refused.
+    pub fn addr(&self, task: TaskKind) -> Result<Option<ViewAddr>> {
+        refuse_view(task, self.view.is_some())?;
+        if self.no_view || !task.on_ur5() {
             return Ok(None);
         }
         Ok(Some(match &self.view {
@@ -215,6 +219,19 @@ impl ViewArgs {
             None => ViewAddr::default_local(),
         }))
     }
+}
+
+/// Refuses an explicit `--view` (`asked`) on a `task` whose robot the view
+/// cannot draw (it draws the UR5 + Adapt Hand).
+fn refuse_view(task: TaskKind, asked: bool) -> Result<()> {
+    if asked && !task.on_ur5() {
+        bail!(
+            "the live view draws the UR5 + Adapt Hand; {} runs on the {} (run it with --no-view)",
+            task,
+            task.robot().name
+        );
+    }
+    Ok(())
 }
 
 /// The hardware output's flags (`teleop`, `node sim`).
@@ -239,13 +256,21 @@ pub struct HardwareArgs {
 }
 
 impl HardwareArgs {
-    /// The hardware output asked for, checked against the session.
-    pub fn config(&self, fast: bool) -> Result<Option<hardware::HardwareConfig>> {
+    /// The hardware output asked for, checked against the session of `task`.
+    pub fn config(&self, fast: bool, task: TaskKind) -> Result<Option<hardware::HardwareConfig>> {
         let Some(spec) = &self.hardware else {
             return Ok(None);
         };
         if fast {
             bail!("--hardware drives a real robot at 100 Hz: not with --fast");
+        }
+        if !task.on_ur5() {
+            bail!(
+                "--hardware drives the real UR5 + Adapt Hand; {} runs on the {} (run it without \
+                 --hardware)",
+                task,
+                task.robot().name
+            );
         }
         if !(self.hardware_hand_speed.is_finite() && self.hardware_hand_speed > 0.0) {
             bail!("--hardware-hand-speed must be a positive speed in rad/s");
@@ -315,16 +340,41 @@ pub fn session_config(
     out: Option<PathBuf>,
     mcap: Option<PathBuf>,
 ) -> Result<SessionConfig> {
-    if !a.task.on_ur5() {
+    let robot = a.task.robot();
+    if ArmKinematics::of(robot).is_none() || robot.hand_joints != HAND_JOINTS {
         bail!(
-            "teleop drives the UR5 + Adapt Hand; {} runs on the {} (train and evaluate it with \
+            "teleop retargets the operator's hand onto the Adapt Hand; {} runs on the {}, which \
+             has no dexterous hand to retarget onto (train and evaluate it with \
              `dexbridge train ppo --task {}`)",
             a.task,
-            a.task.robot().name,
+            robot.name,
             a.task
         );
     }
-    if !a.task.has_object() {
+    if !a.task.on_ur5() {
+        if a.fingers == FingersArg::Optim {
+            bail!(
+                "--fingers optim is built for the UR5's hand mount; on the {} use --fingers linear",
+                robot.name
+            );
+        }
+        if !a.noise.noise()?.is_zero() {
+            bail!(
+                "DART noise (--action-noise) is sized for the UR5 + Adapt Hand's joints; {} runs \
+                 on the {}",
+                a.task,
+                robot.name
+            );
+        }
+        if mcap.is_some() {
+            bail!(
+                "the MCAP log draws the UR5 + Adapt Hand; {} runs on the {} (record it with --out)",
+                a.task,
+                robot.name
+            );
+        }
+    }
+    if a.task.on_ur5() && !a.task.has_object() {
         bail!(
             "teleop drives the arm to a cube; {} has neither (record its demos with \
              `dexbridge expert --task {} --out DATA.h5`)",
@@ -440,8 +490,8 @@ fn session_control(watch_peers: bool, line_keys: bool) -> Result<Arc<SessionCont
 /// operator console.
 pub fn run_teleop(args: TeleopArgs) -> Result<()> {
     let mut cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
-    cfg.view = args.view.addr()?;
-    cfg.hardware = args.hardware.config(cfg.fast)?;
+    cfg.view = args.view.addr(cfg.spec.kind)?;
+    cfg.hardware = args.hardware.config(cfg.fast, cfg.spec.kind)?;
     // The console is for a person at a live session's terminal; piped or
     // JSON output and --fast runs keep plain lines.
     let show_console = !args.output.json && !cfg.fast && console::on_a_terminal();
@@ -471,8 +521,9 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
         bail!("--hardware belongs to the sim stage");
     }
     let mut cfg = session_config(&args.session, out.out, out.mcap)?;
+    refuse_view(cfg.spec.kind, args.view.is_some())?;
     cfg.view = ViewAddr::optional(args.view.as_deref()).map_err(anyhow::Error::msg)?;
-    cfg.hardware = args.hardware.config(cfg.fast)?;
+    cfg.hardware = args.hardware.config(cfg.fast, cfg.spec.kind)?;
     let control = session_control(true, true)?;
     let stop = &*control;
     if let Ok(n @ 1..) = ShmNode::clean_dead_nodes() {

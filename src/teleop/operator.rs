@@ -1,7 +1,9 @@
 //! The virtual operator (`--source synthetic`): a simulated person wearing
 //! the headset. It watches the simulator like an operator watches the scene
 //! (episode resets and the cube's pose arrive as step messages), plans the
-//! task with the scripted expert's Cartesian plan, and *moves its own hand*:
+//! task with the scripted expert's Cartesian plan (the UR5 tasks) or, on
+//! Franka reach with hand pose, moves the flange to the episode's target
+//! pose and then pinches thumb and index, and *moves its own hand*:
 //! the wrist pose comes from inverting the bridge's calibration, the finger
 //! joints from inverting the linear retargeting map onto a human hand
 //! skeleton. Frames are written as Vision Pro JSON and decoded by the same
@@ -18,19 +20,21 @@ use std::time::Duration;
 
 use dexbridge_bridge::clock::now_ns;
 use dexbridge_bridge::retarget::{
-    Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER, HUMAN_ANGLES,
+    ArmKinematics, Calibration, HandAngles, HandSkeleton, RetargetConfig, FIRST_FINGER,
+    HUMAN_ANGLES,
 };
-use dexbridge_bridge::shm::{StepKind, StepMsg};
+use dexbridge_bridge::shm::{targets_from, StepKind, StepMsg, Targets};
 use dexbridge_bridge::source::{decode_payload, FrameSource, Incoming, Poll, SourceError};
 use dexbridge_bridge::tracking::{json, y_up_to_z_up, Hand, Side, TrackingFrame};
-use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
-use dexbridge_robot::kinematics::ur5;
-use nalgebra::{Isometry3, Matrix4, Translation3, UnitQuaternion, Vector3};
+use dexbridge_robot::joints::HAND_DOF;
+use nalgebra::{Isometry3, Matrix4, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::expert::ScriptedExpert;
-use crate::sim::{Observation, TaskSpec, CONTROL_DT, OBS_KEYS};
+use crate::sim::home::HAND_OPEN;
+use crate::sim::task::HAND_POSE_TARGET;
+use crate::sim::{Observation, TaskKind, TaskSpec, CONTROL_DT};
 
 /// When the operator's hand is back at its rest pose after a reset (s).
 pub const RETURN_S: f64 = 0.15;
@@ -44,6 +48,13 @@ pub const START_S: f64 = 0.35;
 /// a large fraction of the motion itself (at 1.5 mm, +-0.09 m/s against a
 /// 0.2-0.3 m/s motion), noise the recorded actions then carry.
 pub const DEFAULT_TREMOR_M: f64 = 0.0002;
+
+/// Franka reach: how long the operator takes to bring the flange from its
+/// start to the target pose (s, after [`START_S`]).
+pub const REACH_S: f64 = 1.5;
+/// Franka reach: how long it then takes to close the hand into the pinch
+/// ([`HAND_POSE_TARGET`]'s shape: thumb opposed, fingers curled) (s).
+pub const PINCH_S: f64 = 0.5;
 
 /// Settings of the virtual operator.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -72,19 +83,35 @@ impl Default for OperatorConfig {
     }
 }
 
+/// What the operator does in an episode after [`START_S`].
+enum Plan {
+    /// The scripted expert's joint targets, one per control step (the UR5 tasks).
+    Expert(Box<ScriptedExpert>),
+    /// Franka reach: the flange from `from` to the target pose `to` over
+    /// [`REACH_S`], then the pinch over [`PINCH_S`].
+    Reach {
+        /// The flange's pose at the reset (base frame).
+        from: Isometry3<f64>,
+        /// The episode's target pose of the flange (base frame).
+        to: Isometry3<f64>,
+    },
+}
+
 /// One episode as the operator performs it.
 struct Performance {
     reset_s: f64,
-    expert: ScriptedExpert,
+    plan: Plan,
+    arm: ArmKinematics,
     calibration: Calibration,
     /// Wrist pose (Z-up) when the episode was reset, to return from.
     from: Isometry3<f64>,
-    /// Expert steps planned so far.
+    /// Plan steps taken so far (expert steps, or control steps of the reach).
     steps: usize,
-    /// The expert's targets of step `steps - 1` and `steps`: the hand moves
-    /// between them, continuously in time, not in 10 ms jumps.
-    previous: [f32; ACTION_DIM],
-    targets: [f32; ACTION_DIM],
+    /// The plan's joint targets of step `steps - 1` and `steps`: the hand
+    /// moves between them, continuously in time, not in 10 ms jumps (the
+    /// reach plan keeps the reset's).
+    previous: Targets,
+    targets: Targets,
     tremor_phase: [f64; 3],
     dropout: Option<(f64, f64)>,
     /// Time the operator spent waiting for the robot (s): while the robot
@@ -142,12 +169,14 @@ impl VirtualOperator {
         }
     }
 
-    /// Human angles that the linear map turns into the finger part of `targets`.
-    fn finger_angles(&self, targets: &[f32; ACTION_DIM]) -> HandAngles {
+    /// Human angles that the linear map turns into the finger part of the
+    /// hand's joint targets `hand` (its wrist joints first).
+    fn finger_angles(&self, hand: &[f32]) -> HandAngles {
         let mut a = [0.0f32; HUMAN_ANGLES.len()];
         for (k, m) in self.map.fingers.iter().enumerate() {
             if m.multiplier != 0.0 {
-                a[m.human] = (targets[ARM_DOF + FIRST_FINGER + k] - m.offset) / m.multiplier;
+                let q = hand.get(FIRST_FINGER + k).copied().unwrap_or(0.0);
+                a[m.human] = (q - m.offset) / m.multiplier;
             }
         }
         let mut angles = HandAngles::from_array(&a);
@@ -164,15 +193,40 @@ impl VirtualOperator {
     }
 
     fn start(&mut self, step: &StepMsg) {
-        let Some(obs) = Observation::from_flat(&OBS_KEYS, step.obs()) else {
+        let Some(obs) = Observation::from_flat(self.spec.kind.obs_keys(), step.obs()) else {
             tracing::warn!(
                 "virtual operator: reset message with {} observation values",
                 step.obs_len
             );
             return;
         };
-        let arm: [f64; ARM_DOF] = std::array::from_fn(|i| obs.arm_joint_pos[i] as f64);
-        let targets = super::stages::ur5_targets(&obs.joint_positions());
+        let Some(kinematics) = ArmKinematics::of(self.spec.kind.robot()) else {
+            tracing::warn!(
+                "virtual operator: no arm kinematics for the {}",
+                self.spec.kind.robot().name
+            );
+            return;
+        };
+        let arm: Vec<f64> = obs.arm_joint_pos.iter().map(|q| *q as f64).collect();
+        let flange = kinematics.flange(&arm);
+        let targets = targets_from(&obs.joint_positions());
+        let plan = match self.spec.kind {
+            TaskKind::FrankaReachPose => {
+                let g = obs.goal_pose.map(f64::from);
+                Plan::Reach {
+                    from: flange,
+                    to: Isometry3::from_parts(
+                        Translation3::new(g[0], g[1], g[2]),
+                        UnitQuaternion::from_quaternion(Quaternion::new(g[3], g[4], g[5], g[6])),
+                    ),
+                }
+            }
+            _ => Plan::Expert(Box::new(ScriptedExpert::new(
+                &self.spec,
+                &obs,
+                step.episode_seed ^ 0x09e7_a70e,
+            ))),
+        };
         let rng = &mut self.rng;
         let mut jitter = |r: f64| rng.random_range(-r..=r);
         let rest = Isometry3::from_parts(
@@ -194,11 +248,11 @@ impl VirtualOperator {
             std::array::from_fn(|_| self.rng.random_range(0.0..std::f64::consts::TAU));
         self.performance = Some(Performance {
             reset_s: step.session_time_s,
-            expert: ScriptedExpert::new(&self.spec, &obs, step.episode_seed ^ 0x09e7_a70e),
+            plan,
+            arm: kinematics,
             calibration: Calibration {
                 operator: rest,
-                tool: ur5::fk(&arm),
-                arm,
+                tool: flange,
                 scale: self.map.wrist.position_scale as f64,
             },
             from: self.wrist,
@@ -217,27 +271,44 @@ impl VirtualOperator {
     fn hand_at(&mut self, t: f64) -> Option<(Isometry3<f64>, HandAngles, bool)> {
         let p = self.performance.as_mut()?;
         let since = t - p.reset_s;
+        let hand_at = p.arm.dof();
         let mut targets = p.targets;
         let wrist = if since < RETURN_S {
             // Bring the hand back to its rest pose, smoothly.
-            let s = (since / RETURN_S).clamp(0.0, 1.0);
-            let e = s * s * (3.0 - 2.0 * s);
             let to = p.calibration.operator;
-            p.from.try_lerp_slerp(&to, e, 1e-9).unwrap_or(to)
+            p.from
+                .try_lerp_slerp(&to, smoothstep(since / RETURN_S), 1e-9)
+                .unwrap_or(to)
         } else {
             // The plan's time in control steps: between steps k and k + 1.
             let tau = ((since - START_S - p.waited_s) / CONTROL_DT as f64).max(0.0);
-            let k = tau.floor();
-            while p.steps < k as usize + 1 {
-                p.previous = p.targets;
-                p.targets = p.expert.act();
-                p.steps += 1;
+            match &mut p.plan {
+                Plan::Expert(expert) => {
+                    let k = tau.floor();
+                    while p.steps < k as usize + 1 {
+                        p.previous = p.targets;
+                        p.targets = targets_from(&expert.act());
+                        p.steps += 1;
+                    }
+                    let frac = (tau - k) as f32;
+                    targets = std::array::from_fn(|i| {
+                        p.previous[i] + (p.targets[i] - p.previous[i]) * frac
+                    });
+                    let arm: Vec<f64> = targets[..hand_at].iter().map(|q| *q as f64).collect();
+                    p.calibration.operator_for(&p.arm.flange(&arm))
+                }
+                Plan::Reach { from, to } => {
+                    p.steps = p.steps.max(tau.floor() as usize + 1);
+                    let plan_s = tau * CONTROL_DT as f64;
+                    let reach = smoothstep(plan_s / REACH_S);
+                    let close = smoothstep((plan_s - REACH_S) / PINCH_S) as f32;
+                    for (k, q) in targets[hand_at..hand_at + HAND_DOF].iter_mut().enumerate() {
+                        *q = HAND_OPEN[k] + (HAND_POSE_TARGET[k] - HAND_OPEN[k]) * close;
+                    }
+                    let flange = from.try_lerp_slerp(to, reach, 1e-9).unwrap_or(*to);
+                    p.calibration.operator_for(&flange)
+                }
             }
-            let frac = (tau - k) as f32;
-            targets =
-                std::array::from_fn(|i| p.previous[i] + (p.targets[i] - p.previous[i]) * frac);
-            let arm: [f64; ARM_DOF] = std::array::from_fn(|i| targets[i] as f64);
-            p.calibration.operator_for(&ur5::fk(&arm))
         };
         let amp = self.config.tremor_m;
         let ph = p.tremor_phase;
@@ -255,7 +326,7 @@ impl VirtualOperator {
             wrist.rotation,
         );
         self.wrist = wrist;
-        Some((wrist, self.finger_angles(&targets), frozen))
+        Some((wrist, self.finger_angles(&targets[hand_at..]), frozen))
     }
 
     fn frame_at(&mut self, t: f64) -> Option<TrackingFrame> {
@@ -280,6 +351,12 @@ impl VirtualOperator {
         *frame.hand_mut(self.config.side) = Some(hand);
         Some(frame)
     }
+}
+
+/// `3 s^2 - 2 s^3` of `s` clamped to 0..1: a start and stop without jerk.
+fn smoothstep(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * (3.0 - 2.0 * s)
 }
 
 impl FrameSource for VirtualOperator {

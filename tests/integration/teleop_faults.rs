@@ -46,7 +46,7 @@ fn hostile_frames() -> Vec<FrameMsg> {
 fn hostile_commands() -> Vec<CommandMsg> {
     let calibrated = CommandMsg {
         flags: CommandFlags::CALIBRATED.bits(),
-        targets: [0.3; 21],
+        targets: [0.3; 22],
         ..CommandMsg::EMPTY
     };
     let mut nan = calibrated;

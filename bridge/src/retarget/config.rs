@@ -9,7 +9,7 @@ use serde::Deserialize;
 
 use super::hand::{human_angle_index, HUMAN_ANGLES};
 use super::RetargetError;
-use dexbridge_robot::joints::{ARM_DOF, HAND_JOINTS};
+use dexbridge_robot::joints::HAND_JOINTS;
 
 /// The map shipped with the binary.
 pub const EMBEDDED_MAP: &str = include_str!("../../../assets/retarget/adapt_hand.toml");
@@ -80,9 +80,10 @@ impl Default for FilterConfig {
 }
 
 impl FilterConfig {
-    /// The rate limit of action joint `i` (rad/s).
-    pub fn max_rate(&self, i: usize) -> f32 {
-        if i < ARM_DOF {
+    /// The rate limit of action joint `i` of a robot whose first `arm_dof`
+    /// action joints are its arm's (rad/s).
+    pub fn max_rate(&self, i: usize, arm_dof: usize) -> f32 {
+        if i < arm_dof {
             self.arm_max_rate
         } else {
             self.hand_max_rate

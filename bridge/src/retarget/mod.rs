@@ -1,12 +1,16 @@
-//! Retargeting: the operator's tracked hand to 21 robot joint targets.
+//! Retargeting: the operator's tracked hand to the joint targets of a robot
+//! with the Adapt Hand: the UR5's 21 or the Franka Panda's 22.
 //!
 //! Fingers: human angles ([`hand`]) through the linear map of
-//! [`config::RetargetConfig`] (or the fingertip-vector optimisation of
-//! [`optim`]), clamped to the joint limits. Wrist: a calibration maps the
-//! operator's wrist pose at calibration time to the robot's tool pose at that
-//! time; later wrist motion (translation scaled, rotation in the world frame)
-//! moves the tool target, which the UR5's analytic IK turns into arm joints,
-//! nearest to the previous solution. The hand's two wrist joints follow the
+//! [`config::RetargetConfig`] (or, on the UR5, the fingertip-vector
+//! optimisation of [`optim`]), clamped to the joint limits; the hand is the
+//! same on both arms. Wrist: a calibration maps the operator's wrist pose at
+//! calibration time to the robot's flange pose at that time; later wrist
+//! motion (translation scaled, rotation in the world frame) moves the flange
+//! target, which the arm's inverse kinematics ([`ArmKinematics`]) turns into
+//! arm joints from the previous solution: the UR5's analytic IK (the
+//! solution nearest it) or the Panda's differential IK with null-space joint
+//! centring (seeded with it). The hand's two wrist joints follow the
 //! forearm-to-wrist rotation when the frame has forearm joints (the arm then
 //! follows the forearm's orientation). Every target is rate-limited and
 //! optionally low-pass filtered.
@@ -17,10 +21,11 @@ pub mod optim;
 
 use nalgebra::{Isometry3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 
+use crate::shm::{Targets, ACTION_CAPACITY};
 use crate::tracking::{y_up_to_z_up, Hand, Side};
 pub use config::{RetargetConfig, FINGER_DOF, FIRST_FINGER};
-use dexbridge_robot::joints::{ACTION_DIM, ARM_DOF};
-use dexbridge_robot::kinematics::{ur5, KinematicsError, RobotModel};
+use dexbridge_robot::joints::{RobotTable, ARM_JOINTS, HAND_DOF, HAND_JOINTS, PANDA_ARM_JOINTS};
+use dexbridge_robot::kinematics::{panda, ur5, KinematicsError, RobotModel};
 pub use hand::{AngleError, HandAngles, HandSkeleton, HUMAN_ANGLES};
 
 /// Errors of retargeting.
@@ -43,6 +48,23 @@ pub enum RetargetError {
     /// Retargeting before the first calibration.
     #[error("not calibrated: no calibration frame yet")]
     NotCalibrated,
+    /// The robot cannot be retargeted onto (no Adapt Hand, an arm without
+    /// inverse kinematics here, or a finger method it lacks).
+    #[error("cannot retarget onto the {robot}: {reason}")]
+    Robot {
+        /// The robot's name.
+        robot: &'static str,
+        /// Why not.
+        reason: String,
+    },
+    /// A robot configuration with fewer values than the robot's action.
+    #[error("a robot configuration of {got} values; the robot has {expected}")]
+    Width {
+        /// Values given.
+        got: usize,
+        /// The robot's action width.
+        expected: usize,
+    },
     /// A time, a pose or the resulting targets were NaN or infinite; the
     /// retargeter's state was left as it was.
     #[error("non-finite {0}")]
@@ -60,15 +82,85 @@ pub enum FingerMethod {
     Optim,
 }
 
+/// The arm the operator's wrist drives: its forward kinematics to the
+/// flange and the inverse kinematics the retargeter runs on every frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ArmKinematics {
+    /// The UR5 (flange `tool0`): analytic IK, the solution nearest the previous one.
+    Ur5,
+    /// The Franka Panda (flange `panda_link8`): differential IK with
+    /// null-space joint centring, seeded with the previous solution.
+    Panda,
+}
+
+impl ArmKinematics {
+    /// The kinematics of `robot`'s arm, if it is one of the two.
+    pub fn of(robot: &RobotTable) -> Option<Self> {
+        if robot.arm_joints == ARM_JOINTS {
+            Some(ArmKinematics::Ur5)
+        } else if robot.arm_joints == PANDA_ARM_JOINTS {
+            Some(ArmKinematics::Panda)
+        } else {
+            None
+        }
+    }
+
+    /// Number of arm joints.
+    pub fn dof(self) -> usize {
+        match self {
+            ArmKinematics::Ur5 => ARM_JOINTS.len(),
+            ArmKinematics::Panda => panda::DOF,
+        }
+    }
+
+    /// The flange pose in the robot's base frame for the arm joints `arm`
+    /// (rad; missing ones count as 0, extra ones are ignored).
+    pub fn flange(self, arm: &[f64]) -> Isometry3<f64> {
+        let q = |i: usize| arm.get(i).copied().unwrap_or(0.0);
+        match self {
+            ArmKinematics::Ur5 => ur5::fk(&std::array::from_fn(q)),
+            ArmKinematics::Panda => panda::fk(&std::array::from_fn(q)),
+        }
+    }
+
+    /// Arm joints (rad, [`ArmKinematics::dof`] of them) that put the flange
+    /// at `target`, from the previous solution `seed`: the UR5's nearest
+    /// analytic solution, or the Panda's differential IK with null-space
+    /// centring from `seed` alone (no restarts, so the arm never jumps to
+    /// another branch). Close to the target the centring pull can keep the
+    /// damped steps from the last micrometres; the Panda then solves once
+    /// more from `seed` without it. When that stalls too the frame fails and
+    /// the arm keeps its targets.
+    pub fn solve(self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, KinematicsError> {
+        let q = |i: usize| seed.get(i).copied().unwrap_or(0.0);
+        match self {
+            ArmKinematics::Ur5 => ur5::ik_nearest(target, &std::array::from_fn(q)).map(Vec::from),
+            ArmKinematics::Panda => {
+                let seed: [f64; panda::DOF] = std::array::from_fn(q);
+                let mut opts = panda::IkOptions {
+                    restarts: 0,
+                    ..panda::IkOptions::default()
+                };
+                let solved = match panda::ik(target, &seed, &opts) {
+                    Ok(s) => Ok(s),
+                    Err(_) => {
+                        opts.gain = 0.0;
+                        panda::ik(target, &seed, &opts)
+                    }
+                };
+                solved.map(|s| Vec::from(s.q))
+            }
+        }
+    }
+}
+
 /// Operator-to-robot wrist calibration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Calibration {
     /// The operator's (arm-driving) wrist pose at calibration, Z-up world.
     pub operator: Isometry3<f64>,
-    /// The robot's tool0 pose at calibration.
+    /// The robot's flange pose (tool0, panda_link8) at calibration, base frame.
     pub tool: Isometry3<f64>,
-    /// The arm configuration at calibration (the IK's first seed).
-    pub arm: [f64; ARM_DOF],
     /// Operator translation to tool translation.
     pub scale: f64,
 }
@@ -155,39 +247,72 @@ pub struct Retargeter {
     config: RetargetConfig,
     method: FingerMethod,
     side: Side,
-    limits: [(f32, f32); ACTION_DIM],
+    arm: ArmKinematics,
+    /// The robot's action limits (rad), one per action value.
+    limits: Vec<(f32, f32)>,
     optim: Option<optim::FingertipRetargeter>,
     calibration: Option<Calibration>,
     /// Targets of the last frame (the rate limiter's and filter's state).
-    last: Option<([f32; ACTION_DIM], f64)>,
-    arm_seed: [f64; ARM_DOF],
+    last: Option<(Targets, f64)>,
+    /// The previous arm solution (the IK's seed).
+    arm_seed: Vec<f64>,
     stats: RetargetStats,
 }
 
 impl Retargeter {
-    /// A retargeter for the operator's `side` hand.
+    /// A retargeter for the operator's `side` hand onto `model`'s robot: an
+    /// arm of [`ArmKinematics`] with the Adapt Hand (the fingertip method
+    /// on the UR5 only).
     pub fn new(
         config: RetargetConfig,
         method: FingerMethod,
         side: Side,
         model: &RobotModel,
     ) -> Result<Self, RetargetError> {
-        let limits = model.action_limits().map(|(l, u)| (l as f32, u as f32));
-        let optim = match method {
-            FingerMethod::Linear => None,
-            FingerMethod::Optim => Some(optim::FingertipRetargeter::new(model)?),
+        let robot = model.table();
+        let refuse = |reason: &str| RetargetError::Robot {
+            robot: robot.name,
+            reason: reason.to_string(),
+        };
+        let arm = ArmKinematics::of(robot)
+            .ok_or_else(|| refuse("no inverse kinematics for its arm here"))?;
+        if robot.hand_joints != HAND_JOINTS {
+            return Err(refuse("it has no Adapt Hand to retarget the fingers onto"));
+        }
+        let limits: Vec<(f32, f32)> = model
+            .action_ranges()
+            .iter()
+            .map(|&(l, u)| (l as f32, u as f32))
+            .collect();
+        if limits.len() > ACTION_CAPACITY {
+            return Err(refuse("its action is wider than the messages carry"));
+        }
+        let optim = match (method, arm) {
+            (FingerMethod::Linear, _) => None,
+            (FingerMethod::Optim, ArmKinematics::Ur5) => {
+                Some(optim::FingertipRetargeter::new(model)?)
+            }
+            (FingerMethod::Optim, ArmKinematics::Panda) => return Err(refuse(
+                "the fingertip optimisation is built for the UR5's hand mount (use the linear map)",
+            )),
         };
         Ok(Retargeter {
             config,
             method,
             side,
+            arm,
             limits,
             optim,
             calibration: None,
             last: None,
-            arm_seed: [0.0; ARM_DOF],
+            arm_seed: vec![0.0; arm.dof()],
             stats: RetargetStats::default(),
         })
+    }
+
+    /// The arm the wrist drives.
+    pub fn arm(&self) -> ArmKinematics {
+        self.arm
     }
 
     /// The map in use.
@@ -211,34 +336,41 @@ impl Retargeter {
     }
 
     /// Calibrates: the operator's current pose of `hand` maps to the robot's
-    /// tool pose at `robot` (21 joint positions; its arm part seeds the IK).
-    /// Rate limits restart from `robot`.
+    /// flange pose at `robot` (its joint positions in action order, at least
+    /// the robot's action width; the arm part seeds the IK). Rate limits
+    /// restart from `robot`.
     /// A non-finite time, robot configuration or hand pose is refused.
     pub fn calibrate(
         &mut self,
         hand: &Hand,
-        robot: &[f32; ACTION_DIM],
+        robot: &[f32],
         time_s: f64,
     ) -> Result<(), RetargetError> {
         if !time_s.is_finite() {
             return Err(RetargetError::NonFinite("capture time"));
         }
+        let dim = self.limits.len();
+        let Some(robot) = robot.get(..dim) else {
+            return Err(RetargetError::Width {
+                got: robot.len(),
+                expected: dim,
+            });
+        };
         if !robot.iter().all(|q| q.is_finite()) {
             return Err(RetargetError::NonFinite("robot configuration"));
         }
-        let arm: [f64; ARM_DOF] = std::array::from_fn(|i| robot[i] as f64);
+        let arm: Vec<f64> = robot[..self.arm.dof()].iter().map(|q| *q as f64).collect();
         let (operator, _) = arm_pose(hand, self.config.wrist.use_forearm);
         if !finite_pose(&operator) {
             return Err(RetargetError::NonFinite("hand pose"));
         }
         self.calibration = Some(Calibration {
             operator,
-            tool: ur5::fk(&arm),
-            arm,
+            tool: self.arm.flange(&arm),
             scale: self.config.wrist.position_scale as f64,
         });
         self.arm_seed = arm;
-        self.last = Some((*robot, time_s));
+        self.last = Some((crate::shm::targets_from(robot), time_s));
         self.stats.calibrations += 1;
         Ok(())
     }
@@ -264,17 +396,14 @@ impl Retargeter {
         }
     }
 
-    /// Joint targets for `hand` captured at `time_s` (source clock).
-    pub fn retarget(
-        &mut self,
-        hand: &Hand,
-        time_s: f64,
-    ) -> Result<[f32; ACTION_DIM], RetargetError> {
+    /// Joint targets for `hand` captured at `time_s` (source clock): the
+    /// robot's action values, then zeros.
+    pub fn retarget(&mut self, hand: &Hand, time_s: f64) -> Result<Targets, RetargetError> {
         let cal = self.calibration.ok_or(RetargetError::NotCalibrated)?;
         if !time_s.is_finite() {
             return Err(RetargetError::NonFinite("capture time"));
         }
-        let (last, last_t) = self.last.unwrap_or(([0.0; ACTION_DIM], time_s));
+        let (last, last_t) = self.last.unwrap_or(([0.0; ACTION_CAPACITY], time_s));
         let mut raw = last;
         self.stats.frames += 1;
 
@@ -282,19 +411,20 @@ impl Retargeter {
         if !finite_pose(&pose) || !wrist_angles.iter().all(|a| a.is_finite()) {
             return Err(RetargetError::NonFinite("hand pose"));
         }
-        match ur5::ik_nearest(&cal.tool_for(&pose), &self.arm_seed) {
+        match self.arm.solve(&cal.tool_for(&pose), &self.arm_seed) {
             Ok(q) => {
-                self.arm_seed = q;
-                for (r, v) in raw.iter_mut().zip(q) {
-                    *r = v as f32;
+                for (r, v) in raw.iter_mut().zip(&q) {
+                    *r = *v as f32;
                 }
+                self.arm_seed = q;
             }
             Err(_) => self.stats.ik_failures += 1,
         }
-        raw[ARM_DOF] = wrist_angles[0];
-        raw[ARM_DOF + 1] = wrist_angles[1];
+        let hand_at = self.arm.dof();
+        raw[hand_at] = wrist_angles[0];
+        raw[hand_at + 1] = wrist_angles[1];
         match self.finger_targets(hand) {
-            Ok(f) => raw[ARM_DOF + FIRST_FINGER..].copy_from_slice(&f),
+            Ok(f) => raw[hand_at + FIRST_FINGER..hand_at + HAND_DOF].copy_from_slice(&f),
             Err(_) => self.stats.angle_failures += 1,
         }
 
@@ -305,12 +435,11 @@ impl Retargeter {
         } else {
             1.0
         };
-        let mut out = [0.0; ACTION_DIM];
-        for i in 0..ACTION_DIM {
-            let (lo, hi) = self.limits[i];
+        let mut out = [0.0; ACTION_CAPACITY];
+        for (i, (lo, hi)) in self.limits.iter().copied().enumerate() {
             let target = raw[i].clamp(lo, hi);
             let filtered = last[i] + alpha * (target - last[i]);
-            let step = f.max_rate(i) * dt;
+            let step = f.max_rate(i, hand_at) * dt;
             out[i] = (last[i] + (filtered - last[i]).clamp(-step, step)).clamp(lo, hi);
         }
         if !out.iter().all(|v| v.is_finite()) {
@@ -324,13 +453,15 @@ impl Retargeter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dexbridge_robot::joints::{
+        ACTION_DIM, ARM_DOF, FRANKA_ADAPT_HAND, PANDA_LIMITS, PANDA_READY,
+    };
 
     #[test]
     fn calibration_inverse_round_trips() {
         let cal = Calibration {
             operator: Isometry3::new(Vector3::new(0.2, -0.3, 1.1), Vector3::new(0.1, 0.5, -0.2)),
             tool: Isometry3::new(Vector3::new(0.5, 0.0, 0.3), Vector3::new(-1.0, 0.2, 0.3)),
-            arm: [0.0; 6],
             scale: 1.5,
         };
         let t = Isometry3::new(Vector3::new(0.55, 0.1, 0.2), Vector3::new(-0.9, 0.3, 0.1));
@@ -399,5 +530,66 @@ mod tests {
         );
         let (_, none) = arm_pose(&hand, false);
         assert_eq!(none, [0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_panda_flange_follows_the_wrist_within_its_joint_limits() {
+        let model = RobotModel::embedded_robot(&FRANKA_ADAPT_HAND).expect("franka model");
+        let mut config = RetargetConfig::embedded().expect("retarget map");
+        // No rate limit: one frame reaches the IK's answer.
+        config.filter.arm_max_rate = 1e3;
+        let mut rt =
+            Retargeter::new(config, FingerMethod::Linear, Side::Right, &model).expect("retargeter");
+        assert_eq!(rt.arm(), ArmKinematics::Panda);
+        let mut home = [0.0f32; 22];
+        for (h, q) in home.iter_mut().zip(PANDA_READY) {
+            *h = q as f32;
+        }
+        let wrist = Matrix4::new_translation(&Vector3::new(0.1, 1.0, -0.3));
+        let hand = Hand::new(wrist, [Matrix4::identity(); 24]);
+        rt.calibrate(&hand, &home, 1.0).expect("calibrates");
+        let cal = *rt.calibration().expect("calibrated");
+        let ready = panda::fk(&PANDA_READY);
+        assert!((cal.tool.translation.vector - ready.translation.vector).norm() < 1e-6);
+        let (start, _) = arm_pose(&hand, false);
+        // Several wrist moves, each 0.1 s after the last, with a turn.
+        let mut t = 1.0;
+        for (k, d) in [[0.05, 0.0, 0.0], [0.05, -0.08, 0.03], [-0.04, 0.06, 0.1]]
+            .iter()
+            .enumerate()
+        {
+            t += 0.1;
+            let turn = nalgebra::Rotation3::from_euler_angles(0.1 * k as f32, -0.05, 0.15);
+            let mut moved = Hand::new(
+                Matrix4::new_translation(&Vector3::new(d[0], d[1], d[2])) * wrist,
+                [Matrix4::identity(); 24],
+            );
+            moved.wrist = moved.wrist * turn.to_homogeneous();
+            let out = rt.retarget(&moved, t).expect("retargets");
+            assert_eq!(rt.stats().ik_failures, 0, "move {k}");
+            let q: [f64; 7] = std::array::from_fn(|i| out[i] as f64);
+            for (i, (lo, hi)) in PANDA_LIMITS.iter().enumerate() {
+                assert!((lo..=hi).contains(&&q[i]), "move {k}: joint {i} = {}", q[i]);
+            }
+            assert!(out[22..].iter().all(|v| *v == 0.0));
+            let (pose, _) = arm_pose(&moved, false);
+            let target = cal.tool_for(&pose);
+            let (dp, dr) = dexbridge_robot::kinematics::pose_error(&panda::fk(&q), &target);
+            assert!(dp < 1e-4 && dr < 1e-4, "move {k}: {dp} m, {dr} rad");
+            // The flange moved as far as the wrist did (scale 1).
+            let flange = panda::fk(&q).translation.vector - ready.translation.vector;
+            let operator = pose.translation.vector - start.translation.vector;
+            assert!((flange - operator).norm() < 1e-4, "move {k}");
+        }
+    }
+
+    #[test]
+    fn robots_without_the_adapt_hand_are_refused() {
+        let model = RobotModel::embedded_robot(&dexbridge_robot::joints::FRANKA).expect("model");
+        let config = RetargetConfig::embedded().expect("retarget map");
+        let e = Retargeter::new(config, FingerMethod::Linear, Side::Right, &model)
+            .err()
+            .expect("refused");
+        assert!(e.to_string().contains("no Adapt Hand"), "{e}");
     }
 }

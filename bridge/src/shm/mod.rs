@@ -33,8 +33,8 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 pub use check::{Fault, FaultCounts};
 pub use payload::{
-    CommandFlags, CommandMsg, FrameFlags, FrameMsg, HandMsg, PipelineMsg, StepFlags, StepKind,
-    StepMsg,
+    targets_from, CommandFlags, CommandMsg, FrameFlags, FrameMsg, HandMsg, PipelineMsg, StepFlags,
+    StepKind, StepMsg, Targets, ACTION_CAPACITY,
 };
 
 /// Errors of the shared-memory layer.

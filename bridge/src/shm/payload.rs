@@ -9,10 +9,31 @@ use super::check::{finite, finite_time, pose, session_time, Fault, MAX_TARGET_RA
 pub use super::flags::{CommandFlags, FrameFlags, StepFlags, StepKind};
 use crate::tracking::frame::FOREARM_JOINT_COUNT;
 use crate::tracking::{Hand, HandStatus, HAND_JOINT_COUNT};
-use dexbridge_robot::joints::ACTION_DIM;
+use dexbridge_robot::joints::{HAND_DOF, PANDA_ARM_DOF};
 
-/// Capacity of an observation vector in a [`StepMsg`].
-pub const OBS_CAPACITY: usize = 64;
+/// Capacity of a joint-target vector ([`Targets`]): the widest robot's
+/// action, the Franka + Adapt Hand's 22 values.
+pub const ACTION_CAPACITY: usize = PANDA_ARM_DOF + HAND_DOF;
+
+/// Joint targets of any robot in the messages (rad; a gripper's jaw in m):
+/// the robot's action values first, in its table's order, and zeros after
+/// them. The session's robot ([`dexbridge_robot::joints::RobotTable`]) says
+/// how many are used.
+pub type Targets = [f32; ACTION_CAPACITY];
+
+/// The [`Targets`] of a robot's action values `v` (extra values are dropped,
+/// the rest is zero).
+pub fn targets_from(v: &[f32]) -> Targets {
+    let mut out = [0.0; ACTION_CAPACITY];
+    for (o, x) in out.iter_mut().zip(v) {
+        *o = *x;
+    }
+    out
+}
+
+/// Capacity of an observation vector in a [`StepMsg`] (the Franka reach
+/// task's 71 values fit).
+pub const OBS_CAPACITY: usize = 72;
 /// Capacity of a simulator state vector in a [`StepMsg`].
 pub const STATE_CAPACITY: usize = 96;
 
@@ -165,10 +186,10 @@ pub struct CommandMsg {
     pub flags: u32,
     /// Padding.
     pub _pad: u32,
-    /// The 21 joint targets.
-    pub targets: [f32; ACTION_DIM],
+    /// The joint targets.
+    pub targets: Targets,
     /// Padding.
-    pub _pad2: [f32; 3],
+    pub _pad2: [f32; 2],
     /// The frame the targets came from.
     pub frame: FrameMsg,
 }
@@ -215,9 +236,9 @@ pub struct StepMsg {
     /// Simulator state the step started from.
     pub state: [f32; STATE_CAPACITY],
     /// The joint targets applied (after safety and clamping).
-    pub action: [f32; ACTION_DIM],
+    pub action: Targets,
     /// Padding.
-    pub _pad: [f32; 3],
+    pub _pad: [f32; 2],
     /// The command the step used (its `seq` is 0 when none had arrived).
     pub command: CommandMsg,
 }
@@ -281,8 +302,8 @@ impl CommandMsg {
         published_ns: 0,
         flags: 0,
         _pad: 0,
-        targets: [0.0; ACTION_DIM],
-        _pad2: [0.0; 3],
+        targets: [0.0; ACTION_CAPACITY],
+        _pad2: [0.0; 2],
         frame: FrameMsg::EMPTY,
     };
 
@@ -313,8 +334,8 @@ impl StepMsg {
         obs: [0.0; OBS_CAPACITY],
         next_obs: [0.0; OBS_CAPACITY],
         state: [0.0; STATE_CAPACITY],
-        action: [0.0; ACTION_DIM],
-        _pad: [0.0; 3],
+        action: [0.0; ACTION_CAPACITY],
+        _pad: [0.0; 2],
         command: CommandMsg::EMPTY,
     };
 

@@ -18,6 +18,7 @@ use crate::teleop::SessionConfig;
 /// logged).
 pub(super) struct SessionLog {
     log: McapLog,
+    task: crate::sim::TaskKind,
 }
 
 impl SessionLog {
@@ -25,12 +26,13 @@ impl SessionLog {
     pub fn open(cfg: &SessionConfig, path: &Path) -> Result<Self> {
         Ok(SessionLog {
             log: McapLog::create(path, scene_spec(&cfg.spec), cfg.side)?,
+            task: cfg.spec.kind,
         })
     }
 
     /// Logs step message `s` with the robot and the cube it shows.
     pub fn step(&mut self, s: &StepMsg) -> Result<()> {
-        let robot = robot_view(self.log.channels().model(), s)?;
+        let robot = robot_view(self.log.channels().model(), self.task, s)?;
         self.log.step(s, robot.as_ref())?;
         Ok(())
     }

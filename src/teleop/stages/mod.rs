@@ -31,9 +31,9 @@ pub mod sim;
 pub mod source;
 pub mod view;
 
-use dexbridge_robot::joints::ACTION_DIM;
+use dexbridge_bridge::shm::{targets_from, Targets};
 
-use crate::sim::{Observation, OBS_KEYS};
+use crate::sim::{Observation, TaskKind};
 
 pub use harness::PeerLost;
 pub use recorder::{run_recorder, EpisodeSummary, RecorderReport};
@@ -48,18 +48,10 @@ fn seconds(ns: u64) -> f64 {
     ns as f64 * 1e-9
 }
 
-/// The 21 joint positions of a flat observation ([`Observation::flat_all`]
-/// order), as the step messages carry it.
-fn joint_positions(flat: &[f32]) -> Option<[f32; ACTION_DIM]> {
-    Observation::from_flat(&OBS_KEYS, flat).map(|o| ur5_targets(&o.joint_positions()))
-}
-
-/// The UR5 + Adapt Hand's 21 action values of `v` (teleop runs that robot
-/// only, so `v` has 21; missing entries would be zero).
-pub(crate) fn ur5_targets(v: &[f32]) -> [f32; ACTION_DIM] {
-    let mut out = [0.0; ACTION_DIM];
-    for (o, x) in out.iter_mut().zip(v) {
-        *o = *x;
-    }
-    out
+/// The joint positions of a flat observation of `task`
+/// ([`Observation::flat_all`] order) as [`Targets`], the robot's action
+/// layout, as the step messages carry it; `None` for a vector that is not
+/// the task's observation.
+fn joint_positions(task: TaskKind, flat: &[f32]) -> Option<Targets> {
+    Observation::from_flat(task.obs_keys(), flat).map(|o| targets_from(&o.joint_positions()))
 }

@@ -302,7 +302,7 @@ impl<'a> RecorderStage<'a> {
             s.obs(),
             s.next_obs(),
             s.state(),
-            &s.action,
+            &s.action[..self.h.cfg.spec.kind.robot().action_dim()],
             s.reward,
             done,
             Some(&row),

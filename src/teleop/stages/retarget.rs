@@ -15,10 +15,10 @@ use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::retarget::{RetargetStats, Retargeter};
 use dexbridge_bridge::shm::check::not_ahead;
 use dexbridge_bridge::shm::{
-    CommandFlags, CommandMsg, FaultCounts, FrameMsg, StepKind, StepMsg, Topic,
+    CommandFlags, CommandMsg, FaultCounts, FrameMsg, StepKind, StepMsg, Targets, Topic,
+    ACTION_CAPACITY,
 };
 use dexbridge_bridge::tracking::Hand;
-use dexbridge_robot::joints::ACTION_DIM;
 use dexbridge_robot::kinematics::RobotModel;
 use serde::Serialize;
 
@@ -73,7 +73,7 @@ pub(super) enum FrameInput {
 struct PendingCalibration {
     episode: u64,
     /// The robot's configuration at the reset.
-    robot: [f32; ACTION_DIM],
+    robot: Targets,
     /// Session time of the reset (s).
     reset_s: f64,
 }
@@ -90,9 +90,9 @@ pub(super) struct RetargetStage<'a> {
     episode: u64,
     pending: Option<PendingCalibration>,
     /// The newest targets (the robot's reset pose until the first retarget).
-    targets: [f32; ACTION_DIM],
+    targets: Targets,
     /// The robot's configuration after the newest step (for re-calibration).
-    robot: [f32; ACTION_DIM],
+    robot: Targets,
     /// Session time of the newest step (the session clock in paced replay).
     step_time_s: Option<f64>,
     /// Last, so the node outlives the ports.
@@ -108,8 +108,9 @@ impl<'a> RetargetStage<'a> {
         };
         let steps = h.inbox(Topic::Steps, None)?;
         let commands = h.outbox(Topic::Commands)?;
-        let model = RobotModel::embedded().context("loading the robot model")?;
         let cfg = h.cfg;
+        let model =
+            RobotModel::embedded_robot(cfg.spec.kind.robot()).context("loading the robot model")?;
         Ok(RetargetStage {
             frames,
             steps,
@@ -118,8 +119,8 @@ impl<'a> RetargetStage<'a> {
             report: RetargetReport::default(),
             episode: 0,
             pending: None,
-            targets: [0.0; ACTION_DIM],
-            robot: [0.0; ACTION_DIM],
+            targets: [0.0; ACTION_CAPACITY],
+            robot: [0.0; ACTION_CAPACITY],
             step_time_s: None,
             h,
         })
@@ -180,13 +181,14 @@ impl<'a> RetargetStage<'a> {
     /// calibration, a step updates the robot's configuration; [`Flow::End`]
     /// once the simulator ended the session.
     pub fn follow_steps(&mut self) -> Result<Flow> {
+        let task = self.h.cfg.spec.kind;
         while let Some(s) = self.h.receive(&self.steps)? {
             self.step_time_s = Some(s.session_time_s);
             match s.kind() {
                 Some(StepKind::End) => return Ok(Flow::End),
                 Some(StepKind::Reset) => {
                     self.rt.reset();
-                    let q = joint_positions(s.obs()).unwrap_or([0.0; ACTION_DIM]);
+                    let q = joint_positions(task, s.obs()).unwrap_or([0.0; ACTION_CAPACITY]);
                     self.targets = q;
                     self.robot = q;
                     self.pending = Some(PendingCalibration {
@@ -196,7 +198,7 @@ impl<'a> RetargetStage<'a> {
                     });
                 }
                 _ => {
-                    if let Some(q) = joint_positions(s.next_obs()) {
+                    if let Some(q) = joint_positions(task, s.next_obs()) {
                         self.robot = q;
                     }
                 }

@@ -1,7 +1,8 @@
 //! What a session looks like, for its channels ([`dexbridge_bridge::channels`]):
 //! the scene of the task (boxes, cube size, target region) and, for each
 //! step message, the robot's link poses, its measured joints and the cube's
-//! pose.
+//! pose. The channels draw the UR5 + Adapt Hand (the MCAP log and the live
+//! view are for the UR5 tasks).
 
 use anyhow::Result;
 use dexbridge_bridge::channels::{RobotView, SceneSpec};
@@ -28,18 +29,23 @@ pub(crate) fn scene_spec(spec: &TaskSpec) -> SceneSpec {
     }
 }
 
-/// The robot and the cube of step message `s` under `model` (after the
-/// step; the reset's start for a reset); `None` for the end of a session or
-/// a message without a joint observation.
-pub(crate) fn robot_view(model: &RobotModel, s: &StepMsg) -> Result<Option<RobotView>> {
+/// The robot and the cube of step message `s` of a `task` session under
+/// `model` (after the step; the reset's start for a reset); `None` for the
+/// end of a session or a message without a joint observation.
+pub(crate) fn robot_view(
+    model: &RobotModel,
+    task: TaskKind,
+    s: &StepMsg,
+) -> Result<Option<RobotView>> {
     let o = match s.kind() {
         Some(StepKind::Reset) => s.obs(),
         Some(StepKind::Step) => s.next_obs(),
         Some(StepKind::End) | None => return Ok(None),
     };
-    let Some(measured) = joint_positions(o) else {
+    let Some(q) = joint_positions(task, o) else {
         return Ok(None);
     };
+    let measured: [f32; ACTION_DIM] = std::array::from_fn(|i| q[i]);
     let a: [f64; ACTION_DIM] = measured.map(f64::from);
     let links = model.link_poses(&model.full_joint_positions(&a))?;
     // The cube's pose follows the robot's positions and velocities in the state.

@@ -22,9 +22,8 @@ use dexbridge_bridge::latency::LatencySet;
 use dexbridge_bridge::safety::CommandView;
 use dexbridge_bridge::shm::check::not_ahead;
 use dexbridge_bridge::shm::{
-    CommandMsg, FaultCounts, ShmNode, StepFlags, StepKind, StepMsg, Topic,
+    CommandMsg, FaultCounts, ShmNode, StepFlags, StepKind, StepMsg, Targets, Topic,
 };
-use dexbridge_robot::joints::ACTION_DIM;
 use serde::Serialize;
 
 use super::harness::{Flow, Harness, Inbox, Outbox, PeerLost, Scheduling};
@@ -107,7 +106,6 @@ struct SimStage<'a> {
     commands: Inbox<CommandMsg>,
     steps: Outbox<StepMsg>,
     env: Env,
-    limits: [(f32, f32); ACTION_DIM],
     report: SimReport,
     stream: CommandStream,
     clock: StepClock,
@@ -131,10 +129,6 @@ impl<'a> SimStage<'a> {
         Ok(SimStage {
             commands,
             steps,
-            limits: std::array::from_fn(|i| {
-                let l = env.action_limits().get(i).copied().unwrap_or([0.0; 2]);
-                (l[0], l[1])
-            }),
             env,
             report: SimReport::default(),
             stream: CommandStream::default(),
@@ -297,7 +291,7 @@ impl<'a> SimStage<'a> {
     /// episode `slot`, and publishes the reset.
     fn reset_episode(&mut self, index: u64, slot: u64) -> Result<Episode> {
         self.hardware_paused = false;
-        let (episode, reset) = Episode::reset(&mut self.env, self.h.cfg, self.limits, index, slot)?;
+        let (episode, reset) = Episode::reset(&mut self.env, self.h.cfg, index, slot)?;
         self.h.live().episode_started(slot);
         self.steps.send(StepMsg {
             sim_time_s: self.clock.sim_time,
@@ -379,13 +373,13 @@ impl<'a> SimStage<'a> {
 
     /// The joint targets to apply now: the held command through the safety
     /// gate (none while the operator paused the session: the gate holds).
-    fn safe_action(&mut self, ep: &mut Episode) -> [f32; ACTION_DIM] {
+    fn safe_action(&mut self, ep: &mut Episode) -> Targets {
         let held = self
             .stream
             .held(ep.index, self.clock.session_time(), self.h.cfg.hold)
             .filter(|_| !self.h.paused());
         ep.safe_action(held.as_ref().map(|(targets, age_s, stale)| CommandView {
-            targets,
+            targets: &targets[..],
             age_s: *age_s,
             stale: *stale,
         }))
@@ -414,7 +408,7 @@ impl<'a> SimStage<'a> {
         &mut self,
         ep: &mut Episode,
         step: &Step,
-        label: [f32; ACTION_DIM],
+        label: Targets,
         state: &[f32],
         start: u64,
     ) -> Result<bool> {
@@ -429,7 +423,7 @@ impl<'a> SimStage<'a> {
         if let Some(hw) = self.hardware.as_mut() {
             match self.hardware_paused {
                 false => {
-                    hw.send(&super::ur5_targets(&step.applied));
+                    hw.send(&step.applied);
                     self.report.hardware_steps += 1;
                 }
                 true => hw.beat(std::time::Instant::now()),

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context as _, Result};
 use dexbridge_bridge::channels::{unix_minus_monotonic_ns, SessionChannels};
 use dexbridge_bridge::clock::now_ns;
-use dexbridge_bridge::shm::{StepFlags, StepKind, StepMsg, Topic};
+use dexbridge_bridge::shm::{targets_from, StepFlags, StepKind, StepMsg, Topic};
 use dexbridge_bridge::tracking::Side;
 use foxglove::{Context, WebSocketServer, WebSocketServerHandle};
 use serde::Serialize;
@@ -24,7 +24,7 @@ use serde::Serialize;
 use super::harness::{Harness, Scheduling};
 use super::scene::{robot_view, scene_spec};
 use crate::sim::watch::EpisodeWatch;
-use crate::sim::{Observation, Step, TaskSpec, CONTROL_DT, URDF};
+use crate::sim::{Observation, Step, TaskKind, TaskSpec, CONTROL_DT, URDF};
 use crate::teleop::{SessionConfig, SessionControl};
 
 /// Where the view listens by default: this machine only.
@@ -106,6 +106,7 @@ pub struct ViewReport {
 
 /// A running view server and its channels.
 pub struct Viewer {
+    task: TaskKind,
     server: Option<WebSocketServerHandle>,
     _context: std::sync::Arc<Context>,
     channels: SessionChannels,
@@ -155,6 +156,7 @@ impl Viewer {
             SessionChannels::new(&context, scene_spec(spec), side, unix_minus_monotonic_ns())
                 .context("live view")?;
         Ok(Viewer {
+            task: spec.kind,
             server: Some(server),
             _context: context,
             channels,
@@ -168,7 +170,7 @@ impl Viewer {
 
     /// Sends the view of step message `s`.
     pub fn publish(&mut self, s: &StepMsg) -> Result<()> {
-        let robot = robot_view(self.channels.model(), s)?;
+        let robot = robot_view(self.channels.model(), self.task, s)?;
         self.channels.step(s, robot.as_ref());
         Ok(())
     }
@@ -283,7 +285,7 @@ impl EpisodeWatch for EpisodeView {
             flags: flags.bits(),
             reward: step.reward,
             cube_height: step.info.cube_height,
-            action: super::ur5_targets(&step.applied),
+            action: targets_from(&step.applied),
             ..StepMsg::EMPTY
         };
         msg.set_vectors(&obs.flat_all(), &step.obs.flat_all(), state);

@@ -3,8 +3,7 @@
 //! newest command of any kind, and the lock-step acknowledgements.
 
 use dexbridge_bridge::hold::{self, HoldMode, TimedTargets};
-use dexbridge_bridge::shm::{CommandFlags, CommandMsg};
-use dexbridge_robot::joints::ACTION_DIM;
+use dexbridge_bridge::shm::{CommandFlags, CommandMsg, Targets};
 
 /// The commands the simulator received, as its control loop uses them.
 #[derive(Debug, Default)]
@@ -57,12 +56,7 @@ impl CommandStream {
     /// The targets to follow at session time `now_s` in episode `episode`,
     /// sampled by the hold `mode`, with their age (s) and whether the hand
     /// behind them was tracked; `None` before the episode's first command.
-    pub fn held(
-        &self,
-        episode: u64,
-        now_s: f64,
-        mode: HoldMode,
-    ) -> Option<([f32; ACTION_DIM], f64, bool)> {
+    pub fn held(&self, episode: u64, now_s: f64, mode: HoldMode) -> Option<(Targets, f64, bool)> {
         self.latest
             .as_ref()
             .filter(|c| c.episode == episode)
