@@ -20,6 +20,7 @@ mod teleop;
 mod teleop_avp;
 mod teleop_console;
 mod teleop_faults;
+mod teleop_franka;
 mod teleop_hardware;
 mod teleop_view;
 mod train_cli;

@@ -48,7 +48,7 @@ fn smooth(x: f64) -> f32 {
 
 /// A closing hand that also moves the wrist by `D`: still 0.5 s, closing and
 /// moving over 1.5 s, still for 1 s (90 Hz).
-const D: [f32; 3] = [0.05, 0.0, 0.03];
+pub(crate) const D: [f32; 3] = [0.05, 0.0, 0.03];
 
 pub(crate) fn closing_hand_lines() -> Vec<Value> {
     (0..270)
