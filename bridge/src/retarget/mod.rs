@@ -564,7 +564,7 @@ mod tests {
                 Matrix4::new_translation(&Vector3::new(d[0], d[1], d[2])) * wrist,
                 [Matrix4::identity(); 24],
             );
-            moved.wrist = moved.wrist * turn.to_homogeneous();
+            moved.wrist *= turn.to_homogeneous();
             let out = rt.retarget(&moved, t).expect("retargets");
             assert_eq!(rt.stats().ik_failures, 0, "move {k}");
             let q: [f64; 7] = std::array::from_fn(|i| out[i] as f64);
