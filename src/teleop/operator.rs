@@ -33,7 +33,6 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::expert::ScriptedExpert;
 use crate::sim::home::HAND_OPEN;
-use crate::sim::task::HAND_POSE_TARGET;
 use crate::sim::{Observation, TaskKind, TaskSpec, CONTROL_DT};
 
 /// When the operator's hand is back at its rest pose after a reset (s).
@@ -52,9 +51,20 @@ pub const DEFAULT_TREMOR_M: f64 = 0.0002;
 /// Franka reach: how long the operator takes to bring the flange from its
 /// start to the target pose (s, after [`START_S`]).
 pub const REACH_S: f64 = 1.5;
-/// Franka reach: how long it then takes to close the hand into the pinch
-/// ([`HAND_POSE_TARGET`]'s shape: thumb opposed, fingers curled) (s).
+/// Franka reach: how long it then takes to close the hand into [`PINCH`] (s).
 pub const PINCH_S: f64 = 0.5;
+
+/// Franka reach: the Adapt Hand's 15 joint targets (rad) that touch the
+/// thumb tip to the index tip (wrist, thumb, index, middle, ring, little),
+/// found by a search over the hand's joint ranges.
+pub const PINCH: [f32; HAND_DOF] = [
+    0.0, 0.0, // wrist
+    0.137, -0.441, 0.319, 0.978, // thumb
+    -0.190, 0.834, 0.092, // index
+    0.3, 1.1, // middle
+    1.3, 0.4, // ring
+    1.1, 0.4, // little
+];
 
 /// Settings of the virtual operator.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -303,7 +313,7 @@ impl VirtualOperator {
                     let reach = smoothstep(plan_s / REACH_S);
                     let close = smoothstep((plan_s - REACH_S) / PINCH_S) as f32;
                     for (k, q) in targets[hand_at..hand_at + HAND_DOF].iter_mut().enumerate() {
-                        *q = HAND_OPEN[k] + (HAND_POSE_TARGET[k] - HAND_OPEN[k]) * close;
+                        *q = HAND_OPEN[k] + (PINCH[k] - HAND_OPEN[k]) * close;
                     }
                     let flange = from.try_lerp_slerp(to, reach, 1e-9).unwrap_or(*to);
                     p.calibration.operator_for(&flange)

@@ -2,7 +2,8 @@
 //! stream of a closing, moving hand drives the Panda's flange through its
 //! differential IK and the hand through the same map as on the UR5, into a
 //! dataset of 22-wide actions and the task's 71 observation values; the
-//! virtual operator brings the flange to the episode's target; what only the
+//! virtual operator brings the flange to the episode's target and pinches;
+//! what only the
 //! UR5 has (the live view, the MCAP log, the hardware output, the fingertip
 //! method, DART noise) and franka-lift's gripper are refused in one line.
 
@@ -110,14 +111,14 @@ fn a_jsonl_hand_drives_the_panda_flange_and_the_adapt_hand_into_a_22_wide_datase
 }
 
 #[test]
-fn the_virtual_operator_brings_the_panda_flange_to_the_target_pose() {
+fn the_virtual_operator_reaches_the_target_pose_and_pinches() {
     let (_d, out) = tmp("vo.h5");
     let r = json(&[
         "teleop",
         "--task",
         "franka-reach-pose",
         "--episodes",
-        "2",
+        "4",
         "--seed",
         "3",
         "--fast",
@@ -128,9 +129,11 @@ fn the_virtual_operator_brings_the_panda_flange_to_the_target_pose() {
         "--out",
         out.to_str().expect("path"),
     ]);
-    assert_eq!(r["episodes"], 2, "{r}");
+    assert_eq!(r["episodes"], 4, "{r}");
+    assert!(r["successes"].as_u64() >= Some(3), "{r}");
+    assert_eq!(r["ik_failures"], 0, "{r}");
     let ds = Dataset::open(&out).expect("dataset");
-    assert_eq!(ds.demos().len(), 2);
+    assert_eq!(ds.demos().len(), 4);
     for d in ds.demos() {
         let (c, eef) = read(&ds, &d.name, "next_obs/eef_pose");
         let (gc, goal) = read(&ds, &d.name, "obs/goal_pose");
