@@ -127,10 +127,10 @@ impl ArmKinematics {
     /// at `target`, from the previous solution `seed`: the UR5's nearest
     /// analytic solution, or the Panda's differential IK with null-space
     /// centring from `seed` alone (no restarts, so the arm never jumps to
-    /// another branch). Close to the target the centring pull can keep the
-    /// damped steps from the last micrometres; the Panda then solves once
-    /// more from `seed` without it. When that stalls too the frame fails and
-    /// the arm keeps its targets.
+    /// another branch). When the centred solve stalls short of the
+    /// tolerance (the centring pull and the damping can hold it there), the
+    /// Panda solves once more from `seed` without centring. When that stalls
+    /// too the frame fails and the arm keeps its targets.
     pub fn solve(self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, KinematicsError> {
         let q = |i: usize| seed.get(i).copied().unwrap_or(0.0);
         match self {
