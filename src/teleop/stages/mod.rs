@@ -4,7 +4,6 @@
 //! | --- | --- | --- | --- |
 //! | source | steps | frames | [`source`] |
 //! | retarget | frames, steps | commands | [`retarget`] |
-
 //! | sim | commands | steps | [`sim`] |
 //! | recorder | steps | dataset, MCAP log | [`recorder`] |
 //! | view (optional) | steps | the live 3D view | [`view`] |
@@ -31,9 +30,9 @@ pub mod sim;
 pub mod source;
 pub mod view;
 
-use dexbridge_robot::joints::ACTION_DIM;
+use dexbridge_bridge::shm::{targets_from, Targets};
 
-use crate::sim::{Observation, OBS_KEYS};
+use crate::sim::{Observation, TaskKind};
 
 pub use harness::PeerLost;
 pub use recorder::{run_recorder, EpisodeSummary, RecorderReport};
@@ -48,18 +47,28 @@ fn seconds(ns: u64) -> f64 {
     ns as f64 * 1e-9
 }
 
-/// The 21 joint positions of a flat observation ([`Observation::flat_all`]
-/// order), as the step messages carry it.
-fn joint_positions(flat: &[f32]) -> Option<[f32; ACTION_DIM]> {
-    Observation::from_flat(&OBS_KEYS, flat).map(|o| ur5_targets(&o.joint_positions()))
+/// The joint positions of a flat observation of `task`
+/// ([`Observation::flat_all`] order) as [`Targets`], the robot's action
+/// layout, as the step messages carry it; `None` for a vector that is not
+/// the task's observation.
+fn joint_positions(task: TaskKind, flat: &[f32]) -> Option<Targets> {
+    Observation::from_flat(task.obs_keys(), flat).map(|o| targets_from(&o.joint_positions()))
 }
 
-/// The UR5 + Adapt Hand's 21 action values of `v` (teleop runs that robot
-/// only, so `v` has 21; missing entries would be zero).
-pub(crate) fn ur5_targets(v: &[f32]) -> [f32; ACTION_DIM] {
-    let mut out = [0.0; ACTION_DIM];
-    for (o, x) in out.iter_mut().zip(v) {
-        *o = *x;
+#[cfg(test)]
+mod tests {
+    use clap::ValueEnum;
+    use dexbridge_bridge::shm::payload::OBS_CAPACITY;
+    use dexbridge_bridge::shm::ACTION_CAPACITY;
+
+    use crate::sim::TaskKind;
+
+    #[test]
+    fn every_tasks_observation_and_action_fit_a_step_message() {
+        for task in TaskKind::value_variants() {
+            let obs: usize = task.obs_keys().iter().map(|(_, n)| n).sum();
+            assert!(obs <= OBS_CAPACITY, "{task}: {obs} observation values");
+            assert!(task.robot().action_dim() <= ACTION_CAPACITY, "{task}");
+        }
     }
-    out
 }
