@@ -1,14 +1,17 @@
 //! `dexbridge bench table`: the thesis' Table 4.1 on our simulator. For
-//! each task it records demonstrations with the virtual operator through the
-//! teleop bridge, keeps the successes and splits them trajectory-wise, then
-//! trains pure BC (MLE), BC-PPO as the thesis ran it, BC-PPO with the fixes
-//! (warm start from the BC run, a small fixed rate, a KL anchor to the
-//! frozen BC policy), on lift PPO on the dense reward, and Wd-GAIL on
-//! lift and on hand-pose (whose demos come from the scripted expert, and
-//! which runs Wd-GAIL alone, as the thesis did). Each
-//! run's best checkpoint (chosen by the trainer's own success evaluations)
-//! is scored on fresh seeds; the time to that best evaluation and the run's
-//! total time are reported beside the thesis' figures.
+//! each UR5 task it records demonstrations with the virtual operator through
+//! the teleop bridge, keeps the successes and splits them trajectory-wise,
+//! then trains pure BC (MLE), BC-PPO as the thesis ran it, BC-PPO with the
+//! fixes (warm start from the BC run, a small fixed rate, a KL anchor to the
+//! frozen BC policy), on lift PPO on the dense reward, and Wd-GAIL on lift
+//! and on hand-pose (whose demos come from the scripted expert, and which
+//! runs Wd-GAIL alone, as the thesis did); the scarce-demo rows repeat BC
+//! and the fixes on the first few training demos. The Franka tasks train
+//! PPO from the reward; on Franka lift the PPO row's policy then records
+//! the demos of BC and BC-PPO, as in the thesis. Each run's best
+//! checkpoint (chosen by the trainer's own success evaluations) is scored on
+//! fresh seeds; the time to that best evaluation and the run's total time
+//! are reported beside the thesis' figures.
 //!
 //! Every step runs the command a user would type (`teleop`, `dataset
 //! filter/split`, `train ...`), and every run's configuration is written
@@ -19,7 +22,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::config::{load_config_over, task_obs_keys};
+use dexbridge::train::config::{bc_obs_keys, load_config_over, task_obs_keys};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::gail::GailConfig;
 use dexbridge::train::log::time_to_best;
@@ -150,12 +153,15 @@ impl Default for TableConfig {
             anchor_coef: 1.0,
             ..bc_ppo_thesis.clone()
         };
+        // PPO on the UR5: the CPU preset (its steps need the previous
+        // target, which BC's keys carry).
         let ppo = PpoConfig {
-            iterations: 200,
-            eval_every: 20,
-            eval_episodes: 30,
+            iterations: 1500,
+            eval_every: 50,
+            eval_episodes: 10,
             save_every: 0,
-            ..PpoConfig::default()
+            obs_keys: bc_obs_keys(),
+            ..PpoConfig::cpu()
         };
         // The Franka rows: PPO's CPU preset on every key of the task,
         // evaluated every 25 iterations on 10 episodes.
