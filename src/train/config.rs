@@ -428,8 +428,10 @@ impl PpoConfig {
     /// environments x 32 steps per iteration, discount 0.99, no entropy
     /// bonus, learning rate 3e-4 (adaptive), a ReLU actor whose actions
     /// step from the previous target ([`ActionCentre::Previous`], initial
-    /// standard deviation one full step), the penalty curriculum over
-    /// 100,000 steps per environment (3.2 M transitions). The defaults
+    /// standard deviation one full step), an unclipped value loss (clipping
+    /// each update's value change to `clip` holds a critic whose returns run
+    /// to thousands near zero), the penalty curriculum over 100,000 steps
+    /// per environment (3.2 M transitions). The defaults
     /// ([`PpoConfig::default`]) stay RSL-RL's.
     pub fn cpu() -> Self {
         PpoConfig {
@@ -438,6 +440,7 @@ impl PpoConfig {
             init_std: 1.0,
             activation: Activation::Relu,
             action_centre: ActionCentre::Previous,
+            clipped_value_loss: false,
             penalty_ramp_steps: Some(100_000),
             gamma: 0.99,
             entropy_coef: 0.0,
