@@ -1,18 +1,21 @@
 //! The channels a session publishes, through Foxglove's SDK: the same calls
 //! feed its MCAP log ([`crate::mcap_log`], every step) and its live view
 //! (the binary's WebSocket server, the newest step at a bounded rate). They
-//! show the UR5 + Adapt Hand: its model, its 21 joint targets (the first 21
-//! of a message's [`crate::shm::Targets`]).
+//! show the session's robot, one of the joint tables of
+//! [`dexbridge_robot::joints`] with its embedded URDF: its links, and its
+//! [`RobotTable::action_dim`] joint targets (the first that many of a
+//! message's [`crate::shm::Targets`]; 21 on the UR5 + Adapt Hand, 22 on the
+//! Franka Panda + Adapt Hand).
 //!
 //! | topic | schema | content |
 //! | --- | --- | --- |
 //! | `/tracking/frames` | `dexbridge.TrackingFrame` (JSON) | the Vision Pro JSON frame object ([`crate::tracking::json`]) of each frame a step used: head and the operator hand, `seq` = the source's seq, `timestamp` = capture time; what `--source mcap:` replays |
 //! | `/commands` | `dexbridge.Command` (JSON) | the retargeted joint targets, flags by name |
 //! | `/sim/state` | `dexbridge.SimState` (JSON) | each simulator step or reset: reward, observation, action, flags by name |
-//! | `/tf` | `foxglove.FrameTransforms` | each robot link in its URDF parent link (the root, `base_link`, in `world`), and `world` to `cube` |
+//! | `/tf` | `foxglove.FrameTransforms` | each robot link in its URDF parent link (the root, the table's base link, in `world`), and `world` to `cube` |
 //! | `/scene` | `foxglove.SceneUpdate` | the task boxes, the target region and the cube (locked to the `cube` frame) when due; the operator's hand on every step |
 //! | `/status` | `dexbridge.Status` | episode, step, safety state and its reason, hand tracking, calibration, success |
-//! | `/joints` | `dexbridge.Joints` | commanded, applied and measured joint positions (rad), in [`action_joints`] order |
+//! | `/joints` | `dexbridge.Joints` | commanded, applied and measured joint positions (rad; m for a prismatic finger), in [`RobotTable::action_joints`] order |
 //!
 //! The `foxglove.*` and `dexbridge.Status`/`Joints` channels are protobuf,
 //! with the SDK's schemas; the three raw channels are JSON with the JSON
@@ -26,15 +29,17 @@
 //! are the same log time.
 //!
 //! The operator's hand is drawn as a skeleton in the robot's frame: after
-//! calibration its wrist sits on the tool pose its motion commands (the
-//! retargeter maps the calibrated wrist onto the robot's `tool0`, rotations
-//! in the world frame), [`HAND_OFFSET_M`] to the side so both hands show;
-//! before calibration it is drawn grey beside the robot's `tool0`.
+//! calibration its wrist sits on the flange pose its motion commands (the
+//! retargeter maps the calibrated wrist onto the table's
+//! [`RobotTable::flange`], `tool0` on the UR5, `panda_link8` on the Panda,
+//! rotations in the world frame), [`HAND_OFFSET_M`] to the side so both
+//! hands show; before calibration it is drawn grey beside the measured
+//! flange.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use dexbridge_robot::joints::{action_joints, ACTION_DIM};
+use dexbridge_robot::joints::RobotTable;
 use dexbridge_robot::kinematics::{Chain, RobotModel};
 use foxglove::messages::{
     line_primitive, scene_entity_deletion, Color, CubePrimitive, FrameTransform, FrameTransforms,
@@ -82,8 +87,6 @@ pub const SIM_STATE_SCHEMA: &str = "dexbridge.SimState";
 pub const WORLD_FRAME: &str = "world";
 /// The frame of the cube in `/tf`.
 pub const CUBE_FRAME: &str = "cube";
-/// The robot link the retargeter maps the operator's wrist onto.
-pub const TOOL_LINK: &str = "tool0";
 /// Where the operator's hand is drawn, from the wrist pose it stands for
 /// (m, world).
 pub const HAND_OFFSET_M: [f64; 3] = [0.0, 0.25, 0.0];
@@ -132,8 +135,9 @@ pub struct RobotView {
     pub links: Vec<Isometry3<f64>>,
     /// World pose of the cube.
     pub cube: Isometry3<f64>,
-    /// Measured positions of the action joints (rad).
-    pub measured: [f32; ACTION_DIM],
+    /// Measured positions of the action joints (rad; m for a prismatic
+    /// finger), [`RobotTable::action_joints`] order.
+    pub measured: Vec<f32>,
 }
 
 /// The live status of the session (`/status`).
@@ -184,9 +188,10 @@ pub struct SessionChannels {
     link_names: Vec<String>,
     /// Index of each link's parent link (none for the root).
     parents: Vec<Option<usize>>,
-    tool: Option<usize>,
-    /// The chain to [`TOOL_LINK`], for the commanded tool pose.
-    tool_chain: Option<Chain>,
+    /// Index of the flange among the links.
+    flange: Option<usize>,
+    /// The chain to the flange, for the commanded flange pose.
+    flange_chain: Option<Chain>,
     spec: SceneSpec,
     side: Side,
     offset_ns: i128,
@@ -221,22 +226,23 @@ fn raw(
 }
 
 impl SessionChannels {
-    /// The channels on `ctx` for a session of `spec` driven by the
-    /// operator's `side` hand, log times shifted by `offset_ns` (see
-    /// [`unix_minus_monotonic_ns`]).
+    /// The channels on `ctx` for a session of `spec` on `robot` (its
+    /// embedded URDF) driven by the operator's `side` hand, log times
+    /// shifted by `offset_ns` (see [`unix_minus_monotonic_ns`]).
     pub fn new(
         ctx: &Arc<Context>,
+        robot: &'static RobotTable,
         spec: SceneSpec,
         side: Side,
         offset_ns: i128,
     ) -> Result<Self, ChannelError> {
-        let model = RobotModel::embedded().map_err(|e| ChannelError {
+        let model = RobotModel::embedded_robot(robot).map_err(|e| ChannelError {
             topic: TF_TOPIC,
             message: format!("loading the robot model: {e}"),
         })?;
         let link_names: Vec<String> = model.links().iter().map(|l| l.name.clone()).collect();
-        let tool = link_names.iter().position(|n| n == TOOL_LINK);
-        let tool_chain = model.chain(TOOL_LINK).ok();
+        let flange = link_names.iter().position(|n| n == robot.flange);
+        let flange_chain = model.chain(robot.flange).ok();
         let parents = model
             .links()
             .iter()
@@ -247,8 +253,13 @@ impl SessionChannels {
             .collect();
         Ok(SessionChannels {
             frames: raw(ctx, FRAMES_TOPIC, FRAME_SCHEMA, schemas::tracking_frame())?,
-            commands: raw(ctx, COMMANDS_TOPIC, COMMAND_SCHEMA, schemas::command())?,
-            sim_state: raw(ctx, SIM_STATE_TOPIC, SIM_STATE_SCHEMA, schemas::sim_state())?,
+            commands: raw(ctx, COMMANDS_TOPIC, COMMAND_SCHEMA, schemas::command(robot))?,
+            sim_state: raw(
+                ctx,
+                SIM_STATE_TOPIC,
+                SIM_STATE_SCHEMA,
+                schemas::sim_state(robot),
+            )?,
             tf: ChannelBuilder::new(TF_TOPIC).context(ctx).build(),
             scene: ChannelBuilder::new(SCENE_TOPIC).context(ctx).build(),
             status: ChannelBuilder::new(STATUS_TOPIC).context(ctx).build(),
@@ -256,8 +267,8 @@ impl SessionChannels {
             model,
             link_names,
             parents,
-            tool,
-            tool_chain,
+            flange,
+            flange_chain,
             spec,
             side,
             offset_ns,
@@ -269,7 +280,8 @@ impl SessionChannels {
         })
     }
 
-    /// The robot model the link poses of a [`RobotView`] follow.
+    /// The robot model the link poses of a [`RobotView`] follow (its
+    /// [`RobotModel::table`] is the session's robot).
     pub fn model(&self) -> &RobotModel {
         &self.model
     }
@@ -306,6 +318,7 @@ impl SessionChannels {
             return t;
         }
         let c = &s.command;
+        let robot_table = self.model.table();
         if c.seq != 0 && c.frame.seq > self.last_frame {
             self.last_frame = c.frame.seq;
             let text = frame_json::write_frame(&frame_of(&c.frame, self.side));
@@ -318,18 +331,21 @@ impl SessionChannels {
             self.last_command = c.seq;
             let ct = self.log_time(c.published_ns);
             self.commands.log_with_meta(
-                &to_bytes(&command_json(c)),
+                &to_bytes(&command_json(c, robot_table)),
                 PartialMetadata::with_log_time(ct),
             );
             self.count(COMMANDS_TOPIC);
         }
-        self.sim_state
-            .log_with_meta(&to_bytes(&step_json(s)), PartialMetadata::with_log_time(t));
+        self.sim_state.log_with_meta(
+            &to_bytes(&step_json(s, robot_table)),
+            PartialMetadata::with_log_time(t),
+        );
         self.count(SIM_STATE_TOPIC);
         let ts = timestamp(t);
         self.status.log_with_time(&status(s), t);
         self.count(STATUS_TOPIC);
-        let rad = |a: &[f32]| a.iter().take(ACTION_DIM).map(|v| f64::from(*v)).collect();
+        let dim = robot_table.action_dim();
+        let rad = |a: &[f32]| a.iter().take(dim).map(|v| f64::from(*v)).collect();
         self.joints.log_with_time(
             &Joints {
                 commanded: rad(&c.targets),
@@ -398,21 +414,26 @@ impl SessionChannels {
     }
 
     /// The operator's hand of step `s` as a skeleton in the robot's frame:
-    /// the wrist on the tool pose of the commanded arm joints once
-    /// calibrated, else beside the measured tool; none without a hand.
+    /// the wrist on the flange pose of the commanded arm joints once
+    /// calibrated, else beside the measured flange; none without a hand.
     fn hand_entity(&self, ts: Timestamp, s: &StepMsg, robot: &RobotView) -> Option<SceneEntity> {
         let c = &s.command;
         let h = c.frame.hand.hand()?;
         let flags = c.flags();
         let calibrated = c.seq != 0 && flags.contains(CommandFlags::CALIBRATED);
         let wrist_at = if calibrated {
-            let q: [f64; ACTION_DIM] = std::array::from_fn(|i| f64::from(c.targets[i]));
-            self.tool_chain
+            let q: Vec<f64> = c
+                .targets
+                .iter()
+                .take(self.model.action_dim())
+                .map(|v| f64::from(*v))
+                .collect();
+            self.flange_chain
                 .as_ref()?
-                .pose(&self.model.full_joint_positions(&q))
+                .pose(&self.model.full_positions(&q).ok()?)
                 .ok()?
         } else {
-            *robot.links.get(self.tool?)?
+            *robot.links.get(self.flange?)?
         };
         let colour = if !calibrated {
             color(0.6, 0.6, 0.6, 0.8)
@@ -677,23 +698,28 @@ fn step_kind(s: &StepMsg) -> String {
     }
 }
 
-/// The `dexbridge.Command` JSON of a command.
-pub fn command_json(c: &CommandMsg) -> Value {
+/// The first `n` of `v` (all of them when `v` is shorter).
+fn first(v: &[f32], n: usize) -> Vec<f32> {
+    v.iter().take(n).copied().collect()
+}
+
+/// The `dexbridge.Command` JSON of a command to `robot`.
+pub fn command_json(c: &CommandMsg, robot: &RobotTable) -> Value {
     json!({
         "seq": c.seq,
         "episode": c.episode,
         "published_ns": c.published_ns,
         "flags": c.flags().names(),
         "flag_bits": c.flags,
-        "targets": c.targets[..ACTION_DIM].to_vec(),
+        "targets": first(&c.targets, robot.action_dim()),
         "frame_seq": c.frame.seq,
         "source_seq": c.frame.source_seq,
         "capture_time_s": c.frame.capture_time_s,
     })
 }
 
-/// The `dexbridge.SimState` JSON of a step message.
-pub fn step_json(s: &StepMsg) -> Value {
+/// The `dexbridge.SimState` JSON of a step message of `robot`.
+pub fn step_json(s: &StepMsg, robot: &RobotTable) -> Value {
     json!({
         "seq": s.seq,
         "episode": s.episode,
@@ -711,7 +737,7 @@ pub fn step_json(s: &StepMsg) -> Value {
         "obs": s.obs(),
         "next_obs": s.next_obs(),
         "state": s.state(),
-        "action": s.action[..ACTION_DIM].to_vec(),
+        "action": first(&s.action, robot.action_dim()),
         "command_seq": s.command.seq,
     })
 }
@@ -771,9 +797,9 @@ pub mod schemas {
         })
     }
 
-    /// `dexbridge.Command`: retargeted joint targets.
-    pub fn command() -> Value {
-        let joints: Vec<&str> = action_joints().collect();
+    /// `dexbridge.Command`: retargeted joint targets of `robot`.
+    pub fn command(robot: &RobotTable) -> Value {
+        let joints: Vec<&str> = robot.action_joints().collect();
         json!({
             "title": COMMAND_SCHEMA,
             "description": "Joint targets retargeted from one tracking frame",
@@ -784,7 +810,7 @@ pub mod schemas {
                 "published_ns": {"type": "integer", "description": "monotonic stamp (ns)"},
                 "flags": flags(CommandFlags::NAMES),
                 "flag_bits": {"type": "integer"},
-                "targets": numbers(Some(ACTION_DIM), &format!("joint targets (rad): {}", joints.join(", "))),
+                "targets": numbers(Some(robot.action_dim()), &format!("joint targets (rad): {}", joints.join(", "))),
                 "frame_seq": {"type": "integer"},
                 "source_seq": {"type": "integer"},
                 "capture_time_s": number(),
@@ -793,8 +819,8 @@ pub mod schemas {
         })
     }
 
-    /// `dexbridge.SimState`: one simulator step or reset.
-    pub fn sim_state() -> Value {
+    /// `dexbridge.SimState`: one simulator step or reset of `robot`.
+    pub fn sim_state(robot: &RobotTable) -> Value {
         json!({
             "title": SIM_STATE_SCHEMA,
             "description": "One simulator step (or an episode reset)",
@@ -816,7 +842,7 @@ pub mod schemas {
                 "obs": numbers(None, "observation the step started from"),
                 "next_obs": numbers(None, "observation after the step"),
                 "state": numbers(None, "simulator state the step started from"),
-                "action": numbers(Some(ACTION_DIM), "joint targets applied"),
+                "action": numbers(Some(robot.action_dim()), "joint targets applied"),
                 "command_seq": {"type": "integer"},
             },
             "required": ["seq", "episode", "step", "kind", "flags", "reward", "obs", "action"],

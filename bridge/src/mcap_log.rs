@@ -1,6 +1,7 @@
 //! MCAP session logs that Foxglove opens in 3D, and that `--source mcap:PATH`
 //! replays ([`crate::source::mcap`]): the session's channels
-//! ([`crate::channels`]) written by Foxglove SDK's MCAP writer, every step.
+//! ([`crate::channels`], drawing the session's robot) written by Foxglove
+//! SDK's MCAP writer, every step.
 //!
 //! **Format.** The `dexbridge.session` metadata record holds
 //! `monotonic_to_unix_ns` (subtract it from a log time to get the monotonic
@@ -25,6 +26,8 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use foxglove::{Context, McapCompression, McapWriteOptions, McapWriter, McapWriterHandle};
+
+use dexbridge_robot::joints::{RobotTable, UR5_ADAPT_HAND};
 
 use crate::channels::{unix_minus_monotonic_ns, RobotView, SceneSpec, SessionChannels};
 use crate::shm::payload::StepMsg;
@@ -141,10 +144,20 @@ pub fn partial_path(path: &Path) -> PathBuf {
 }
 
 impl McapLog {
-    /// Starts a log at `path` (written to `PATH.partial` until
-    /// [`McapLog::finish`]) of a session of `scene` driven by the operator's
-    /// `side` hand. Refuses when `PATH` or `PATH.partial` exists.
+    /// [`McapLog::create_robot`] on the UR5 + Adapt Hand.
     pub fn create(path: &Path, scene: SceneSpec, side: Side) -> Result<Self, McapLogError> {
+        Self::create_robot(path, &UR5_ADAPT_HAND, scene, side)
+    }
+
+    /// Starts a log at `path` (written to `PATH.partial` until
+    /// [`McapLog::finish`]) of a session of `scene` on `robot` driven by the
+    /// operator's `side` hand. Refuses when `PATH` or `PATH.partial` exists.
+    pub fn create_robot(
+        path: &Path,
+        robot: &'static RobotTable,
+        scene: SceneSpec,
+        side: Side,
+    ) -> Result<Self, McapLogError> {
         let shown = path.display().to_string();
         if path.exists() {
             return Err(McapLogError::Exists(shown));
@@ -196,7 +209,7 @@ impl McapLog {
         handle
             .write_metadata(SESSION_METADATA, metadata)
             .map_err(|e| merr(e.to_string()))?;
-        let channels = SessionChannels::new(&context, scene, side, offset_ns)
+        let channels = SessionChannels::new(&context, robot, scene, side, offset_ns)
             .map_err(|e| merr(e.to_string()))?;
         Ok(McapLog {
             path: path.to_path_buf(),

@@ -206,12 +206,9 @@ pub struct ViewArgs {
 }
 
 impl ViewArgs {
-    /// Where the view of a `task` session listens, unless turned off. The
-    /// view draws the UR5 + Adapt Hand: another robot's session has none by
-    /// default, and `--view` on one is refused.
-    pub fn addr(&self, task: TaskKind) -> Result<Option<ViewAddr>> {
-        refuse_view(task, self.view.is_some())?;
-        if self.no_view || !task.on_ur5() {
+    /// Where the view of a session listens, unless turned off.
+    pub fn addr(&self) -> Result<Option<ViewAddr>> {
+        if self.no_view {
             return Ok(None);
         }
         Ok(Some(match &self.view {
@@ -219,19 +216,6 @@ impl ViewArgs {
             None => ViewAddr::default_local(),
         }))
     }
-}
-
-/// Refuses an explicit `--view` (`asked`) on a `task` whose robot the view
-/// cannot draw (it draws the UR5 + Adapt Hand).
-fn refuse_view(task: TaskKind, asked: bool) -> Result<()> {
-    if asked && !task.on_ur5() {
-        bail!(
-            "the live view draws the UR5 + Adapt Hand; {} runs on the {} (run it with --no-view)",
-            task,
-            task.robot().name
-        );
-    }
-    Ok(())
 }
 
 /// The hardware output's flags (`teleop`, `node sim`).
@@ -366,13 +350,6 @@ pub fn session_config(
                 robot.name
             );
         }
-        if mcap.is_some() {
-            bail!(
-                "the MCAP log draws the UR5 + Adapt Hand; {} runs on the {} (record it with --out)",
-                a.task,
-                robot.name
-            );
-        }
     }
     if a.task.on_ur5() && !a.task.has_object() {
         bail!(
@@ -490,7 +467,7 @@ fn session_control(watch_peers: bool, line_keys: bool) -> Result<Arc<SessionCont
 /// operator console.
 pub fn run_teleop(args: TeleopArgs) -> Result<()> {
     let mut cfg = session_config(&args.session, args.output.out, args.output.mcap)?;
-    cfg.view = args.view.addr(cfg.spec.kind)?;
+    cfg.view = args.view.addr()?;
     cfg.hardware = args.hardware.config(cfg.fast, cfg.spec.kind)?;
     // The console is for a person at a live session's terminal; piped or
     // JSON output and --fast runs keep plain lines.
@@ -521,7 +498,6 @@ pub fn run_node(args: NodeArgs) -> Result<()> {
         bail!("--hardware belongs to the sim stage");
     }
     let mut cfg = session_config(&args.session, out.out, out.mcap)?;
-    refuse_view(cfg.spec.kind, args.view.is_some())?;
     cfg.view = ViewAddr::optional(args.view.as_deref()).map_err(anyhow::Error::msg)?;
     cfg.hardware = args.hardware.config(cfg.fast, cfg.spec.kind)?;
     let control = session_control(true, true)?;

@@ -3,16 +3,21 @@
 //! differential IK and the hand through the same map as on the UR5, into a
 //! dataset of 22-wide actions and the task's 80 observation values; the
 //! virtual operator brings the flange to the episode's target and pinches;
-//! what only the
-//! UR5 has (the live view, the MCAP log, the hardware output, the fingertip
-//! method, DART noise) and franka-lift's gripper are refused in one line.
+//! the MCAP log draws the Panda (its links in `/tf`, 22 joints) and replays;
+//! what only the UR5 has (the hardware output, the fingertip method, DART
+//! noise) and franka-lift's gripper are refused in one line.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use crate::common::{fails_one_line, json};
 use crate::teleop::{closing_hand_lines, write_jsonl, D};
+use dexbridge_bridge::channels::{COMMANDS_TOPIC, FRAMES_TOPIC, JOINTS_TOPIC, TF_TOPIC};
 use dexbridge_datasets::Dataset;
 use dexbridge_robot::joints::{FRANKA_ADAPT_HAND, PANDA_LIMITS};
+use dexbridge_robot::kinematics::RobotModel;
+use foxglove::messages::FrameTransforms;
+use foxglove::Decode;
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// A session name no other test (or run) uses.
@@ -150,18 +155,113 @@ fn the_virtual_operator_reaches_the_target_pose_and_pinches() {
     }
 }
 
+/// How many doubles each field of a protobuf message of repeated doubles
+/// (`dexbridge.Joints`) holds, by field number (one 64-bit record per
+/// element, as the SDK writes them, or packed).
+fn doubles_per_field(mut b: &[u8]) -> BTreeMap<u64, usize> {
+    fn varint(b: &mut &[u8]) -> u64 {
+        let mut v = 0;
+        for shift in (0..64).step_by(7) {
+            let (byte, rest) = b.split_first().expect("a varint");
+            *b = rest;
+            v |= u64::from(byte & 0x7f) << shift;
+            if byte & 0x80 == 0 {
+                break;
+            }
+        }
+        v
+    }
+    let mut out = BTreeMap::new();
+    while !b.is_empty() {
+        let key = varint(&mut b);
+        let len = match key & 7 {
+            1 => 8,
+            2 => varint(&mut b) as usize,
+            w => panic!("field {}: wire type {w} is not a double", key >> 3),
+        };
+        b = &b[len..];
+        *out.entry(key >> 3).or_default() += len / 8;
+    }
+    out
+}
+
+#[test]
+fn the_mcap_log_of_a_franka_session_draws_the_panda_and_replays() {
+    let (dir, log) = tmp("franka.mcap");
+    let jsonl = dir.path().join("close.jsonl");
+    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
+    write_jsonl(&jsonl, &lines);
+    let args = |source: String, name: &str| {
+        let mut a: Vec<String> = [
+            "teleop",
+            "--task",
+            "franka-reach-pose",
+            "--fast",
+            "--no-view",
+            "--json",
+            "--source",
+        ]
+        .map(String::from)
+        .to_vec();
+        a.extend([source, "--session".into(), session(name)]);
+        a
+    };
+    let mut first = args(format!("jsonl:{}", jsonl.display()), "mcap-a");
+    first.extend(["--mcap".into(), log.display().to_string()]);
+    let first: Vec<&str> = first.iter().map(String::as_str).collect();
+    let r = json(&first);
+    assert_eq!(r["frames_accepted"], 270, "{r}");
+    assert!(r["mcap_error"].is_null(), "{r}");
+
+    let bytes = std::fs::read(&log).expect("the log");
+    let mut by_topic: BTreeMap<String, Vec<mcap::Message>> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
+        let m = m.expect("a message");
+        by_topic.entry(m.channel.topic.clone()).or_default().push(m);
+    }
+    assert_eq!(by_topic[FRAMES_TOPIC].len(), 270);
+    let model = RobotModel::embedded_robot(&FRANKA_ADAPT_HAND).expect("the model");
+    let tf = FrameTransforms::decode(&by_topic[TF_TOPIC][0].data[..]).expect("/tf");
+    let children: Vec<&str> = tf
+        .transforms
+        .iter()
+        .map(|t| t.child_frame_id.as_str())
+        .collect();
+    let links: Vec<&str> = model.links().iter().map(|l| l.name.as_str()).collect();
+    assert_eq!(children[..links.len()], links[..]);
+    assert_eq!(children.last(), Some(&"cube"));
+    for link in ["panda_link0", "panda_link8", "palm", "index_tip"] {
+        assert!(children.contains(&link), "{link} not in /tf");
+    }
+    assert!(!children.contains(&"tool0"));
+    assert_eq!(tf.transforms[0].parent_frame_id, "world");
+    // commanded, applied and measured: 22 joints each.
+    let joints = doubles_per_field(&by_topic[JOINTS_TOPIC].last().expect("/joints").data);
+    assert_eq!(joints, BTreeMap::from([(1, 22), (2, 22), (3, 22)]));
+    let c: serde_json::Value =
+        serde_json::from_slice(&by_topic[COMMANDS_TOPIC][0].data).expect("JSON");
+    assert_eq!(c["targets"].as_array().map(Vec::len), Some(22));
+
+    // The log replays its frames.
+    let mut again = args(format!("mcap:{}", log.display()), "mcap-b");
+    let out = dir.path().join("again.h5");
+    again.extend(["--out".into(), out.display().to_string()]);
+    let again: Vec<&str> = again.iter().map(String::as_str).collect();
+    let r = json(&again);
+    assert_eq!(r["frames_accepted"], 270, "{r}");
+    assert_eq!(r["ik_failures"], 0, "{r}");
+}
+
 #[test]
 fn what_only_the_ur5_has_is_refused_in_one_line_on_the_franka() {
     let reach = ["teleop", "--task", "franka-reach-pose", "--fast"];
-    let cases: [(&[&str], &str); 6] = [
+    let cases: [(&[&str], &str); 4] = [
         (
             &["teleop", "--task", "franka-lift", "--fast", "--no-view"],
             "no dexterous hand",
         ),
         (&["--fingers", "optim", "--no-view"], "--fingers optim"),
         (&["--action-noise", "0.05", "--no-view"], "DART noise"),
-        (&["--mcap", "/tmp/never.mcap", "--no-view"], "MCAP log"),
-        (&["--view", "9999"], "live view draws the UR5"),
         (&["--hardware", "ros2", "--no-view"], "--hardware"),
     ];
     for (extra, says) in cases {

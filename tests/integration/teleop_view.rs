@@ -2,7 +2,7 @@
 //! (`tests/python/foxglove_client.py`, Foxglove's ws-protocol) connects to a
 //! running `teleop`, subscribes to the view's topics, decodes their protobuf
 //! messages with the advertised schemas, and fetches the robot's URDF
-//! through the asset handler.
+//! through the asset handler; on the UR5 and on the Franka Panda.
 
 use std::path::Path;
 use std::process::{Child, Stdio};
@@ -12,8 +12,12 @@ use crate::common::{bin, free_port, python_with};
 use serde_json::Value;
 
 fn teleop(session: &str, port: u16, extra: &[&str]) -> Child {
+    teleop_task("lift", session, port, extra)
+}
+
+fn teleop_task(task: &str, session: &str, port: u16, extra: &[&str]) -> Child {
     bin()
-        .args(["teleop", "--task", "lift", "--seed", "1", "--json"])
+        .args(["teleop", "--task", task, "--seed", "1", "--json"])
         .args([
             "--session",
             &format!("test-view-{session}-{}", std::process::id()),
@@ -26,8 +30,15 @@ fn teleop(session: &str, port: u16, extra: &[&str]) -> Child {
         .expect("spawn teleop")
 }
 
-/// Runs the client against `port` for `seconds`; its JSON summary.
+/// Runs the client against `port` for `seconds`, fetching the UR5's URDF;
+/// its JSON summary.
 fn client(py: &Path, port: u16, seconds: f64) -> Value {
+    client_asset(py, port, seconds, "package://dexbridge/ur5_adapt_hand.urdf")
+}
+
+/// Runs the client against `port` for `seconds`, fetching `asset`; its
+/// JSON summary.
+fn client_asset(py: &Path, port: u16, seconds: f64, asset: &str) -> Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/foxglove_client.py");
     // The server is up once the session has started; retry until then.
     for _ in 0..100 {
@@ -36,7 +47,7 @@ fn client(py: &Path, port: u16, seconds: f64) -> Value {
             .arg(format!("ws://127.0.0.1:{port}"))
             .arg(seconds.to_string())
             .args(["/tf", "/scene", "/status", "/joints"])
-            .args(["--asset", "package://dexbridge/ur5_adapt_hand.urdf"])
+            .args(["--asset", asset])
             .output()
             .expect("run the client");
         if o.status.success() {
@@ -99,6 +110,49 @@ fn a_foxglove_client_sees_the_robot_the_scene_and_the_operators_hand_live() {
     let report: Value = serde_json::from_slice(&out.stdout).expect("report");
     assert_eq!(report["view"]["port"], port, "{report}");
     assert!(report["view"]["updates"].as_u64() > Some(50), "{report}");
+}
+
+#[test]
+fn a_foxglove_client_sees_the_franka_panda_and_its_22_joints_live() {
+    let Some(py) = python_with("websockets, google.protobuf") else {
+        return;
+    };
+    let port = free_port();
+    let child = teleop_task("franka-reach-pose", "franka", port, &["--episodes", "1"]);
+    let v = client_asset(&py, port, 2.0, "package://dexbridge/franka_adapt_hand.urdf");
+    let out = child.wait_with_output().expect("teleop ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let topics = &v["topics"];
+    assert!(topics["/tf"]["count"].as_u64() > Some(20), "{v}");
+    let tf = &topics["/tf"]["last"];
+    // 37 links and the cube.
+    assert_eq!(tf["transforms"], 38, "{tf}");
+    assert_eq!(tf["parents"]["panda_link0"], "world", "{tf}");
+    assert_eq!(tf["parents"]["panda_link8"], "panda_link7", "{tf}");
+    assert_eq!(tf["parents"]["palm"], "wrist_pitch_link", "{tf}");
+    assert!(tf["parents"]["tool0"].is_null(), "{tf}");
+    assert_eq!(
+        topics["/scene"]["entities"]["operator_hand"]["spheres"], 25,
+        "{v}"
+    );
+    let joints = &topics["/joints"]["last"];
+    for k in ["commanded", "applied", "measured"] {
+        assert_eq!(
+            joints[k].as_array().map(Vec::len),
+            Some(22),
+            "{k}: {joints}"
+        );
+    }
+    let asset = &v["asset"];
+    assert_eq!(asset["status"], 0, "{asset}");
+    assert_eq!(asset["robot"], "franka_adapt_hand", "{asset}");
+    assert_eq!(asset["links"], 37, "{asset}");
+    let report: Value = serde_json::from_slice(&out.stdout).expect("report");
+    assert_eq!(report["view"]["port"], port, "{report}");
 }
 
 #[test]
@@ -190,7 +244,10 @@ fn the_saved_layout_shows_the_robot_and_plots_only_what_the_session_publishes() 
         .as_object()
         .and_then(|l| l.values().find(|l| l["layerId"] == "foxglove.Urdf"))
         .expect("a URDF layer");
-    assert_eq!(urdf["url"], dexbridge::teleop::stages::view::URDF_URI);
+    assert_eq!(
+        urdf["url"],
+        dexbridge::teleop::stages::view::urdf_uri(&dexbridge_robot::joints::UR5_ADAPT_HAND)
+    );
     assert_eq!(three_d["followTf"], "world");
     // Every message path names a published topic; joint plots index the
     // action joints their labels name.

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use dexbridge_bridge::channels::{
     RobotView, SceneSpec, COMMANDS_TOPIC, FRAMES_TOPIC, JOINTS_TOPIC, SCENE_TOPIC, SIM_STATE_TOPIC,
-    STATUS_TOPIC, TF_TOPIC, TOOL_LINK,
+    STATUS_TOPIC, TF_TOPIC,
 };
 use dexbridge_bridge::mcap_log::{self, McapLog, McapLogError, LOG_FORMAT};
 use dexbridge_bridge::shm::payload::{
@@ -21,10 +21,13 @@ use dexbridge_bridge::shm::payload::{
 use dexbridge_bridge::source::mcap::McapSource;
 use dexbridge_bridge::source::{FrameSource, Poll};
 use dexbridge_bridge::tracking::{Hand, HandStatus, Side, TrackingFrame};
-use dexbridge_robot::joints::ACTION_DIM;
+use dexbridge_robot::joints::{ACTION_DIM, FRANKA_ADAPT_HAND, PANDA_READY, UR5_ADAPT_HAND};
 use foxglove::messages::{FrameTransforms, SceneUpdate};
 use foxglove::Decode;
 use nalgebra::{Isometry3, Matrix4, Vector3};
+
+/// The UR5's flange, where the operator's hand is drawn.
+const TOOL_LINK: &str = UR5_ADAPT_HAND.flange;
 
 /// Frames (and commands, and step messages: a reset and FRAMES - 1 steps,
 /// step k driven by frame k).
@@ -115,7 +118,7 @@ fn write_log(path: &Path) -> mcap_log::McapSummary {
                 .link_poses(&model.full_joint_positions(&q))
                 .expect("link poses"),
             cube: Isometry3::translation(0.6, 0.0, 0.28 + 0.01 * k as f64),
-            measured,
+            measured: measured.to_vec(),
         };
         log.step(&s, Some(&robot)).expect("step");
     }
@@ -298,6 +301,95 @@ fn mcap_log_channels_schemas_and_content() {
     let meta = mcap::read::metadata(&bytes, index).expect("metadata");
     assert_eq!(meta.metadata["log_format"], LOG_FORMAT.to_string());
     assert_eq!(meta.metadata["side"], "rightHand");
+}
+
+#[test]
+fn a_franka_log_draws_the_panda_its_22_joints_and_the_hand_at_its_flange() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("franka.mcap");
+    let robot = &FRANKA_ADAPT_HAND;
+    let mut log = McapLog::create_robot(&path, robot, scene(), Side::Right).expect("create");
+    let model = log.channels().model().clone();
+    assert_eq!(model.table().name, robot.name);
+    let targets: Vec<f32> = PANDA_READY
+        .iter()
+        .map(|q| *q as f32)
+        .chain(std::iter::repeat_n(0.1, robot.hand_joints.len()))
+        .collect();
+    let f = frame_msg(0);
+    let mut c = CommandMsg::EMPTY;
+    c.seq = 1;
+    c.published_ns = f.published_ns + 1_000_000;
+    c.flags = CommandFlags::CALIBRATED.bits();
+    c.targets[..targets.len()].copy_from_slice(&targets);
+    c.frame = f;
+    let mut s = StepMsg::EMPTY;
+    s.seq = 1;
+    s.kind = StepKind::Reset.wire();
+    s.published_ns = c.published_ns + 1_000_000;
+    s.action = c.targets;
+    s.command = c;
+    let q: Vec<f64> = targets.iter().map(|v| f64::from(*v)).collect();
+    let links = model
+        .link_poses(&model.full_positions(&q).expect("22 joints"))
+        .expect("link poses");
+    let flange = model
+        .links()
+        .iter()
+        .position(|l| l.name == robot.flange)
+        .expect("the flange");
+    let view = RobotView {
+        links: links.clone(),
+        cube: Isometry3::translation(0.5, 0.0, 0.03),
+        measured: targets.clone(),
+    };
+    log.step(&s, Some(&view)).expect("step");
+    let summary = log.finish().expect("finish");
+    assert_eq!(summary.count(TF_TOPIC), 1);
+
+    let by_topic = messages(&path);
+    let tf = FrameTransforms::decode(&by_topic[TF_TOPIC][0].data[..]).expect("FrameTransforms");
+    assert_eq!(tf.transforms.len(), model.links().len() + 1);
+    let edge = |i: usize| {
+        let t = &tf.transforms[i];
+        (t.parent_frame_id.as_str(), t.child_frame_id.as_str())
+    };
+    assert_eq!(edge(0), ("world", "panda_link0"));
+    assert_eq!(edge(flange), ("panda_link7", "panda_link8"));
+    assert!(tf.transforms.iter().any(|t| t.child_frame_id == "palm"));
+    // 22 targets in the JSON channels and their schema.
+    let c = json(&by_topic[COMMANDS_TOPIC][0]);
+    assert_eq!(c["targets"].as_array().map(Vec::len), Some(22));
+    let st = json(&by_topic[SIM_STATE_TOPIC][0]);
+    assert_eq!(st["action"].as_array().map(Vec::len), Some(22));
+    let schema = &by_topic[COMMANDS_TOPIC][0]
+        .channel
+        .schema
+        .as_ref()
+        .unwrap()
+        .data;
+    let schema: serde_json::Value = serde_json::from_slice(schema).expect("JSON schema");
+    let targets_schema = &schema["properties"]["targets"];
+    assert_eq!(targets_schema["maxItems"], 22);
+    let described = targets_schema["description"].as_str().unwrap_or_default();
+    assert!(
+        described.contains("panda_joint7, wrist_pitch_joint"),
+        "{described}"
+    );
+    // The calibrated hand's wrist is drawn 25 cm beside the commanded flange.
+    let scene = SceneUpdate::decode(&by_topic[SCENE_TOPIC][0].data[..]).expect("SceneUpdate");
+    let hand = scene
+        .entities
+        .iter()
+        .find(|e| e.id == "operator_hand")
+        .expect("the hand");
+    let w = hand.spheres[0].pose.unwrap().position.unwrap();
+    let at = links[flange].translation.vector;
+    let d = Vector3::new(w.x - at.x, w.y - at.y - 0.25, w.z - at.z).norm();
+    assert!(d < 1e-6, "the wrist is {d} m off the flange's spot");
+    // The frames still replay.
+    let mut src = McapSource::open(&path).expect("open");
+    assert_eq!(replay_all(&mut src), vec![expected_frame(0)]);
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! The recorder's MCAP session log ([`dexbridge_bridge::mcap_log`]): every
-//! step message with the robot and the cube it shows, and the frames and
-//! commands that drove the steps.
+//! step message with the task's robot and the cube it shows, and the frames
+//! and commands that drove the steps.
 
 use std::path::Path;
 
@@ -25,7 +25,12 @@ impl SessionLog {
     /// Creates the log at `path` with the session's scene.
     pub fn open(cfg: &SessionConfig, path: &Path) -> Result<Self> {
         Ok(SessionLog {
-            log: McapLog::create(path, scene_spec(&cfg.spec), cfg.side)?,
+            log: McapLog::create_robot(
+                path,
+                cfg.spec.kind.robot(),
+                scene_spec(&cfg.spec),
+                cfg.side,
+            )?,
             task: cfg.spec.kind,
         })
     }

@@ -6,10 +6,12 @@
 //! [`MAX_RATE_HZ`] on wall time and skips the steps in between, so a slow
 //! viewer never slows the simulator.
 //!
-//! The robot's URDF is served through the SDK's asset handler at
-//! [`URDF_URI`], so the 3D panel's URDF layer draws the real geometry,
-//! driven by `/tf`; `assets/foxglove/teleop-layout.json` is a layout that
-//! shows it.
+//! The session's robot's URDF is served through the SDK's asset handler at
+//! [`urdf_uri`] (`package://dexbridge/ur5_adapt_hand.urdf`,
+//! `package://dexbridge/franka_adapt_hand.urdf`, ...), so the 3D panel's URDF
+//! layer draws the real geometry, driven by `/tf`;
+//! `assets/foxglove/teleop-layout.json` is a layout that shows the UR5 (on
+//! the Franka, point its URDF layer at the Franka's URI).
 
 use std::time::{Duration, Instant};
 
@@ -18,13 +20,15 @@ use dexbridge_bridge::channels::{unix_minus_monotonic_ns, SessionChannels};
 use dexbridge_bridge::clock::now_ns;
 use dexbridge_bridge::shm::{targets_from, StepFlags, StepKind, StepMsg, Topic};
 use dexbridge_bridge::tracking::Side;
+use dexbridge_robot::joints::RobotTable;
+use dexbridge_robot::kinematics::embedded_urdf;
 use foxglove::{Context, WebSocketServer, WebSocketServerHandle};
 use serde::Serialize;
 
 use super::harness::{Harness, Scheduling};
 use super::scene::{robot_view, scene_spec};
 use crate::sim::watch::EpisodeWatch;
-use crate::sim::{Observation, Step, TaskKind, TaskSpec, CONTROL_DT, URDF};
+use crate::sim::{Observation, Step, TaskKind, TaskSpec, CONTROL_DT};
 use crate::teleop::{SessionConfig, SessionControl};
 
 /// Where the view listens by default: this machine only.
@@ -37,8 +41,12 @@ pub const DEFAULT_VIEW_FALLBACKS: u16 = 19;
 /// The most updates a second the view sends.
 pub const MAX_RATE_HZ: f64 = 50.0;
 
-/// Where the asset handler serves the robot's URDF.
-pub const URDF_URI: &str = "package://dexbridge/ur5_adapt_hand.urdf";
+/// Where the asset handler serves `robot`'s URDF:
+/// `package://dexbridge/<name>.urdf`, the table's name with underscores
+/// (the name of its file in `assets/`).
+pub fn urdf_uri(robot: &RobotTable) -> String {
+    format!("package://dexbridge/{}.urdf", robot.name.replace('-', "_"))
+}
 
 /// How long the stage sleeps for step messages.
 const STEP_WAIT: Duration = Duration::from_millis(10);
@@ -113,15 +121,13 @@ pub struct Viewer {
 }
 
 impl Viewer {
-    /// Starts the server at `addr` for a session of the task `spec`, driven
-    /// by the operator's `side` hand.
+    /// Starts the server at `addr` for a session of the task `spec` (on its
+    /// robot), driven by the operator's `side` hand.
     pub fn start(addr: &ViewAddr, spec: &TaskSpec, side: Side) -> Result<Self> {
-        anyhow::ensure!(
-            spec.kind.on_ur5(),
-            "the live view draws the UR5 + Adapt Hand; {} runs on the {} (run it without --view)",
-            spec.kind,
-            spec.kind.robot().name
-        );
+        let robot = spec.kind.robot();
+        let urdf = embedded_urdf(robot)
+            .with_context(|| format!("live view: no URDF is compiled in for the {}", robot.name))?;
+        let uri = urdf_uri(robot);
         let context = Context::new();
         let last = addr.port.saturating_add(addr.fallbacks);
         let mut port = addr.port;
@@ -130,11 +136,14 @@ impl Viewer {
                 .name("dexbridge")
                 .context(&context)
                 .bind(addr.host.clone(), port)
-                .fetch_asset_handler_blocking_fn(|_client, uri: String| {
-                    if uri == URDF_URI {
-                        Ok(URDF.as_bytes())
-                    } else {
-                        Err(format!("no asset `{uri}` (the robot is at {URDF_URI})"))
+                .fetch_asset_handler_blocking_fn({
+                    let uri = uri.clone();
+                    move |_client, asked: String| {
+                        if asked == uri {
+                            Ok(urdf.as_bytes())
+                        } else {
+                            Err(format!("no asset `{asked}` (the robot is at {uri})"))
+                        }
                     }
                 })
                 .start_blocking();
@@ -152,9 +161,14 @@ impl Viewer {
                 }
             }
         };
-        let channels =
-            SessionChannels::new(&context, scene_spec(spec), side, unix_minus_monotonic_ns())
-                .context("live view")?;
+        let channels = SessionChannels::new(
+            &context,
+            robot,
+            scene_spec(spec),
+            side,
+            unix_minus_monotonic_ns(),
+        )
+        .context("live view")?;
         Ok(Viewer {
             task: spec.kind,
             server: Some(server),
