@@ -31,12 +31,17 @@ fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
     spec.reach.pinch_tolerance = 0.05;
     spec.max_steps = 100;
     spec.hold_steps = 20;
+    // The CPU preset with RSL-RL's clipped value loss: its critic stays
+    // near zero, so the +10 of the pinch dominates the advantages and the
+    // hand learns it within the budget (unclipped, the arm's errors are
+    // learned first; BENCHMARKS.md, Franka rows).
     let cfg = PpoConfig {
         iterations: 100,
         eval_every: 0,
         save_every: 0,
         obs_keys: task_obs_keys(spec.kind),
         threads: 0,
+        clipped_value_loss: true,
         ..PpoConfig::cpu()
     };
     let dir = tempfile::tempdir().unwrap();
