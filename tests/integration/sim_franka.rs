@@ -8,17 +8,6 @@ use dexbridge::sim::{Env, SimError, TaskKind, TaskSpec};
 use dexbridge_robot::kinematics::panda;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-/// Hand joint targets (the 15 hand entries) that touch the thumb tip to the
-/// index tip, found by a search over the hand's joint ranges.
-const PINCH: [f32; 15] = [
-    0.0, 0.0, // wrist
-    0.137, -0.441, 0.319, 0.978, // thumb
-    -0.190, 0.834, 0.092, // index
-    0.3, 1.1, // middle
-    1.3, 0.4, // ring
-    1.1, 0.4, // little
-];
-
 fn env(kind: TaskKind) -> Env {
     Env::new(TaskSpec::new(kind)).expect("the embedded URDF builds the scene")
 }
@@ -184,7 +173,7 @@ fn the_franka_hand_grasps_the_cube_and_lifts_it_to_success() {
 #[test]
 fn the_reach_pinch_is_reachable_and_judged_by_the_tip_distance() {
     let mut spec = TaskSpec::new(TaskKind::FrankaReachPose);
-    spec.home[7..].copy_from_slice(&PINCH);
+    spec.home[7..].copy_from_slice(&dexbridge::teleop::operator::PINCH);
     let mut e = Env::new(spec.clone()).unwrap();
     let o = e.reset(2).unwrap();
     let tips = &o.fingertip_pos;

@@ -175,9 +175,15 @@ impl Default for TableConfig {
         };
         let franka_lift_ppo = franka(TaskKind::FrankaLift, 3000);
         let franka_reach_ppo = franka(TaskKind::FrankaReachPose, 2000);
+        // One action per step, as the thesis' BC: on the policy's clean
+        // rollouts, chunks of 20 reached 80% in 200 epochs, single steps
+        // 90-100% (20 epochs: 10%).
         let franka_lift_bc = BcConfig {
             hidden: vec![256, 128, 64],
             obs_keys: task_obs_keys(TaskKind::FrankaLift),
+            chunk: 1,
+            epochs: 200,
+            eval_every: 10,
             eval_episodes: 10,
             ..bc.clone()
         };
