@@ -10,7 +10,7 @@ use std::sync::{Arc, OnceLock};
 use anyhow::Context;
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::bc::{train_bc, BcRun};
-use dexbridge::train::config::{bc_obs_keys, load_config, load_config_over, task_obs_keys};
+use dexbridge::train::config::{cpu_obs_keys, load_config, load_config_over, task_obs_keys};
 use dexbridge::train::demos::{
     from_expert, load_hdf5, resolve_filter_keys, DemoSet, DemoSource, Demos, FilterKeys,
 };
@@ -658,14 +658,8 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                     obs_keys: task_obs_keys(task),
                     ..PpoConfig::default()
                 },
-                // Its actions step from the previous target, which it must
-                // observe: on the UR5 tasks BC's keys carry it.
                 PpoPreset::Cpu => PpoConfig {
-                    obs_keys: if task.on_ur5() {
-                        bc_obs_keys()
-                    } else {
-                        task_obs_keys(task)
-                    },
+                    obs_keys: cpu_obs_keys(task),
                     ..PpoConfig::cpu()
                 },
             };

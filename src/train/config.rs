@@ -79,6 +79,17 @@ pub fn task_obs_keys(kind: TaskKind) -> Vec<String> {
     }
 }
 
+/// The observation keys of PPO's CPU preset for a task, which must carry
+/// the previous target its actions step from: BC's keys
+/// ([`BC_OBS_KEYS`]) on the UR5 tasks, every key on the Franka tasks.
+pub fn cpu_obs_keys(kind: TaskKind) -> Vec<String> {
+    if kind.on_ur5() {
+        bc_obs_keys()
+    } else {
+        task_obs_keys(kind)
+    }
+}
+
 /// BC's default observation (61 values): the thesis' keys plus joint
 /// velocities, the end-effector pose, the previous commanded target (which
 /// the `prev_action` residual needs) and the cube in the end-effector's

@@ -22,7 +22,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::config::{bc_obs_keys, load_config_over, task_obs_keys};
+use dexbridge::train::config::{cpu_obs_keys, load_config_over, task_obs_keys};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::gail::GailConfig;
 use dexbridge::train::log::time_to_best;
@@ -153,14 +153,13 @@ impl Default for TableConfig {
             anchor_coef: 1.0,
             ..bc_ppo_thesis.clone()
         };
-        // PPO on the UR5: the CPU preset (its steps need the previous
-        // target, which BC's keys carry).
+        // PPO on the UR5: the CPU preset.
         let ppo = PpoConfig {
             iterations: 1500,
             eval_every: 50,
             eval_episodes: 10,
             save_every: 0,
-            obs_keys: bc_obs_keys(),
+            obs_keys: cpu_obs_keys(TaskKind::Lift),
             ..PpoConfig::cpu()
         };
         // The Franka rows: PPO's CPU preset on every key of the task,
@@ -170,7 +169,7 @@ impl Default for TableConfig {
             eval_every: 25,
             eval_episodes: 10,
             save_every: 0,
-            obs_keys: task_obs_keys(task),
+            obs_keys: cpu_obs_keys(task),
             ..PpoConfig::cpu()
         };
         let franka_lift_ppo = franka(TaskKind::FrankaLift, 3000);
