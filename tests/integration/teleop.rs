@@ -67,13 +67,15 @@ pub(crate) fn write_jsonl(path: &Path, lines: &[String]) {
     }
 }
 
-fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
+/// A fresh temporary folder and the path `name` inside it.
+pub(crate) fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().expect("tempdir");
     let p = dir.path().join(name);
     (dir, p)
 }
 
-fn read(ds: &Dataset, demo: &str, key: &str) -> (usize, Vec<f32>) {
+/// A demo's dataset key: its columns and row-major values.
+pub(crate) fn read(ds: &Dataset, demo: &str, key: &str) -> (usize, Vec<f32>) {
     let m = ds.read_key(demo, key).expect(key);
     (m.cols, m.data)
 }

@@ -8,10 +8,9 @@
 //! noise) and franka-lift's gripper are refused in one line.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 
 use crate::common::{fails_one_line, json};
-use crate::teleop::{closing_hand_lines, write_jsonl, D};
+use crate::teleop::{closing_hand_lines, read, tmp, write_jsonl, D};
 use dexbridge_bridge::channels::{COMMANDS_TOPIC, FRAMES_TOPIC, JOINTS_TOPIC, TF_TOPIC};
 use dexbridge_datasets::Dataset;
 use dexbridge_robot::joints::{FRANKA_ADAPT_HAND, PANDA_LIMITS};
@@ -23,17 +22,6 @@ use nalgebra::{UnitQuaternion, Vector3};
 /// A session name no other test (or run) uses.
 fn session(name: &str) -> String {
     format!("test-franka-{name}-{}", std::process::id())
-}
-
-fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let p = dir.path().join(name);
-    (dir, p)
-}
-
-fn read(ds: &Dataset, demo: &str, key: &str) -> (usize, Vec<f32>) {
-    let m = ds.read_key(demo, key).expect(key);
-    (m.cols, m.data)
 }
 
 /// Row `i` of a matrix of `cols` columns.
