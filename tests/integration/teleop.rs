@@ -60,6 +60,14 @@ pub(crate) fn closing_hand_lines() -> Vec<Value> {
         .collect()
 }
 
+/// Writes the closing-hand recording ([`closing_hand_lines`], 3 s at 90 Hz)
+/// as JSONL to `path`; its frame count.
+pub(crate) fn write_closing(path: &Path) -> usize {
+    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
+    write_jsonl(path, &lines);
+    lines.len()
+}
+
 pub(crate) fn write_jsonl(path: &Path, lines: &[String]) {
     let mut f = std::fs::File::create(path).expect("create jsonl");
     for l in lines {
@@ -151,8 +159,7 @@ fn fast_sessions_are_deterministic_and_record_tracking() {
 fn jsonl_closing_hand_raises_every_flexion_target_and_moves_the_tool_where_ik_says() {
     let (dir, out) = tmp("close.h5");
     let jsonl = dir.path().join("close.jsonl");
-    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
-    write_jsonl(&jsonl, &lines);
+    write_closing(&jsonl);
     let r = json(&[
         "teleop",
         "--task",
@@ -518,8 +525,7 @@ fn frames_published_from_python_over_zenoh_are_retargeted_and_recorded() {
     };
     let (dir, out) = tmp("zenoh.h5");
     let jsonl = dir.path().join("close.jsonl");
-    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
-    write_jsonl(&jsonl, &lines);
+    write_closing(&jsonl);
     let port = crate::common::free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let conf = dir.path().join("bridge.json5");

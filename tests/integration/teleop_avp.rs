@@ -12,18 +12,10 @@ use avp_server::AvpServer;
 use dexbridge_datasets::Dataset;
 
 use crate::common::{free_port, json, python_with};
-use crate::teleop::{closing_hand_lines, write_jsonl};
+use crate::teleop::write_closing;
 
 #[path = "../../bridge/tests/integration/support/avp_server.rs"]
 mod avp_server;
-
-/// Writes the closing-hand recording of the teleop tests (3 s at 90 Hz);
-/// its frame count.
-fn write_closing(path: &Path) -> usize {
-    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
-    write_jsonl(path, &lines);
-    lines.len()
-}
 
 /// Starts the stand-in server on `port` (an open hand held 2 s for the
 /// session's start-up and calibration, then the recording); its stdout

@@ -10,7 +10,7 @@
 use std::collections::BTreeMap;
 
 use crate::common::{fails_one_line, json};
-use crate::teleop::{closing_hand_lines, read, tmp, write_jsonl, D};
+use crate::teleop::{read, tmp, write_closing, D};
 use dexbridge_bridge::channels::{COMMANDS_TOPIC, FRAMES_TOPIC, JOINTS_TOPIC, TF_TOPIC};
 use dexbridge_datasets::Dataset;
 use dexbridge_robot::joints::{FRANKA_ADAPT_HAND, PANDA_LIMITS};
@@ -33,8 +33,7 @@ fn row(data: &[f32], cols: usize, i: usize) -> &[f32] {
 fn a_jsonl_hand_drives_the_panda_flange_and_the_adapt_hand_into_a_22_wide_dataset() {
     let (dir, out) = tmp("franka.h5");
     let jsonl = dir.path().join("close.jsonl");
-    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
-    write_jsonl(&jsonl, &lines);
+    write_closing(&jsonl);
     let r = json(&[
         "teleop",
         "--task",
@@ -177,8 +176,7 @@ fn doubles_per_field(mut b: &[u8]) -> BTreeMap<u64, usize> {
 fn the_mcap_log_of_a_franka_session_draws_the_panda_and_replays() {
     let (dir, log) = tmp("franka.mcap");
     let jsonl = dir.path().join("close.jsonl");
-    let lines: Vec<String> = closing_hand_lines().iter().map(|v| v.to_string()).collect();
-    write_jsonl(&jsonl, &lines);
+    write_closing(&jsonl);
     let args = |source: String, name: &str| {
         let mut a: Vec<String> = [
             "teleop",
