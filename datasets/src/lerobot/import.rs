@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type, UInt64Type};
-use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_array::{Array, ArrayRef, GenericListArray, OffsetSizeTrait, RecordBatch};
 use arrow_schema::DataType;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
@@ -170,6 +170,16 @@ fn no_nulls(path: &Path, name: &str, a: &dyn Array) -> Result<()> {
     Ok(())
 }
 
+/// A list column's values and each row's (start, length) in them.
+fn list_spans<O: OffsetSizeTrait>(l: &GenericListArray<O>) -> (ArrayRef, Vec<(usize, usize)>) {
+    let spans = l
+        .offsets()
+        .windows(2)
+        .map(|w| (w[0].as_usize(), (w[1] - w[0]).as_usize()))
+        .collect();
+    (l.values().clone(), spans)
+}
+
 /// A column of `dim`-wide float vectors (fixed-size or variable lists of
 /// float32 or float64), row-major.
 fn float_rows(path: &Path, name: &str, a: &ArrayRef, dim: usize) -> Result<Vec<f32>> {
@@ -181,22 +191,8 @@ fn float_rows(path: &Path, name: &str, a: &ArrayRef, dim: usize) -> Result<Vec<f
             let o = (0..l.len()).map(|i| (l.value_offset_at(i), n)).collect();
             (l.values().clone(), o)
         }
-        DataType::List(_) => {
-            let l = a.as_list::<i32>();
-            let o = l
-                .offsets()
-                .windows(2)
-                .map(|w| (w[0] as usize, (w[1] - w[0]) as usize));
-            (l.values().clone(), o.collect())
-        }
-        DataType::LargeList(_) => {
-            let l = a.as_list::<i64>();
-            let o = l
-                .offsets()
-                .windows(2)
-                .map(|w| (w[0] as usize, (w[1] - w[0]) as usize));
-            (l.values().clone(), o.collect())
-        }
+        DataType::List(_) => list_spans(a.as_list::<i32>()),
+        DataType::LargeList(_) => list_spans(a.as_list::<i64>()),
         t => {
             return Err(bad(
                 path,
