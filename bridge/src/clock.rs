@@ -139,11 +139,23 @@ impl WakeLead {
 /// `priority` (1-99), as control loops usually run; fails without the
 /// privilege (root or `CAP_SYS_NICE`, or an `rtprio` limit).
 pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
+    set_scheduler(libc::SCHED_FIFO, priority)
+}
+
+/// Puts the calling thread in the `SCHED_IDLE` class: it runs only on a
+/// core nothing else wants, and any other thread that wakes preempts it
+/// (for housekeeping beside a control loop). Needs no privilege.
+pub fn set_idle_priority() -> Result<(), String> {
+    set_scheduler(libc::SCHED_IDLE, 0)
+}
+
+/// Puts the calling thread in scheduling class `policy` at `priority`.
+fn set_scheduler(policy: libc::c_int, priority: i32) -> Result<(), String> {
     let param = libc::sched_param {
         sched_priority: priority,
     };
     // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread.
-    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    let rc = unsafe { libc::sched_setscheduler(0, policy, &param) };
     if rc == 0 {
         Ok(())
     } else {

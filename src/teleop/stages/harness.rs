@@ -2,10 +2,10 @@
 //! the session's requests (stop, re-calibrate, pause, restart) and live
 //! status, typed ports that number,
 //! stamp, time and check the messages crossing them (a message that fails
-//! [`dexbridge_bridge::shm::check`] is dropped and counted), the watch on
-//! the other stages' processes, and the stage's latency histograms.
+//! [`dexbridge_bridge::shm::check`] is dropped and counted), the verdict of
+//! the watch on the other stages' processes ([`super::peers`]), and the
+//! stage's latency histograms.
 
-use std::collections::BTreeSet;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -16,30 +16,12 @@ use dexbridge_bridge::shm::{
     Fault, FaultCounts, PipelineMsg, Publisher, ShmNode, Subscriber, Topic,
 };
 
+use super::peers::PeerWatch;
 use crate::teleop::live::LiveStatus;
 use crate::teleop::{SessionConfig, SessionControl};
 
-/// How often a stage of a multi-process session looks at the other stages'
-/// processes.
-const PEER_CHECK_EVERY: Duration = Duration::from_millis(200);
-/// How long a stage that was seen may be missing before the session ends
-/// (time for the simulator's last message, published before it leaves, to
-/// be read).
-const MISSING_FOR: Duration = Duration::from_millis(300);
 /// The shortest interval between two warnings about dropped messages.
 const WARN_EVERY: Duration = Duration::from_secs(1);
-
-/// Another stage is gone: the session cannot go on without it.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum PeerLost {
-    /// Its process was killed without leaving the session.
-    #[error("the {0} stage's process died")]
-    Died(String),
-    /// It (`the retarget stage`, or several: `the retarget and sim
-    /// stages`) left the session before the simulator ended it: it failed.
-    #[error("{0} left the session")]
-    Left(String),
-}
 
 /// How a stage's thread is scheduled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -75,17 +57,14 @@ pub(super) struct Harness<'a> {
     /// Messages dropped, by fault.
     rejected: FaultCounts,
     last_warning: Option<Instant>,
-    /// When the other stages' processes are next looked at, when they are watched.
-    next_peer_check: Option<Instant>,
-    /// The other stages seen alive so far.
-    peers_seen: BTreeSet<String>,
-    /// Since when one of them is missing.
-    peer_missing_since: Option<Instant>,
+    /// The watch on the other stages' processes, when they are watched.
+    peers: Option<PeerWatch>,
 }
 
 impl<'a> Harness<'a> {
-    /// Opens the node `name` of the session and schedules the calling
-    /// thread (its timer slack set to 1 ns: timed waits end when asked).
+    /// Opens the node `name` of the session, schedules the calling thread
+    /// (its timer slack set to 1 ns: timed waits end when asked) and, when
+    /// the stages are separate processes, starts watching the others.
     pub fn open(
         cfg: &'a SessionConfig,
         control: &'a SessionControl,
@@ -104,6 +83,11 @@ impl<'a> Harness<'a> {
                 );
             }
         }
+        let peers = if control.watch_peers {
+            Some(PeerWatch::start(&cfg.session, name)?)
+        } else {
+            None
+        };
         Ok(Harness {
             cfg,
             control,
@@ -112,9 +96,7 @@ impl<'a> Harness<'a> {
             latency: LatencySet::default(),
             rejected: FaultCounts::default(),
             last_warning: None,
-            next_peer_check: control.watch_peers.then(Instant::now),
-            peers_seen: BTreeSet::new(),
-            peer_missing_since: None,
+            peers,
         })
     }
 
@@ -125,56 +107,15 @@ impl<'a> Harness<'a> {
 
     /// Whether the stage goes on: `false` once the session was asked to
     /// end. When the session's stages are separate processes, an error once
-    /// another stage's process died, or a stage seen before is missing for
-    /// [`MISSING_FOR`] (looked at every [`PEER_CHECK_EVERY`]).
+    /// the watch found another stage's process dead or gone.
     pub fn proceed(&mut self) -> Result<bool> {
         if self.stop_requested() {
             return Ok(false);
         }
-        if let Some(at) = self.next_peer_check.filter(|at| *at <= Instant::now()) {
-            self.next_peer_check = Some(at.max(Instant::now()) + PEER_CHECK_EVERY);
-            self.watch_peers()?;
+        if let Some(lost) = self.peers.as_ref().and_then(PeerWatch::lost) {
+            return Err(lost.into());
         }
         Ok(true)
-    }
-
-    /// Looks at the other stages' processes once (see [`Harness::proceed`]).
-    fn watch_peers(&mut self) -> Result<(), PeerLost> {
-        let stages = match ShmNode::session_stages(&self.cfg.session) {
-            Ok(s) => s,
-            Err(e) => {
-                tracing::debug!("{}: could not list the session's stages: {e}", self.name);
-                return Ok(());
-            }
-        };
-        let mut alive = BTreeSet::new();
-        for (stage, is_alive) in stages.into_iter().filter(|(s, _)| s != self.name) {
-            if !is_alive {
-                return Err(PeerLost::Died(stage));
-            }
-            alive.insert(stage);
-        }
-        let missing: Vec<&str> = self
-            .peers_seen
-            .difference(&alive)
-            .map(String::as_str)
-            .collect();
-        let gone = match missing.as_slice() {
-            [] => None,
-            [one] => Some(format!("the {one} stage")),
-            [first @ .., last] => Some(format!("the {} and {last} stages", first.join(", "))),
-        };
-        self.peers_seen.extend(alive);
-        match gone {
-            None => self.peer_missing_since = None,
-            Some(gone) => {
-                let since = *self.peer_missing_since.get_or_insert_with(Instant::now);
-                if since.elapsed() > MISSING_FOR {
-                    return Err(PeerLost::Left(gone));
-                }
-            }
-        }
-        Ok(())
     }
 
     /// Whether a re-calibration was asked for since the last call (taking

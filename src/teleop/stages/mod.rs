@@ -23,6 +23,7 @@
 
 mod harness;
 mod log;
+mod peers;
 pub mod recorder;
 pub mod retarget;
 mod scene;
@@ -34,7 +35,7 @@ use dexbridge_bridge::shm::{targets_from, Targets};
 
 use crate::sim::{Observation, TaskKind};
 
-pub use harness::PeerLost;
+pub use peers::PeerLost;
 pub use recorder::{run_recorder, EpisodeSummary, RecorderReport};
 pub use retarget::{run_retarget, RetargetReport, CALIBRATION_DELAY_S};
 pub use sim::{run_sim, SimReport, LOCKSTEP_TIMEOUT, STARTUP_TIMEOUT, STEP_SUBSCRIBERS};

@@ -26,7 +26,8 @@ use dexbridge_bridge::shm::{
 };
 use serde::Serialize;
 
-use super::harness::{Flow, Harness, Inbox, Outbox, PeerLost, Scheduling};
+use super::harness::{Flow, Harness, Inbox, Outbox, Scheduling};
+use super::peers::PeerLost;
 use crate::sim::{Env, SimError, Step};
 use crate::teleop::{SessionConfig, SessionControl};
 use clock::StepClock;
