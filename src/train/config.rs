@@ -350,7 +350,8 @@ pub struct PpoConfig {
     pub entropy_coef: f64,
     /// Initial learning rate. Default 1e-4.
     pub lr: f64,
-    /// `adaptive` (KL-driven, the default) or `fixed`.
+    /// `adaptive` (KL-driven, the default), `fixed`, or `linear` (from `lr`
+    /// at the first iteration down to `lr / iterations` at the last).
     pub schedule: String,
     /// Target KL of the adaptive schedule. Default 0.01.
     pub desired_kl: f64,
@@ -563,8 +564,8 @@ impl PpoConfig {
         if !(self.lr > 0.0 && self.init_std > 0.0 && self.clip > 0.0) {
             return bad("lr, init_std and clip must be positive");
         }
-        if self.schedule != "adaptive" && self.schedule != "fixed" {
-            return bad("schedule must be \"adaptive\" or \"fixed\"");
+        if !["adaptive", "fixed", "linear"].contains(&self.schedule.as_str()) {
+            return bad("schedule must be \"adaptive\", \"fixed\" or \"linear\"");
         }
         if self.bc_coef < 0.0 || !(self.bc_coef_decay > 0.0 && self.bc_coef_decay <= 1.0) {
             return bad("bc_coef must be >= 0 and bc_coef_decay in (0, 1]");

@@ -555,6 +555,9 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
         self.rollout_s += ti.elapsed().as_secs_f64();
         let tu = std::time::Instant::now();
         let bc_coef = cfg.bc_coef * cfg.bc_coef_decay.powi(it as i32 - 1);
+        if cfg.schedule == "linear" {
+            learner.opt.lr = cfg.lr * (1.0 - (it - 1) as f64 / cfg.iterations.max(1) as f64);
+        }
         let st = learner.update(&r, bc_coef)?;
         self.update_s += tu.elapsed().as_secs_f64();
         self.bc_coef = bc_coef;

@@ -708,6 +708,57 @@ fn ppo_runs_in_the_simulator_and_resumes() {
 }
 
 #[test]
+fn the_linear_schedule_lowers_the_rate_every_iteration() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = TaskSpec::new(TaskKind::Lift);
+    let cfg = PpoConfig {
+        num_envs: 2,
+        steps_per_env: 4,
+        iterations: 4,
+        actor_hidden: vec![16],
+        critic_hidden: vec![16],
+        lr: 1e-3,
+        schedule: "linear".into(),
+        threads: 1,
+        ..PpoConfig::default()
+    };
+    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 4, cfg.threads).unwrap();
+    let action = env.action_spec();
+    train_ppo(
+        PpoRun {
+            cfg,
+            env,
+            spec: Some(spec.clone()),
+            action,
+            demos: None,
+            out: dir.path().to_path_buf(),
+            seed: 4,
+            resume: false,
+            device: Device::Cpu,
+            stop: None,
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
+    let mut lines = log.lines();
+    let col = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .position(|c| c == "lr")
+        .expect("an lr column");
+    let lr: Vec<f64> = lines
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect();
+    let want = [1e-3, 7.5e-4, 5e-4, 2.5e-4];
+    assert_eq!(lr.len(), want.len(), "{log}");
+    for (got, want) in lr.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{lr:?}");
+    }
+}
+
+#[test]
 fn a_stop_request_saves_a_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let mut run = bc_run(small_bc(BcLoss::Mse), demos_of(expert_demos(1)), dir.path());

@@ -176,12 +176,15 @@ impl Default for TableConfig {
         let franka_reach_ppo = franka(TaskKind::FrankaReachPose, 2000);
         // One action per step, as the thesis' BC: on the policy's clean
         // rollouts, chunks of 20 reached 80% in 200 epochs, single steps
-        // 90-100% (20 epochs: 10%).
+        // 90-100% (20 epochs: 10%). Noise of 0.1 on the normalised
+        // observations shows it states a little off the policy's own (seeds
+        // 0-2: 28-29/30 in 400 epochs, 26-29/30 without the noise).
         let franka_lift_bc = BcConfig {
             hidden: vec![256, 128, 64],
             obs_keys: task_obs_keys(TaskKind::FrankaLift),
             chunk: 1,
-            epochs: 200,
+            epochs: 400,
+            obs_noise: 0.1,
             eval_every: 10,
             eval_episodes: 10,
             ..bc.clone()
