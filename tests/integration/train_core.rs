@@ -18,7 +18,7 @@ use dexbridge::train::env::{SimVecEnv, ToyEnv};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput};
 use dexbridge::train::model::{ActorCritic, Arch};
 use dexbridge::train::policy::Policy;
-use dexbridge::train::ppo::{train_ppo, PpoRun};
+use dexbridge::train::ppo::{train_ppo, PpoRun, PpoSummary};
 use dexbridge::train::{default_obs_keys, Activation, BcConfig, BcLoss, PpoConfig, TrainError};
 
 /// A small network on the thesis' observation and absolute targets at a
@@ -659,6 +659,28 @@ fn the_kl_anchor_holds_bc_ppo_near_the_bc_policy() {
     );
 }
 
+/// PPO on `spec` in the simulator, seed 4, its run folder `out`.
+fn sim_ppo(spec: &TaskSpec, cfg: PpoConfig, out: &Path, resume: bool) -> PpoSummary {
+    let env = SimVecEnv::new(spec, cfg.num_envs, &cfg.obs_keys, 4, cfg.threads).unwrap();
+    let action = env.action_spec();
+    train_ppo(
+        PpoRun {
+            cfg,
+            env,
+            spec: Some(spec.clone()),
+            action,
+            demos: None,
+            out: out.to_path_buf(),
+            seed: 4,
+            resume,
+            device: Device::Cpu,
+            stop: None,
+        },
+        &mut |_, _| {},
+    )
+    .unwrap()
+}
+
 #[test]
 fn ppo_runs_in_the_simulator_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
@@ -672,26 +694,7 @@ fn ppo_runs_in_the_simulator_and_resumes() {
         threads: 2,
         ..PpoConfig::default()
     };
-    let run = |cfg: PpoConfig, resume: bool| {
-        let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 4, cfg.threads).unwrap();
-        let action = env.action_spec();
-        train_ppo(
-            PpoRun {
-                cfg,
-                env,
-                spec: Some(spec.clone()),
-                action,
-                demos: None,
-                out: dir.path().to_path_buf(),
-                seed: 4,
-                resume,
-                device: Device::Cpu,
-                stop: None,
-            },
-            &mut |_, _| {},
-        )
-        .unwrap()
-    };
+    let run = |cfg: PpoConfig, resume: bool| sim_ppo(&spec, cfg, dir.path(), resume);
     let s = run(cfg.clone(), false);
     assert_eq!(s.iterations, 2);
     assert!(s.mean_rewards.iter().all(|r| r.is_finite()));
@@ -722,24 +725,7 @@ fn the_linear_schedule_lowers_the_rate_every_iteration() {
         threads: 1,
         ..PpoConfig::default()
     };
-    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 4, cfg.threads).unwrap();
-    let action = env.action_spec();
-    train_ppo(
-        PpoRun {
-            cfg,
-            env,
-            spec: Some(spec.clone()),
-            action,
-            demos: None,
-            out: dir.path().to_path_buf(),
-            seed: 4,
-            resume: false,
-            device: Device::Cpu,
-            stop: None,
-        },
-        &mut |_, _| {},
-    )
-    .unwrap();
+    sim_ppo(&spec, cfg, dir.path(), false);
     let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
     let mut lines = log.lines();
     let col = lines
