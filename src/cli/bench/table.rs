@@ -22,7 +22,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::config::{cpu_obs_keys, load_config_over, task_obs_keys};
+use dexbridge::train::config::{cpu_obs_keys, load_config_over, task_obs_keys, ActionCentre};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::gail::GailConfig;
 use dexbridge::train::log::time_to_best;
@@ -105,6 +105,10 @@ pub struct TableConfig {
     /// BC-PPO on the same demos as the thesis ran it: PPO (here the CPU
     /// preset of the PPO row) with lambda_BC x the MLE loss on expert pairs.
     pub franka_lift_bc_ppo: PpoConfig,
+    /// BC-PPO (fixes) on Franka lift: the same, started from the BC row's
+    /// best checkpoint (in BC's action space) with the rate taken down
+    /// linearly.
+    pub franka_lift_bc_ppo_fixes: PpoConfig,
     /// The scarce-demo rows: pure BC and BC-PPO (fixes) on the first
     /// `demos` training demos of a task (its validation demos unchanged).
     pub scarce: Vec<Scarce>,
@@ -194,6 +198,16 @@ impl Default for TableConfig {
             train_key: "success_train".into(),
             ..franka_lift_ppo.clone()
         };
+        // From scratch the adaptive rate swings between 1e-5 and 1e-2 and
+        // the policy collapses late; from BC with a falling rate it held
+        // 90-100% over 1,000 iterations and ended at 29/30 (BC 28/30).
+        let franka_lift_bc_ppo_fixes = PpoConfig {
+            iterations: 1000,
+            lr: 1e-4,
+            schedule: "linear".into(),
+            action_centre: ActionCentre::Limits,
+            ..franka_lift_bc_ppo.clone()
+        };
         let mut wd_gail = GailConfig {
             train_key: "success_train".into(),
             ..GailConfig::default()
@@ -222,6 +236,7 @@ impl Default for TableConfig {
             franka_reach_ppo,
             franka_lift_bc,
             franka_lift_bc_ppo,
+            franka_lift_bc_ppo_fixes,
             scarce: vec![
                 Scarce {
                     task: TaskKind::Lift,
@@ -278,7 +293,12 @@ impl Method {
             TaskKind::PickPlace => vec![Method::Bc, Method::BcPpoThesis, Method::BcPpoFixes],
             TaskKind::HandPose => vec![Method::WdGail],
             // PPO first: its best policy records the demos of the others.
-            TaskKind::FrankaLift => vec![Method::Ppo, Method::Bc, Method::BcPpoThesis],
+            TaskKind::FrankaLift => vec![
+                Method::Ppo,
+                Method::Bc,
+                Method::BcPpoThesis,
+                Method::BcPpoFixes,
+            ],
             TaskKind::FrankaReachPose => vec![Method::Ppo],
         }
     }
@@ -720,12 +740,17 @@ fn train_and_score(
                  (give bc.eval_every > 0)",
                 warm.display()
             );
+            let (bc, fixes) = if franka {
+                (&cfg.franka_lift_bc, &cfg.franka_lift_bc_ppo_fixes)
+            } else {
+                (&cfg.bc, &cfg.bc_ppo_fixes)
+            };
             let fixes = PpoConfig {
-                obs_keys: cfg.bc.obs_keys.clone(),
-                normalize_obs: cfg.bc.normalize_obs,
+                obs_keys: bc.obs_keys.clone(),
+                normalize_obs: bc.normalize_obs,
                 warm_start: Some(warm.display().to_string()),
-                train_key: train_key(&cfg.bc_ppo_fixes.train_key),
-                ..cfg.bc_ppo_fixes.clone()
+                train_key: train_key(&fixes.train_key),
+                ..fixes.clone()
             };
             ("bc-ppo", serde_json::to_value(&fixes)?)
         }
