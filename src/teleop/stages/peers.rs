@@ -6,7 +6,7 @@
 
 use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -81,7 +81,7 @@ impl PeerTracker {
 
 /// A running watch on the other stages of `session`; it stops when dropped.
 pub(super) struct PeerWatch {
-    lost: Arc<Mutex<Option<PeerLost>>>,
+    lost: Arc<OnceLock<PeerLost>>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
@@ -90,7 +90,7 @@ impl PeerWatch {
     /// Starts watching the stages of `session` other than `me`, every
     /// [`PEER_CHECK_EVERY`] from now.
     pub fn start(session: &str, me: &'static str) -> Result<Self> {
-        let lost = Arc::new(Mutex::new(None));
+        let lost = Arc::new(OnceLock::new());
         let stop = Arc::new(AtomicBool::new(false));
         let (session, lost_w, stop_w) = (session.to_string(), lost.clone(), stop.clone());
         let thread = std::thread::Builder::new()
@@ -106,10 +106,7 @@ impl PeerWatch {
 
     /// Why the session cannot go on, once another stage is gone.
     pub fn lost(&self) -> Option<PeerLost> {
-        self.lost
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .clone()
+        self.lost.get().cloned()
     }
 }
 
@@ -125,7 +122,7 @@ impl Drop for PeerWatch {
 
 /// The watch thread: lists the session's stages until one is lost or it is
 /// asked to stop.
-fn watch(session: &str, me: &str, lost: &Mutex<Option<PeerLost>>, stop: &AtomicBool) {
+fn watch(session: &str, me: &str, lost: &OnceLock<PeerLost>, stop: &AtomicBool) {
     if let Err(e) = set_idle_priority() {
         tracing::debug!("{me}: the watch on the other stages keeps normal priority ({e})");
     }
@@ -134,7 +131,7 @@ fn watch(session: &str, me: &str, lost: &Mutex<Option<PeerLost>>, stop: &AtomicB
         match ShmNode::session_stages(session) {
             Ok(stages) => {
                 if let Err(e) = tracker.observe(me, stages, Instant::now()) {
-                    *lost.lock().unwrap_or_else(PoisonError::into_inner) = Some(e);
+                    let _ = lost.set(e);
                     return;
                 }
             }
