@@ -16,6 +16,7 @@ use dexbridge::train::demos::{
 };
 use dexbridge::train::env::{SimVecEnv, ToyEnv};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput};
+use dexbridge::train::log::read_csv;
 use dexbridge::train::model::{ActorCritic, Arch};
 use dexbridge::train::policy::Policy;
 use dexbridge::train::ppo::{train_ppo, PpoRun, PpoSummary};
@@ -192,14 +193,7 @@ fn default_bc_trains_prev_action_residuals_with_a_decaying_rate() {
     let set = from_expert(&TaskSpec::new(TaskKind::Lift), &keys, 1, 3).unwrap();
     let s = train_bc(bc_run(cfg, demos_of(set), dir.path()), &mut |_, _| {}).unwrap();
     assert!(s.final_train_loss < s.initial_train_loss, "{s:?}");
-    let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
-    let head: Vec<&str> = log.lines().next().unwrap().split(',').collect();
-    let col = head.iter().position(|c| *c == "lr").unwrap();
-    let lrs: Vec<f64> = log
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
-        .collect();
+    let lrs = log_column(dir.path(), "lr");
     assert_eq!(lrs.len(), 3);
     assert!(
         (lrs[0] - 1e-3).abs() < 1e-12 && (lrs[2] - 1e-5).abs() < 1e-12,
@@ -659,6 +653,17 @@ fn the_kl_anchor_holds_bc_ppo_near_the_bc_policy() {
     );
 }
 
+/// The values of column `name` in the run folder `run`'s log.csv, one per
+/// iteration that logged it.
+fn log_column(run: &Path, name: &str) -> Vec<f64> {
+    read_csv(&run.join("log.csv"))
+        .unwrap()
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .map(|(_, pts)| pts.into_iter().map(|(_, v)| v).collect())
+        .unwrap_or_else(|| panic!("no {name} column"))
+}
+
 /// PPO on `spec` in the simulator, seed 4, its run folder `out`.
 fn sim_ppo(spec: &TaskSpec, cfg: PpoConfig, out: &Path, resume: bool) -> PpoSummary {
     let env = SimVecEnv::new(spec, cfg.num_envs, &cfg.obs_keys, 4, cfg.threads).unwrap();
@@ -726,19 +731,9 @@ fn the_linear_schedule_lowers_the_rate_every_iteration() {
         ..PpoConfig::default()
     };
     sim_ppo(&spec, cfg, dir.path(), false);
-    let log = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
-    let mut lines = log.lines();
-    let col = lines
-        .next()
-        .unwrap()
-        .split(',')
-        .position(|c| c == "lr")
-        .expect("an lr column");
-    let lr: Vec<f64> = lines
-        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
-        .collect();
+    let lr = log_column(dir.path(), "lr");
     let want = [1e-3, 7.5e-4, 5e-4, 2.5e-4];
-    assert_eq!(lr.len(), want.len(), "{log}");
+    assert_eq!(lr.len(), want.len(), "{lr:?}");
     for (got, want) in lr.iter().zip(want) {
         assert!((got - want).abs() < 1e-12, "{lr:?}");
     }
