@@ -218,7 +218,12 @@ fn session_losing(victim: &str, how: Leave) -> Vec<(String, bool, String, f64)> 
     let out_s = out.to_str().expect("path").to_string();
     let mut children = spawn_lift_stages(&s, 50, &out_s, None);
     let t0 = Instant::now();
-    while Dataset::open(&out).map_or(true, |d| d.demos().is_empty()) {
+    // An episode is recorded, and every stage's watch (one listing per 200
+    // ms) has had time to see every other stage: a `--fast` episode can end
+    // within one listing period.
+    while t0.elapsed() < Duration::from_secs(1)
+        || Dataset::open(&out).map_or(true, |d| d.demos().is_empty())
+    {
         assert!(
             t0.elapsed() < Duration::from_secs(120),
             "no episode recorded"

@@ -14,7 +14,10 @@ use anyhow::{Context, Result};
 use dexbridge_bridge::clock::set_idle_priority;
 use dexbridge_bridge::shm::ShmNode;
 
-/// How often the other stages' processes are looked at.
+/// How often the other stages' processes are looked at. A stage is known
+/// from the first listing that shows it, so one that joins and dies within
+/// one period (a `--fast` session killed in its first episode) may go
+/// unnamed: the others then end on the stages that leave after it.
 const PEER_CHECK_EVERY: Duration = Duration::from_millis(200);
 /// How long a stage that was seen may be missing before the session ends
 /// (time for the simulator's last message, published before it leaves, to
