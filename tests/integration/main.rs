@@ -13,6 +13,7 @@ mod dataset_hostile;
 mod dataset_interop;
 mod dataset_lerobot;
 mod dataset_tui_tmux;
+mod rapier_patch;
 mod robot_cli;
 mod sim_env;
 mod sim_franka;
