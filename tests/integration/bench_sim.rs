@@ -62,6 +62,10 @@ fn bench_sim_json_has_positive_rates_for_both_tasks() {
         }
         assert_eq!(t["single_thread"]["threads"], 1);
         assert!(t["mujoco"].is_null(), "--skip-mujoco still ran MuJoCo");
+        assert!(
+            t["replay"].is_null(),
+            "--skip-mujoco still replayed against MuJoCo"
+        );
     }
     assert!(
         v["goal"]["measured_steps_per_s_per_core"]

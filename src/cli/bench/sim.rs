@@ -16,9 +16,13 @@
 //! `bench/mujoco_sim.py` (embedded in the binary) loads our URDF with
 //! MuJoCo's importer, adds the same boxes and cube, and replays those
 //! targets through position actuators, timing `mj_step` per control step.
-//! The ratios reported are ours / MuJoCo in control steps per second on one
-//! thread: from the mean and the median step times (both sides timing the
-//! step alone) and per CPU-second.
+//! The headline ratio is like for like: both simulators replay that
+//! episode's targets (ours through `Env::step`, from a reset that is not
+//! timed), in alternated rounds of MuJoCo's replays then ours, and the
+//! ratio is the median over rounds of ours / MuJoCo in steps per CPU-second
+//! of the replaying thread. A machine whose speed swings between rounds
+//! then moves both sides of a round alike. The ratios from the mean and
+//! median step times of the expert episodes are reported beside it.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -67,9 +71,12 @@ pub struct SimArgs {
     /// build/venv-bench/bin/python when it exists, else python3).
     #[arg(long)]
     pub python: Option<PathBuf>,
-    /// How many times MuJoCo replays each episode (its figures are over all replays).
+    /// How many times each simulator replays the episode per round.
     #[arg(long, default_value_t = 5)]
     pub mujoco_repeats: usize,
+    /// Alternated rounds of the replay comparison with MuJoCo.
+    #[arg(long, default_value_t = 5)]
+    pub rounds: usize,
     /// Batch sizes of the `VecEnv` measurement (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "1,2,16")]
     pub vec_envs: Vec<usize>,
@@ -188,15 +195,18 @@ pub struct TaskReport {
     pub single_thread: RunStats,
     /// All threads of the pool.
     pub all_threads: RunStats,
-    /// The MuJoCo replay of the first single-thread episode, unless skipped.
+    /// The MuJoCo replay of the first single-thread episode (the first
+    /// round's, with the solver variants), unless skipped.
     pub mujoco: Option<MujocoStats>,
+    /// Both simulators replaying that episode, alternated, unless MuJoCo is skipped.
+    pub replay: Option<ReplayComparison>,
     /// Ours / MuJoCo in control steps/s on one thread, each timing the step
     /// alone (from the mean step times).
     pub ratio_vs_mujoco: Option<f64>,
     /// The same ratio from the median step times (less sensitive to a busy machine).
     pub ratio_vs_mujoco_p50: Option<f64>,
-    /// The same ratio per CPU-second (ours: whole single-thread episodes,
-    /// MuJoCo: the replay loop), which other load on the machine does not skew.
+    /// Ours / MuJoCo per CPU-second, both replaying the same episode: the
+    /// median over the alternated rounds ([`ReplayComparison::ratio_cpu`]).
     pub ratio_vs_mujoco_cpu: Option<f64>,
     /// Steps of the replayed episode, and whether rapier lifted the cube in it.
     pub replayed_episode: ReplayedEpisode,
@@ -223,6 +233,34 @@ pub struct VecEnvStats {
     pub steps_per_cpu_s: Option<f64>,
     /// Time of one `VecEnv::step` over the whole batch.
     pub batch_step_us: Micros,
+}
+
+/// Ours and MuJoCo replaying the same episode's targets, in alternated rounds.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayComparison {
+    /// Replays of the episode per simulator and round.
+    pub replays_per_round: usize,
+    /// Each round: MuJoCo's replays, then ours, back to back.
+    pub rounds: Vec<ReplayRound>,
+    /// Our `Env::step` over every replayed step of every round.
+    pub ours_step_us: Micros,
+    /// Median over the rounds of our steps per CPU-second.
+    pub ours_steps_per_cpu_s: f64,
+    /// Median over the rounds of MuJoCo's steps per CPU-second.
+    pub mujoco_steps_per_cpu_s: f64,
+    /// Median over the rounds of each round's ours / MuJoCo.
+    pub ratio_cpu: f64,
+}
+
+/// One round of [`ReplayComparison`].
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ReplayRound {
+    /// Our replays, control steps per CPU-second of this thread.
+    pub ours_steps_per_cpu_s: f64,
+    /// MuJoCo's replays (its Python loop included), per CPU-second of its thread.
+    pub mujoco_steps_per_cpu_s: f64,
+    /// `ours / mujoco`.
+    pub ratio: f64,
 }
 
 /// The episode handed to MuJoCo, as rapier ran it.
@@ -336,6 +374,52 @@ fn timed_episode(env: &mut Env, seed: u64, record: bool) -> anyhow::Result<Episo
                 targets,
             });
         }
+    }
+}
+
+/// Our side of one replay round: `repeats` times, a reset (not timed), then
+/// `targets` through `Env::step`. Returns the steps taken, the thread's CPU
+/// time over the stepping (wall clock where the OS does not tell it), and
+/// every step's time.
+fn replay_targets(
+    env: &mut Env,
+    seed: u64,
+    targets: &[Vec<f32>],
+    repeats: usize,
+) -> anyhow::Result<(usize, u64, Vec<u64>)> {
+    let mut steps = 0;
+    let mut busy_ns = 0;
+    let mut step_ns = Vec::with_capacity(repeats * targets.len());
+    for _ in 0..repeats {
+        env.reset(seed)?;
+        let cpu0 = thread_cpu_ns();
+        let wall0 = Instant::now();
+        for t in targets {
+            let t0 = Instant::now();
+            let step = env.step(t)?;
+            step_ns.push(t0.elapsed().as_nanos() as u64);
+            steps += 1;
+            if step.done {
+                break;
+            }
+        }
+        let wall_ns = wall0.elapsed().as_nanos() as u64;
+        busy_ns += match (cpu0, thread_cpu_ns()) {
+            (Some(a), Some(b)) => b.saturating_sub(a),
+            _ => wall_ns,
+        };
+    }
+    Ok((steps, busy_ns, step_ns))
+}
+
+/// The median of `values` (0 when empty).
+fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
     }
 }
 
@@ -515,24 +599,38 @@ fn check_mujoco(py: &Path) -> anyhow::Result<String> {
     Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
-/// Replays `targets` in MuJoCo through `bench/mujoco_sim.py`.
-fn run_mujoco(
-    args: &SimArgs,
-    spec: &TaskSpec,
-    env: &Env,
-    seed: u64,
-    targets: &[Vec<f32>],
-) -> anyhow::Result<MujocoStats> {
-    let dir = std::env::temp_dir().join(format!(
-        "dexbridge-bench-sim-{}-{}",
-        std::process::id(),
-        spec.kind.name()
-    ));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let result = (|| {
-        let urdf = dir.join("ur5_adapt_hand.urdf");
-        let script = dir.join("mujoco_sim.py");
-        let episode = dir.join("episode.json");
+/// The MuJoCo peer of one task: `bench/mujoco_sim.py`, the URDF and the
+/// episode to replay, written to a temporary directory that is removed
+/// when the peer is dropped.
+struct MujocoPeer {
+    dir: PathBuf,
+    python: PathBuf,
+}
+
+impl MujocoPeer {
+    /// Writes the script, the URDF and the episode (`env`'s scene after its
+    /// reset to `seed`, and `targets`).
+    fn new(
+        args: &SimArgs,
+        spec: &TaskSpec,
+        env: &Env,
+        seed: u64,
+        targets: &[Vec<f32>],
+    ) -> anyhow::Result<Self> {
+        let dir = std::env::temp_dir().join(format!(
+            "dexbridge-bench-sim-{}-{}",
+            std::process::id(),
+            spec.kind.name()
+        ));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        // From here on, dropping the peer removes the directory.
+        let peer = MujocoPeer {
+            dir,
+            python: python(args),
+        };
+        let urdf = peer.dir.join("ur5_adapt_hand.urdf");
+        let script = peer.dir.join("mujoco_sim.py");
+        let episode = peer.dir.join("episode.json");
         std::fs::write(&urdf, URDF).with_context(|| format!("writing {}", urdf.display()))?;
         std::fs::write(&script, MUJOCO_SCRIPT)
             .with_context(|| format!("writing {}", script.display()))?;
@@ -560,19 +658,29 @@ fn run_mujoco(
         };
         std::fs::write(&episode, serde_json::to_vec(&file)?)
             .with_context(|| format!("writing {}", episode.display()))?;
-        let py = python(args);
-        let out = Command::new(&py)
-            .arg(&script)
+        Ok(peer)
+    }
+
+    /// Replays the episode `repeats` times in MuJoCo, and times the solver
+    /// variants too when `variants` is set.
+    fn run(&self, repeats: usize, variants: bool) -> anyhow::Result<MujocoStats> {
+        let mut cmd = Command::new(&self.python);
+        cmd.arg(self.dir.join("mujoco_sim.py"))
             .arg("--urdf")
-            .arg(&urdf)
+            .arg(self.dir.join("ur5_adapt_hand.urdf"))
             .arg("--episode")
-            .arg(&episode)
+            .arg(self.dir.join("episode.json"))
             .arg("--repeats")
-            .arg(args.mujoco_repeats.to_string())
-            .output()
-            .with_context(|| {
-                format!("running {} (pass --python or --skip-mujoco)", py.display())
-            })?;
+            .arg(repeats.to_string());
+        if !variants {
+            cmd.arg("--no-variants");
+        }
+        let out = cmd.output().with_context(|| {
+            format!(
+                "running {} (pass --python or --skip-mujoco)",
+                self.python.display()
+            )
+        })?;
         if !out.status.success() {
             let err = String::from_utf8_lossy(&out.stderr);
             let last = err
@@ -583,14 +691,57 @@ fn run_mujoco(
             anyhow::bail!(
                 "the MuJoCo peer failed ({} with {}): {last}",
                 out.status,
-                py.display()
+                self.python.display()
             );
         }
         serde_json::from_slice::<MujocoStats>(&out.stdout)
             .context("reading the MuJoCo script's JSON output")
-    })();
-    let _ = std::fs::remove_dir_all(&dir);
-    result
+    }
+}
+
+impl Drop for MujocoPeer {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Our replays and MuJoCo's of the same episode, in `args.rounds` rounds of
+/// MuJoCo's replays then ours; `first` is MuJoCo's first round, already run.
+fn compare_replays(
+    args: &SimArgs,
+    peer: &MujocoPeer,
+    first: &MujocoStats,
+    env: &mut Env,
+    seed: u64,
+    targets: &[Vec<f32>],
+) -> anyhow::Result<ReplayComparison> {
+    let mut rounds = Vec::with_capacity(args.rounds);
+    let mut all_ns = Vec::new();
+    for r in 0..args.rounds {
+        let theirs = if r == 0 {
+            first.steps_per_cpu_s
+        } else {
+            peer.run(args.mujoco_repeats, false)?.steps_per_cpu_s
+        }
+        .context("the MuJoCo peer reported no CPU time")?;
+        let (steps, busy_ns, step_ns) = replay_targets(env, seed, targets, args.mujoco_repeats)?;
+        all_ns.extend(step_ns);
+        let ours = steps as f64 / (busy_ns as f64 / 1e9).max(1e-9);
+        rounds.push(ReplayRound {
+            ours_steps_per_cpu_s: ours,
+            mujoco_steps_per_cpu_s: theirs,
+            ratio: ours / theirs.max(1e-9),
+        });
+    }
+    let pick = |f: fn(&ReplayRound) -> f64| median(&rounds.iter().map(f).collect::<Vec<_>>());
+    Ok(ReplayComparison {
+        replays_per_round: args.mujoco_repeats,
+        ours_step_us: Micros::from_nanos(&mut all_ns),
+        ours_steps_per_cpu_s: pick(|r| r.ours_steps_per_cpu_s),
+        mujoco_steps_per_cpu_s: pick(|r| r.mujoco_steps_per_cpu_s),
+        ratio_cpu: pick(|r| r.ratio),
+        rounds,
+    })
 }
 
 fn cpu_model() -> String {
@@ -654,15 +805,23 @@ fn bench_task(
         success: first.success,
         max_cube_height: first.max_cube_height,
     };
-    let mujoco = if args.skip_mujoco {
-        None
+    let (mujoco, replay) = if args.skip_mujoco {
+        (None, None)
     } else {
         bar.set_message(format!("{kind}, MuJoCo"));
         let targets = first.targets.as_deref().unwrap_or(&[]);
         // The scene of that episode (cube placement) comes from its reset.
         env.reset(seed0)
             .with_context(|| format!("resetting {kind} for MuJoCo"))?;
-        Some(run_mujoco(args, &spec, &env, seed0, targets).with_context(|| format!("{kind}"))?)
+        let peer = MujocoPeer::new(args, &spec, &env, seed0, targets)
+            .with_context(|| format!("{kind}: writing the MuJoCo episode"))?;
+        let stats = peer
+            .run(args.mujoco_repeats, true)
+            .with_context(|| format!("{kind}"))?;
+        bar.set_message(format!("{kind}, replays against MuJoCo"));
+        let replay = compare_replays(args, &peer, &stats, &mut env, seed0, targets)
+            .with_context(|| format!("{kind}: replaying against MuJoCo"))?;
+        (Some(stats), Some(replay))
     };
     let sizes: &[usize] = if args.skip_vec_env {
         &[]
@@ -686,17 +845,13 @@ fn bench_task(
         .as_ref()
         .filter(|m| m.step_us.p50 > 0.0 && single_stats.step_us.p50 > 0.0)
         .map(|m| m.step_us.p50 / single_stats.step_us.p50);
-    let ratio_vs_mujoco_cpu = mujoco
-        .as_ref()
-        .and_then(|m| m.steps_per_cpu_s)
-        .zip(single_stats.steps_per_cpu_s)
-        .filter(|(m, _)| *m > 0.0)
-        .map(|(m, ours)| ours / m);
+    let ratio_vs_mujoco_cpu = replay.as_ref().map(|r| r.ratio_cpu);
     Ok(TaskReport {
         task: kind,
         single_thread: single_stats,
         all_threads: parallel_stats,
         mujoco,
+        replay,
         ratio_vs_mujoco,
         ratio_vs_mujoco_p50,
         ratio_vs_mujoco_cpu,
@@ -712,6 +867,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         args.mujoco_repeats > 0,
         "--mujoco-repeats must be at least 1"
     );
+    anyhow::ensure!(args.rounds > 0, "--rounds must be at least 1");
     anyhow::ensure!(
         args.vec_envs.iter().all(|&n| n > 0),
         "--vec-envs sizes must be at least 1"
@@ -844,20 +1000,16 @@ fn print_text(r: &Report) {
         }
         match (&t.mujoco, t.ratio_vs_mujoco) {
             (Some(m), Some(ratio)) => println!(
-                "  MuJoCo {}: {:.0} steps/s, {} per CPU-second (step mean {:.1} µs, p50 {:.1}, p99 {:.1}); \
-                 ours/MuJoCo = {:.3} by mean, {} by p50, {} per CPU-second; \
+                "  MuJoCo {}: {:.0} steps/s (step mean {:.1} µs, p50 {:.1}, p99 {:.1}); \
+                 ours/MuJoCo = {:.3} by mean, {} by p50; \
                  cube lifted in MuJoCo: {} (max {:.3} m){}",
                 m.mujoco_version,
                 m.steps_per_s,
-                m.steps_per_cpu_s.map(|v| format!("{v:.0}")).unwrap_or_else(|| "?".into()),
                 m.step_us.mean,
                 m.step_us.p50,
                 m.step_us.p99,
                 ratio,
                 t.ratio_vs_mujoco_p50
-                    .map(|v| format!("{v:.3}"))
-                    .unwrap_or_else(|| "?".into()),
-                t.ratio_vs_mujoco_cpu
                     .map(|v| format!("{v:.3}"))
                     .unwrap_or_else(|| "?".into()),
                 m.lifted,
@@ -867,6 +1019,24 @@ fn print_text(r: &Report) {
                     .unwrap_or_default()
             ),
             _ => println!("  MuJoCo: skipped"),
+        }
+        if let Some(p) = &t.replay {
+            println!(
+                "  the same episode replayed, {} rounds of {} replays each: ours {:.0} steps per \
+                 CPU-second (Env::step p50 {:.0} µs), MuJoCo {:.0}; ours/MuJoCo per CPU-second \
+                 = {:.3} (median of the rounds' {})",
+                p.rounds.len(),
+                p.replays_per_round,
+                p.ours_steps_per_cpu_s,
+                p.ours_step_us.p50,
+                p.mujoco_steps_per_cpu_s,
+                p.ratio_cpu,
+                p.rounds
+                    .iter()
+                    .map(|r| format!("{:.2}", r.ratio))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
         }
     }
     if let Some(g) = &r.goal {
