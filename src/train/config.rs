@@ -132,6 +132,19 @@ pub enum Residual {
     PrevAction,
 }
 
+/// Learning-rate schedule of PPO over its iterations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PpoLrSchedule {
+    /// KL-driven (RSL-RL's): divided by 1.5 when an update's KL exceeds
+    /// twice `desired_kl`, times 1.5 below half of it, within 1e-5..1e-2.
+    Adaptive,
+    /// `lr` throughout.
+    Fixed,
+    /// From `lr` at the first iteration down to `lr / iterations` at the last.
+    Linear,
+}
+
 /// Learning-rate schedule of BC over its epochs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -350,9 +363,8 @@ pub struct PpoConfig {
     pub entropy_coef: f64,
     /// Initial learning rate. Default 1e-4.
     pub lr: f64,
-    /// `adaptive` (KL-driven, the default), `fixed`, or `linear` (from `lr`
-    /// at the first iteration down to `lr / iterations` at the last).
-    pub schedule: String,
+    /// Learning-rate schedule. Default `adaptive`.
+    pub schedule: PpoLrSchedule,
     /// Target KL of the adaptive schedule. Default 0.01.
     pub desired_kl: f64,
     /// Learning epochs per iteration. Default 5.
@@ -479,7 +491,7 @@ impl Default for PpoConfig {
             value_coef: 1.0,
             entropy_coef: 0.006,
             lr: 1e-4,
-            schedule: "adaptive".into(),
+            schedule: PpoLrSchedule::Adaptive,
             desired_kl: 0.01,
             epochs: 5,
             mini_batches: 4,
@@ -563,9 +575,6 @@ impl PpoConfig {
         }
         if !(self.lr > 0.0 && self.init_std > 0.0 && self.clip > 0.0) {
             return bad("lr, init_std and clip must be positive");
-        }
-        if !["adaptive", "fixed", "linear"].contains(&self.schedule.as_str()) {
-            return bad("schedule must be \"adaptive\", \"fixed\" or \"linear\"");
         }
         if self.bc_coef < 0.0 || !(self.bc_coef_decay > 0.0 && self.bc_coef_decay <= 1.0) {
             return bad("bc_coef must be >= 0 and bc_coef_decay in (0, 1]");

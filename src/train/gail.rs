@@ -42,7 +42,7 @@ use serde::{Deserialize, Serialize};
 
 use super::action::ActionSpec;
 use super::checkpoint::{self, CheckpointMeta, TrainProgress, CODE_VERSION};
-use super::config::PpoConfig;
+use super::config::{PpoConfig, PpoLrSchedule};
 use super::demos::{DemoSet, DemoSource};
 use super::env::{RlEnv, StepBatch};
 use super::error::{io_err, Result, TrainError};
@@ -114,7 +114,7 @@ impl Default for GailConfig {
                 eval_episodes: 10,
                 init_std: 0.2,
                 entropy_coef: 0.0,
-                schedule: "fixed".into(),
+                schedule: PpoLrSchedule::Fixed,
                 lr: 3e-4,
                 ..PpoConfig::default()
             },

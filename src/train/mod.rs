@@ -51,8 +51,8 @@ pub mod run;
 
 pub use checkpoint::CODE_VERSION;
 pub use config::{
-    bc_obs_keys, default_obs_keys, BcConfig, BcLoss, LrSchedule, PpoConfig, Residual, BC_OBS_KEYS,
-    DEFAULT_OBS_KEYS,
+    bc_obs_keys, default_obs_keys, BcConfig, BcLoss, LrSchedule, PpoConfig, PpoLrSchedule,
+    Residual, BC_OBS_KEYS, DEFAULT_OBS_KEYS,
 };
 pub use error::{Result, TrainError};
 pub use nn::{device_from_name, Activation};

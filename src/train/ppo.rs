@@ -21,7 +21,7 @@ use serde::Serialize;
 use super::action::{ActionSpec, ActionTransform};
 use super::bc;
 use super::checkpoint::{self, CheckpointMeta, TrainProgress, CODE_VERSION};
-use super::config::{ActionCentre, PpoConfig};
+use super::config::{ActionCentre, PpoConfig, PpoLrSchedule};
 use super::demos::{DemoSet, DemoSource};
 use super::env::RlEnv;
 use super::error::{Result, TrainError};
@@ -309,7 +309,7 @@ impl PpoLearner {
                         - 0.5;
                 }
                 let kl = kl / idx.len() as f64;
-                if self.cfg.schedule == "adaptive" {
+                if self.cfg.schedule == PpoLrSchedule::Adaptive {
                     if kl > 2.0 * self.cfg.desired_kl {
                         self.opt.lr = (self.opt.lr / 1.5).max(1e-5);
                     } else if kl < self.cfg.desired_kl / 2.0 && kl > 0.0 {
@@ -555,7 +555,7 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
         self.rollout_s += ti.elapsed().as_secs_f64();
         let tu = std::time::Instant::now();
         let bc_coef = cfg.bc_coef * cfg.bc_coef_decay.powi(it as i32 - 1);
-        if cfg.schedule == "linear" {
+        if cfg.schedule == PpoLrSchedule::Linear {
             learner.opt.lr = cfg.lr * (1.0 - (it - 1) as f64 / cfg.iterations.max(1) as f64);
         }
         let st = learner.update(&r, bc_coef)?;

@@ -20,7 +20,9 @@ use dexbridge::train::log::read_csv;
 use dexbridge::train::model::{ActorCritic, Arch};
 use dexbridge::train::policy::Policy;
 use dexbridge::train::ppo::{train_ppo, PpoRun, PpoSummary};
-use dexbridge::train::{default_obs_keys, Activation, BcConfig, BcLoss, PpoConfig, TrainError};
+use dexbridge::train::{
+    default_obs_keys, Activation, BcConfig, BcLoss, PpoConfig, PpoLrSchedule, TrainError,
+};
 
 /// A small network on the thesis' observation and absolute targets at a
 /// constant rate, which these tests' loss thresholds were set for.
@@ -497,7 +499,7 @@ fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
     cfg.epochs = 1;
     cfg.mini_batches = 1;
     cfg.lr = 1e-12; // with a fixed schedule the actor barely moves from the warm start
-    cfg.schedule = "fixed".into();
+    cfg.schedule = PpoLrSchedule::Fixed;
     let out = dir.path().join("run");
     train_ppo(toy_run(cfg, &out, Some(toy_demos())), &mut |_, _| {}).unwrap();
     let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
@@ -605,7 +607,7 @@ fn warm_bc_ppo(ws: &Path, keys: &[String], lr: f64) -> PpoConfig {
         epochs: 1,
         mini_batches: 1,
         lr,
-        schedule: "fixed".into(),
+        schedule: PpoLrSchedule::Fixed,
         obs_keys: keys.to_vec(),
         warm_start: Some(ws.display().to_string()),
         bc_coef: 0.5,
@@ -726,7 +728,7 @@ fn the_linear_schedule_lowers_the_rate_every_iteration() {
         actor_hidden: vec![16],
         critic_hidden: vec![16],
         lr: 1e-3,
-        schedule: "linear".into(),
+        schedule: PpoLrSchedule::Linear,
         threads: 1,
         ..PpoConfig::default()
     };

@@ -22,7 +22,9 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use dexbridge::sim::{TaskKind, TaskSpec};
-use dexbridge::train::config::{cpu_obs_keys, load_config_over, task_obs_keys, ActionCentre};
+use dexbridge::train::config::{
+    cpu_obs_keys, load_config_over, task_obs_keys, ActionCentre, PpoLrSchedule,
+};
 use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::gail::GailConfig;
 use dexbridge::train::log::time_to_best;
@@ -152,7 +154,7 @@ impl Default for TableConfig {
             iterations: 60,
             eval_every: 5,
             lr: 3e-6,
-            schedule: "fixed".into(),
+            schedule: PpoLrSchedule::Fixed,
             bc_coef: 0.0,
             anchor_coef: 1.0,
             ..bc_ppo_thesis.clone()
@@ -204,7 +206,7 @@ impl Default for TableConfig {
         let franka_lift_bc_ppo_fixes = PpoConfig {
             iterations: 1000,
             lr: 1e-4,
-            schedule: "linear".into(),
+            schedule: PpoLrSchedule::Linear,
             action_centre: ActionCentre::Limits,
             ..franka_lift_bc_ppo.clone()
         };
