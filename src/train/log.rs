@@ -191,27 +191,17 @@ pub fn read_csv(path: &Path) -> Result<Vec<Column>> {
     Ok(cols)
 }
 
-/// When a run first reached its best evaluated success: `(best success,
-/// iteration, seconds since the run started)` from the `eval_success` and
-/// `seconds` columns of its log; `None` when it never evaluated.
-pub fn time_to_best(path: &Path) -> Result<Option<(f64, usize, f64)>> {
+/// The evaluated success and the seconds since the run started logged at
+/// `iteration` (the `eval_success` and `seconds` columns of its log);
+/// `None` when the log has no evaluation there.
+pub fn evaluation_at(path: &Path, iteration: usize) -> Result<Option<(f64, f64)>> {
     let cols = read_csv(path)?;
     let column = |name: &str| cols.iter().find(|(n, _)| n == name).map(|(_, p)| p);
     let (Some(success), Some(seconds)) = (column("eval_success"), column("seconds")) else {
         return Ok(None);
     };
-    let best = success
-        .iter()
-        .map(|p| p.1)
-        .fold(f64::NEG_INFINITY, f64::max);
-    let Some(&(iteration, _)) = success.iter().find(|p| p.1 >= best) else {
-        return Ok(None);
-    };
-    let at = seconds
-        .iter()
-        .find(|p| p.0 == iteration)
-        .map_or(0.0, |p| p.1);
-    Ok(Some((best, iteration as usize, at)))
+    let at = |points: &[(f64, f64)]| points.iter().find(|p| p.0 == iteration as f64).map(|p| p.1);
+    Ok(at(success).map(|rate| (rate, at(seconds).unwrap_or(0.0))))
 }
 
 fn register_font() -> bool {
@@ -350,7 +340,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn time_to_best_is_the_first_row_reaching_the_best_success() {
+    fn evaluation_at_reads_the_success_and_time_logged_at_an_iteration() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("log.csv");
         let mut log = CsvLog::open(&p, false).unwrap();
@@ -367,7 +357,13 @@ mod tests {
             .unwrap();
         }
         drop(log);
-        assert_eq!(time_to_best(&p).unwrap(), Some((0.9, 3, 4.0)));
+        // A later evaluation at the same success (the one a lower held-out
+        // loss made `best`) is read at its own iteration.
+        assert_eq!(evaluation_at(&p, 4).unwrap(), Some((0.9, 6.0)));
+        assert_eq!(evaluation_at(&p, 2).unwrap(), Some((0.5, 2.5)));
+        // No evaluation at that iteration, or no such iteration.
+        assert_eq!(evaluation_at(&p, 1).unwrap(), None);
+        assert_eq!(evaluation_at(&p, 9).unwrap(), None);
         let q = dir.path().join("none.csv");
         let mut log = CsvLog::open(&q, false).unwrap();
         log.write(&LogRow {
@@ -377,7 +373,7 @@ mod tests {
         })
         .unwrap();
         drop(log);
-        assert_eq!(time_to_best(&q).unwrap(), None);
+        assert_eq!(evaluation_at(&q, 1).unwrap(), None);
     }
 
     #[test]

@@ -27,9 +27,9 @@ use dexbridge::train::config::{
 };
 use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::gail::GailConfig;
-use dexbridge::train::log::time_to_best;
+use dexbridge::train::log::evaluation_at;
 use dexbridge::train::policy::Policy;
-use dexbridge::train::{BcConfig, BcLoss, PpoConfig, TrainError};
+use dexbridge::train::{checkpoint, BcConfig, BcLoss, PpoConfig, TrainError};
 use dexbridge_datasets::curation;
 use serde::{Deserialize, Serialize};
 
@@ -359,7 +359,8 @@ pub struct TableRow {
     pub demos: Option<usize>,
     /// Final evaluation of the run's best checkpoint.
     pub eval: EvalReport,
-    /// Iteration (BC: epoch) of the best of the trainer's evaluations.
+    /// Iteration (BC: epoch) of the checkpoint scored, the best of the
+    /// trainer's evaluations.
     pub best_iteration: Option<usize>,
     /// Seconds from the start of training to that evaluation.
     pub converge_s: Option<f64>,
@@ -810,8 +811,13 @@ fn train_and_score(
             out.display()
         );
     }
-    let best = time_to_best(&out.join("log.csv"))?;
     let checkpoint = scored_checkpoint(&out)?;
+    // The iteration the scored checkpoint was saved at, and when the log
+    // evaluated it: ties in success go to the lower held-out loss, so this
+    // need not be the first evaluation at the best success.
+    let (ck_dir, ck_name) = checkpoint::resolve(&checkpoint)?;
+    let best_iteration = checkpoint::load_meta(&ck_dir, &ck_name)?.progress.completed;
+    let best = evaluation_at(&out.join("log.csv"), best_iteration)?;
     let policy = Policy::load(&checkpoint)?;
     let eval = evaluate_policy(
         &policy,
@@ -827,8 +833,8 @@ fn train_and_score(
         method,
         demos,
         eval,
-        best_iteration: best.map(|b| b.1),
-        converge_s: best.map(|b| b.2),
+        best_iteration: best.map(|_| best_iteration),
+        converge_s: best.map(|b| b.1),
         total_s,
         checkpoint,
         stopped,
