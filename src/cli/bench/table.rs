@@ -29,7 +29,7 @@ use dexbridge::train::eval::{evaluate_policy, EvalOutput, EvalReport};
 use dexbridge::train::gail::GailConfig;
 use dexbridge::train::log::evaluation_at;
 use dexbridge::train::policy::Policy;
-use dexbridge::train::{checkpoint, BcConfig, BcLoss, PpoConfig, TrainError};
+use dexbridge::train::{BcConfig, BcLoss, PpoConfig, TrainError};
 use dexbridge_datasets::curation;
 use serde::{Deserialize, Serialize};
 
@@ -812,13 +812,12 @@ fn train_and_score(
         );
     }
     let checkpoint = scored_checkpoint(&out)?;
+    let policy = Policy::load(&checkpoint)?;
     // The iteration the scored checkpoint was saved at, and when the log
     // evaluated it: ties in success go to the lower held-out loss, so this
     // need not be the first evaluation at the best success.
-    let (ck_dir, ck_name) = checkpoint::resolve(&checkpoint)?;
-    let best_iteration = checkpoint::load_meta(&ck_dir, &ck_name)?.progress.completed;
+    let best_iteration = policy.meta.progress.completed;
     let best = evaluation_at(&out.join("log.csv"), best_iteration)?;
-    let policy = Policy::load(&checkpoint)?;
     let eval = evaluate_policy(
         &policy,
         &TaskSpec::new(task),
