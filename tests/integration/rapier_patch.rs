@@ -13,7 +13,7 @@ use rapier3d::dynamics::DenseLu;
 fn the_patched_lu_factorises_and_solves_as_nalgebra_does_to_the_bit() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let mut lu = DenseLu::new();
-    // Sizes up to 12 are solved with compile-time bounds, larger ones not.
+    // Sizes up to 12 run with compile-time bounds, larger ones not.
     for n in 1..=14 {
         for trial in 0..20 {
             // Random matrices need row swaps; every fourth one is the
