@@ -393,6 +393,10 @@ pub struct PpoConfig {
     pub eval_episodes: usize,
     /// BC weight lambda_BC (0 = plain PPO, the default).
     pub bc_coef: f64,
+    /// Loss of the BC term: `mle`, the negative log-likelihood of the demos'
+    /// actions (the thesis', the default), which also narrows the policy's
+    /// std; or `mse` of the mean action, which leaves the std to PPO.
+    pub bc_loss: BcLoss,
     /// Expert pairs per mini-batch update. Default 512.
     pub bc_batch_size: usize,
     /// Expert sampling schedule: if set, passes over the demos per iteration
@@ -507,6 +511,7 @@ impl Default for PpoConfig {
             bc_batch_size: 512,
             bc_passes_per_iteration: None,
             bc_coef_decay: 1.0,
+            bc_loss: BcLoss::Mle,
             warm_start: None,
             anchor_coef: 0.0,
             train_key: "train".into(),

@@ -339,12 +339,7 @@ impl PpoLearner {
                         .collect();
                     let (eo, ea) = bc::batch(d, &eidx, &self.norm, &dev)?;
                     let tape = actor.forward_tape(&eo)?;
-                    let bc = self
-                        .model
-                        .policy
-                        .log_prob(tape.output(), &ea)?
-                        .mean_all()?
-                        .neg()?;
+                    let bc = bc::bc_loss(&self.model.policy, self.cfg.bc_loss, tape.output(), &ea)?;
                     expert = Some(tape);
                     *st.bc.get_or_insert(0.0) += scalar(&bc)?;
                     loss = (loss + bc.affine(bc_coef, 0.0)?)?;

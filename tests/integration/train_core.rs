@@ -456,6 +456,45 @@ fn bc_ppo_with_zero_lambda_takes_the_same_step_as_ppo() {
 }
 
 #[test]
+fn bc_ppo_with_the_mse_loss_leaves_the_std_to_ppo() {
+    // One gradient step, unclipped, so the std's update is PPO's alone
+    // unless the BC term reaches it.
+    let mut cfg = toy_cfg();
+    cfg.iterations = 1;
+    cfg.epochs = 1;
+    cfg.mini_batches = 1;
+    cfg.max_grad_norm = 0.0;
+    cfg.bc_batch_size = 16;
+    let dirs: Vec<_> = (0..3).map(|_| tempfile::tempdir().unwrap()).collect();
+    train_ppo(toy_run(cfg.clone(), dirs[0].path(), None), &mut |_, _| {}).unwrap();
+    for (loss, dir) in [(BcLoss::Mse, &dirs[1]), (BcLoss::Mle, &dirs[2])] {
+        let mut c = cfg.clone();
+        c.bc_coef = 0.5;
+        c.bc_loss = loss;
+        train_ppo(toy_run(c, dir.path(), Some(toy_demos())), &mut |_, _| {}).unwrap();
+    }
+    let log_std = |dir: &Path| {
+        weights(dir)
+            .into_iter()
+            .find(|(name, _)| name == "actor.log_std")
+            .map(|(_, v)| v)
+            .unwrap()
+    };
+    let (ppo, mse, mle) = (
+        log_std(dirs[0].path()),
+        log_std(dirs[1].path()),
+        log_std(dirs[2].path()),
+    );
+    assert_eq!(ppo, mse, "the MSE term does not move the std");
+    assert_ne!(ppo, mle, "the MLE term does");
+    assert_ne!(
+        weights(dirs[0].path()),
+        weights(dirs[1].path()),
+        "the MSE term moves the mean"
+    );
+}
+
+#[test]
 fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
     let dir = tempfile::tempdir().unwrap();
     // A "BC checkpoint" for the toy problem: a 2-32-32-1 actor.
