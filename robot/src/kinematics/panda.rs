@@ -256,48 +256,7 @@ fn approach(
     let mut iterations = 0;
     while iterations < budget && !converged(&e, opts) {
         iterations += 1;
-        let j = jacobian(&q);
-        let mut free = [true; DOF];
-        let mut dq = SVector::<f64, DOF>::zeros();
-        // At most DOF passes: each one freezes at least one more joint.
-        for _ in 0..DOF {
-            let mut jf = j;
-            for (c, f) in free.iter().enumerate() {
-                if !f {
-                    jf.column_mut(c).fill(0.0);
-                }
-            }
-            let jjt = jf * jf.transpose() + Matrix6::identity() * (lambda * lambda);
-            // Positive definite for lambda > 0.
-            let Some(inv) = jjt.cholesky().map(|c| c.inverse()) else {
-                break;
-            };
-            let pinv = jf.transpose() * inv;
-            let centring = SVector::<f64, DOF>::from_fn(|i, _| {
-                if free[i] {
-                    gain * (opts.centre[i] - q[i])
-                } else {
-                    0.0
-                }
-            });
-            let null = SMatrix::<f64, DOF, DOF>::identity() - pinv * jf;
-            dq = pinv * e + null * centring;
-            let norm = dq.norm();
-            if norm > MAX_STEP {
-                dq *= MAX_STEP / norm;
-            }
-            let mut hit = false;
-            for i in 0..DOF {
-                let v = q[i] + dq[i];
-                if free[i] && (v < LIMITS[i].0 || v > LIMITS[i].1) {
-                    free[i] = false;
-                    hit = true;
-                }
-            }
-            if !hit {
-                break;
-            }
-        }
+        let dq = dls_step(&q, &e, lambda, gain, &opts.centre);
         let trial = clamp_to_limits(&std::array::from_fn(|i| q[i] + dq[i]));
         let e_trial = residual(target, &trial);
         if e_trial.norm() < e.norm() || e_trial.norm() < ACCEPT_BELOW {
@@ -309,6 +268,77 @@ fn approach(
         }
     }
     Local { q, e, iterations }
+}
+
+/// One damped-least-squares step of differential IK at `q`: the joint step
+/// `dq = J+ e + (I - J+ J) gain (centre - q)` toward the pose change `e`
+/// (position, then the rotation vector, panda_link0 axes), with damping
+/// `lambda`, at most 0.5 rad long (2-norm). A joint the step would take
+/// past its limit is frozen and the step recomputed without it.
+pub fn dls_step(
+    q: &[f64; DOF],
+    e: &Vector6<f64>,
+    lambda: f64,
+    gain: f64,
+    centre: &[f64; DOF],
+) -> SVector<f64, DOF> {
+    let j = jacobian(q);
+    let mut free = [true; DOF];
+    let mut dq = SVector::<f64, DOF>::zeros();
+    // At most DOF passes: each one freezes at least one more joint.
+    for _ in 0..DOF {
+        let mut jf = j;
+        for (c, f) in free.iter().enumerate() {
+            if !f {
+                jf.column_mut(c).fill(0.0);
+            }
+        }
+        let jjt = jf * jf.transpose() + Matrix6::identity() * (lambda * lambda);
+        // Positive definite for lambda > 0.
+        let Some(inv) = jjt.cholesky().map(|c| c.inverse()) else {
+            break;
+        };
+        let pinv = jf.transpose() * inv;
+        let centring = SVector::<f64, DOF>::from_fn(|i, _| {
+            if free[i] {
+                gain * (centre[i] - q[i])
+            } else {
+                0.0
+            }
+        });
+        let null = SMatrix::<f64, DOF, DOF>::identity() - pinv * jf;
+        dq = pinv * e + null * centring;
+        let norm = dq.norm();
+        if norm > MAX_STEP {
+            dq *= MAX_STEP / norm;
+        }
+        let mut hit = false;
+        for i in 0..DOF {
+            let v = q[i] + dq[i];
+            if free[i] && (v < LIMITS[i].0 || v > LIMITS[i].1) {
+                free[i] = false;
+                hit = true;
+            }
+        }
+        if !hit {
+            break;
+        }
+    }
+    dq
+}
+
+/// The joint positions after moving the flange by `twist` from `q`: its
+/// translation (m), then its rotation vector (rad), both in the flange's
+/// own axes, as one [`dls_step`] with damping `lambda` and null-space
+/// centring `gain` toward [`mid_range`], clamped into [`LIMITS`]. Exact to
+/// first order in the twist.
+pub fn twist_step(q: &[f64; DOF], twist: &Vector6<f64>, lambda: f64, gain: f64) -> [f64; DOF] {
+    let r = fk(q).rotation;
+    let v = r * twist.fixed_rows::<3>(0).into_owned();
+    let w = r * twist.fixed_rows::<3>(3).into_owned();
+    let e = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
+    let dq = dls_step(q, &e, lambda, gain, &mid_range());
+    clamp_to_limits(&std::array::from_fn(|i| q[i] + dq[i]))
 }
 
 /// Squared joint distance to the null-space centre.
@@ -442,6 +472,53 @@ mod tests {
         assert!((p - expect).norm() < 1e-12, "{p:?} vs {expect:?}");
         let down = t.rotation * Vector3::z();
         assert!((down + Vector3::z()).norm() < 1e-12, "{down:?}");
+    }
+
+    #[test]
+    fn a_twist_step_moves_the_flange_by_the_twist_in_its_own_axes() {
+        let configs = [
+            READY,
+            [0.3, -0.6, 0.4, -2.0, 0.7, 1.9, -0.5],
+            [-1.0, 0.4, -0.8, -1.2, -1.1, 2.6, 1.3],
+        ];
+        // 4 mm and 0.015 rad: the largest step of the policy's twist action.
+        let twist = Vector6::new(0.003, -0.002, 0.0015, 0.01, -0.008, 0.006);
+        let lin = twist.fixed_rows::<3>(0).into_owned();
+        let ang = twist.fixed_rows::<3>(3).into_owned();
+        for q in configs {
+            let before = fk(&q);
+            let want = before
+                * Isometry3::from_parts(
+                    Translation3::from(lin),
+                    UnitQuaternion::from_scaled_axis(ang),
+                );
+            for gain in [0.0, 0.01] {
+                let after = fk(&twist_step(&q, &twist, 1e-3, gain));
+                let (dp, dr) = super::super::pose_error(&after, &want);
+                // Second order in the twist: a few percent of it.
+                assert!(dp < 0.05 * lin.norm(), "{q:?} gain {gain}: {dp} m off");
+                assert!(dr < 0.05 * ang.norm(), "{q:?} gain {gain}: {dr} rad off");
+            }
+        }
+    }
+
+    #[test]
+    fn a_zero_twist_holds_the_flange_and_centres_the_joints() {
+        let q = READY;
+        assert_eq!(twist_step(&q, &Vector6::zeros(), 1e-3, 0.0), q);
+        let mid = mid_range();
+        let dist = |q: &[f64; DOF]| (0..DOF).map(|i| (q[i] - mid[i]).powi(2)).sum::<f64>();
+        let mut at = q;
+        for _ in 0..100 {
+            at = twist_step(&at, &Vector6::zeros(), 1e-3, 0.01);
+        }
+        let (dp, dr) = super::super::pose_error(&fk(&at), &fk(&q));
+        assert!(
+            dp < 1e-3 && dr < 5e-3,
+            "the flange drifted {dp} m, {dr} rad"
+        );
+        assert!(dist(&at) < dist(&q) - 1e-3, "{} -> {}", dist(&q), dist(&at));
+        assert!(within_limits(&at));
     }
 
     #[test]
