@@ -463,7 +463,9 @@ fn run_ppo_common(
     }
     let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, c.seed, cfg.threads)
         .context("starting the simulator")?
-        .centred(cfg.action_centre);
+        .centred(cfg.action_centre)
+        .with_arm(cfg.arm_action)
+        .context("choosing the arm's actions")?;
     let action = env.action_spec();
     let bar = super::progress_bar(cfg.iterations as u64, "iterations", c.json);
     let mut cb = bar_callback(&bar);

@@ -9,6 +9,7 @@ use std::path::Path;
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
+use super::arm_action::{ArmAction, TWIST_NAMES};
 use super::config::Residual;
 use super::error::{Result, TrainError};
 use super::model::{ActorCritic, Arch};
@@ -17,12 +18,17 @@ use super::nn::{Activation, ObsNorm};
 /// The action layout a policy's normalised outputs map onto.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActionSpec {
-    /// Joint names.
+    /// Action names: the joints', a twist's components first with
+    /// [`ArmAction::Twist`].
     pub names: Vec<String>,
-    /// Lower limits (rad), mapped from -1.
+    /// Lower limits (rad, m), mapped from -1.
     pub lower: Vec<f32>,
-    /// Upper limits (rad), mapped from +1.
+    /// Upper limits (rad, m), mapped from +1.
     pub upper: Vec<f32>,
+    /// What the arm's values command (joint targets in sidecars written
+    /// before there was a choice).
+    #[serde(default)]
+    pub arm: ArmAction,
 }
 
 impl ActionSpec {
@@ -32,7 +38,21 @@ impl ActionSpec {
             names: robot.action_joints().map(String::from).collect(),
             lower: limits.iter().map(|l| l[0]).collect(),
             upper: limits.iter().map(|l| l[1]).collect(),
+            arm: ArmAction::Joints,
         }
+    }
+
+    /// Normalised action values (clamped to [-1, 1]) to the environment's
+    /// joint targets, given its previous ones `prev` (which a twist moves
+    /// the arm from).
+    pub fn env_targets(&self, norm: &[f32], prev: &[f32]) -> Result<Vec<f32>> {
+        let raw = super::demos::denormalise_action(norm, &self.limits());
+        self.arm.env_targets(&raw, prev)
+    }
+
+    /// The number of joint targets these actions drive.
+    pub fn env_width(&self) -> usize {
+        self.arm.env_width(self.lower.len())
     }
 
     /// Checks a sidecar's `action`: as many names as lower and upper
@@ -281,6 +301,21 @@ impl ResidualBase {
             obs_index: self.obs_index.repeat(k),
             scale: self.scale.repeat(k),
             offset: self.offset.repeat(k),
+        }
+    }
+
+    /// The base with its first `drop` components removed and `n` leading
+    /// components that add nothing (the values of a twist, which steps from
+    /// no observed target).
+    pub fn pass_through_leading(&self, drop: usize, n: usize) -> ResidualBase {
+        let keep = drop.min(self.obs_index.len());
+        // Read a column the rest reads anyway, so folding adds no carriers.
+        let col = self.obs_index.get(keep).copied().unwrap_or(0);
+        let lead = |v: &[f32]| [vec![0.0; n], v[keep..].to_vec()].concat();
+        ResidualBase {
+            obs_index: [vec![col; n], self.obs_index[keep..].to_vec()].concat(),
+            scale: lead(&self.scale),
+            offset: lead(&self.offset),
         }
     }
 
@@ -538,28 +573,50 @@ impl ActionTransform {
 }
 
 /// The transform of [`super::config::ActionCentre::Previous`] on `task`:
-/// each action relative to the observed previous target (`prev_action`, a
-/// [`Residual::PrevAction`] base), one policy unit the largest step the
-/// velocity limit allows in a control period, for actions with joint
-/// `limits`.
+/// each joint action relative to the observed previous target
+/// (`prev_action`, a [`Residual::PrevAction`] base), one policy unit the
+/// largest step the velocity limit allows in a control period, for the
+/// policy's `action` layout. A twist ([`ArmAction::Twist`]) is not a
+/// target: its values pass through unchanged (zero holds the flange).
 pub fn previous_target_transform(
     task: crate::sim::TaskKind,
     obs_keys: &[String],
-    limits: &[[f32; 2]],
+    action: &ActionSpec,
 ) -> Result<ActionTransform> {
-    let base = ResidualBase::new(Residual::PrevAction, task.obs_keys(), obs_keys, limits).map_err(
-        |e| match e {
+    let limits = action.limits();
+    // The base reads every previous target; a twist's arm joints are dropped.
+    let (twist, skipped) = match action.arm {
+        ArmAction::Joints => (0, 0),
+        ArmAction::Twist => (TWIST_NAMES.len(), dexbridge_robot::kinematics::panda::DOF),
+    };
+    if limits.len() < twist {
+        return Err(TrainError::Dimension(format!(
+            "a twist of {twist} values in an action of {}",
+            limits.len()
+        )));
+    }
+    let mut targets = vec![[-1.0, 1.0]; skipped];
+    targets.extend_from_slice(&limits[twist..]);
+    let base = ResidualBase::new(Residual::PrevAction, task.obs_keys(), obs_keys, &targets)
+        .map_err(|e| match e {
             TrainError::Config(_) => TrainError::Config(
                 "action_centre = \"previous\" needs the observation key prev_action in obs_keys"
                     .into(),
             ),
             e => e,
-        },
-    )?;
+        })?
+        .map(|b| b.pass_through_leading(skipped, twist));
     let step = crate::sim::VELOCITY_LIMIT * crate::sim::CONTROL_DT;
     let std = limits
         .iter()
-        .map(|[lo, hi]| 2.0 * step / (hi - lo))
+        .enumerate()
+        .map(|(i, [lo, hi])| {
+            if i < twist {
+                1.0
+            } else {
+                2.0 * step / (hi - lo)
+            }
+        })
         .collect();
     Ok(ActionTransform {
         action_norm: Some(ActionNorm {
@@ -585,7 +642,8 @@ mod tests {
         let width: usize = task.obs_keys().iter().map(|(_, n)| n).sum();
         let mut limits = vec![[-2.5f32, 1.5]; 7];
         limits.push([0.0, 0.04]);
-        let t = previous_target_transform(task, &keys, &limits).unwrap();
+        let spec = ActionSpec::from_limits(task.robot(), &limits);
+        let t = previous_target_transform(task, &keys, &spec).unwrap();
         let at = width - 3 - 8; // prev_action sits before object_in_eef
         let prev = [0.3f32, -1.0, 0.0, -2.0, 0.5, 1.0, 0.7, 0.02];
         let mut obs = vec![0f32; width];
@@ -606,12 +664,56 @@ mod tests {
             }
         }
         // Without the previous action in the observation there is no base.
-        let e = previous_target_transform(task, &keys[..3], &limits).unwrap_err();
+        let e = previous_target_transform(task, &keys[..3], &spec).unwrap_err();
         assert!(
             e.to_string()
                 .contains("needs the observation key prev_action"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn after_a_twist_the_hand_steps_from_its_previous_target() {
+        let task = crate::sim::TaskKind::FrankaReachPose;
+        let keys: Vec<String> = task.obs_keys().iter().map(|(k, _)| k.to_string()).collect();
+        let width: usize = task.obs_keys().iter().map(|(_, n)| n).sum();
+        let robot = task.robot();
+        let names: Vec<String> = robot.action_joints().map(String::from).collect();
+        let joint_limits: Vec<[f32; 2]> = (0..names.len())
+            .map(|i| [-1.0 - 0.1 * i as f32, 1.5])
+            .collect();
+        let (names, limits) = ArmAction::Twist
+            .layout(&names, &joint_limits, robot.arm_dof())
+            .unwrap();
+        let spec = ActionSpec {
+            names,
+            lower: limits.iter().map(|l| l[0]).collect(),
+            upper: limits.iter().map(|l| l[1]).collect(),
+            arm: ArmAction::Twist,
+        };
+        let t = previous_target_transform(task, &keys, &spec).unwrap();
+        // prev_action (22 targets) sits before goal_in_eef (6) and tip_gap (3).
+        let at = width - 9 - 22;
+        let prev: Vec<f32> = (0..22).map(|i| 0.05 * i as f32 - 0.5).collect();
+        let mut obs = vec![0f32; width];
+        obs[at..at + 22].copy_from_slice(&prev);
+        let norm = ObsNorm::new(width, false);
+        let step = crate::sim::VELOCITY_LIMIT * crate::sim::CONTROL_DT;
+        for u in [1.0f32, -0.5, 0.0] {
+            let mut a = vec![u; 21];
+            t.to_env(&norm, &obs, &mut a);
+            // The twist passes through; each hand joint steps from its own target.
+            assert_eq!(a[..6], [u; 6]);
+            for j in 6..21 {
+                let [lo, hi] = limits[j];
+                let target = lo + (a[j] + 1.0) / 2.0 * (hi - lo);
+                let p = prev[j + 1];
+                assert!(
+                    (target - p - u * step).abs() < 1e-5,
+                    "{j}: {target} from {p}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::arm_action::ArmAction;
 use super::error::{io_err, Result, TrainError};
 use super::model::check_hidden;
 use super::nn::{Activation, STD_EPS};
@@ -421,6 +422,11 @@ pub struct PpoConfig {
     /// What a normalised action of zero commands. Default
     /// [`ActionCentre::Limits`].
     pub action_centre: ActionCentre,
+    /// What the arm's actions command: joint targets (the default) or the
+    /// flange's twist, through differential IK with null-space centring
+    /// (the Panda tasks; no demos or warm start, whose actions are joint
+    /// targets).
+    pub arm_action: ArmAction,
     /// Steps of each environment over which the dense reward's penalty
     /// weights rise, replacing the task's (the thesis' 10,000: with 4,096
     /// environments that is 41 M transitions of experience before the
@@ -516,6 +522,7 @@ impl Default for PpoConfig {
             anchor_coef: 0.0,
             train_key: "train".into(),
             action_centre: ActionCentre::Limits,
+            arm_action: ArmAction::Joints,
             penalty_ramp_steps: None,
         }
     }
@@ -593,6 +600,10 @@ impl PpoConfig {
             return bad(
                 "action_centre = \"home\" cannot take demos, whose actions span the joint limits (\"previous\" can)",
             );
+        }
+        if self.arm_action == ArmAction::Twist && (self.bc_coef > 0.0 || self.warm_start.is_some())
+        {
+            return bad("arm_action = \"twist\" takes no demos or warm start: their actions are joint targets");
         }
         if self.action_centre == ActionCentre::Previous && self.activation != Activation::Relu {
             return bad("action_centre = \"previous\" needs activation = \"relu\" (its checkpoints fold the step into a ReLU actor)");

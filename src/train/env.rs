@@ -8,8 +8,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::action::ActionSpec;
+use super::arm_action::ArmAction;
 use super::config::ActionCentre;
-use super::demos::denormalise_action;
 use super::error::Result;
 use crate::expert::episode_seed;
 use crate::sim::{Env, SimError, TaskSpec, VecEnv};
@@ -57,11 +57,15 @@ pub trait RlEnv {
 }
 
 /// The simulator as an [`RlEnv`]: observations are the flattened
-/// `obs_keys`, actions are mapped from [-1, 1] by the joint limits.
+/// `obs_keys`, actions are mapped from [-1, 1] by the joint limits (or the
+/// twist's ranges, [`SimVecEnv::with_arm`]).
 pub struct SimVecEnv {
     venv: VecEnv,
     obs_keys: Vec<String>,
+    /// The policy's action names and ranges, arm first.
+    names: Vec<String>,
     limits: Vec<[f32; 2]>,
+    arm: ArmAction,
     obs_dim: usize,
     seed: u64,
     episode_count: Vec<usize>,
@@ -84,9 +88,16 @@ impl SimVecEnv {
         let probe = venv.envs_mut()[0].reset(0)?;
         let obs_dim = probe.flat(obs_keys)?.len();
         Ok(SimVecEnv {
+            names: spec
+                .kind
+                .robot()
+                .action_joints()
+                .map(String::from)
+                .collect(),
             venv,
             obs_keys: obs_keys.to_vec(),
             limits,
+            arm: ArmAction::Joints,
             obs_dim,
             seed,
             episode_count: vec![0; n],
@@ -111,15 +122,32 @@ impl SimVecEnv {
         self
     }
 
+    /// The arm's actions command `arm` (after [`SimVecEnv::centred`], which
+    /// centres joint targets only); an error for a twist on the UR5.
+    pub fn with_arm(mut self, arm: ArmAction) -> Result<Self> {
+        let arm_dof = self.venv.envs()[0].robot().arm_dof();
+        let (names, limits) = arm.layout(&self.names, &self.limits, arm_dof)?;
+        self.names = names;
+        self.limits = limits;
+        self.arm = arm;
+        Ok(self)
+    }
+
     /// The ranges the normalised actions map to: the joint limits, or
-    /// wider ones centred on home (targets past a limit are clamped to it).
+    /// wider ones centred on home (targets past a limit are clamped to it),
+    /// and a twist's ranges in place of the arm's joints.
     pub fn limits(&self) -> &[[f32; 2]] {
         &self.limits
     }
 
-    /// The action joints' names and limits, as checkpoints record them.
+    /// The actions' names, ranges and arm command, as checkpoints record them.
     pub fn action_spec(&self) -> ActionSpec {
-        ActionSpec::from_limits(self.venv.envs()[0].robot(), &self.limits)
+        ActionSpec {
+            names: self.names.clone(),
+            lower: self.limits.iter().map(|l| l[0]).collect(),
+            upper: self.limits.iter().map(|l| l[1]).collect(),
+            arm: self.arm,
+        }
     }
 
     fn seed_of(&self, env: usize, episode: usize) -> u64 {
@@ -158,16 +186,20 @@ impl RlEnv for SimVecEnv {
     fn step(&mut self, actions: &[f32]) -> Result<StepBatch> {
         let ad = self.limits.len();
         let n = self.venv.len();
-        let raw: Vec<Vec<f32>> = actions
-            .chunks(ad)
-            .map(|a| denormalise_action(a, &self.limits))
-            .collect();
+        if actions.len() != n * ad {
+            return Err(super::error::TrainError::Dimension(format!(
+                "{} action values for {n} environments of {ad}",
+                actions.len()
+            )));
+        }
+        let action = self.action_spec();
         let next_seeds: Vec<u64> = (0..n)
             .map(|i| self.seed_of(i, self.episode_count[i] + 1))
             .collect();
         let keys = &self.obs_keys;
-        let out = self.venv.map(|i, env| -> Result<OneStep, SimError> {
-            let (reward, done, timeout, success, obs) = match env.step(&raw[i]) {
+        let out = self.venv.map(|i, env| -> Result<OneStep> {
+            let raw = action.env_targets(&actions[i * ad..(i + 1) * ad], env.target())?;
+            let (reward, done, timeout, success, obs) = match env.step(&raw) {
                 Ok(s) => (
                     s.reward,
                     s.done,
@@ -177,7 +209,7 @@ impl RlEnv for SimVecEnv {
                 ),
                 // A diverged episode ends as a failure.
                 Err(SimError::Diverged { .. }) => (0.0, true, false, false, None),
-                Err(e) => return Err(e),
+                Err(e) => return Err(e.into()),
             };
             let diverged = obs.is_none();
             let obs = if done {

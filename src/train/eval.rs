@@ -10,7 +10,6 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::action::ActionSpec;
-use super::demos::denormalise_action;
 use super::error::{Result, TrainError};
 use super::policy::Policy;
 use crate::expert::episode_seed;
@@ -191,13 +190,14 @@ pub fn evaluate(
         .map(|_| Env::new(spec.clone()))
         .collect::<Result<Vec<_>, _>>()?;
     let mut venv = VecEnv::new(envs, threads)?;
-    let limits = action.limits();
-    if limits.len() != venv.envs()[0].action_limits().len() {
+    let ad = action.lower.len();
+    let env_width = venv.envs()[0].action_limits().len();
+    if action.env_width() != env_width {
         return Err(TrainError::Dimension(format!(
             "the policy acts on {} joints, {} has {}",
-            limits.len(),
+            action.env_width(),
             spec.kind,
-            venv.envs()[0].action_limits().len()
+            env_width
         )));
     }
     let seeds: Vec<u64> = (0..episodes).map(|i| episode_seed(seed, i)).collect();
@@ -234,7 +234,6 @@ pub fn evaluate(
             rows.extend(obs[i].flat(obs_keys)?);
         }
         let a = act(&active, rows)?;
-        let ad = limits.len();
         if a.len() != active.len() * ad {
             return Err(TrainError::Dimension(format!(
                 "the policy gave {} action values for {} environments of {ad}",
@@ -244,7 +243,8 @@ pub fn evaluate(
         }
         let mut actions: Vec<Option<Vec<f32>>> = vec![None; episodes];
         for (k, &i) in active.iter().enumerate() {
-            actions[i] = Some(denormalise_action(&a[k * ad..(k + 1) * ad], &limits));
+            actions[i] =
+                Some(action.env_targets(&a[k * ad..(k + 1) * ad], venv.envs()[i].target())?);
         }
         let recording = recorder.is_some() || watch.is_some();
         let out = venv.map(|i, env| {

@@ -32,6 +32,7 @@
 //!   update throughput.
 
 pub mod action;
+pub mod arm_action;
 pub mod bc;
 pub mod bench;
 pub mod checkpoint;

@@ -33,8 +33,9 @@ impl Policy {
         Ok(Policy { meta, model })
     }
 
-    /// Checks that the policy fits a task's observation and action widths.
-    pub fn check_dims(&self, obs: &Observation, act_dim: usize) -> Result<()> {
+    /// Checks that the policy fits a task's observation width and its
+    /// `env_width` joint targets.
+    pub fn check_dims(&self, obs: &Observation, env_width: usize) -> Result<()> {
         let od = obs.flat(&self.meta.obs_keys)?.len();
         if od != self.meta.arch.obs_dim {
             return Err(TrainError::Dimension(format!(
@@ -44,9 +45,10 @@ impl Policy {
             )));
         }
         let chunk = self.meta.chunk;
-        if act_dim * chunk != self.meta.arch.act_dim {
+        let drives = self.meta.action.env_width();
+        if drives != env_width || self.meta.action.lower.len() * chunk != self.meta.arch.act_dim {
             return Err(TrainError::Dimension(format!(
-                "the checkpoint outputs {} action values in chunks of {chunk}, the task takes {act_dim} per step",
+                "the checkpoint outputs {} action values in chunks of {chunk} for {drives} joint targets, the task takes {env_width} per step",
                 self.meta.arch.act_dim
             )));
         }

@@ -659,8 +659,7 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
                 "action_centre = \"previous\" needs a simulated task".into(),
             ));
         };
-        learner.transform =
-            super::action::previous_target_transform(task, &cfg.obs_keys, &action.limits())?;
+        learner.transform = super::action::previous_target_transform(task, &cfg.obs_keys, &action)?;
     }
     let mut source = None;
     if let Some((set, src)) = demos {

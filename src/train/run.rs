@@ -450,6 +450,7 @@ mod tests {
                 names: vec!["j".into()],
                 lower: vec![-1.0],
                 upper: vec![1.0],
+                arm: Default::default(),
             },
             dataset: None,
             hyper_parameters: serde_json::Value::Null,

@@ -46,6 +46,7 @@ fn meta(arch: Arch, completed: usize) -> CheckpointMeta {
             names: vec!["a".into(), "b".into()],
             lower: vec![-1.0; 2],
             upper: vec![1.0; 2],
+            arm: Default::default(),
         },
         obs_norm,
         arch,

@@ -6,12 +6,64 @@
 
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
+use dexbridge::train::arm_action::{ArmAction, MAX_LINEAR_STEP};
 use dexbridge::train::config::task_obs_keys;
+use dexbridge::train::env::RlEnv;
 use dexbridge::train::env::SimVecEnv;
 use dexbridge::train::eval::{evaluate_policy, EvalOutput};
 use dexbridge::train::policy::Policy;
 use dexbridge::train::ppo::{train_ppo, PpoRun, PpoSummary};
 use dexbridge::train::PpoConfig;
+
+#[test]
+fn a_twist_action_moves_the_panda_flange_along_its_own_axes() {
+    let spec = TaskSpec::new(TaskKind::FrankaReachPose);
+    let keys = task_obs_keys(spec.kind);
+    let mut env = SimVecEnv::new(&spec, 1, &keys, 0, 1)
+        .unwrap()
+        .with_arm(ArmAction::Twist)
+        .unwrap();
+    assert_eq!(env.act_dim(), 21, "6 twist values and 15 hand targets");
+    assert_eq!(env.action_spec().names[0], "flange_x");
+    // eef_pose follows the arm's joints (7 + 7) and the hand's (15).
+    let pose = |obs: &[f32]| {
+        let p = &obs[29..36];
+        (
+            nalgebra::Vector3::new(p[0], p[1], p[2]),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                p[3], p[4], p[5], p[6],
+            )),
+        )
+    };
+    let (p0, r0) = pose(&env.reset().unwrap());
+    // Full +y and a zero rotation for 10 steps: 5 cm along the flange's y.
+    let mut a = vec![0.0f32; 21];
+    a[1] = 1.0;
+    let mut obs = Vec::new();
+    for _ in 0..10 {
+        obs = env.step(&a).unwrap().obs;
+    }
+    let (p1, r1) = pose(&obs);
+    let moved = r0.inverse() * (p1 - p0);
+    let want = 10.0 * MAX_LINEAR_STEP;
+    assert!(
+        (moved.y - want).abs() < 2e-3 && moved.x.abs() < 2e-3 && moved.z.abs() < 2e-3,
+        "the flange moved {moved:?} in its own axes"
+    );
+    assert!(
+        r0.angle_to(&r1) < 0.01,
+        "it turned {} rad",
+        r0.angle_to(&r1)
+    );
+    // The UR5's six joints take no twist.
+    let lift = TaskSpec::new(TaskKind::Lift);
+    let e = SimVecEnv::new(&lift, 1, &task_obs_keys(lift.kind), 0, 1)
+        .unwrap()
+        .with_arm(ArmAction::Twist)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("Panda"), "{e}");
+}
 
 #[test]
 fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
@@ -59,6 +111,55 @@ fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
         trained > untrained && trained >= 0.3,
         "success {untrained} -> {trained} (mean reward {first:.2} -> {last:.2})"
     );
+}
+
+#[test]
+fn a_twist_checkpoint_records_its_arm_action_and_evaluates_through_it() {
+    let mut spec = TaskSpec::new(TaskKind::FrankaReachPose);
+    spec.max_steps = 20;
+    let cfg = PpoConfig {
+        iterations: 2,
+        num_envs: 4,
+        steps_per_env: 8,
+        eval_every: 0,
+        save_every: 0,
+        obs_keys: task_obs_keys(spec.kind),
+        threads: 1,
+        arm_action: ArmAction::Twist,
+        ..PpoConfig::cpu()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 3, cfg.threads)
+        .unwrap()
+        .centred(cfg.action_centre)
+        .with_arm(cfg.arm_action)
+        .unwrap();
+    train_ppo(
+        PpoRun {
+            cfg,
+            action: env.action_spec(),
+            env,
+            spec: Some(spec.clone()),
+            demos: None,
+            out: dir.path().to_path_buf(),
+            seed: 3,
+            resume: false,
+            device: Device::Cpu,
+            stop: None,
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let sidecar = std::fs::read_to_string(dir.path().join("checkpoints/last.json")).unwrap();
+    assert!(sidecar.contains("\"arm\": \"twist\""), "{sidecar}");
+    let policy = Policy::load(&dir.path().join("checkpoints/last.json")).unwrap();
+    assert_eq!(policy.meta.action.names.len(), 21);
+    let rep = evaluate_policy(&policy, &spec, 2, 5, 1, EvalOutput::default()).unwrap();
+    assert_eq!(rep.episodes.len(), 2);
+    assert!(rep.episodes.iter().all(|e| e.steps == 20));
+    // Another task's observation and joint targets do not fit it.
+    let lift = TaskSpec::new(TaskKind::FrankaLift);
+    assert!(evaluate_policy(&policy, &lift, 1, 5, 1, EvalOutput::default()).is_err());
 }
 
 /// Trains `cfg` on `spec` (seed 3) into `out`; the last checkpoint's
