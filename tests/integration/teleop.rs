@@ -419,6 +419,55 @@ fn a_real_time_session_keeps_100_hz_and_reports_its_jitter() {
 }
 
 #[test]
+fn a_stalled_session_flags_each_late_step_as_an_overrun() {
+    let (_d, log) = tmp("stall.mcap");
+    let child = bin()
+        .args([
+            "teleop",
+            "--task",
+            "lift",
+            "--episodes",
+            "2",
+            "--no-view",
+            "--session",
+            &session("overrun"),
+            "--json",
+            "--mcap",
+        ])
+        .arg(&log)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    std::thread::sleep(Duration::from_millis(1500));
+    // SAFETY: stopping and continuing our own child process.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGSTOP);
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGCONT);
+    }
+    let o = child.wait_with_output().expect("wait");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Value = serde_json::from_slice(&o.stdout).expect("json");
+    let overruns = r["overruns"].as_u64().expect("overruns");
+    assert!(overruns >= 1, "a 200 ms stall overran no step: {r}");
+    // The log's steps carry the flag, one per overrun the report counts.
+    let bytes = std::fs::read(&log).expect("the log");
+    let mut flagged = 0;
+    for m in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
+        let m = m.expect("a message");
+        if m.channel.topic == dexbridge_bridge::channels::SIM_STATE_TOPIC {
+            let s: Value = serde_json::from_slice(&m.data).expect("JSON");
+            let flags = s["flags"].as_array().expect("flags");
+            flagged += u64::from(flags.iter().any(|f| f == "overrun"));
+        }
+    }
+    assert_eq!(flagged, overruns, "{r}");
+}
+
+#[test]
 fn ctrl_c_ends_the_session_cleanly_and_keeps_only_whole_episodes() {
     let (_d, out) = tmp("int.h5");
     let child = bin()

@@ -255,11 +255,13 @@ impl<'a> SimStage<'a> {
             if self.h.take_restart_request() {
                 return Ok(Flow::Restart);
             }
-            let start = self.start_step();
+            let (start, overran) = self.start_step();
             let action = self.safe_action(ep);
             let state = self.env.state();
             let done = match ep.step(&mut self.env, action) {
-                Ok((step, label)) => self.publish_step(ep, &step, label, &state, start)?,
+                Ok((step, label)) => {
+                    self.publish_step(ep, &step, label, &state, (start, overran))?
+                }
                 Err(SimError::Diverged { step, what }) => {
                     // The episode ends here as a failure; the session goes on.
                     tracing::warn!(
@@ -274,7 +276,7 @@ impl<'a> SimStage<'a> {
                     }
                     self.hardware_paused = true;
                     let msg = ep.divergence_message(step as u64, action, &state);
-                    self.steps.send(self.stamped(msg, now_ns()))?;
+                    self.steps.send(self.stamped(msg, now_ns(), overran))?;
                     self.clock.next_deadline();
                     self.report.episodes += 1;
                     true
@@ -358,18 +360,18 @@ impl<'a> SimStage<'a> {
     }
 
     /// Live, sleeps to the deadline and records the jitter; returns the
-    /// step's start (monotonic ns).
-    fn start_step(&mut self) -> u64 {
+    /// step's start (monotonic ns) and whether it overran (its step message
+    /// carries [`StepFlags::OVERRUN`]).
+    fn start_step(&mut self) -> (u64, bool) {
         if self.h.cfg.fast {
-            return now_ns();
+            return (now_ns(), false);
         }
         let start = self.clock.sleep_to_deadline();
         self.h.record("loop.jitter", self.clock.deadline, start);
         self.h.live().loop_jitter.push(self.clock.deadline, start);
-        if self.clock.overran(start) {
-            self.report.overruns += 1;
-        }
-        start
+        let overran = self.clock.overran(start);
+        self.report.overruns += u64::from(overran);
+        (start, overran)
     }
 
     /// The joint targets to apply now: the held command through the safety
@@ -387,11 +389,12 @@ impl<'a> SimStage<'a> {
     }
 
     /// Stamps a step message with its deadline, its application time
-    /// `applied_ns`, the session's times, the newest command and whether the
-    /// operator has paused the session.
-    fn stamped(&self, msg: StepMsg, applied_ns: u64) -> StepMsg {
+    /// `applied_ns`, the session's times, the newest command, whether the
+    /// operator has paused the session and whether the step `overran`.
+    fn stamped(&self, msg: StepMsg, applied_ns: u64, overran: bool) -> StepMsg {
         let mut flags = msg.flags();
         flags.set_if(StepFlags::PAUSED, self.h.paused());
+        flags.set_if(StepFlags::OVERRUN, overran);
         StepMsg {
             flags: flags.bits(),
             deadline_ns: self.clock.deadline,
@@ -403,7 +406,8 @@ impl<'a> SimStage<'a> {
         }
     }
 
-    /// Publishes a step the simulator took from `state`, with its clean
+    /// Publishes a step the simulator took from `state`, started at the
+    /// monotonic ns of `start` (and whether that overran), with its clean
     /// `label`; returns whether it ended the episode.
     fn publish_step(
         &mut self,
@@ -411,7 +415,7 @@ impl<'a> SimStage<'a> {
         step: &Step,
         label: Targets,
         state: &[f32],
-        start: u64,
+        (start, overran): (u64, bool),
     ) -> Result<bool> {
         let applied_ns = now_ns();
         self.clock.advance_sim_time();
@@ -420,7 +424,7 @@ impl<'a> SimStage<'a> {
         let flags = msg.flags();
         self.report.hold_steps += flags.contains(StepFlags::HOLD) as u64;
         self.report.recovering_steps += flags.contains(StepFlags::RECOVERING) as u64;
-        let sent = self.steps.send(self.stamped(msg, applied_ns))?;
+        let sent = self.steps.send(self.stamped(msg, applied_ns, overran))?;
         if let Some(hw) = self.hardware.as_mut() {
             match self.hardware_paused {
                 false => {
