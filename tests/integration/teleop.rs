@@ -418,39 +418,44 @@ fn a_real_time_session_keeps_100_hz_and_reports_its_jitter() {
     assert!(wall < steps * 0.01 + 5.0, "{steps} steps in {wall} s");
 }
 
-#[test]
-fn a_stalled_session_flags_each_late_step_as_an_overrun() {
-    let (_d, log) = tmp("stall.mcap");
-    let child = bin()
-        .args([
-            "teleop",
-            "--task",
-            "lift",
-            "--episodes",
-            "2",
-            "--no-view",
-            "--session",
-            &session("overrun"),
-            "--json",
-            "--mcap",
-        ])
-        .arg(&log)
+/// A live `teleop --json` lift session of `episodes` named `name`, with
+/// the `extra` arguments and then `path`, its output piped.
+fn live_lift(episodes: &str, name: &str, extra: &[&str], path: &Path) -> std::process::Child {
+    bin()
+        .args(["teleop", "--task", "lift", "--episodes", episodes])
+        .args(["--session", &session(name), "--json"])
+        .args(extra)
+        .arg(path)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("spawn");
-    std::thread::sleep(Duration::from_millis(1500));
-    // SAFETY: stopping and continuing our own child process.
+        .expect("spawn")
+}
+
+/// Sends `sig` to the child process.
+fn signal(child: &std::process::Child, sig: libc::c_int) {
+    // SAFETY: signalling our own child process.
     unsafe {
-        libc::kill(child.id() as i32, libc::SIGSTOP);
+        libc::kill(child.id() as i32, sig);
     }
-    std::thread::sleep(Duration::from_millis(200));
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGCONT);
-    }
+}
+
+/// The child's JSON report, once it exited successfully.
+fn finish(child: std::process::Child) -> Value {
     let o = child.wait_with_output().expect("wait");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: Value = serde_json::from_slice(&o.stdout).expect("json");
+    serde_json::from_slice(&o.stdout).expect("json")
+}
+
+#[test]
+fn a_stalled_session_flags_each_late_step_as_an_overrun() {
+    let (_d, log) = tmp("stall.mcap");
+    let child = live_lift("2", "overrun", &["--no-view", "--mcap"], &log);
+    std::thread::sleep(Duration::from_millis(1500));
+    signal(&child, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(200));
+    signal(&child, libc::SIGCONT);
+    let r = finish(child);
     let overruns = r["overruns"].as_u64().expect("overruns");
     assert!(overruns >= 1, "a 200 ms stall overran no step: {r}");
     // The log's steps carry the flag, one per overrun the report counts.
@@ -470,31 +475,10 @@ fn a_stalled_session_flags_each_late_step_as_an_overrun() {
 #[test]
 fn ctrl_c_ends_the_session_cleanly_and_keeps_only_whole_episodes() {
     let (_d, out) = tmp("int.h5");
-    let child = bin()
-        .args([
-            "teleop",
-            "--task",
-            "lift",
-            "--episodes",
-            "50",
-            "--session",
-            &session("int"),
-            "--json",
-            "--out",
-        ])
-        .arg(&out)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn");
+    let child = live_lift("50", "int", &["--out"], &out);
     std::thread::sleep(Duration::from_millis(6500));
-    // SAFETY: sending SIGINT to our own child process.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGINT);
-    }
-    let o = child.wait_with_output().expect("wait");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: Value = serde_json::from_slice(&o.stdout).expect("json");
+    signal(&child, libc::SIGINT);
+    let r = finish(child);
     assert_eq!(r["ended_early"], "interrupted");
     let n = r["episodes"].as_u64().expect("episodes");
     assert!(n >= 1, "{r}");

@@ -129,27 +129,7 @@ fn a_twist_checkpoint_records_its_arm_action_and_evaluates_through_it() {
         ..PpoConfig::cpu()
     };
     let dir = tempfile::tempdir().unwrap();
-    let env = SimVecEnv::new(&spec, cfg.num_envs, &cfg.obs_keys, 3, cfg.threads)
-        .unwrap()
-        .centred(cfg.action_centre)
-        .with_arm(cfg.arm_action)
-        .unwrap();
-    train_ppo(
-        PpoRun {
-            cfg,
-            action: env.action_spec(),
-            env,
-            spec: Some(spec.clone()),
-            demos: None,
-            out: dir.path().to_path_buf(),
-            seed: 3,
-            resume: false,
-            device: Device::Cpu,
-            stop: None,
-        },
-        &mut |_, _| {},
-    )
-    .unwrap();
+    run(&spec, cfg, dir.path());
     let sidecar = std::fs::read_to_string(dir.path().join("checkpoints/last.json")).unwrap();
     assert!(sidecar.contains("\"arm\": \"twist\""), "{sidecar}");
     let policy = Policy::load(&dir.path().join("checkpoints/last.json")).unwrap();
@@ -165,10 +145,18 @@ fn a_twist_checkpoint_records_its_arm_action_and_evaluates_through_it() {
 /// Trains `cfg` on `spec` (seed 3) into `out`; the last checkpoint's
 /// success and the run's summary.
 fn train(spec: &TaskSpec, cfg: PpoConfig, out: &std::path::Path) -> (f64, PpoSummary) {
+    let summary = run(spec, cfg, out);
+    (score(out, spec), summary)
+}
+
+/// Trains `cfg` on `spec` (seed 3) into `out`.
+fn run(spec: &TaskSpec, cfg: PpoConfig, out: &std::path::Path) -> PpoSummary {
     let env = SimVecEnv::new(spec, cfg.num_envs, &cfg.obs_keys, 3, cfg.threads)
         .unwrap()
-        .centred(cfg.action_centre);
-    let summary = train_ppo(
+        .centred(cfg.action_centre)
+        .with_arm(cfg.arm_action)
+        .unwrap();
+    train_ppo(
         PpoRun {
             cfg,
             action: env.action_spec(),
@@ -183,8 +171,7 @@ fn train(spec: &TaskSpec, cfg: PpoConfig, out: &std::path::Path) -> (f64, PpoSum
         },
         &mut |_, _| {},
     )
-    .unwrap();
-    (score(out, spec), summary)
+    .unwrap()
 }
 
 /// Success of the run's last checkpoint on 20 fresh episodes.
