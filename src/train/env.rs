@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::action::ActionSpec;
-use super::arm_action::ArmAction;
+use super::arm_action::{ArmAction, TWIST_NAMES};
 use super::config::ActionCentre;
 use super::error::Result;
 use crate::expert::episode_seed;
@@ -110,8 +110,19 @@ impl SimVecEnv {
     /// target within them).
     pub fn centred(mut self, centre: ActionCentre) -> Self {
         if centre == ActionCentre::Home {
-            let home = &self.venv.envs()[0].spec().home;
-            for (r, h) in self.limits.iter_mut().zip(home) {
+            let env = &self.venv.envs()[0];
+            // A twist's values replace the arm's joints: home has none for them.
+            let (skip_home, skip_limits) = match self.arm {
+                ArmAction::Joints => (0, 0),
+                ArmAction::Twist => (env.robot().arm_dof(), TWIST_NAMES.len()),
+            };
+            let home = &env.spec().home;
+            for (r, h) in self
+                .limits
+                .iter_mut()
+                .skip(skip_limits)
+                .zip(home.iter().skip(skip_home))
+            {
                 let [lo, hi] = *r;
                 let reach = (h - lo).max(hi - h);
                 if reach > 0.0 {
@@ -122,8 +133,8 @@ impl SimVecEnv {
         self
     }
 
-    /// The arm's actions command `arm` (after [`SimVecEnv::centred`], which
-    /// centres joint targets only); an error for a twist on the UR5.
+    /// The arm's actions command `arm`; an error for a twist on the UR5.
+    /// [`SimVecEnv::centred`] centres joint targets only, before or after.
     pub fn with_arm(mut self, arm: ArmAction) -> Result<Self> {
         let arm_dof = self.venv.envs()[0].robot().arm_dof();
         let (names, limits) = arm.layout(&self.names, &self.limits, arm_dof)?;

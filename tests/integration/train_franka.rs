@@ -7,7 +7,7 @@
 use candle_core::Device;
 use dexbridge::sim::{TaskKind, TaskSpec};
 use dexbridge::train::arm_action::{ArmAction, MAX_LINEAR_STEP};
-use dexbridge::train::config::task_obs_keys;
+use dexbridge::train::config::{task_obs_keys, ActionCentre};
 use dexbridge::train::env::RlEnv;
 use dexbridge::train::env::SimVecEnv;
 use dexbridge::train::eval::{evaluate_policy, EvalOutput};
@@ -55,6 +55,19 @@ fn a_twist_action_moves_the_panda_flange_along_its_own_axes() {
         "it turned {} rad",
         r0.angle_to(&r1)
     );
+    // Centring on home moves the hand's ranges only, before or after.
+    let venv = || SimVecEnv::new(&spec, 1, &keys, 0, 1).unwrap();
+    let before = venv()
+        .centred(ActionCentre::Home)
+        .with_arm(ArmAction::Twist)
+        .unwrap();
+    let after = venv()
+        .with_arm(ArmAction::Twist)
+        .unwrap()
+        .centred(ActionCentre::Home);
+    assert_eq!(before.limits(), after.limits());
+    assert_eq!(before.limits()[..6], env.limits()[..6]);
+    assert_ne!(before.limits()[6..], env.limits()[6..]);
     // The UR5's six joints take no twist.
     let lift = TaskSpec::new(TaskKind::Lift);
     let e = SimVecEnv::new(&lift, 1, &task_obs_keys(lift.kind), 0, 1)
