@@ -465,7 +465,9 @@ fn run_ppo_common(
         .context("starting the simulator")?
         .centred(cfg.action_centre)
         .with_arm(cfg.arm_action)
-        .context("choosing the arm's actions")?;
+        .context("choosing the arm's actions")?
+        .with_split_rewards(cfg.split_advantages)
+        .context("splitting the reward")?;
     let action = env.action_spec();
     let bar = super::progress_bar(cfg.iterations as u64, "iterations", c.json);
     let mut cb = bar_callback(&bar);

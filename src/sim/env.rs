@@ -18,8 +18,8 @@ use serde::Serialize;
 
 use super::robot::{insert_robot, RobotHandles, RobotModel};
 use super::task::{
-    reward, Measured, Progress, RewardInputs, RewardKind, SuccessTracker, TaskKind, TaskSpec,
-    BOX_SIDE, CONTROL_DT, CUBE_MASS, CUBE_SIDE,
+    reward, reward_split, Measured, Progress, RewardInputs, RewardKind, SuccessTracker, TaskKind,
+    TaskSpec, BOX_SIDE, CONTROL_DT, CUBE_MASS, CUBE_SIDE,
 };
 use super::SimError;
 
@@ -224,6 +224,9 @@ pub struct Step {
     pub obs: Observation,
     /// Reward of the step.
     pub reward: f32,
+    /// The reward as the arm's terms and the hand's, where its terms
+    /// separate so ([`reward_split`]).
+    pub reward_split: Option<[f32; 2]>,
     /// The episode is over (success, failure or time-out).
     pub done: bool,
     /// Details.
@@ -396,21 +399,21 @@ impl Env {
         };
         let progress = self.tracker.update(&self.spec, &measured);
         check_joint_speeds(self.robot(), &qd, self.steps, self.spec.max_joint_speed)?;
-        let r = reward(
-            self.spec.reward,
-            &RewardInputs {
-                grasp_point: self.grasp_point(),
-                cube,
-                goal: self.goal.0,
-                action: &applied,
-                prev_action: &prev,
-                joint_vel: &qd,
-                progress,
-                curriculum_step: self.curriculum_step,
-                penalty_ramp_steps: self.spec.penalty_ramp_steps,
-                measured,
-            },
-        );
+        let inputs = RewardInputs {
+            grasp_point: self.grasp_point(),
+            cube,
+            goal: self.goal.0,
+            action: &applied,
+            prev_action: &prev,
+            joint_vel: &qd,
+            arm_dof: self.robot().arm_dof(),
+            progress,
+            curriculum_step: self.curriculum_step,
+            penalty_ramp_steps: self.spec.penalty_ramp_steps,
+            measured,
+        };
+        let r = reward(self.spec.reward, &inputs);
+        let split = reward_split(self.spec.reward, &inputs);
         let timed_out = self.steps >= self.spec.max_steps && !progress.success;
         let failed = progress.fell;
         self.done = progress.success || timed_out || failed;
@@ -424,6 +427,7 @@ impl Env {
         Ok(Step {
             obs,
             reward: r,
+            reward_split: split,
             done: self.done,
             info: StepInfo {
                 progress,

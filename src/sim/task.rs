@@ -564,8 +564,10 @@ pub struct RewardInputs<'a> {
     pub action: &'a [f32],
     /// Previous action.
     pub prev_action: &'a [f32],
-    /// Joint velocities of the action joints.
+    /// Joint velocities of the action joints, arm first.
     pub joint_vel: &'a [f32],
+    /// How many of `joint_vel` are the arm's.
+    pub arm_dof: usize,
     /// Success tracking after the step.
     pub progress: Progress,
     /// Environment steps taken since the environment was made (curriculum clock).
@@ -594,6 +596,27 @@ fn default_penalty_ramp_steps() -> u64 {
 
 fn closeness(d: f32, sigma: f32) -> f32 {
     1.0 - (d / sigma).tanh()
+}
+
+/// The reward of one step, split into the terms the arm's joints answer
+/// to and those the hand's answer to, where its terms separate so
+/// ([`RewardKind::ReachPinch`]: the flange's pose errors and the arm's
+/// speeds; the tips' distance, the pinch and the hand's speeds); `None`
+/// for the others, whose terms all follow the cube. The parts sum to
+/// [`reward`] up to rounding ([`reward`] keeps the thesis' order of terms,
+/// so seeded runs without the split are unchanged).
+pub fn reward_split(kind: RewardKind, r: &RewardInputs<'_>) -> Option<[f32; 2]> {
+    if kind != RewardKind::ReachPinch {
+        return None;
+    }
+    let [pos, rot, pinch] = r.measured.reach;
+    let arm = r.arm_dof.min(r.joint_vel.len());
+    let speed = |v: &[f32]| 1e-3 * v.iter().map(|v| v * v).sum::<f32>();
+    let pinched = f32::from(u8::from(r.progress.pinched));
+    Some([
+        1.0 - pos - rot - speed(&r.joint_vel[..arm]),
+        -3.0 * pinch + 10.0 * pinched - speed(&r.joint_vel[arm..]),
+    ])
 }
 
 /// The reward of one step.
@@ -637,10 +660,11 @@ pub fn reward(kind: RewardKind, r: &RewardInputs<'_>) -> f32 {
                 closeness(r.measured.pose_error, 0.2)
             }
         }
+        // The thesis' termination penalty (-10) has nothing to punish
+        // here: actions are clamped to the joint limits and speeds
+        // saturate, so no episode leaves its bounds. [`reward_split`]'s
+        // parts sum to it up to rounding.
         RewardKind::ReachPinch => {
-            // The thesis' termination penalty (-10) has nothing to punish
-            // here: actions are clamped to the joint limits and speeds
-            // saturate, so no episode leaves its bounds.
             let [pos, rot, pinch] = r.measured.reach;
             let vel: f32 = r.joint_vel.iter().map(|v| v * v).sum();
             let pinched = f32::from(u8::from(r.progress.pinched));
@@ -692,6 +716,7 @@ mod tests {
             action: a,
             prev_action: b,
             joint_vel: &[0.0; 21],
+            arm_dof: 6,
             progress,
             curriculum_step: 0,
             penalty_ramp_steps: PENALTY_RAMP_STEPS,
@@ -936,6 +961,7 @@ mod tests {
                 action: &[],
                 prev_action: &[],
                 joint_vel,
+                arm_dof: 7,
                 progress,
                 curriculum_step: 0,
                 penalty_ramp_steps: PENALTY_RAMP_STEPS,
@@ -965,5 +991,46 @@ mod tests {
         // 0.001 * 2^2 off for a joint moving at 2 rad/s.
         let r3 = input(m, Progress::default(), &VEL);
         assert!((r - r3 - 0.004).abs() < 1e-6, "{r3}");
+    }
+
+    #[test]
+    fn reach_pinch_reward_splits_into_the_arm_terms_and_the_hand_terms() {
+        // An arm joint (index 3) at 2 rad/s and a hand joint (index 10) at 1 rad/s.
+        let mut vel = [0.0f32; 22];
+        vel[3] = 2.0;
+        vel[10] = 1.0;
+        let r = RewardInputs {
+            grasp_point: Vector::ZERO,
+            cube: Vector::ZERO,
+            goal: Vector::ZERO,
+            action: &[],
+            prev_action: &[],
+            joint_vel: &vel,
+            arm_dof: 7,
+            progress: Progress {
+                pinched: true,
+                ..Progress::default()
+            },
+            curriculum_step: 0,
+            penalty_ramp_steps: PENALTY_RAMP_STEPS,
+            measured: Measured {
+                reach: [0.2, 0.3, 0.004],
+                ..Measured::default()
+            },
+        };
+        let Some([arm, hand]) = reward_split(RewardKind::ReachPinch, &r) else {
+            panic!("the reach reward splits");
+        };
+        // Arm: 1 - 0.2 - 0.3 - 0.001 * 4; hand: -3 * 0.004 + 10 - 0.001 * 1.
+        assert!((arm - 0.496).abs() < 1e-6, "{arm}");
+        assert!((hand - 9.987).abs() < 1e-5, "{hand}");
+        assert!((arm + hand - reward(RewardKind::ReachPinch, &r)).abs() < 1e-6);
+        for kind in [
+            RewardKind::Dense,
+            RewardKind::Sparse,
+            RewardKind::PoseCloseness,
+        ] {
+            assert!(reward_split(kind, &r).is_none(), "{kind:?}");
+        }
     }
 }

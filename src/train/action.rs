@@ -744,6 +744,7 @@ mod tests {
                 critic_hidden: vec![],
                 activation: Activation::Relu,
                 init_std: 0.5,
+                value_heads: 1,
             };
             let m = ActorCritic::new(&arch, 5, &Device::Cpu).unwrap();
             let folded = fold_residual(&m, &base, &norm, false).unwrap();

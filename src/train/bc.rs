@@ -435,6 +435,7 @@ pub fn train_bc(run: BcRun, progress: Progress<'_>) -> Result<BcSummary> {
         critic_hidden: vec![],
         activation: cfg.activation,
         init_std: 1.0,
+        value_heads: 1,
     };
     // The checkpoints' shapes: the residual's carrier units are folded in.
     let saved_arch = match &base {

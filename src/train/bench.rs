@@ -167,6 +167,7 @@ pub fn candle_bc_throughput(
         critic_hidden: vec![],
         activation: Activation::Relu,
         init_std: 1.0,
+        value_heads: 1,
     };
     let model = ActorCritic::new(&arch, 0, &dev)?;
     let mut opt = AdamW::new(model.store.vars(), 1e-4, 1e-4)?;

@@ -58,6 +58,10 @@ pub struct TrainProgress {
     pub success: Option<f64>,
     /// Current lambda_BC (BC-PPO).
     pub bc_coef: Option<f64>,
+    /// PPO with `split_advantages`: the running statistics of each reward
+    /// group's discounted return, whose deviation scales that group's rewards.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub return_norm: Option<super::nn::ObsNorm>,
 }
 
 /// The JSON sidecar of a checkpoint.
@@ -132,6 +136,10 @@ impl CheckpointMeta {
             ));
         }
         self.obs_norm.check(self.arch.obs_dim)?;
+        if let Some(n) = &self.progress.return_norm {
+            n.check(self.arch.value_heads)
+                .map_err(|e| format!("progress.return_norm: {e}"))?;
+        }
         if let Some(an) = &self.action_norm {
             an.check(self.arch.act_dim)?;
         }

@@ -427,6 +427,15 @@ pub struct PpoConfig {
     /// (the Panda tasks; no demos or warm start, whose actions are joint
     /// targets).
     pub arm_action: ArmAction,
+    /// One value head, one GAE and one normalised advantage per reward
+    /// group, each group's clipped surrogate over its own action
+    /// dimensions, and each group's rewards divided by the running
+    /// deviation of its discounted return: the reach-pinch reward's arm
+    /// terms steer the arm's actions and its hand terms the hand's, so
+    /// neither part's noise swamps the other's signal, and the pinch's
+    /// returns do not swamp the critic. Default off (one value, one
+    /// advantage; needs a reward that splits and no chunked warm start).
+    pub split_advantages: bool,
     /// Steps of each environment over which the dense reward's penalty
     /// weights rise, replacing the task's (the thesis' 10,000: with 4,096
     /// environments that is 41 M transitions of experience before the
@@ -523,6 +532,7 @@ impl Default for PpoConfig {
             train_key: "train".into(),
             action_centre: ActionCentre::Limits,
             arm_action: ArmAction::Joints,
+            split_advantages: false,
             penalty_ramp_steps: None,
         }
     }

@@ -4,6 +4,8 @@
 //! [`crate::sim::VecEnv`]) and by a tiny toy problem ([`ToyEnv`]) that
 //! lets tests check learning in milliseconds.
 
+use std::ops::Range;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -12,7 +14,7 @@ use super::arm_action::{ArmAction, TWIST_NAMES};
 use super::config::ActionCentre;
 use super::error::Result;
 use crate::expert::episode_seed;
-use crate::sim::{Env, SimError, TaskSpec, VecEnv};
+use crate::sim::{Env, RewardKind, SimError, TaskSpec, VecEnv};
 
 /// What one step of all environments returned.
 #[derive(Debug, Clone, Default)]
@@ -21,6 +23,10 @@ pub struct StepBatch {
     pub obs: Vec<f32>,
     /// Rewards.
     pub rewards: Vec<f32>,
+    /// With more than one reward group ([`RlEnv::reward_groups`]), each
+    /// environment's reward per group, row-major (they sum to `rewards`);
+    /// empty with one.
+    pub group_rewards: Vec<f32>,
     /// Episode ended (success, failure or time-out).
     pub dones: Vec<bool>,
     /// Episode ended by running out of time (bootstrapped, not terminal).
@@ -35,6 +41,7 @@ pub struct StepBatch {
 struct OneStep {
     obs: Vec<f32>,
     reward: f32,
+    split: [f32; 2],
     done: bool,
     timeout: bool,
     success: bool,
@@ -54,6 +61,18 @@ pub trait RlEnv {
     /// Steps every environment with normalised actions (row-major; values
     /// outside [-1, 1] are clamped by the environment).
     fn step(&mut self, actions: &[f32]) -> Result<StepBatch>;
+    /// The reward's groups as the action dimensions each answers to: one
+    /// group of every dimension, or where the reward comes split
+    /// ([`StepBatch::group_rewards`]) a group whose part only its own
+    /// dimensions move.
+    fn reward_groups(&self) -> Vec<Range<usize>> {
+        one_group(self.act_dim())
+    }
+}
+
+/// One reward group over all `act_dim` action dimensions.
+pub fn one_group(act_dim: usize) -> Vec<Range<usize>> {
+    std::iter::once(0..act_dim).collect()
 }
 
 /// The simulator as an [`RlEnv`]: observations are the flattened
@@ -66,6 +85,8 @@ pub struct SimVecEnv {
     names: Vec<String>,
     limits: Vec<[f32; 2]>,
     arm: ArmAction,
+    /// The reward comes as the arm's part and the hand's ([`SimVecEnv::with_split_rewards`]).
+    split: bool,
     obs_dim: usize,
     seed: u64,
     episode_count: Vec<usize>,
@@ -98,6 +119,7 @@ impl SimVecEnv {
             obs_keys: obs_keys.to_vec(),
             limits,
             arm: ArmAction::Joints,
+            split: false,
             obs_dim,
             seed,
             episode_count: vec![0; n],
@@ -144,6 +166,22 @@ impl SimVecEnv {
         Ok(self)
     }
 
+    /// With `split`, the rewards come as the arm's terms and the hand's
+    /// ([`crate::sim::task::reward_split`]), two groups over the arm's
+    /// action dimensions and the hand's; an error for a reward that does
+    /// not split so.
+    pub fn with_split_rewards(mut self, split: bool) -> Result<Self> {
+        let reward = self.venv.envs()[0].spec().reward;
+        if split && reward != RewardKind::ReachPinch {
+            return Err(super::error::TrainError::Config(format!(
+                "split_advantages: the {reward:?} reward does not split into the arm's terms and \
+                 the hand's (only the reach-pinch reward does)"
+            )));
+        }
+        self.split = split;
+        Ok(self)
+    }
+
     /// The ranges the normalised actions map to: the joint limits, or
     /// wider ones centred on home (targets past a limit are clamped to it),
     /// and a twist's ranges in place of the arm's joints.
@@ -179,6 +217,18 @@ impl RlEnv for SimVecEnv {
         self.limits.len()
     }
 
+    fn reward_groups(&self) -> Vec<Range<usize>> {
+        let ad = self.limits.len();
+        if !self.split {
+            return one_group(ad);
+        }
+        let arm = match self.arm {
+            ArmAction::Joints => self.venv.envs()[0].robot().arm_dof(),
+            ArmAction::Twist => TWIST_NAMES.len(),
+        };
+        vec![0..arm, arm..ad]
+    }
+
     fn reset(&mut self) -> Result<Vec<f32>> {
         let seeds: Vec<u64> = (0..self.venv.len())
             .map(|i| self.seed_of(i, self.episode_count[i]))
@@ -210,16 +260,17 @@ impl RlEnv for SimVecEnv {
         let keys = &self.obs_keys;
         let out = self.venv.map(|i, env| -> Result<OneStep> {
             let raw = action.env_targets(&actions[i * ad..(i + 1) * ad], env.target())?;
-            let (reward, done, timeout, success, obs) = match env.step(&raw) {
+            let (reward, split, done, timeout, success, obs) = match env.step(&raw) {
                 Ok(s) => (
                     s.reward,
+                    s.reward_split.unwrap_or([s.reward, 0.0]),
                     s.done,
                     s.info.timed_out,
                     s.info.progress.success,
                     Some(s.obs),
                 ),
                 // A diverged episode ends as a failure.
-                Err(SimError::Diverged { .. }) => (0.0, true, false, false, None),
+                Err(SimError::Diverged { .. }) => (0.0, [0.0; 2], true, false, false, None),
                 Err(e) => return Err(e.into()),
             };
             let diverged = obs.is_none();
@@ -231,6 +282,7 @@ impl RlEnv for SimVecEnv {
             Ok(OneStep {
                 obs: obs.flat(keys)?,
                 reward,
+                split,
                 done,
                 timeout,
                 success,
@@ -242,6 +294,9 @@ impl RlEnv for SimVecEnv {
             let o = o?;
             b.obs.extend(o.obs);
             b.rewards.push(o.reward);
+            if self.split {
+                b.group_rewards.extend(o.split);
+            }
             b.dones.push(o.done);
             b.timeouts.push(o.timeout);
             b.successes.push(o.success);

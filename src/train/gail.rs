@@ -44,13 +44,13 @@ use super::action::ActionSpec;
 use super::checkpoint::{self, CheckpointMeta, TrainProgress, CODE_VERSION};
 use super::config::{PpoConfig, PpoLrSchedule};
 use super::demos::{DemoSet, DemoSource};
-use super::env::{RlEnv, StepBatch};
+use super::env::{one_group, RlEnv, StepBatch};
 use super::error::{io_err, Result, TrainError};
 use super::log::{LogRow, Progress};
 use super::model::{check_hidden, ActorCritic, Arch};
 use super::nn::{self, Activation, Mlp, ObsNorm, ParamStore};
 use super::optim::AdamW;
-use super::ppo::{gae, PpoLearner, Rollout};
+use super::ppo::{gae, normalise_advantages, PpoLearner, Rollout};
 use super::run::{self, Evaluation, RunSettings, StopFlag, Trainer};
 use crate::sim::{TaskKind, TaskSpec};
 
@@ -674,6 +674,7 @@ impl<E: RlEnv> Trainer for GailTrainer<E> {
             &cfg,
             arch.obs_dim,
             arch.act_dim,
+            one_group(arch.act_dim),
             self.seed.wrapping_add(start * 7919),
             &dev,
         )?;
@@ -792,14 +793,7 @@ impl<E: RlEnv> Trainer for GailTrainer<E> {
         }
         r.rewards = rewards;
         let (ret, adv) = gae(&r.rewards, &r.values, &r.dones, &last_v, cfg.gamma, cfg.lam);
-        let m = adv.iter().map(|&a| f64::from(a)).sum::<f64>() / adv.len() as f64;
-        let var = adv.iter().map(|&a| (f64::from(a) - m).powi(2)).sum::<f64>()
-            / (adv.len().max(2) - 1) as f64;
-        let sd = var.sqrt() + 1e-8;
-        r.advantages = adv
-            .iter()
-            .map(|&a| ((f64::from(a) - m) / sd) as f32)
-            .collect();
+        r.advantages = normalise_advantages(&adv, 1);
         r.returns = ret;
         let st = self.learner.update(&r, 0.0)?;
         let n_steps = (nenv * cfg.steps_per_env) as u64;
@@ -914,7 +908,7 @@ pub fn train_gail<E: RlEnv>(run: GailRun<E>, progress: Progress<'_>) -> Result<G
     }
     let ad = columns.cols.len();
     let g = &cfg.generator;
-    let mut learner = PpoLearner::new(g, od, ad, seed, &device)?;
+    let mut learner = PpoLearner::new(g, od, ad, one_group(ad), seed, &device)?;
     // The running statistics start from the demos', so the expert's states
     // lie inside the range both networks see (fitted to the first rollouts
     // alone, they would clip the expert's far-off states together).
@@ -1146,6 +1140,7 @@ mod tests {
             critic_hidden: vec![4],
             activation: Activation::Elu,
             init_std: 0.5,
+            value_heads: 1,
         };
         let model = ActorCritic::new(&arch, 1, &dev).unwrap();
         let cols = ActionColumns {

@@ -35,7 +35,18 @@ pub struct Arch {
     pub activation: Activation,
     /// Initial action standard deviation.
     pub init_std: f64,
+    /// The critic's outputs: one value per reward group (PPO's
+    /// `split_advantages`), 1 otherwise.
+    #[serde(default = "one_head")]
+    pub value_heads: usize,
 }
+
+fn one_head() -> usize {
+    1
+}
+
+/// Most value heads a critic may have.
+pub const MAX_VALUE_HEADS: usize = 16;
 
 impl Arch {
     /// Checks every field against the bounds above, before anything is
@@ -55,6 +66,12 @@ impl Arch {
             ("critic_hidden", &self.critic_hidden),
         ] {
             check_hidden(&format!("arch.{field}"), hidden)?;
+        }
+        if !(1..=MAX_VALUE_HEADS).contains(&self.value_heads) {
+            return Err(format!(
+                "arch.value_heads is {} (must be 1 to {MAX_VALUE_HEADS})",
+                self.value_heads
+            ));
         }
         if !(self.init_std.is_finite() && self.init_std > 0.0) {
             return Err(format!(
@@ -88,7 +105,7 @@ impl Arch {
         mlp("actor", &self.actor_hidden, self.act_dim);
         let critic = !self.critic_hidden.is_empty();
         if critic {
-            mlp("critic", &self.critic_hidden, 1);
+            mlp("critic", &self.critic_hidden, self.value_heads);
         }
         // The log std follows the actor's layers (created with the policy).
         let at = 2 * (self.actor_hidden.len() + 1);
@@ -163,7 +180,7 @@ impl ActorCritic {
                 "critic",
                 arch.obs_dim,
                 &arch.critic_hidden,
-                1,
+                arch.value_heads,
                 arch.activation,
                 &mut rng,
                 device,
@@ -201,13 +218,14 @@ impl ActorCritic {
         Ok(())
     }
 
-    /// Values of a batch of normalised observations, shape `(batch,)`.
+    /// Values of a batch of normalised observations, shape `(batch,
+    /// value_heads)`.
     pub fn value(&self, obs: &Tensor) -> Result<Tensor> {
         let c = self
             .critic
             .as_ref()
             .ok_or_else(|| TrainError::Config("this model has no critic".into()))?;
-        Ok(c.forward(obs)?.squeeze(1)?)
+        c.forward(obs)
     }
 }
 
@@ -217,7 +235,7 @@ mod tests {
 
     #[test]
     fn the_arch_lists_the_tensors_the_model_creates_and_checks_its_bounds() {
-        for critic_hidden in [vec![], vec![5, 6]] {
+        for (critic_hidden, value_heads) in [(vec![], 1), (vec![5, 6], 1), (vec![5], 2)] {
             let arch = Arch {
                 obs_dim: 3,
                 act_dim: 2,
@@ -225,6 +243,7 @@ mod tests {
                 critic_hidden,
                 activation: Activation::Elu,
                 init_std: 0.5,
+                value_heads,
             };
             let m = ActorCritic::new(&arch, 1, &Device::Cpu).unwrap();
             let made: Vec<(String, Vec<usize>)> = m
@@ -243,6 +262,7 @@ mod tests {
             critic_hidden: vec![],
             activation: Activation::Relu,
             init_std: 0.5,
+            value_heads: 1,
         };
         let bad = [
             (
@@ -265,6 +285,13 @@ mod tests {
                     ..ok.clone()
                 },
                 "arch.actor_hidden[1]",
+            ),
+            (
+                Arch {
+                    value_heads: 0,
+                    ..ok.clone()
+                },
+                "arch.value_heads",
             ),
             (
                 Arch {
@@ -320,6 +347,7 @@ mod tests {
             critic_hidden: vec![],
             activation: Activation::Relu,
             init_std: 0.5,
+            value_heads: 1,
         };
         let a = ActorCritic::new(&arch, 1, &Device::Cpu).unwrap();
         let b = ActorCritic::new(&arch, 2, &Device::Cpu).unwrap();

@@ -8,6 +8,7 @@
 //! it from there with [`Mlp::backward`].
 
 use std::collections::HashMap;
+use std::ops::Range;
 use std::path::Path;
 
 use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
@@ -329,14 +330,34 @@ impl GaussianPolicy {
     /// Log-probability of `actions` `(batch, act)` under the means `mu`:
     /// `sum_i -(a_i - mu_i)^2 / (2 sigma_i^2) - log sigma_i - ln(2 pi)/2`, shape `(batch,)`.
     pub fn log_prob(&self, mu: &Tensor, actions: &Tensor) -> Result<Tensor> {
+        Ok(self.log_prob_per_dim(mu, actions)?.sum(1)?)
+    }
+
+    /// Log-densities of `actions` over each group of action dimensions,
+    /// shape `(batch, groups)`: the policy's dimensions are independent, so
+    /// each group's is the sum over its own.
+    pub fn log_prob_groups(
+        &self,
+        mu: &Tensor,
+        actions: &Tensor,
+        groups: &[Range<usize>],
+    ) -> Result<Tensor> {
+        let per_dim = self.log_prob_per_dim(mu, actions)?;
+        let parts = groups
+            .iter()
+            .map(|g| per_dim.narrow(1, g.start, g.len())?.sum_keepdim(1))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&parts, 1)?)
+    }
+
+    fn log_prob_per_dim(&self, mu: &Tensor, actions: &Tensor) -> Result<Tensor> {
         let ls = self.log_std.as_tensor();
         let inv_var = ls.affine(-2.0, 0.0)?.exp()?; // 1 / sigma^2
         let sq = (actions - mu)?
             .sqr()?
             .broadcast_mul(&inv_var)?
             .affine(-0.5, 0.0)?;
-        let per_dim = sq.broadcast_sub(&ls.affine(1.0, HALF_LN_2PI)?)?;
-        Ok(per_dim.sum(1)?)
+        Ok(sq.broadcast_sub(&ls.affine(1.0, HALF_LN_2PI)?)?)
     }
 
     /// KL(N(`other_mu`, exp(`other_log_std`)^2) || this policy at `mu`),
@@ -650,6 +671,51 @@ mod tests {
         let h = f64::from(pol.entropy().unwrap().to_scalar::<f32>().unwrap());
         let eh = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln() + s.ln());
         assert!((h - eh).abs() < 1e-5);
+    }
+
+    #[test]
+    #[allow(clippy::single_range_in_vec_init)] // a one-range group is the point
+    fn group_log_probs_are_the_sums_over_their_dimensions() {
+        let dev = Device::Cpu;
+        let mut store = ParamStore::new();
+        let pol = GaussianPolicy::new(
+            &mut store,
+            2,
+            &[4],
+            3,
+            Activation::Relu,
+            0.7,
+            &mut rng(2),
+            &dev,
+        )
+        .unwrap();
+        let mu = Tensor::from_vec(vec![0.1f32, -0.2, 0.3, 0.0, 0.5, -0.4], (2, 3), &dev).unwrap();
+        let a = Tensor::from_vec(vec![0.4f32, -0.2, -0.7, 1.0, 0.2, 0.1], (2, 3), &dev).unwrap();
+        let g: Vec<Vec<f32>> = pol
+            .log_prob_groups(&mu, &a, &[0..1, 1..3])
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        let whole: Vec<f32> = pol.log_prob(&mu, &a).unwrap().to_vec1().unwrap();
+        let first: Vec<f32> = pol
+            .log_prob_groups(&mu, &a, &[0..1])
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let s: f64 = 0.7;
+        let closed = |x: f64, m: f64| {
+            -(x - m).powi(2) / (2.0 * s * s) - s.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+        };
+        for (row, (x, m)) in [(0.4, 0.1), (1.0, 0.0)].into_iter().enumerate() {
+            assert!((f64::from(g[row][0]) - closed(x, m)).abs() < 1e-5, "{g:?}");
+            assert!((g[row][0] - first[row]).abs() < 1e-6);
+            assert!(
+                (g[row][0] + g[row][1] - whole[row]).abs() < 1e-5,
+                "{g:?} vs {whole:?}"
+            );
+        }
     }
 
     #[test]

@@ -10,6 +10,7 @@
 //! checkpoint. [`PpoTrainer`] is one iteration at a time; [`super::run`]
 //! drives it.
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -23,7 +24,7 @@ use super::bc;
 use super::checkpoint::{self, CheckpointMeta, TrainProgress, CODE_VERSION};
 use super::config::{ActionCentre, PpoConfig, PpoLrSchedule};
 use super::demos::{DemoSet, DemoSource};
-use super::env::RlEnv;
+use super::env::{one_group, RlEnv};
 use super::error::{Result, TrainError};
 use super::log::{LogRow, Progress};
 use super::model::{ActorCritic, Arch};
@@ -68,26 +69,76 @@ pub fn gae(
     (ret, adv)
 }
 
-/// One iteration's transitions, step-major.
+/// One step's rewards of every (environment, group), `[e * groups + g]`,
+/// each divided by the running deviation of its group's discounted return
+/// (`norm`, updated with this step's): groups whose rewards differ in scale
+/// by orders of magnitude give their value heads targets of one scale, and
+/// no head's errors dominate the critic's gradient. `returns` carries each
+/// pair's discounted return, restarted where its episode ended.
+fn scaled_rewards(
+    norm: &mut ObsNorm,
+    returns: &mut [f64],
+    rewards: &[f32],
+    dones: &[bool],
+    gamma: f32,
+) -> Vec<f32> {
+    let gs = norm.dim().max(1);
+    let mut rows = Vec::with_capacity(rewards.len());
+    for (k, (ret, &r)) in returns.iter_mut().zip(rewards).enumerate() {
+        *ret = *ret * f64::from(gamma) + f64::from(r);
+        rows.push(*ret as f32);
+        if dones.get(k / gs).copied().unwrap_or(false) {
+            *ret = 0.0;
+        }
+    }
+    norm.update(&rows);
+    rewards
+        .iter()
+        .enumerate()
+        .map(|(k, &r)| (f64::from(r) / (norm.var[k % gs].sqrt() + 1e-8)) as f32)
+        .collect()
+}
+
+/// Advantages stored `[k * groups + g]`, each group standardised over the
+/// batch on its own (zero mean, unit sample deviation).
+pub fn normalise_advantages(adv: &[f32], groups: usize) -> Vec<f32> {
+    let g = groups.max(1);
+    let rows = adv.len() / g;
+    let mut out = vec![0f32; adv.len()];
+    for c in 0..g {
+        let col = || adv.iter().skip(c).step_by(g).map(|&a| f64::from(a));
+        let m = col().sum::<f64>() / rows.max(1) as f64;
+        let var = col().map(|a| (a - m).powi(2)).sum::<f64>() / (rows.max(2) - 1) as f64;
+        let sd = var.sqrt() + 1e-8;
+        for (o, a) in out.iter_mut().skip(c).step_by(g).zip(col()) {
+            *o = ((a - m) / sd) as f32;
+        }
+    }
+    out
+}
+
+/// One iteration's transitions, step-major. The per-group fields (`logp`
+/// to `advantages`) hold one value per reward group of each transition,
+/// `[(t * n_envs + e) * groups + g]`.
 #[derive(Debug, Default, Clone)]
 pub struct Rollout {
     /// Normalised observations.
     pub obs: Vec<f32>,
     /// Sampled (unclamped) normalised actions.
     pub actions: Vec<f32>,
-    /// Log-probabilities under the acting policy.
+    /// Log-probabilities under the acting policy, per group.
     pub logp: Vec<f32>,
     /// Means of the acting policy.
     pub mu: Vec<f32>,
-    /// Values of the acting critic.
+    /// Values of the acting critic, per group.
     pub values: Vec<f32>,
-    /// Rewards (with time-out bootstrapping).
+    /// Rewards (with time-out bootstrapping), per group.
     pub rewards: Vec<f32>,
-    /// Episode ended after the step.
+    /// Episode ended after the step (repeated per group).
     pub dones: Vec<bool>,
-    /// Returns from GAE.
+    /// Returns from GAE, per group.
     pub returns: Vec<f32>,
-    /// Normalised advantages.
+    /// Normalised advantages, per group.
     pub advantages: Vec<f32>,
     /// Standard deviations of the acting policy.
     pub sigma: Vec<f32>,
@@ -137,6 +188,9 @@ pub struct PpoLearner {
     pub transform: ActionTransform,
     /// The warm start's policy, frozen, for the KL anchor (`anchor_coef`).
     pub anchor: Option<GaussianPolicy>,
+    /// The reward groups' action dimensions ([`RlEnv::reward_groups`]),
+    /// one value head and one surrogate each.
+    groups: Vec<Range<usize>>,
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
@@ -144,15 +198,28 @@ fn scalar(t: &Tensor) -> Result<f64> {
 }
 
 impl PpoLearner {
-    /// A fresh learner for `obs_dim -> act_dim`.
+    /// A fresh learner for `obs_dim -> act_dim` whose reward comes in
+    /// `groups`, consecutive ranges that cover the action dimensions (one
+    /// group: `[0..act_dim]`).
     pub fn new(
         cfg: &PpoConfig,
         obs_dim: usize,
         act_dim: usize,
+        groups: Vec<Range<usize>>,
         seed: u64,
         device: &Device,
     ) -> Result<Self> {
         cfg.validate()?;
+        let covers = !groups.is_empty()
+            && groups.iter().all(|g| !g.is_empty())
+            && groups.first().is_some_and(|g| g.start == 0)
+            && groups.last().is_some_and(|g| g.end == act_dim)
+            && groups.windows(2).all(|w| w[0].end == w[1].start);
+        if !covers {
+            return Err(TrainError::Dimension(format!(
+                "reward groups {groups:?} do not cover the {act_dim} action dimensions in order"
+            )));
+        }
         let arch = Arch {
             obs_dim,
             act_dim,
@@ -160,6 +227,7 @@ impl PpoLearner {
             critic_hidden: cfg.critic_hidden.clone(),
             activation: cfg.activation,
             init_std: cfg.init_std,
+            value_heads: groups.len(),
         };
         let model = ActorCritic::new(&arch, seed, device)?;
         let opt = AdamW::new(model.store.vars(), cfg.lr, cfg.weight_decay)?;
@@ -174,12 +242,18 @@ impl PpoLearner {
             update_norm: true,
             transform: ActionTransform::default(),
             anchor: None,
+            groups,
         })
     }
 
+    /// Reward groups, each with its value head and advantage.
+    pub fn groups(&self) -> usize {
+        self.groups.len()
+    }
+
     /// Samples actions for raw observations (updating the normaliser);
-    /// returns the normalised observations, actions, log-probabilities,
-    /// means and values.
+    /// returns the normalised observations, actions, log-probabilities
+    /// (per group), means and values (per group).
     #[allow(clippy::type_complexity)]
     pub fn act(
         &mut self,
@@ -204,8 +278,12 @@ impl PpoLearner {
             .map(|(i, (m, e))| m + sigma[i % ad] * e)
             .collect();
         let at = nn::matrix(a.clone(), ad, &dev)?;
-        let logp: Vec<f32> = self.model.policy.log_prob(&mu_t, &at)?.to_vec1()?;
-        let v: Vec<f32> = self.model.value(&x)?.to_vec1()?;
+        let logp = self
+            .model
+            .policy
+            .log_prob_groups(&mu_t, &at, &self.groups)?;
+        let logp: Vec<f32> = logp.flatten_all()?.to_vec1()?;
+        let v: Vec<f32> = self.model.value(&x)?.flatten_all()?.to_vec1()?;
         Ok((o, a, logp, mu, v))
     }
 
@@ -220,12 +298,12 @@ impl PpoLearner {
         bc::env_actions(&self.model, &self.norm, &self.transform, rows)
     }
 
-    /// Values of raw observations (normaliser not updated).
+    /// Values of raw observations, per group (normaliser not updated).
     pub fn values(&self, raw: &[f32]) -> Result<Vec<f32>> {
         let mut o = raw.to_vec();
         self.norm.apply(&mut o);
         let x = nn::matrix(o, self.model.arch.obs_dim, &self.model.device)?;
-        Ok(self.model.value(&x)?.to_vec1()?)
+        Ok(self.model.value(&x)?.flatten_all()?.to_vec1()?)
     }
 
     /// Expert pairs per update under the sampling schedule.
@@ -244,7 +322,8 @@ impl PpoLearner {
     pub fn update(&mut self, r: &Rollout, bc_coef: f64) -> Result<UpdateStats> {
         let od = self.model.arch.obs_dim;
         let ad = self.model.arch.act_dim;
-        let n = r.values.len();
+        let gs = self.groups.len();
+        let n = r.obs.len() / od.max(1);
         let mb = n / self.cfg.mini_batches;
         if mb == 0 {
             return Err(TrainError::Config("mini-batches are empty".into()));
@@ -276,10 +355,10 @@ impl PpoLearner {
                 };
                 let obs = nn::matrix(pick(&r.obs, od), od, &dev)?;
                 let act = nn::matrix(pick(&r.actions, ad), ad, &dev)?;
-                let old_logp = Tensor::from_vec(pick(&r.logp, 1), idx.len(), &dev)?;
-                let adv = Tensor::from_vec(pick(&r.advantages, 1), idx.len(), &dev)?;
-                let ret = Tensor::from_vec(pick(&r.returns, 1), idx.len(), &dev)?;
-                let old_v = Tensor::from_vec(pick(&r.values, 1), idx.len(), &dev)?;
+                let old_logp = nn::matrix(pick(&r.logp, gs), gs, &dev)?;
+                let adv = nn::matrix(pick(&r.advantages, gs), gs, &dev)?;
+                let ret = nn::matrix(pick(&r.returns, gs), gs, &dev)?;
+                let old_v = nn::matrix(pick(&r.values, gs), gs, &dev)?;
                 let old_mu = pick(&r.mu, ad);
                 let old_sigma = pick(&r.sigma, ad);
 
@@ -294,8 +373,8 @@ impl PpoLearner {
                 let actor_tape = actor.forward_tape(&obs)?;
                 let critic_tape = critic.forward_tape(&obs)?;
                 let mu = actor_tape.output();
-                let logp = self.model.policy.log_prob(mu, &act)?;
-                let value = critic_tape.output().squeeze(1)?;
+                let logp = self.model.policy.log_prob_groups(mu, &act, &self.groups)?;
+                let value = critic_tape.output();
                 let entropy = self.model.policy.entropy()?;
 
                 // KL(old || new) of diagonal Gaussians, averaged over the mini-batch.
@@ -317,18 +396,20 @@ impl PpoLearner {
                     }
                 }
 
+                // Each group's clipped surrogate on its own dimensions'
+                // ratio, and each head's value loss, summed over groups.
                 let ratio = (logp - old_logp)?.exp()?;
                 let s1 = (&ratio * &adv)?.neg()?;
                 let s2 = (ratio.clamp(1.0 - clip, 1.0 + clip)? * &adv)?.neg()?;
-                let surrogate = s1.maximum(&s2)?.mean_all()?;
-                let vl = (&value - &ret)?.sqr()?;
-                let value_loss = if self.cfg.clipped_value_loss {
-                    let vc = (&old_v + (&value - &old_v)?.clamp(-clip, clip)?)?;
-                    let vcl = (vc - &ret)?.sqr()?;
-                    vl.maximum(&vcl)?.mean_all()?
+                let surrogate = s1.maximum(&s2)?.sum(1)?.mean_all()?;
+                let vl = (value - &ret)?.sqr()?;
+                let vl = if self.cfg.clipped_value_loss {
+                    let vc = (&old_v + (value - &old_v)?.clamp(-clip, clip)?)?;
+                    vl.maximum(&(vc - &ret)?.sqr()?)?
                 } else {
-                    vl.mean_all()?
+                    vl
                 };
+                let value_loss = vl.sum(1)?.mean_all()?;
                 let mut loss = ((&surrogate + value_loss.affine(self.cfg.value_coef, 0.0)?)?
                     - entropy.affine(self.cfg.entropy_coef, 0.0)?)?;
                 let mut expert = None;
@@ -444,6 +525,10 @@ pub struct PpoTrainer<E: RlEnv> {
     obs: Option<Vec<f32>>,
     /// Return of each environment's running episode.
     ep_ret: Vec<f64>,
+    /// With reward groups: the running statistics of each group's
+    /// discounted return, and each (environment, group)'s return so far.
+    return_norm: Option<ObsNorm>,
+    disc_return: Vec<f64>,
     /// The temporal ensemble the environments execute.
     ensemble: ChunkEnsemble,
     env_steps: u64,
@@ -477,6 +562,10 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
             &device,
         )?;
         l.norm = meta.obs_norm.clone();
+        // The sidecar's check held its statistics to the critic's heads.
+        if let (Some(own), Some(saved)) = (self.return_norm.as_mut(), &meta.progress.return_norm) {
+            *own = saved.clone();
+        }
         let start = meta.progress.completed;
         self.env_steps = meta.progress.env_steps;
         // Fresh random streams for the continued run.
@@ -503,28 +592,50 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
         let mut r = Rollout::default();
         let mut finished: Vec<f64> = vec![];
         let mut succ = 0usize;
+        // The environments' own rewards (before scaling and bootstrapping).
+        let mut reward_sum = 0f64;
         let learner = &mut self.learner;
         let ep_ret = &mut self.ep_ret;
         let sigma = learner.model.policy.std()?;
+        let gs = learner.groups();
         for _ in 0..cfg.steps_per_env {
             let (o, a, lp, mu, v) = learner.act(&obs)?;
             let mut env_a = a.clone();
             learner.transform.to_env(&learner.norm, &obs, &mut env_a);
             let b = self.env.step(&self.ensemble.step(&all_envs, &env_a)?)?;
-            for e in 0..nenv {
-                let mut rew = b.rewards[e];
-                ep_ret[e] += f64::from(rew);
-                if b.timeouts[e] {
-                    rew += gamma * v[e];
+            let parts = if gs == 1 {
+                &b.rewards
+            } else {
+                &b.group_rewards
+            };
+            if parts.len() != nenv * gs {
+                return Err(TrainError::Dimension(format!(
+                    "{} rewards for {nenv} environments of {gs} reward groups",
+                    parts.len()
+                )));
+            }
+            let scale = self
+                .return_norm
+                .as_mut()
+                .map(|n| scaled_rewards(n, &mut self.disc_return, parts, &b.dones, gamma));
+            for (e, ret) in ep_ret.iter_mut().enumerate().take(nenv) {
+                *ret += f64::from(b.rewards[e]);
+                reward_sum += f64::from(b.rewards[e]);
+                for g in 0..gs {
+                    let k = e * gs + g;
+                    let mut rew = scale.as_ref().map_or(parts[k], |s| s[k]);
+                    if b.timeouts[e] {
+                        rew += gamma * v[k];
+                    }
+                    r.rewards.push(rew);
+                    r.dones.push(b.dones[e]);
                 }
-                r.rewards.push(rew);
-                r.dones.push(b.dones[e]);
                 if b.dones[e] {
                     self.ensemble.reset(e);
                     self.diverged_episodes += u64::from(b.diverged[e]);
-                    finished.push(ep_ret[e]);
+                    finished.push(*ret);
                     succ += usize::from(b.successes[e]);
-                    ep_ret[e] = 0.0;
+                    *ret = 0.0;
                 }
                 r.sigma.extend_from_slice(&sigma);
             }
@@ -537,15 +648,9 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
         }
         let last_v = learner.values(&obs)?;
         self.obs = Some(obs);
+        // Each (environment, group) pair is its own GAE sequence.
         let (ret, adv) = gae(&r.rewards, &r.values, &r.dones, &last_v, cfg.gamma, cfg.lam);
-        let m = adv.iter().map(|&a| f64::from(a)).sum::<f64>() / adv.len() as f64;
-        let var = adv.iter().map(|&a| (f64::from(a) - m).powi(2)).sum::<f64>()
-            / (adv.len().max(2) - 1) as f64;
-        let sd = var.sqrt() + 1e-8;
-        r.advantages = adv
-            .iter()
-            .map(|&a| ((f64::from(a) - m) / sd) as f32)
-            .collect();
+        r.advantages = normalise_advantages(&adv, gs);
         r.returns = ret;
         self.rollout_s += ti.elapsed().as_secs_f64();
         let tu = std::time::Instant::now();
@@ -559,8 +664,7 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
         let n_steps = (nenv * cfg.steps_per_env) as u64;
         self.env_steps += n_steps;
         self.steps_this_run += n_steps;
-        let mean_reward =
-            r.rewards.iter().map(|&x| f64::from(x)).sum::<f64>() / r.rewards.len() as f64;
+        let mean_reward = reward_sum / n_steps.max(1) as f64;
         let mean_return =
             (!finished.is_empty()).then(|| finished.iter().sum::<f64>() / finished.len() as f64);
         self.mean_rewards.push(mean_reward);
@@ -591,6 +695,7 @@ impl<E: RlEnv> Trainer for PpoTrainer<E> {
 
     fn record(&self, meta: &mut CheckpointMeta) {
         meta.obs_norm = self.learner.norm.clone();
+        meta.progress.return_norm = self.return_norm.clone();
         meta.progress.env_steps = self.env_steps;
         meta.progress.bc_coef = self.learner.demos.is_some().then_some(self.bc_coef);
     }
@@ -652,7 +757,24 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
     // its chunks (the policy's action is the whole chunk, and the
     // environments execute their temporal ensemble, as deployment does).
     let chunk = warm.as_ref().map_or(1, |w| w.1.chunk);
-    let mut learner = PpoLearner::new(&cfg, od, ad * chunk, seed, &device)?;
+    let groups = if cfg.split_advantages {
+        let groups = env.reward_groups();
+        if groups.len() < 2 {
+            return Err(TrainError::Config(
+                "split_advantages: these environments' reward comes in one group".into(),
+            ));
+        }
+        if chunk > 1 {
+            return Err(TrainError::Config(
+                "split_advantages takes no warm start that predicts chunks".into(),
+            ));
+        }
+        groups
+    } else {
+        one_group(ad * chunk)
+    };
+    let mut learner = PpoLearner::new(&cfg, od, ad * chunk, groups, seed, &device)?;
+    let groups = learner.groups();
     if cfg.action_centre == ActionCentre::Previous {
         let Some(task) = spec.as_ref().map(|s| s.kind) else {
             return Err(TrainError::Config(
@@ -760,6 +882,8 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
         seed,
         obs: None,
         ep_ret: vec![0f64; nenv],
+        return_norm: (groups > 1).then(|| ObsNorm::new(groups, true)),
+        disc_return: vec![0f64; nenv * groups],
         ensemble: ChunkEnsemble::new(chunk, ad, nenv),
         env_steps: 0,
         bc_coef: 0.0,
@@ -825,5 +949,146 @@ mod tests {
         assert!((adv[1] - 0.0).abs() < 1e-6); // terminal, reward 0
         assert!((adv[2] - 1.0).abs() < 1e-6);
         assert!((adv[3] - 6.0).abs() < 1e-6); // 1 + 0.5 * 10
+    }
+
+    #[test]
+    fn each_group_rewards_are_scaled_by_its_own_return_deviation() {
+        // Two environments, two groups: group 1 pays 100 times group 0's
+        // (random) rewards; episodes of 10 steps.
+        let mut norm = ObsNorm::new(2, true);
+        let mut returns = vec![0f64; 4];
+        let mut rng = nn::rng(5);
+        let mut last = vec![];
+        for t in 0..400 {
+            let r0: Vec<f32> = (0..2).map(|_| rng.random_range(0.0..1.0)).collect();
+            let rewards = [r0[0], 100.0 * r0[0], r0[1], 100.0 * r0[1]];
+            let done = t % 10 == 9;
+            last = scaled_rewards(&mut norm, &mut returns, &rewards, &[done, done], 0.9);
+            if done {
+                assert!(returns.iter().all(|&r| r == 0.0), "{returns:?}");
+            }
+        }
+        // The same rewards after scaling, each about a return deviation's
+        // fraction of one.
+        for e in 0..2 {
+            let (a, b) = (last[2 * e], last[2 * e + 1]);
+            assert!((a - b).abs() < 1e-3 * a.abs().max(1e-3), "{last:?}");
+            assert!(a.abs() < 2.0, "{last:?}");
+        }
+        assert!(
+            (norm.var[1] / norm.var[0] - 1e4).abs() < 1.0,
+            "{:?}",
+            norm.var
+        );
+    }
+
+    #[test]
+    fn advantages_are_standardised_per_group() {
+        // Group 0 around 100 with spread 1, group 1 around 0 with spread 1000.
+        let adv: Vec<f32> = (0..8)
+            .flat_map(|k| {
+                let s = if k % 2 == 0 { 1.0 } else { -1.0 };
+                [100.0 + s, 1000.0 * s]
+            })
+            .collect();
+        let out = normalise_advantages(&adv, 2);
+        for g in 0..2 {
+            let col: Vec<f64> = out
+                .iter()
+                .skip(g)
+                .step_by(2)
+                .map(|&a| f64::from(a))
+                .collect();
+            let m = col.iter().sum::<f64>() / 8.0;
+            let var = col.iter().map(|a| (a - m).powi(2)).sum::<f64>() / 7.0;
+            assert!(
+                m.abs() < 1e-6 && (var - 1.0).abs() < 1e-4,
+                "group {g}: {col:?}"
+            );
+        }
+        // One group: the whole batch, as PPO always standardised it.
+        let one = normalise_advantages(&[1.0, 2.0, 3.0], 1);
+        assert!((one[0] + 1.0).abs() < 1e-6 && one[1].abs() < 1e-6 && (one[2] - 1.0).abs() < 1e-6);
+    }
+
+    /// One update of a 2-dimensional policy in two reward groups on a
+    /// rollout whose group 0 has no advantage: the second dimension's std
+    /// moves and the first's does not (no entropy bonus to move it).
+    fn log_std_after_update(groups: Vec<Range<usize>>) -> Vec<f32> {
+        let cfg = PpoConfig {
+            actor_hidden: vec![8],
+            critic_hidden: vec![8],
+            epochs: 1,
+            mini_batches: 1,
+            entropy_coef: 0.0,
+            schedule: PpoLrSchedule::Fixed,
+            lr: 1e-2,
+            ..PpoConfig::default()
+        };
+        let gs = groups.len();
+        let mut l = PpoLearner::new(&cfg, 1, 2, groups, 3, &Device::Cpu).unwrap();
+        let obs: Vec<f32> = (0..32).map(|i| i as f32 / 32.0 - 0.5).collect();
+        let (o, a, logp, mu, v) = l.act(&obs).unwrap();
+        let sigma = l.model.policy.std().unwrap();
+        // Group 1 (or the only group): +1 where the second action is above
+        // its mean, -1 below; group 0: zero.
+        let mut adv = vec![0f32; 32 * gs];
+        for k in 0..32 {
+            adv[k * gs + gs - 1] = if a[2 * k + 1] > mu[2 * k + 1] {
+                1.0
+            } else {
+                -1.0
+            };
+        }
+        let r = Rollout {
+            obs: o,
+            actions: a,
+            logp,
+            mu,
+            returns: v.clone(),
+            values: v,
+            advantages: adv,
+            sigma: sigma.iter().copied().cycle().take(64).collect(),
+            ..Rollout::default()
+        };
+        l.update(&r, 0.0).unwrap();
+        l.model.policy.std().unwrap()
+    }
+
+    #[test]
+    fn each_group_advantage_moves_only_its_own_action_dimensions() {
+        let before = PpoLearner::new(&PpoConfig::default(), 1, 2, one_group(2), 3, &Device::Cpu)
+            .unwrap()
+            .model
+            .policy
+            .std()
+            .unwrap();
+        let split = log_std_after_update(vec![0..1, 1..2]);
+        assert!(
+            (split[0] - before[0]).abs() < 1e-7,
+            "{split:?} from {before:?}"
+        );
+        assert!(
+            (split[1] - before[1]).abs() > 1e-4,
+            "{split:?} from {before:?}"
+        );
+        // One group: the second dimension's advantage moves the first's std too.
+        let joint = log_std_after_update(one_group(2));
+        assert!(
+            (joint[0] - before[0]).abs() > 1e-4,
+            "{joint:?} from {before:?}"
+        );
+    }
+
+    #[test]
+    #[allow(clippy::single_range_in_vec_init)] // one-range groups are the point
+    fn reward_groups_must_cover_the_actions_in_order() {
+        let cfg = PpoConfig::default();
+        for groups in [vec![0..1], vec![0..1, 2..3], vec![1..3], vec![0..3, 3..3]] {
+            let e = PpoLearner::new(&cfg, 1, 3, groups.clone(), 0, &Device::Cpu)
+                .err()
+                .unwrap_or_else(|| panic!("{groups:?} accepted"));
+            assert!(e.to_string().contains("do not cover"), "{e}");
+        }
     }
 }

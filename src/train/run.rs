@@ -373,6 +373,7 @@ mod tests {
             critic_hidden: vec![],
             activation: Activation::Relu,
             init_std: 0.5,
+            value_heads: 1,
         }
     }
 

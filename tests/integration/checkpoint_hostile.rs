@@ -30,6 +30,7 @@ fn arch() -> Arch {
         critic_hidden: vec![],
         activation: Activation::Relu,
         init_std: 0.5,
+        value_heads: 1,
     }
 }
 

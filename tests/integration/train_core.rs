@@ -103,6 +103,7 @@ fn gradients_computed_in_blocks_equal_the_whole_batch_gradient() {
         critic_hidden: vec![],
         activation: Activation::Relu,
         init_std: 0.7,
+        value_heads: 1,
     };
     let model = ActorCritic::new(&arch, 3, &dev).unwrap();
     let mut rng = dexbridge::train::nn::rng(5);
@@ -506,6 +507,7 @@ fn bc_ppo_lambda_decays_and_warm_start_loads_the_actor() {
         critic_hidden: vec![],
         activation: Activation::Elu,
         init_std: 1.0,
+        value_heads: 1,
     };
     let bc = ActorCritic::new(&arch, 99, &Device::Cpu).unwrap();
     let meta = checkpoint::CheckpointMeta {
@@ -917,6 +919,7 @@ fn bad_input_gives_clear_errors() {
         critic_hidden: vec![],
         activation: Activation::Relu,
         init_std: 1.0,
+        value_heads: 1,
     };
     let model = ActorCritic::new(&arch, 0, &Device::Cpu).unwrap();
     let meta = checkpoint::CheckpointMeta {
@@ -970,6 +973,7 @@ fn folding_the_action_standardisation_is_exact_and_invertible() {
         critic_hidden: vec![],
         activation: Activation::Relu,
         init_std: 0.7,
+        value_heads: 1,
     };
     let m = ActorCritic::new(&arch, 5, &Device::Cpu).unwrap();
     let an = ActionNorm {

@@ -155,6 +155,65 @@ fn a_twist_checkpoint_records_its_arm_action_and_evaluates_through_it() {
     assert!(evaluate_policy(&policy, &lift, 1, 5, 1, EvalOutput::default()).is_err());
 }
 
+#[test]
+fn split_rewards_come_per_group_and_train_a_critic_head_each() {
+    let mut spec = TaskSpec::new(TaskKind::FrankaReachPose);
+    spec.max_steps = 20;
+    let keys = task_obs_keys(spec.kind);
+    let env = |arm| {
+        SimVecEnv::new(&spec, 2, &keys, 0, 1)
+            .unwrap()
+            .with_arm(arm)
+            .unwrap()
+    };
+    // The arm's dimensions and the hand's, for either arm action.
+    let mut twist = env(ArmAction::Twist).with_split_rewards(true).unwrap();
+    assert_eq!(twist.reward_groups(), vec![0..6, 6..21]);
+    let joints = env(ArmAction::Joints).with_split_rewards(true).unwrap();
+    assert_eq!(joints.reward_groups(), vec![0..7, 7..22]);
+    assert_eq!(env(ArmAction::Joints).reward_groups(), vec![0..22]);
+    // Each environment's two parts sum to its reward.
+    twist.reset().unwrap();
+    let a: Vec<f32> = (0..42).map(|i| ((i * 7) % 11) as f32 / 5.5 - 1.0).collect();
+    for _ in 0..5 {
+        let b = twist.step(&a).unwrap();
+        assert_eq!(b.group_rewards.len(), 4);
+        for (e, r) in b.rewards.iter().enumerate() {
+            let parts = b.group_rewards[2 * e] + b.group_rewards[2 * e + 1];
+            assert!((parts - r).abs() < 1e-5, "{parts} vs {r}");
+        }
+    }
+    // Lift's reward follows the cube: it does not split.
+    let lift = TaskSpec::new(TaskKind::FrankaLift);
+    let e = SimVecEnv::new(&lift, 1, &task_obs_keys(lift.kind), 0, 1)
+        .unwrap()
+        .with_split_rewards(true)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("does not split"), "{e}");
+    // A run with split advantages: a critic head per group in the
+    // checkpoint, which evaluates as any other.
+    let cfg = PpoConfig {
+        iterations: 2,
+        num_envs: 4,
+        steps_per_env: 8,
+        eval_every: 0,
+        save_every: 0,
+        obs_keys: keys.clone(),
+        threads: 1,
+        arm_action: ArmAction::Twist,
+        split_advantages: true,
+        ..PpoConfig::cpu()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let summary = run(&spec, cfg, dir.path());
+    assert!(summary.mean_rewards.iter().all(|r| r.is_finite()));
+    let policy = Policy::load(&dir.path().join("checkpoints/last.json")).unwrap();
+    assert_eq!(policy.meta.arch.value_heads, 2);
+    let rep = evaluate_policy(&policy, &spec, 2, 5, 1, EvalOutput::default()).unwrap();
+    assert_eq!(rep.episodes.len(), 2);
+}
+
 /// Trains `cfg` on `spec` (seed 3) into `out`; the last checkpoint's
 /// success and the run's summary.
 fn train(spec: &TaskSpec, cfg: PpoConfig, out: &std::path::Path) -> (f64, PpoSummary) {
@@ -168,6 +227,8 @@ fn run(spec: &TaskSpec, cfg: PpoConfig, out: &std::path::Path) -> PpoSummary {
         .unwrap()
         .centred(cfg.action_centre)
         .with_arm(cfg.arm_action)
+        .unwrap()
+        .with_split_rewards(cfg.split_advantages)
         .unwrap();
     train_ppo(
         PpoRun {
