@@ -951,23 +951,30 @@ mod tests {
         }
     }
 
+    /// The reach reward's inputs: the Panda's 7 arm joints first.
+    fn reach_inputs(m: Measured, progress: Progress, joint_vel: &[f32]) -> RewardInputs<'_> {
+        RewardInputs {
+            grasp_point: Vector::ZERO,
+            cube: Vector::ZERO,
+            goal: Vector::ZERO,
+            action: &[],
+            prev_action: &[],
+            joint_vel,
+            arm_dof: 7,
+            progress,
+            curriculum_step: 0,
+            penalty_ramp_steps: PENALTY_RAMP_STEPS,
+            measured: m,
+        }
+    }
+
     #[test]
     fn reach_pinch_reward_has_the_thesis_terms() {
         let input = |m: Measured, progress: Progress, joint_vel: &'static [f32]| {
-            let r = RewardInputs {
-                grasp_point: Vector::ZERO,
-                cube: Vector::ZERO,
-                goal: Vector::ZERO,
-                action: &[],
-                prev_action: &[],
-                joint_vel,
-                arm_dof: 7,
-                progress,
-                curriculum_step: 0,
-                penalty_ramp_steps: PENALTY_RAMP_STEPS,
-                measured: m,
-            };
-            reward(RewardKind::ReachPinch, &r)
+            reward(
+                RewardKind::ReachPinch,
+                &reach_inputs(m, progress, joint_vel),
+            )
         };
         static ZERO: [f32; 22] = [0.0; 22];
         static VEL: [f32; 22] = {
@@ -999,25 +1006,15 @@ mod tests {
         let mut vel = [0.0f32; 22];
         vel[3] = 2.0;
         vel[10] = 1.0;
-        let r = RewardInputs {
-            grasp_point: Vector::ZERO,
-            cube: Vector::ZERO,
-            goal: Vector::ZERO,
-            action: &[],
-            prev_action: &[],
-            joint_vel: &vel,
-            arm_dof: 7,
-            progress: Progress {
-                pinched: true,
-                ..Progress::default()
-            },
-            curriculum_step: 0,
-            penalty_ramp_steps: PENALTY_RAMP_STEPS,
-            measured: Measured {
-                reach: [0.2, 0.3, 0.004],
-                ..Measured::default()
-            },
+        let pinched = Progress {
+            pinched: true,
+            ..Progress::default()
         };
+        let m = Measured {
+            reach: [0.2, 0.3, 0.004],
+            ..Measured::default()
+        };
+        let r = reach_inputs(m, pinched, &vel);
         let Some([arm, hand]) = reward_split(RewardKind::ReachPinch, &r) else {
             panic!("the reach reward splits");
         };

@@ -130,19 +130,8 @@ fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
 fn a_twist_checkpoint_records_its_arm_action_and_evaluates_through_it() {
     let mut spec = TaskSpec::new(TaskKind::FrankaReachPose);
     spec.max_steps = 20;
-    let cfg = PpoConfig {
-        iterations: 2,
-        num_envs: 4,
-        steps_per_env: 8,
-        eval_every: 0,
-        save_every: 0,
-        obs_keys: task_obs_keys(spec.kind),
-        threads: 1,
-        arm_action: ArmAction::Twist,
-        ..PpoConfig::cpu()
-    };
     let dir = tempfile::tempdir().unwrap();
-    run(&spec, cfg, dir.path());
+    run(&spec, two_twist_iterations(&spec), dir.path());
     let sidecar = std::fs::read_to_string(dir.path().join("checkpoints/last.json")).unwrap();
     assert!(sidecar.contains("\"arm\": \"twist\""), "{sidecar}");
     let policy = Policy::load(&dir.path().join("checkpoints/last.json")).unwrap();
@@ -194,16 +183,8 @@ fn split_rewards_come_per_group_and_train_a_critic_head_each() {
     // A run with split advantages: a critic head per group in the
     // checkpoint, which evaluates as any other.
     let cfg = PpoConfig {
-        iterations: 2,
-        num_envs: 4,
-        steps_per_env: 8,
-        eval_every: 0,
-        save_every: 0,
-        obs_keys: keys.clone(),
-        threads: 1,
-        arm_action: ArmAction::Twist,
         split_advantages: true,
-        ..PpoConfig::cpu()
+        ..two_twist_iterations(&spec)
     };
     let dir = tempfile::tempdir().unwrap();
     let summary = run(&spec, cfg, dir.path());
@@ -212,6 +193,22 @@ fn split_rewards_come_per_group_and_train_a_critic_head_each() {
     assert_eq!(policy.meta.arch.value_heads, 2);
     let rep = evaluate_policy(&policy, &spec, 2, 5, 1, EvalOutput::default()).unwrap();
     assert_eq!(rep.episodes.len(), 2);
+}
+
+/// Two iterations of 4 environments x 8 steps of the CPU preset with the
+/// flange twist: enough to write a checkpoint.
+fn two_twist_iterations(spec: &TaskSpec) -> PpoConfig {
+    PpoConfig {
+        iterations: 2,
+        num_envs: 4,
+        steps_per_env: 8,
+        eval_every: 0,
+        save_every: 0,
+        obs_keys: task_obs_keys(spec.kind),
+        threads: 1,
+        arm_action: ArmAction::Twist,
+        ..PpoConfig::cpu()
+    }
 }
 
 /// Trains `cfg` on `spec` (seed 3) into `out`; the last checkpoint's
