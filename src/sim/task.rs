@@ -160,6 +160,14 @@ pub enum RewardKind {
     ReachPinch,
 }
 
+impl RewardKind {
+    /// Whether [`reward_split`] separates this reward into the arm's terms
+    /// and the hand's.
+    pub fn splits(self) -> bool {
+        self == RewardKind::ReachPinch
+    }
+}
+
 /// Geometry and limits of a task.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TaskSpec {
@@ -606,7 +614,7 @@ fn closeness(d: f32, sigma: f32) -> f32 {
 /// [`reward`] up to rounding ([`reward`] keeps the thesis' order of terms,
 /// so seeded runs without the split are unchanged).
 pub fn reward_split(kind: RewardKind, r: &RewardInputs<'_>) -> Option<[f32; 2]> {
-    if kind != RewardKind::ReachPinch {
+    if !kind.splits() {
         return None;
     }
     let [pos, rot, pinch] = r.measured.reach;

@@ -56,6 +56,15 @@ impl ArmAction {
         }
     }
 
+    /// The policy's values for an arm of `arm_dof` joints: its joint
+    /// targets, or the twist's six.
+    pub fn policy_width(self, arm_dof: usize) -> usize {
+        match self {
+            ArmAction::Joints => arm_dof,
+            ArmAction::Twist => TWIST_NAMES.len(),
+        }
+    }
+
     /// The policy's action names and ranges for environment action joints
     /// `names` with `limits`, the first `arm_dof` of them the arm's: the
     /// twist's six replace those. An error for a twist on an arm other than

@@ -14,7 +14,7 @@ use super::arm_action::{ArmAction, TWIST_NAMES};
 use super::config::ActionCentre;
 use super::error::Result;
 use crate::expert::episode_seed;
-use crate::sim::{Env, RewardKind, SimError, TaskSpec, VecEnv};
+use crate::sim::{Env, SimError, TaskSpec, VecEnv};
 
 /// What one step of all environments returned.
 #[derive(Debug, Clone, Default)]
@@ -172,7 +172,7 @@ impl SimVecEnv {
     /// not split so.
     pub fn with_split_rewards(mut self, split: bool) -> Result<Self> {
         let reward = self.venv.envs()[0].spec().reward;
-        if split && reward != RewardKind::ReachPinch {
+        if split && !reward.splits() {
             return Err(super::error::TrainError::Config(format!(
                 "split_advantages: the {reward:?} reward does not split into the arm's terms and \
                  the hand's (only the reach-pinch reward does)"
@@ -222,10 +222,7 @@ impl RlEnv for SimVecEnv {
         if !self.split {
             return one_group(ad);
         }
-        let arm = match self.arm {
-            ArmAction::Joints => self.venv.envs()[0].robot().arm_dof(),
-            ArmAction::Twist => TWIST_NAMES.len(),
-        };
+        let arm = self.arm.policy_width(self.venv.envs()[0].robot().arm_dof());
         vec![0..arm, arm..ad]
     }
 

@@ -774,7 +774,7 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
         one_group(ad * chunk)
     };
     let mut learner = PpoLearner::new(&cfg, od, ad * chunk, groups, seed, &device)?;
-    let groups = learner.groups();
+    let heads = learner.groups();
     if cfg.action_centre == ActionCentre::Previous {
         let Some(task) = spec.as_ref().map(|s| s.kind) else {
             return Err(TrainError::Config(
@@ -882,8 +882,8 @@ pub fn train_ppo<E: RlEnv>(run: PpoRun<E>, progress: Progress<'_>) -> Result<Ppo
         seed,
         obs: None,
         ep_ret: vec![0f64; nenv],
-        return_norm: (groups > 1).then(|| ObsNorm::new(groups, true)),
-        disc_return: vec![0f64; nenv * groups],
+        return_norm: (heads > 1).then(|| ObsNorm::new(heads, true)),
+        disc_return: vec![0f64; nenv * heads],
         ensemble: ChunkEnsemble::new(chunk, ad, nenv),
         env_steps: 0,
         bc_coef: 0.0,
