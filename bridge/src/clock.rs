@@ -142,11 +142,22 @@ pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
     set_scheduler(libc::SCHED_FIFO, priority)
 }
 
-/// Puts the calling thread in the `SCHED_IDLE` class: it runs only on a
-/// core nothing else wants, and any other thread that wakes preempts it
-/// (for housekeeping beside a control loop). Needs no privilege.
-pub fn set_idle_priority() -> Result<(), String> {
-    set_scheduler(libc::SCHED_IDLE, 0)
+/// Gives the calling thread the lowest normal priority (nice 19): any
+/// other thread that wakes preempts it, yet it still gets its small share
+/// of a core that is never idle, which a `SCHED_IDLE` thread would not (for
+/// housekeeping beside a control loop that must go on under load). Needs
+/// no privilege.
+pub fn set_background_priority() -> Result<(), String> {
+    // SAFETY: gettid has no preconditions.
+    let tid = unsafe { libc::gettid() };
+    // SAFETY: setpriority on this thread's own id; Linux sets the nice
+    // value of that one thread.
+    let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS as _, tid as libc::id_t, 19) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error().to_string())
+    }
 }
 
 /// Puts the calling thread in scheduling class `policy` at `priority`.
@@ -166,6 +177,24 @@ fn set_scheduler(policy: libc::c_int, priority: i32) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn background_priority_lowers_only_the_calling_thread() {
+        // SAFETY: getpriority of this thread's own id.
+        let nice = |tid: libc::pid_t| unsafe {
+            libc::getpriority(libc::PRIO_PROCESS as _, tid as libc::id_t)
+        };
+        // SAFETY: gettid has no preconditions.
+        let me = unsafe { libc::gettid() };
+        let before = nice(me);
+        let worker = std::thread::spawn(move || {
+            set_background_priority().expect("nice 19");
+            // SAFETY: as above.
+            nice(unsafe { libc::gettid() })
+        });
+        assert_eq!(worker.join().expect("worker"), 19);
+        assert_eq!(nice(me), before);
+    }
 
     #[test]
     fn clock_is_monotonic_and_sleeps_to_deadlines() {

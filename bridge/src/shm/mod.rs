@@ -23,6 +23,7 @@ pub mod payload;
 
 use std::time::Duration;
 
+use iceoryx2::node::NodeCleanupFailure;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IoxPublisher;
@@ -121,8 +122,24 @@ fn quiet_iceoryx2() {
     set_log_level(LogLevel::Error);
 }
 
+/// How long [`ShmNode::clean_dead_nodes`] waits for another process to
+/// finish cleaning up a dead node (it takes a few milliseconds).
+const CLEANUP_WAIT: Duration = Duration::from_secs(1);
+
 /// Node names are `dexbridge-<session>-<stage>`.
 const NODE_PREFIX: &str = "dexbridge-";
+
+/// One stage's node as a listing shows it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StageNode {
+    /// The stage's name (`source`, `retarget`, ...).
+    pub stage: String,
+    /// The node's machine-wide unique id: a stage started again is a new node.
+    pub id: u128,
+    /// Whether its process is alive. A dead one was killed without leaving
+    /// the session, or is a node that another process is cleaning up.
+    pub alive: bool,
+}
 
 /// A pipeline node: one per stage (and per thread: iceoryx2's `ipc` ports
 /// stay on the thread that made them).
@@ -149,8 +166,10 @@ impl ShmNode {
         })
     }
 
-    /// Removes the resources of nodes whose process died (a killed stage);
-    /// returns how many were cleaned.
+    /// Removes the resources of nodes whose process died (a killed stage),
+    /// waiting up to [`CLEANUP_WAIT`] for a node that another process is
+    /// cleaning up (every stage starting at once tries), so that none is
+    /// still listed dead when this returns; returns how many are gone.
     pub fn clean_dead_nodes() -> Result<usize, ShmError> {
         quiet_iceoryx2();
         let mut dead = Vec::new();
@@ -163,8 +182,11 @@ impl ShmNode {
         .map_err(iox("listing nodes"))?;
         let mut cleaned = 0;
         for view in dead {
-            match view.try_remove_stale_resources() {
+            match view.blocking_remove_stale_resources(CLEANUP_WAIT) {
                 Ok(()) => cleaned += 1,
+                Err(NodeCleanupFailure::AnotherInstanceIsCleaningUpTheNode) => tracing::warn!(
+                    "another process has been cleaning up a dead node for over {CLEANUP_WAIT:?}"
+                ),
                 // Remains iceoryx2 cannot take apart (a node killed while it
                 // was being created leaves a directory without its details)
                 // harm no session, and would warn on every start: debug only.
@@ -174,18 +196,17 @@ impl ShmNode {
         Ok(cleaned)
     }
 
-    /// The stages of `session` that have a node, by name (`source`,
-    /// `retarget`, ...), each with whether its process is alive (a dead one
-    /// was killed without leaving the session).
-    pub fn session_stages(session: &str) -> Result<Vec<(String, bool)>, ShmError> {
+    /// The nodes of `session`'s stages that a listing of the machine's
+    /// iceoryx2 nodes shows.
+    pub fn session_stages(session: &str) -> Result<Vec<StageNode>, ShmError> {
         use iceoryx2::node::NodeView;
         quiet_iceoryx2();
         let prefix = format!("{NODE_PREFIX}{session}-");
         let mut stages = Vec::new();
         Node::<ipc::Service>::list(Config::global_config(), |state| {
-            let (details, alive) = match &state {
-                NodeState::Alive(v) => (v.details(), true),
-                NodeState::Dead(v) => (v.details(), false),
+            let (id, details, alive) = match &state {
+                NodeState::Alive(v) => (v.id(), v.details(), true),
+                NodeState::Dead(v) => (v.id(), v.details(), false),
                 NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
                     return CallbackProgression::Continue
                 }
@@ -194,7 +215,11 @@ impl ShmNode {
                 .as_ref()
                 .and_then(|d| d.name().as_str().strip_prefix(&prefix).map(str::to_string))
             {
-                stages.push((stage, alive));
+                stages.push(StageNode {
+                    stage,
+                    id: id.value(),
+                    alive,
+                });
             }
             CallbackProgression::Continue
         })

@@ -237,7 +237,7 @@ impl<'a> SimStage<'a> {
         let present = ShmNode::session_stages(&self.h.cfg.session)?;
         let gone = readers
             .iter()
-            .find(|r| !present.iter().any(|(stage, alive)| stage == *r && *alive))
+            .find(|r| !present.iter().any(|n| n.stage == **r && n.alive))
             .map_or_else(
                 || format!("one of the {} stages", readers.join(", ")),
                 |r| format!("the {r} stage"),
