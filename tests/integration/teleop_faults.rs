@@ -128,9 +128,13 @@ fn hostile_frames_between_node_processes_are_dropped_and_counted() {
         .position(|(n, _)| *n == "retarget")
         .expect("retarget");
     let (_, child) = children.remove(at);
-    // The intruder publishes for as long as the retarget stage runs.
-    let retarget = feed_until_exit(child, Duration::from_secs(120), |i| {
-        frames.send(bad[i % bad.len()]).expect("send a frame");
+    // The intruder publishes one frame of each hostile kind every round for
+    // as long as the retarget stage runs, so each kind is counted as often
+    // as the others however few rounds a loaded machine gives it.
+    let retarget = feed_until_exit(child, Duration::from_secs(120), |_| {
+        for frame in &bad {
+            frames.send(*frame).expect("send a frame");
+        }
     });
     let mut outputs = vec![("retarget", retarget)];
     for (stage, child) in children {
