@@ -13,6 +13,7 @@ usage: avp_server.py FRAMES.jsonl PORT [--rate 139] [--new-hz 90] [--lead S]
 """
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -45,6 +46,10 @@ def compiled():
     sys.path.insert(0, out)
     import handtracking_pb2 as pb
     import handtracking_pb2_grpc as pbg
+    # Imported modules live on in memory: the generated files can go now,
+    # so that a server the test kills leaves nothing in the temp folder.
+    sys.path.remove(out)
+    shutil.rmtree(out)
     return pb, pbg
 
 

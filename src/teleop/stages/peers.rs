@@ -222,18 +222,25 @@ mod tests {
         );
     }
 
+    /// Observes `nodes` at `t0` and half the grace period later (both
+    /// fine), then gives the verdict twice the grace period after `t0`.
+    fn verdict_after_grace(
+        t: &mut PeerTracker,
+        nodes: &[(&str, u128, bool)],
+        t0: Instant,
+    ) -> Result<(), PeerLost> {
+        for at in [t0, t0 + MISSING_FOR / 2] {
+            assert_eq!(t.observe("sim", listing(nodes), at), Ok(()));
+        }
+        t.observe("sim", listing(nodes), t0 + MISSING_FOR * 2)
+    }
+
     #[test]
     fn a_dead_node_of_a_stage_never_seen_alive_is_lost_after_the_grace_period() {
         let mut t = PeerTracker::default();
-        let t0 = Instant::now();
         let dead = [("sim", 1, true), ("retarget", 7, false)];
-        assert_eq!(t.observe("sim", listing(&dead), t0), Ok(()));
         assert_eq!(
-            t.observe("sim", listing(&dead), t0 + MISSING_FOR / 2),
-            Ok(())
-        );
-        assert_eq!(
-            t.observe("sim", listing(&dead), t0 + MISSING_FOR * 2),
+            verdict_after_grace(&mut t, &dead, Instant::now()),
             Err(PeerLost::Died("retarget".into()))
         );
     }
@@ -267,14 +274,8 @@ mod tests {
             ("recorder", 3, true),
         ];
         assert_eq!(t.observe("sim", listing(&all), t0), Ok(()));
-        let few = [("sim", 1, true)];
-        assert_eq!(t.observe("sim", listing(&few), t0), Ok(()));
         assert_eq!(
-            t.observe("sim", listing(&few), t0 + MISSING_FOR / 2),
-            Ok(())
-        );
-        assert_eq!(
-            t.observe("sim", listing(&few), t0 + MISSING_FOR * 2),
+            verdict_after_grace(&mut t, &[("sim", 1, true)], t0),
             Err(PeerLost::Left("the recorder and retarget stages".into()))
         );
     }
