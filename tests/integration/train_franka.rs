@@ -102,8 +102,8 @@ fn ppo_raises_franka_reach_pose_pinch_success_from_zero() {
     // learned first; BENCHMARKS.md, Franka rows).
     // Scored on its best checkpoint, as a user would take it: the trainer
     // evaluates every 10 iterations on its own episodes and keeps the best
-    // (the last one's pinch in steps lands on either side of 5 cm with the
-    // machine's floating-point rounding).
+    // (the last one's pinch, in steps, lands on either side of 5 cm with the
+    // seed and the machine).
     let cfg = PpoConfig {
         iterations: 100,
         eval_every: 10,

@@ -40,10 +40,8 @@ pub enum PeerLost {
 /// What one stage knows of the others from successive listings.
 #[derive(Debug, Default)]
 struct PeerTracker {
-    /// The other stages seen alive so far.
-    seen: BTreeSet<String>,
-    /// The nodes seen alive so far, by id.
-    seen_alive: BTreeSet<u128>,
+    /// The other stages' nodes seen alive so far: id and stage.
+    seen_alive: BTreeMap<u128, String>,
     /// Since when one of them is missing.
     missing_since: Option<Instant>,
     /// Dead nodes never seen alive, and since when they are listed: the
@@ -69,8 +67,8 @@ impl PeerTracker {
         let mut dead_stage = None;
         for n in nodes {
             if n.alive {
-                self.seen_alive.insert(n.id);
-            } else if self.seen_alive.contains(&n.id) {
+                self.seen_alive.insert(n.id, n.stage);
+            } else if self.seen_alive.contains_key(&n.id) {
                 return Err(PeerLost::Died(n.stage));
             } else if !alive.contains(&n.stage) {
                 let since = self.unknown_dead.get(&n.id).copied().unwrap_or(now);
@@ -82,13 +80,17 @@ impl PeerTracker {
             }
         }
         self.unknown_dead = unknown_dead;
-        let missing: Vec<&str> = self.seen.difference(&alive).map(String::as_str).collect();
+        let seen: BTreeSet<&String> = self.seen_alive.values().collect();
+        let missing: Vec<&str> = seen
+            .into_iter()
+            .filter(|stage| !alive.contains(*stage))
+            .map(String::as_str)
+            .collect();
         let gone = match missing.as_slice() {
             [] => None,
             [one] => Some(format!("the {one} stage")),
             [first @ .., last] => Some(format!("the {} and {last} stages", first.join(", "))),
         };
-        self.seen.extend(alive);
         match gone {
             None => self.missing_since = None,
             Some(gone) => {
